@@ -1,3 +1,206 @@
-fn main() {
-    println!("Hello, world!");
+//! The `lidarmill` command line: a thin shell over the library's pipelines.
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+use lidarmill::formats::calibration::CalibrationFile;
+use lidarmill::formats::las::LasFlavor;
+use lidarmill::formats::sensor::SensorConfig;
+use lidarmill::geodesy::crs::CrsSpec;
+use lidarmill::pipeline::Progress;
+use lidarmill::pipeline::georef::{DEFAULT_CHUNK_PULSES, GeorefRequest, OutputFormat, run_georef};
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(name = "lidarmill", version, about = "Airborne LiDAR georeferencing, boresight calibration and accuracy reports")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FormatArg {
+    Las,
+    Laz,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum LasVersionArg {
+    #[value(name = "1.4")]
+    V14,
+    #[value(name = "1.2")]
+    V12,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulate a flight: trajectory, raw pulses, sensor.json, truth, targets and check points.
+    Simulate {
+        /// A built-in scenario (mars-3000, uav-120, tiny) or a scenario JSON file.
+        #[arg(long)]
+        scenario: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Override the scenario's range noise (m), e.g. 0 for exact ranges.
+        #[arg(long)]
+        range_noise_m: Option<f64>,
+    },
+    /// Georeference raw pulse files into LAS/LAZ, one file per strip, and georef.json.
+    Georef {
+        #[arg(long)]
+        sensor: PathBuf,
+        #[arg(long)]
+        trajectory: PathBuf,
+        /// A calibration.json whose values replace the sensor's.
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// auto (WGS84 UTM zone of the trajectory) or EPSG:<code> of a projected CRS.
+        #[arg(long, default_value = "auto")]
+        crs: String,
+        #[arg(long, value_enum, default_value_t = FormatArg::Las)]
+        format: FormatArg,
+        /// LAS 1.4 point format 6, or LAS 1.2 point format 1 for old software.
+        #[arg(long, value_enum, default_value_t = LasVersionArg::V14)]
+        las_version: LasVersionArg,
+        #[arg(long)]
+        out: PathBuf,
+        /// Pulses per streamed chunk.
+        #[arg(long, default_value_t = DEFAULT_CHUNK_PULSES)]
+        chunk_pulses: usize,
+        /// Raw pulse files (.lmr or CSV), one per strip.
+        #[arg(required = true)]
+        scans: Vec<PathBuf>,
+    },
+    /// Simulate a flight and georeference it end to end: the operator's calibration against the
+    /// true one, each checked against the simulator's truth.
+    Demo {
+        #[arg(long, default_value = "mars-3000")]
+        scenario: String,
+        #[arg(long, default_value = "lidarmill-data/demo")]
+        data: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+}
+
+/// A progress bar on a terminal; silent otherwise.
+struct Bar {
+    label: String,
+    total: u64,
+    started: Instant,
+    last_draw: Option<Instant>,
+    enabled: bool,
+}
+
+impl Bar {
+    fn new(label: &str) -> Self {
+        Bar { label: label.to_string(), total: 1, started: Instant::now(), last_draw: None, enabled: std::io::stderr().is_terminal() }
+    }
+    fn done(&mut self) {
+        if self.enabled {
+            eprintln!();
+        }
+    }
+}
+
+impl Progress for Bar {
+    fn set_total(&mut self, total: u64) {
+        self.total = total.max(1);
+    }
+    fn advance(&mut self, done: u64) {
+        if !self.enabled {
+            return;
+        }
+        let now = Instant::now();
+        if self.last_draw.is_some_and(|t| now.duration_since(t).as_millis() < 100) && done < self.total {
+            return;
+        }
+        self.last_draw = Some(now);
+        let frac = (done as f64 / self.total as f64).clamp(0.0, 1.0);
+        let width = 30;
+        let filled = (frac * width as f64) as usize;
+        let rate = done as f64 / self.started.elapsed().as_secs_f64().max(1e-9);
+        let mut err = std::io::stderr();
+        let _ = write!(
+            err,
+            "\r{} [{}{}] {:5.1}% {:.1} M/s ",
+            self.label,
+            "#".repeat(filled),
+            " ".repeat(width - filled),
+            frac * 100.0,
+            rate / 1e6
+        );
+        let _ = err.flush();
+    }
+}
+
+fn georef(cmd: Command) -> Result<()> {
+    let Command::Georef { sensor, trajectory, calibration, crs, format, las_version, out, chunk_pulses, scans } = cmd else {
+        bail!("not a georef command");
+    };
+    let sensor = SensorConfig::load(&sensor)?;
+    let calibration = calibration.map(|p| CalibrationFile::load(&p)).transpose()?;
+    let crs: CrsSpec = crs.parse().context("--crs")?;
+    let req = GeorefRequest {
+        sensor,
+        calibration,
+        trajectory_path: trajectory,
+        crs,
+        format: match format {
+            FormatArg::Las => OutputFormat::Las,
+            FormatArg::Laz => OutputFormat::Laz,
+        },
+        flavor: match las_version {
+            LasVersionArg::V14 => LasFlavor::Las14Format6,
+            LasVersionArg::V12 => LasFlavor::Las12Format1,
+        },
+        out_dir: out.clone(),
+        scans,
+        chunk_pulses,
+    };
+    let mut bar = Bar::new("georef");
+    let report = run_georef(&req, &mut bar)?;
+    bar.done();
+    for s in &report.strips {
+        println!(
+            "{}: {} pulses, {} points, {} skipped -> {}",
+            s.input,
+            s.pulses_read,
+            s.points_written,
+            s.pulses_skipped.total(),
+            s.output
+        );
+    }
+    println!(
+        "{} pulses in {:.2} s ({:.1} M pulses/s), {}; report {}",
+        report.pulses_read,
+        report.seconds,
+        report.pulses_per_second / 1e6,
+        report.crs,
+        out.join("georef.json").display()
+    );
+    Ok(())
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        c @ Command::Georef { .. } => georef(c),
+        _ => bail!("pending"),
+    }
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // one line: the error and its causes
+            let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
+            eprintln!("error: {}", chain.join(": "));
+            ExitCode::FAILURE
+        }
+    }
 }

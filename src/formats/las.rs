@@ -1,0 +1,219 @@
+//! LAS/LAZ output (FORMATS.md section 7).
+//!
+//! LAS 1.4 point data record format 6 by default, or LAS 1.2 format 1 for old software; LAZ when
+//! the output name ends in `.laz`. Coordinates at a scale of 0.001 m with offsets near the data,
+//! GPS time as adjusted standard GPS time (GPS seconds since 1980-01-06 minus 1e9; global
+//! encoding bit 0 set), the output CRS as an OGC WKT VLR (LAS 1.4; global encoding bit 4 set) or
+//! as a GeoTIFF key directory naming the EPSG code (LAS 1.2, which has no WKT), `point_source_id`
+//! the strip number, scan angle, intensity, return number and count, scan direction and edge of
+//! flight line.
+//!
+//! Records are encoded in bulk into a byte slab and handed to the `las` crate's
+//! [`las::Writer::write_points`], which updates the header's bounds and counts from the slab.
+//! The file is written under `<name>.partial` and renamed when [`LasStripWriter::finish`]
+//! closes it, so a reader never sees half a file.
+
+use crate::georef::GeorefPoint;
+use las::{Builder, PointDataBuilder, Transform, Vector, Vlr};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+/// LAS coordinate scale (m).
+pub const LAS_SCALE_M: f64 = 0.001;
+/// Seconds from the GPS epoch at which adjusted standard GPS time is zero.
+pub const ADJUSTED_GPS_OFFSET_S: f64 = 1.0e9;
+/// Seconds in a GPS week.
+pub const GPS_WEEK_S: f64 = 604_800.0;
+
+/// Errors of LAS writing.
+#[derive(Debug, thiserror::Error)]
+pub enum LasError {
+    #[error("{file}: {source}")]
+    Io { file: String, source: std::io::Error },
+    #[error("{file}: {source}")]
+    Las { file: String, source: las::Error },
+    #[error("{file}: point at E {easting_m:.3} N {northing_m:.3} h {h_m:.3} does not fit the LAS integer range around the offsets")]
+    OutOfRange { file: String, easting_m: f64, northing_m: f64, h_m: f64 },
+}
+
+/// Which LAS flavour to write.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum LasFlavor {
+    /// LAS 1.4, point data record format 6 (the default).
+    #[default]
+    Las14Format6,
+    /// LAS 1.2, point data record format 1, for old software.
+    Las12Format1,
+}
+
+/// What the header needs to know before the first point.
+#[derive(Clone, Debug)]
+pub struct LasOptions {
+    pub flavor: LasFlavor,
+    /// OGC WKT of the output CRS (LAS 1.4) ...
+    pub crs_wkt: String,
+    /// ... and its EPSG code (GeoTIFF keys of LAS 1.2).
+    pub crs_epsg: u16,
+    /// Coordinate offsets (m); choose them near the data.
+    pub offset_m: [f64; 3],
+    /// The strip number.
+    pub point_source_id: u16,
+    /// Added to each point's time to give adjusted standard GPS time (s).
+    pub to_adjusted_gps_time_s: f64,
+}
+
+/// Streams georeferenced points of one strip into a LAS or LAZ file.
+pub struct LasStripWriter {
+    writer: Option<las::Writer<BufWriter<File>>>,
+    final_path: PathBuf,
+    partial_path: PathBuf,
+    options: LasOptions,
+    format: las::point::Format,
+    /// The reused slab of encoded records.
+    slab: las::PointData,
+    points_written: u64,
+}
+
+fn file_name(path: &Path) -> String {
+    path.display().to_string()
+}
+
+/// A GeoTIFF GeoKeyDirectory naming a projected CRS by EPSG code, in metres.
+fn geotiff_key_directory(epsg: u16) -> Vec<u8> {
+    // header: KeyDirectoryVersion 1, KeyRevision 1.0, 4 keys
+    let keys: [[u16; 4]; 5] = [
+        [1, 1, 0, 4],
+        [1024, 0, 1, 1],    // GTModelTypeGeoKey = ModelTypeProjected
+        [1025, 0, 1, 1],    // GTRasterTypeGeoKey = RasterPixelIsArea
+        [3072, 0, 1, epsg], // ProjectedCSTypeGeoKey
+        [3076, 0, 1, 9001], // ProjLinearUnitsGeoKey = metre
+    ];
+    keys.iter().flatten().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+impl LasStripWriter {
+    /// Creates `<path>.partial` and writes the header; LAZ when `path` ends in `.laz`.
+    pub fn create(path: &Path, options: LasOptions) -> Result<Self, LasError> {
+        let compress = path.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("laz"));
+        let las_err = |source| LasError::Las { file: file_name(path), source };
+        let (version, format_number) = match options.flavor {
+            LasFlavor::Las14Format6 => ((1, 4), 6),
+            LasFlavor::Las12Format1 => ((1, 2), 1),
+        };
+        let mut format = las::point::Format::new(format_number).map_err(las_err)?;
+        format.is_compressed = compress;
+        let mut builder = Builder::from(version);
+        builder.point_format = format;
+        builder.system_identifier = "lidarmill".to_string();
+        builder.generating_software = format!("lidarmill {}", env!("CARGO_PKG_VERSION"));
+        builder.gps_time_type = las::GpsTimeType::Standard;
+        builder.file_source_id = options.point_source_id;
+        let transforms = Vector {
+            x: Transform { scale: LAS_SCALE_M, offset: options.offset_m[0] },
+            y: Transform { scale: LAS_SCALE_M, offset: options.offset_m[1] },
+            z: Transform { scale: LAS_SCALE_M, offset: options.offset_m[2] },
+        };
+        builder.transforms = transforms;
+        if options.flavor == LasFlavor::Las12Format1 {
+            builder.vlrs.push(Vlr {
+                user_id: "LASF_Projection".to_string(),
+                record_id: 34735,
+                description: "GeoKeyDirectoryTag".to_string(),
+                data: geotiff_key_directory(options.crs_epsg),
+            });
+        }
+        let mut header = builder.into_header().map_err(las_err)?;
+        if options.flavor == LasFlavor::Las14Format6 {
+            header.set_wkt_crs(options.crs_wkt.as_bytes().to_vec()).map_err(las_err)?;
+        }
+        let mut partial = path.as_os_str().to_owned();
+        partial.push(".partial");
+        let partial_path = PathBuf::from(partial);
+        let file = File::create(&partial_path).map_err(|source| LasError::Io { file: file_name(&partial_path), source })?;
+        let writer = las::Writer::new(BufWriter::with_capacity(1 << 20, file), header).map_err(las_err)?;
+        Ok(LasStripWriter {
+            writer: Some(writer),
+            final_path: path.to_path_buf(),
+            partial_path,
+            options,
+            format,
+            slab: PointDataBuilder::new().with_format(format).with_transforms(transforms).build(),
+            points_written: 0,
+        })
+    }
+
+    /// Appends points (in acquisition order).
+    pub fn write(&mut self, points: &[GeorefPoint]) -> Result<(), LasError> {
+        let record_len = self.format.len() as usize;
+        let slab = self.slab.resize_for(points.len());
+        let [ox, oy, oz] = self.options.offset_m;
+        let to_int = |v: f64, o: f64| -> Option<i32> {
+            let n = ((v - o) / LAS_SCALE_M).round();
+            (n >= i32::MIN as f64 && n <= i32::MAX as f64).then_some(n as i32)
+        };
+        let source_id = self.options.point_source_id.to_le_bytes();
+        let dt = self.options.to_adjusted_gps_time_s;
+        for (p, rec) in points.iter().zip(slab.chunks_exact_mut(record_len)) {
+            let (Some(x), Some(y), Some(z)) = (to_int(p.easting_m, ox), to_int(p.northing_m, oy), to_int(p.h_m, oz)) else {
+                return Err(LasError::OutOfRange {
+                    file: file_name(&self.final_path),
+                    easting_m: p.easting_m,
+                    northing_m: p.northing_m,
+                    h_m: p.h_m,
+                });
+            };
+            rec[0..4].copy_from_slice(&x.to_le_bytes());
+            rec[4..8].copy_from_slice(&y.to_le_bytes());
+            rec[8..12].copy_from_slice(&z.to_le_bytes());
+            rec[12..14].copy_from_slice(&p.intensity.to_le_bytes());
+            let flags = (u8::from(p.scan_direction_positive) << 6) | (u8::from(p.edge_of_flight_line) << 7);
+            let gps_time = (p.time_s + dt).to_le_bytes();
+            match self.options.flavor {
+                LasFlavor::Las14Format6 => {
+                    rec[14] = (p.return_number & 0x0f) | ((p.number_of_returns & 0x0f) << 4);
+                    rec[15] = flags; // classification flags 0, scanner channel 0
+                    rec[16] = 0; // classification: created, never classified
+                    rec[17] = 0; // user data
+                    let angle = (p.scan_angle_deg as f64 / 0.006).round().clamp(-30_000.0, 30_000.0) as i16;
+                    rec[18..20].copy_from_slice(&angle.to_le_bytes());
+                    rec[20..22].copy_from_slice(&source_id);
+                    rec[22..30].copy_from_slice(&gps_time);
+                }
+                LasFlavor::Las12Format1 => {
+                    rec[14] = (p.return_number & 0x07) | ((p.number_of_returns & 0x07) << 3) | flags;
+                    rec[15] = 0; // classification
+                    rec[16] = (p.scan_angle_deg.round().clamp(-90.0, 90.0) as i8) as u8;
+                    rec[17] = 0; // user data
+                    rec[18..20].copy_from_slice(&source_id);
+                    rec[20..28].copy_from_slice(&gps_time);
+                }
+            }
+        }
+        if let Some(w) = self.writer.as_mut() {
+            w.write_points(&self.slab).map_err(|source| LasError::Las { file: file_name(&self.final_path), source })?;
+        }
+        self.points_written += points.len() as u64;
+        Ok(())
+    }
+
+    /// Closes the file, writes the final header and renames it into place.
+    pub fn finish(mut self) -> Result<u64, LasError> {
+        if let Some(mut w) = self.writer.take() {
+            w.close().map_err(|source| LasError::Las { file: file_name(&self.final_path), source })?;
+        }
+        std::fs::rename(&self.partial_path, &self.final_path)
+            .map_err(|source| LasError::Io { file: file_name(&self.final_path), source })?;
+        Ok(self.points_written)
+    }
+}
+
+impl Drop for LasStripWriter {
+    fn drop(&mut self) {
+        // an unfinished writer leaves no partial file behind
+        if self.writer.is_some() {
+            self.writer = None;
+            let _ = std::fs::remove_file(&self.partial_path);
+        }
+    }
+}

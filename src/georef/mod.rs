@@ -1,0 +1,313 @@
+//! The lidar equation of FORMATS.md section 1, over chunks of pulses.
+//!
+//! For a pulse with measured range `rho` (m), scan angle `theta` and along-track angle `psi`
+//! (rad) at pulse time `t` (s):
+//!
+//! ```text
+//! t'      = t + time_offset_s                          (scanner latency against the POS clock)
+//! theta'  = scan_angle_scale * theta + scan_angle_offset
+//! u_s     = [sin psi, cos psi sin theta', cos psi cos theta']          scanner frame (x fwd, y right, z down)
+//! R_b_s   = Rz(d_heading) Ry(d_pitch) Rx(d_roll)                       boresight, scanner -> body
+//! X_e     = P_e(t') + R_e_b(t') ( a_b + R_b_s (rho + rho0) u_s )        ECEF (m)
+//! ```
+//!
+//! with `R_e_b = R_e_n(lat, lon) R_n_b(roll, pitch, true heading)` and `P_e` the IMU position,
+//! both interpolated at `t'` by [`Trajectory`] (linear position, slerp attitude), `a_b` the lever
+//! arm (m, body frame, IMU centre to scanner origin) and `rho0` the range offset (m). `X_e` is
+//! converted to geodetic coordinates on the output CRS's ellipsoid and projected
+//! ([`Crs::project_in_place`]); heights stay ellipsoidal.
+//!
+//! A pulse is not georeferenced, and is counted in [`SkipCounts`] by reason, when it is flagged
+//! as having no return, when `t'` is outside the trajectory or inside a gap, or when its point
+//! cannot be projected. Nothing is extrapolated.
+//!
+//! The LAS scan angle of a point ([`GeorefPoint::scan_angle_deg`]) is the beam's angle from the
+//! local vertical in the plane of the vertical and the body's y (right) axis, positive to
+//! starboard: it includes the aircraft's roll, as the LAS specification asks.
+
+use crate::formats::lmr::{FLAG_NO_RETURN, Pulse};
+use crate::geodesy::Ecef;
+use crate::geodesy::crs::Crs;
+use crate::linalg::{Mat3, Vec3};
+use crate::trajectory::{Lookup, Pose, Trajectory};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::ops::AddAssign;
+
+/// The sensor's calibration, in the units the equation uses.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    pub boresight_roll_rad: f64,
+    pub boresight_pitch_rad: f64,
+    pub boresight_heading_rad: f64,
+    pub lever_arm_body_m: Vec3,
+    pub range_offset_m: f64,
+    pub scan_angle_scale: f64,
+    pub scan_angle_offset_rad: f64,
+    pub time_offset_s: f64,
+}
+
+impl Default for Calibration {
+    fn default() -> Self {
+        Calibration {
+            boresight_roll_rad: 0.0,
+            boresight_pitch_rad: 0.0,
+            boresight_heading_rad: 0.0,
+            lever_arm_body_m: Vec3::ZERO,
+            range_offset_m: 0.0,
+            scan_angle_scale: 1.0,
+            scan_angle_offset_rad: 0.0,
+            time_offset_s: 0.0,
+        }
+    }
+}
+
+impl Calibration {
+    /// `R_b_s = Rz(d_heading) Ry(d_pitch) Rx(d_roll)`.
+    pub fn scanner_to_body(&self) -> Mat3 {
+        Mat3::from_euler_zyx(self.boresight_roll_rad, self.boresight_pitch_rad, self.boresight_heading_rad)
+    }
+}
+
+/// A georeferenced point.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GeorefPoint {
+    pub easting_m: f64,
+    pub northing_m: f64,
+    /// Ellipsoidal height on the CRS's ellipsoid.
+    pub h_m: f64,
+    /// Pulse time corrected by the time offset, in the pulse file's time system (s).
+    pub time_s: f64,
+    pub intensity: u16,
+    pub return_number: u8,
+    pub number_of_returns: u8,
+    /// Off-nadir angle including roll, positive to starboard (deg).
+    pub scan_angle_deg: f32,
+    /// The mirror moves towards starboard (scan angle increasing).
+    pub scan_direction_positive: bool,
+    /// The pulse is the last before the mirror turns.
+    pub edge_of_flight_line: bool,
+}
+
+/// Pulses not georeferenced, by reason.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SkipCounts {
+    /// Flagged by the scanner as having no valid return.
+    pub no_return: u64,
+    /// Pulse time (after the time offset) before the first or after the last trajectory record.
+    pub outside_trajectory: u64,
+    /// Pulse time inside a trajectory gap longer than 0.1 s.
+    pub in_trajectory_gap: u64,
+    /// The point could not be projected into the output CRS (far outside its zone).
+    pub projection_failed: u64,
+}
+
+impl SkipCounts {
+    pub fn total(&self) -> u64 {
+        self.no_return + self.outside_trajectory + self.in_trajectory_gap + self.projection_failed
+    }
+}
+
+impl AddAssign for SkipCounts {
+    fn add_assign(&mut self, o: SkipCounts) {
+        self.no_return += o.no_return;
+        self.outside_trajectory += o.outside_trajectory;
+        self.in_trajectory_gap += o.in_trajectory_gap;
+        self.projection_failed += o.projection_failed;
+    }
+}
+
+/// Pulses per parallel task: large enough to amortise scheduling, small enough to balance.
+const TASK_PULSES: usize = 16 * 1024;
+
+/// Georeferences pulses against one trajectory, calibration and output CRS.
+pub struct Georeferencer<'a> {
+    trajectory: &'a Trajectory,
+    crs: &'a Crs,
+    calibration: Calibration,
+    scanner_to_body: Mat3,
+}
+
+impl<'a> Georeferencer<'a> {
+    pub fn new(trajectory: &'a Trajectory, calibration: Calibration, crs: &'a Crs) -> Self {
+        Georeferencer { trajectory, crs, calibration, scanner_to_body: calibration.scanner_to_body() }
+    }
+
+    pub fn calibration(&self) -> &Calibration {
+        &self.calibration
+    }
+
+    /// The beam direction in the scanner frame after the scan-angle terms.
+    #[inline]
+    fn beam_scanner(&self, scan_angle_rad: f64, along_angle_rad: f64) -> Vec3 {
+        let c = &self.calibration;
+        let theta = c.scan_angle_scale * scan_angle_rad + c.scan_angle_offset_rad;
+        let psi = along_angle_rad;
+        let (sin_theta, cos_theta) = theta.sin_cos();
+        if psi == 0.0 {
+            Vec3::new(0.0, sin_theta, cos_theta)
+        } else {
+            let (sin_psi, cos_psi) = psi.sin_cos();
+            Vec3::new(sin_psi, cos_psi * sin_theta, cos_psi * cos_theta)
+        }
+    }
+
+    /// The lidar equation for one pulse at a known pose: ECEF point (m), and the beam direction
+    /// in ECEF.
+    #[inline]
+    pub fn pulse_to_ecef(&self, pose: &Pose, pulse: &Pulse) -> (Ecef, Vec3) {
+        self.measurement_to_ecef(pose, pulse.range_m, pulse.scan_angle_rad as f64, pulse.along_angle_rad as f64)
+    }
+
+    /// The lidar equation for a measurement given in `f64`: range (m), scan and along-track
+    /// angles (rad) as measured, before the calibration's corrections.
+    #[inline]
+    pub fn measurement_to_ecef(&self, pose: &Pose, range_m: f64, scan_angle_rad: f64, along_angle_rad: f64) -> (Ecef, Vec3) {
+        let c = &self.calibration;
+        let beam_body = self.scanner_to_body * self.beam_scanner(scan_angle_rad, along_angle_rad);
+        let range_m = range_m + c.range_offset_m;
+        let scanner_to_point_body = c.lever_arm_body_m + beam_body * range_m;
+        let point = pose.position_ecef_m + pose.body_to_ecef * scanner_to_point_body;
+        (Ecef(point), pose.body_to_ecef * beam_body)
+    }
+
+    /// Georeferences one pulse at its own time (no projection): the ECEF point, or why not.
+    pub fn georeference_ecef(&self, pulse: &Pulse) -> Result<Ecef, Lookup> {
+        let pose = self.trajectory.pose(pulse.time_s + self.calibration.time_offset_s)?;
+        Ok(self.pulse_to_ecef(&pose, pulse).0)
+    }
+
+    /// Georeferences a chunk of consecutive pulses of one strip, appending to `out` in order.
+    /// `previous` is the pulse before the chunk, if any, for the scan direction flag.
+    pub fn run_chunk(&self, pulses: &[Pulse], previous: Option<&Pulse>, out: &mut Vec<GeorefPoint>) -> SkipCounts {
+        self.run_range(pulses, 0..pulses.len(), previous, out)
+    }
+
+    /// Georeferences `pulses[range]`; the neighbours outside the range still set the scan
+    /// direction and edge flags.
+    fn run_range(
+        &self,
+        pulses: &[Pulse],
+        range: std::ops::Range<usize>,
+        previous: Option<&Pulse>,
+        out: &mut Vec<GeorefPoint>,
+    ) -> SkipCounts {
+        let mut skips = SkipCounts::default();
+        let mut cursor = self.trajectory.cursor();
+        let ellipsoid = self.crs.ellipsoid();
+        let start = out.len();
+        let mut lon_lat_h: Vec<(f64, f64, f64)> = Vec::with_capacity(range.len());
+        for k in range {
+            let pulse = &pulses[k];
+            if pulse.flags & FLAG_NO_RETURN != 0 {
+                skips.no_return += 1;
+                continue;
+            }
+            let time_s = pulse.time_s + self.calibration.time_offset_s;
+            let (index, fraction) = match cursor.lookup(time_s) {
+                Lookup::Inside { index, fraction } => (index, fraction),
+                Lookup::Outside => {
+                    skips.outside_trajectory += 1;
+                    continue;
+                }
+                Lookup::InGap => {
+                    skips.in_trajectory_gap += 1;
+                    continue;
+                }
+            };
+            let pose = self.trajectory.pose_at(index, fraction);
+            let (point, beam_ecef) = self.pulse_to_ecef(&pose, pulse);
+            let g = ellipsoid.to_geodetic(point);
+            lon_lat_h.push((g.lon_rad, g.lat_rad, g.h_m));
+
+            let down = self.trajectory.down_ecef(index);
+            let right = pose.body_to_ecef.col(1);
+            let scan_angle_deg = beam_ecef.dot(right).atan2(beam_ecef.dot(down)).to_degrees() as f32;
+            let theta = pulse.scan_angle_rad;
+            let prev_theta = if k > 0 { Some(pulses[k - 1].scan_angle_rad) } else { previous.map(|p| p.scan_angle_rad) };
+            let next_theta = pulses.get(k + 1).map(|p| p.scan_angle_rad);
+            let scan_direction_positive = match (prev_theta, next_theta) {
+                (Some(p), _) if p != theta => theta > p,
+                (_, Some(n)) => n > theta,
+                _ => true,
+            };
+            let edge_of_flight_line = match (prev_theta, next_theta) {
+                (Some(p), Some(n)) => (theta - p) * (n - theta) < 0.0,
+                _ => false,
+            };
+            out.push(GeorefPoint {
+                easting_m: 0.0,
+                northing_m: 0.0,
+                h_m: g.h_m,
+                time_s,
+                intensity: pulse.intensity,
+                return_number: pulse.return_number,
+                number_of_returns: pulse.number_of_returns,
+                scan_angle_deg,
+                scan_direction_positive,
+                edge_of_flight_line,
+            });
+        }
+        self.project(&mut lon_lat_h, &mut out[start..], &mut skips);
+        // drop points whose projection failed (marked with NaN)
+        if skips.projection_failed > 0 {
+            let mut w = start;
+            for r in start..out.len() {
+                if out[r].easting_m.is_finite() {
+                    out[w] = out[r];
+                    w += 1;
+                }
+            }
+            out.truncate(w);
+        }
+        skips
+    }
+
+    fn project(&self, lon_lat_h: &mut [(f64, f64, f64)], points: &mut [GeorefPoint], skips: &mut SkipCounts) {
+        if self.crs.project_in_place(lon_lat_h).is_err() {
+            // proj4rs stops at the first failure: redo point by point to count each failure
+            for (p, g) in points.iter_mut().zip(lon_lat_h.iter()) {
+                match self.crs.project(g.1, g.0) {
+                    Ok((e, n)) => {
+                        p.easting_m = e;
+                        p.northing_m = n;
+                    }
+                    Err(_) => {
+                        p.easting_m = f64::NAN;
+                        skips.projection_failed += 1;
+                    }
+                }
+            }
+            return;
+        }
+        for (p, g) in points.iter_mut().zip(lon_lat_h.iter()) {
+            p.easting_m = g.0;
+            p.northing_m = g.1;
+        }
+    }
+
+    /// [`Georeferencer::run_chunk`] in parallel over tasks of 16 k pulses (rayon); the output
+    /// order is the input order.
+    pub fn run_chunk_parallel(&self, pulses: &[Pulse], previous: Option<&Pulse>, out: &mut Vec<GeorefPoint>) -> SkipCounts {
+        if pulses.len() <= TASK_PULSES {
+            return self.run_chunk(pulses, previous, out);
+        }
+        let tasks = pulses.len().div_ceil(TASK_PULSES);
+        let parts: Vec<(Vec<GeorefPoint>, SkipCounts)> = (0..tasks)
+            .into_par_iter()
+            .map(|i| {
+                let range = i * TASK_PULSES..((i + 1) * TASK_PULSES).min(pulses.len());
+                let mut v = Vec::with_capacity(range.len());
+                let skips = self.run_range(pulses, range, previous, &mut v);
+                (v, skips)
+            })
+            .collect();
+        let mut skips = SkipCounts::default();
+        out.reserve(pulses.len());
+        for (v, s) in parts {
+            out.extend_from_slice(&v);
+            skips += s;
+        }
+        skips
+    }
+}

@@ -1,0 +1,508 @@
+//! `lidarmill georef`: raw pulse files to LAS/LAZ, one file per strip, and `georef.json`.
+//!
+//! Each strip streams through three stages: a reader thread decodes chunks of pulses, the
+//! calling thread georeferences each chunk in parallel ([`Georeferencer::run_chunk_parallel`]),
+//! and a writer thread encodes and writes the points. Channels between the stages hold one chunk
+//! each, so memory is a few chunks whatever the strip's size.
+//!
+//! The trajectory is read once, keeping only the records within 2 s of some strip's time span;
+//! each strip gets a [`Trajectory`] of its own window.
+//!
+//! Times: SBET time is GPS seconds of week. A strip in `gps_sow` uses its times as they are; a
+//! strip in `gps_adjusted` (GPS standard time minus 1e9 s) is shifted to seconds of the week of
+//! its first pulse (or of its header's `gps_week`). LAS GPS time is adjusted standard GPS time
+//! of the corrected pulse time (`t + time_offset_s`).
+
+use super::{PipelineError, Progress};
+use crate::formats::calibration::CalibrationFile;
+use crate::formats::las::{ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter};
+use crate::formats::lmr::{LMR_MAGIC, LMR_RECORD_BYTES, Pulse, PulseReader, TimeSystem};
+use crate::formats::sbet::SbetReader;
+use crate::formats::sensor::SensorConfig;
+use crate::geodesy::crs::{Crs, CrsSpec};
+use crate::georef::{Calibration, GeorefPoint, Georeferencer, SkipCounts};
+use crate::trajectory::{Gap, Trajectory, TrajectorySample};
+use serde::Serialize;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::sync_channel;
+use std::time::Instant;
+
+/// Pulses per chunk: 512 k pulses are 16 MiB of records.
+pub const DEFAULT_CHUNK_PULSES: usize = 512 * 1024;
+/// Trajectory kept around each strip's time span (s).
+const WINDOW_MARGIN_S: f64 = 2.0;
+
+/// Output file format.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum OutputFormat {
+    #[default]
+    Las,
+    Laz,
+}
+
+/// What `lidarmill georef` was asked to do.
+#[derive(Clone, Debug)]
+pub struct GeorefRequest {
+    pub sensor: SensorConfig,
+    /// A calibration result that overrides the sensor's calibration values.
+    pub calibration: Option<CalibrationFile>,
+    pub trajectory_path: PathBuf,
+    pub crs: CrsSpec,
+    pub format: OutputFormat,
+    pub flavor: LasFlavor,
+    pub out_dir: PathBuf,
+    pub scans: Vec<PathBuf>,
+    pub chunk_pulses: usize,
+}
+
+/// Per strip, in `georef.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct StripReport {
+    pub input: String,
+    pub strip: String,
+    pub output: String,
+    pub point_source_id: u16,
+    pub pulses_read: u64,
+    pub points_written: u64,
+    pub pulses_skipped: SkipCounts,
+    /// `[min, max]` of easting, northing, height (m), absent when no point was written.
+    pub bounds_m: Option<[[f64; 3]; 2]>,
+    /// First and last pulse time, in the strip's own time system (s).
+    pub time_span_s: Option<[f64; 2]>,
+    pub time_system: String,
+    pub seconds: f64,
+}
+
+/// The trajectory as used.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrajectoryReport {
+    pub file: String,
+    pub records_read: u64,
+    pub records_used: u64,
+    pub start_s: f64,
+    pub end_s: f64,
+    pub gaps: Vec<Gap>,
+}
+
+/// `georef.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct GeorefReport {
+    pub crs: String,
+    pub crs_name: String,
+    pub calibration: Calibration,
+    pub calibration_source: String,
+    pub format: String,
+    pub trajectory: TrajectoryReport,
+    pub strips: Vec<StripReport>,
+    pub pulses_read: u64,
+    pub points_written: u64,
+    pub seconds: f64,
+    pub pulses_per_second: f64,
+}
+
+impl From<&SensorConfig> for Calibration {
+    fn from(s: &SensorConfig) -> Self {
+        Calibration {
+            boresight_roll_rad: s.boresight_deg.roll.to_radians(),
+            boresight_pitch_rad: s.boresight_deg.pitch.to_radians(),
+            boresight_heading_rad: s.boresight_deg.heading.to_radians(),
+            lever_arm_body_m: crate::linalg::Vec3::from_array(s.lever_arm_m),
+            range_offset_m: s.range_offset_m,
+            scan_angle_scale: s.scan_angle_scale,
+            scan_angle_offset_rad: s.scan_angle_offset_deg.to_radians(),
+            time_offset_s: s.time_offset_s,
+        }
+    }
+}
+
+/// A strip's first and last pulse time (s) and its time system, read cheaply: the first and
+/// last records of a binary file, the whole of a (small) CSV file.
+fn strip_time_span(path: &Path) -> Result<(Option<[f64; 2]>, PulseReaderInfo), PipelineError> {
+    let file = path.display().to_string();
+    let io = |source| PipelineError::Io { file: file.clone(), source };
+    let mut reader = PulseReader::open(path)?;
+    let info = PulseReaderInfo { time_system: reader.header().time_system, gps_week: reader.header().gps_week };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let mut head = [0u8; 12];
+    let binary = f.read_exact(&mut head).is_ok() && &head[0..8] == LMR_MAGIC;
+    if binary {
+        let header_len = u32::from_le_bytes([head[8], head[9], head[10], head[11]]) as u64;
+        let size = f.metadata().map_err(io)?.len();
+        let first = 12 + header_len;
+        if size < first + LMR_RECORD_BYTES as u64 {
+            return Ok((None, info));
+        }
+        let last = size - LMR_RECORD_BYTES as u64;
+        let mut t = [0u8; 8];
+        f.seek(SeekFrom::Start(first)).map_err(io)?;
+        f.read_exact(&mut t).map_err(io)?;
+        let t0 = f64::from_le_bytes(t);
+        f.seek(SeekFrom::Start(last)).map_err(io)?;
+        f.read_exact(&mut t).map_err(io)?;
+        let t1 = f64::from_le_bytes(t);
+        if !(t0.is_finite() && t1.is_finite()) {
+            // the reader will name the bad record when the strip is processed
+            return Ok((None, info));
+        }
+        return Ok((Some([t0, t1]), info));
+    }
+    let mut buf = Vec::new();
+    let mut span: Option<[f64; 2]> = None;
+    while reader.read_chunk(&mut buf, 65_536)? > 0 {
+        for p in &buf {
+            span = Some(match span {
+                None => [p.time_s, p.time_s],
+                Some([a, b]) => [a.min(p.time_s), b.max(p.time_s)],
+            });
+        }
+    }
+    Ok((span, info))
+}
+
+#[derive(Clone, Copy, Debug)]
+struct PulseReaderInfo {
+    time_system: TimeSystem,
+    gps_week: Option<u32>,
+}
+
+/// Shift (s) that takes a strip's times to GPS seconds of week, and the GPS week.
+fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (f64, Option<u32>) {
+    match info.time_system {
+        TimeSystem::GpsSow => (0.0, info.gps_week),
+        TimeSystem::GpsAdjusted => {
+            let week = info.gps_week.or_else(|| {
+                first_time_s.map(|t| ((t + ADJUSTED_GPS_OFFSET_S) / GPS_WEEK_S).floor().max(0.0) as u32)
+            });
+            match week {
+                Some(w) => (ADJUSTED_GPS_OFFSET_S - w as f64 * GPS_WEEK_S, Some(w)),
+                None => (0.0, None),
+            }
+        }
+    }
+}
+
+/// Reads the SBET, keeping the records within `windows` (s of week), validated as it goes.
+pub fn read_trajectory_windows(
+    path: &Path,
+    windows: &[[f64; 2]],
+) -> Result<(Vec<TrajectorySample>, u64), PipelineError> {
+    let mut reader = SbetReader::open(path)?;
+    let mut chunk = Vec::new();
+    let mut kept = Vec::new();
+    let mut read = 0u64;
+    while reader.read_chunk(&mut chunk, 65_536)? > 0 {
+        read += chunk.len() as u64;
+        for r in &chunk {
+            if windows.iter().any(|w| r.time_s >= w[0] - WINDOW_MARGIN_S && r.time_s <= w[1] + WINDOW_MARGIN_S) {
+                kept.push(TrajectorySample::from_sbet(
+                    r.time_s,
+                    r.lat_rad,
+                    r.lon_rad,
+                    r.alt_m,
+                    r.roll_rad,
+                    r.pitch_rad,
+                    r.platform_heading_rad,
+                    r.wander_rad,
+                ));
+            }
+        }
+    }
+    Ok((kept, read))
+}
+
+/// The strip number for `point_source_id`: the header's strip id when it is a number that fits,
+/// else the strip's 1-based position on the command line.
+fn point_source_id(strip: &str, position: usize) -> u16 {
+    strip.trim().parse::<u16>().unwrap_or(position.min(u16::MAX as usize) as u16)
+}
+
+/// The output name of a strip: its id, made safe for a file name.
+fn output_name(strip: &str, position: usize, ext: &str) -> String {
+    let clean: String = strip.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    if clean.is_empty() { format!("strip_{position}.{ext}") } else { format!("{clean}.{ext}") }
+}
+
+/// Runs the whole job; writes the LAS/LAZ files and `georef.json` into `out_dir`.
+pub fn run_georef(req: &GeorefRequest, progress: &mut dyn Progress) -> Result<GeorefReport, PipelineError> {
+    let started = Instant::now();
+    if req.scans.is_empty() {
+        return Err(PipelineError::Input { file: "georef".into(), message: "no scan files given".into() });
+    }
+    let sensor = match &req.calibration {
+        Some(c) => c.apply_to(&req.sensor),
+        None => req.sensor.clone(),
+    };
+    let calibration = Calibration::from(&sensor);
+    std::fs::create_dir_all(&req.out_dir)
+        .map_err(|source| PipelineError::Io { file: req.out_dir.display().to_string(), source })?;
+
+    // 1. time spans of the strips, in seconds of week
+    let mut spans = Vec::with_capacity(req.scans.len());
+    for path in &req.scans {
+        let (span, info) = strip_time_span(path)?;
+        let (shift_s, week) = to_seconds_of_week(info, span.map(|s| s[0]));
+        if info.time_system == TimeSystem::GpsSow && week.is_none() {
+            return Err(PipelineError::Input {
+                file: path.display().to_string(),
+                message: "time_system gps_sow needs gps_week in the header".into(),
+            });
+        }
+        spans.push((span, shift_s, week));
+    }
+    let windows: Vec<[f64; 2]> = spans
+        .iter()
+        .filter_map(|(s, shift, _)| s.map(|[a, b]| [a + shift - calibration.time_offset_s.abs(), b + shift + calibration.time_offset_s.abs()]))
+        .collect();
+
+    // 2. the trajectory within those windows
+    let traj_file = req.trajectory_path.display().to_string();
+    let (samples, records_read) = read_trajectory_windows(&req.trajectory_path, &windows)?;
+    if samples.len() < 2 {
+        return Err(PipelineError::Input {
+            file: traj_file,
+            message: format!(
+                "no trajectory records within {WINDOW_MARGIN_S} s of the strips' pulse times ({records_read} records read); is it the flight's trajectory?"
+            ),
+        });
+    }
+    let whole = Trajectory::new(samples).map_err(|e| PipelineError::Input { file: traj_file.clone(), message: e.to_string() })?;
+    let (mean_lat_deg, mean_lon_deg) = whole.mean_lat_lon_deg();
+    let crs = Crs::resolve(req.crs, mean_lat_deg, mean_lon_deg).map_err(|source| PipelineError::Crs { file: traj_file.clone(), source })?;
+    let trajectory_report = TrajectoryReport {
+        file: traj_file.clone(),
+        records_read,
+        records_used: whole.len() as u64,
+        start_s: whole.start_s(),
+        end_s: whole.end_s(),
+        gaps: whole.gaps().to_vec(),
+    };
+
+    let total: u64 = req.scans.iter().map(|p| std::fs::metadata(p).map(|m| m.len() / LMR_RECORD_BYTES as u64).unwrap_or(0)).sum();
+    progress.set_total(total.max(1));
+    let mut done = 0u64;
+
+    // 3. strip by strip
+    let mut strips = Vec::with_capacity(req.scans.len());
+    for (i, path) in req.scans.iter().enumerate() {
+        let (span, shift_s, week) = spans[i];
+        let window = span.map(|[a, b]| [a + shift_s, b + shift_s]);
+        let strip_samples: Vec<TrajectorySample> = match window {
+            Some([a, b]) => {
+                let pad = WINDOW_MARGIN_S + calibration.time_offset_s.abs();
+                whole.samples().iter().filter(|s| s.time_s >= a - pad && s.time_s <= b + pad).copied().collect()
+            }
+            None => Vec::new(),
+        };
+        let trajectory = if strip_samples.len() >= 2 {
+            Trajectory::new(strip_samples).map_err(|e| PipelineError::Input { file: traj_file.clone(), message: e.to_string() })?
+        } else {
+            // no overlap with the trajectory: every pulse will be counted as outside it
+            whole.clone()
+        };
+        let report = georef_strip(
+            path,
+            i + 1,
+            &trajectory,
+            calibration,
+            &crs,
+            req,
+            shift_s,
+            week,
+            &mut |n| {
+                done += n;
+                progress.advance(done);
+            },
+        )?;
+        strips.push(report);
+    }
+
+    let pulses_read: u64 = strips.iter().map(|s| s.pulses_read).sum();
+    let points_written: u64 = strips.iter().map(|s| s.points_written).sum();
+    let seconds = started.elapsed().as_secs_f64();
+    let report = GeorefReport {
+        crs: crs.epsg().to_string(),
+        crs_name: crs.name().to_string(),
+        calibration,
+        calibration_source: if req.calibration.is_some() { "calibration file".into() } else { "sensor configuration".into() },
+        format: match (req.format, req.flavor) {
+            (OutputFormat::Las, LasFlavor::Las14Format6) => "LAS 1.4 point format 6".into(),
+            (OutputFormat::Laz, LasFlavor::Las14Format6) => "LAZ (LAS 1.4 point format 6)".into(),
+            (OutputFormat::Las, LasFlavor::Las12Format1) => "LAS 1.2 point format 1".into(),
+            (OutputFormat::Laz, LasFlavor::Las12Format1) => "LAZ (LAS 1.2 point format 1)".into(),
+        },
+        trajectory: trajectory_report,
+        strips,
+        pulses_read,
+        points_written,
+        seconds,
+        pulses_per_second: if seconds > 0.0 { pulses_read as f64 / seconds } else { 0.0 },
+    };
+    let json_path = req.out_dir.join("georef.json");
+    let json = serde_json::to_string_pretty(&report).map_err(|e| PipelineError::Input { file: json_path.display().to_string(), message: e.to_string() })?;
+    write_atomically(&json_path, json.as_bytes())?;
+    Ok(report)
+}
+
+/// Writes `<path>.partial` and renames it to `path`.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), PipelineError> {
+    let mut partial = path.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    let file = path.display().to_string();
+    std::fs::write(&partial, bytes).map_err(|source| PipelineError::Io { file: file.clone(), source })?;
+    std::fs::rename(&partial, path).map_err(|source| PipelineError::Io { file, source })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn georef_strip(
+    path: &Path,
+    position: usize,
+    trajectory: &Trajectory,
+    calibration: Calibration,
+    crs: &Crs,
+    req: &GeorefRequest,
+    shift_s: f64,
+    week: Option<u32>,
+    advance: &mut dyn FnMut(u64),
+) -> Result<StripReport, PipelineError> {
+    let started = Instant::now();
+    let mut reader = PulseReader::open(path)?;
+    let header = reader.header().clone();
+    let source_id = point_source_id(&header.strip, position);
+    let ext = match req.format {
+        OutputFormat::Las => "las",
+        OutputFormat::Laz => "laz",
+    };
+    let out_path = req.out_dir.join(output_name(&header.strip, position, ext));
+    // offsets near the data: the trajectory's first position, rounded to 1 km
+    let first = trajectory.samples()[0];
+    let g = crate::geodesy::WGS84.to_ecef(crate::geodesy::Geodetic { lat_rad: first.lat_rad, lon_rad: first.lon_rad, h_m: 0.0 });
+    let g = crs.ellipsoid().to_geodetic(g);
+    let (e0, n0) = crs
+        .project(g.lat_rad, g.lon_rad)
+        .map_err(|source| PipelineError::Crs { file: req.trajectory_path.display().to_string(), source })?;
+    let options = LasOptions {
+        flavor: req.flavor,
+        crs_wkt: crs.wkt().to_string(),
+        crs_epsg: crs.epsg().0,
+        offset_m: [(e0 / 1000.0).round() * 1000.0, (n0 / 1000.0).round() * 1000.0, 0.0],
+        point_source_id: source_id,
+        // seconds of week back to adjusted standard GPS time
+        to_adjusted_gps_time_s: week.map(|w| w as f64 * GPS_WEEK_S - ADJUSTED_GPS_OFFSET_S).unwrap_or(0.0),
+    };
+    let writer = LasStripWriter::create(&out_path, options)?;
+    let georeferencer = Georeferencer::new(trajectory, calibration, crs);
+    let chunk_pulses = req.chunk_pulses.max(1);
+
+    let (pulse_tx, pulse_rx) = sync_channel::<Result<Vec<Pulse>, PipelineError>>(1);
+    // `None` tells the writer the strip is complete; a channel closed without it (a failure)
+    // drops the writer, which removes its partial file.
+    let (point_tx, point_rx) = sync_channel::<Option<Vec<GeorefPoint>>>(1);
+    let mut skipped = SkipCounts::default();
+    let mut pulses_read = 0u64;
+    let mut time_span: Option<[f64; 2]> = None;
+    let mut bounds: Option<[[f64; 3]; 2]> = None;
+
+    let result: Result<u64, PipelineError> = std::thread::scope(|scope| {
+        // reader
+        scope.spawn(move || {
+            loop {
+                let mut buf = Vec::with_capacity(chunk_pulses);
+                match reader.read_chunk(&mut buf, chunk_pulses) {
+                    Ok(0) => break,
+                    Ok(_) => {
+                        if shift_s != 0.0 {
+                            for p in buf.iter_mut() {
+                                p.time_s += shift_s;
+                            }
+                        }
+                        if pulse_tx.send(Ok(buf)).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        let _ = pulse_tx.send(Err(e.into()));
+                        break;
+                    }
+                }
+            }
+        });
+        // writer
+        let writer_name = out_path.display().to_string();
+        let writer_handle = scope.spawn(move || -> Result<u64, PipelineError> {
+            let mut writer = writer;
+            for msg in point_rx {
+                match msg {
+                    Some(points) => writer.write(&points)?,
+                    None => return Ok(writer.finish()?),
+                }
+            }
+            Err(PipelineError::Input { file: writer_name, message: "strip not completed; no file written".into() })
+        });
+        let mut previous: Option<Pulse> = None;
+        let mut failure: Option<PipelineError> = None;
+        for msg in pulse_rx {
+            let pulses = match msg {
+                Ok(p) => p,
+                Err(e) => {
+                    failure = Some(e);
+                    break;
+                }
+            };
+            pulses_read += pulses.len() as u64;
+            if let (Some(a), Some(b)) = (pulses.first(), pulses.last()) {
+                let (a, b) = (a.time_s - shift_s, b.time_s - shift_s);
+                time_span = Some(match time_span {
+                    None => [a, b],
+                    Some([x, _]) => [x, b],
+                });
+            }
+            let mut points = Vec::with_capacity(pulses.len());
+            skipped += georeferencer.run_chunk_parallel(&pulses, previous.as_ref(), &mut points);
+            previous = pulses.last().copied();
+            for p in &points {
+                let v = [p.easting_m, p.northing_m, p.h_m];
+                bounds = Some(match bounds {
+                    None => [v, v],
+                    Some([lo, hi]) => [
+                        [lo[0].min(v[0]), lo[1].min(v[1]), lo[2].min(v[2])],
+                        [hi[0].max(v[0]), hi[1].max(v[1]), hi[2].max(v[2])],
+                    ],
+                });
+            }
+            advance(pulses.len() as u64);
+            if point_tx.send(Some(points)).is_err() {
+                break;
+            }
+        }
+        if failure.is_none() {
+            let _ = point_tx.send(None);
+        }
+        drop(point_tx);
+        let written = writer_handle.join().unwrap_or_else(|_| {
+            Err(PipelineError::Input { file: out_path.display().to_string(), message: "writer thread panicked".into() })
+        });
+        match failure {
+            Some(e) => Err(e),
+            None => written,
+        }
+    });
+    let points_written = result?;
+    Ok(StripReport {
+        input: path.display().to_string(),
+        strip: header.strip.clone(),
+        output: out_path.display().to_string(),
+        point_source_id: source_id,
+        pulses_read,
+        points_written,
+        pulses_skipped: skipped,
+        bounds_m: bounds,
+        time_span_s: time_span,
+        time_system: match header.time_system {
+            TimeSystem::GpsSow => "gps_sow".into(),
+            TimeSystem::GpsAdjusted => "gps_adjusted".into(),
+        },
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}

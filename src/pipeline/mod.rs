@@ -1,0 +1,43 @@
+//! The offline jobs: files in, files out, streaming through the pure core. The command line
+//! runs these; the service's workers will run the same functions.
+//!
+//! - [`georef`]: raw pulse files + SBET + sensor (+ calibration) -> LAS/LAZ per strip and
+//!   `georef.json`.
+//! - [`simulate`]: a scenario -> the files a flight would deliver, plus the truth.
+
+pub mod georef;
+// pub mod simulate;
+
+use crate::formats::FormatError;
+use crate::formats::las::LasError;
+use crate::geodesy::crs::CrsError;
+
+/// Why a job failed; every message names the file concerned.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Format(#[from] FormatError),
+    #[error(transparent)]
+    Las(#[from] LasError),
+    #[error("{file}: {source}")]
+    Crs { file: String, source: CrsError },
+    #[error("{file}: {message}")]
+    Input { file: String, message: String },
+    #[error("{file}: {source}")]
+    Io { file: String, source: std::io::Error },
+}
+
+/// Progress of a job, for a progress bar: work done out of a total, in the job's own unit.
+pub trait Progress {
+    fn set_total(&mut self, total: u64);
+    fn advance(&mut self, done: u64);
+    fn message(&mut self, _text: &str) {}
+}
+
+/// No progress shown.
+pub struct NoProgress;
+
+impl Progress for NoProgress {
+    fn set_total(&mut self, _total: u64) {}
+    fn advance(&mut self, _done: u64) {}
+}
