@@ -41,7 +41,11 @@ fn pulses() -> Vec<Pulse> {
             let t = k as f64 / PULSE_RATE_HZ;
             // triangle wave at 50 Hz
             let phase = (t * 50.0).fract();
-            let tri = if phase < 0.5 { 4.0 * phase - 1.0 } else { 3.0 - 4.0 * phase };
+            let tri = if phase < 0.5 {
+                4.0 * phase - 1.0
+            } else {
+                3.0 - 4.0 * phase
+            };
             let theta = tri * half_fov_rad;
             Pulse {
                 time_s: 302_401.0 + t,

@@ -9,4 +9,5 @@ pub mod geodesy;
 pub mod georef;
 pub mod linalg;
 pub mod pipeline;
+pub mod sim;
 pub mod trajectory;

@@ -21,7 +21,11 @@ pub struct Vec3 {
 }
 
 impl Vec3 {
-    pub const ZERO: Vec3 = Vec3 { x: 0.0, y: 0.0, z: 0.0 };
+    pub const ZERO: Vec3 = Vec3 {
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+    };
 
     #[inline]
     pub const fn new(x: f64, y: f64, z: f64) -> Self {
@@ -29,7 +33,11 @@ impl Vec3 {
     }
     #[inline]
     pub const fn from_array(a: [f64; 3]) -> Self {
-        Vec3 { x: a[0], y: a[1], z: a[2] }
+        Vec3 {
+            x: a[0],
+            y: a[1],
+            z: a[2],
+        }
     }
     #[inline]
     pub const fn to_array(self) -> [f64; 3] {
@@ -111,11 +119,15 @@ impl Default for Mat3 {
 }
 
 impl Mat3 {
-    pub const IDENTITY: Mat3 = Mat3 { m: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] };
+    pub const IDENTITY: Mat3 = Mat3 {
+        m: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    };
 
     /// The matrix whose columns are `c0`, `c1`, `c2`.
     pub fn from_cols(c0: Vec3, c1: Vec3, c2: Vec3) -> Mat3 {
-        Mat3 { m: [[c0.x, c1.x, c2.x], [c0.y, c1.y, c2.y], [c0.z, c1.z, c2.z]] }
+        Mat3 {
+            m: [[c0.x, c1.x, c2.x], [c0.y, c1.y, c2.y], [c0.z, c1.z, c2.z]],
+        }
     }
     pub fn col(&self, j: usize) -> Vec3 {
         Vec3::new(self.m[0][j], self.m[1][j], self.m[2][j])
@@ -126,23 +138,33 @@ impl Mat3 {
     pub fn transpose(&self) -> Mat3 {
         let m = &self.m;
         Mat3 {
-            m: [[m[0][0], m[1][0], m[2][0]], [m[0][1], m[1][1], m[2][1]], [m[0][2], m[1][2], m[2][2]]],
+            m: [
+                [m[0][0], m[1][0], m[2][0]],
+                [m[0][1], m[1][1], m[2][1]],
+                [m[0][2], m[1][2], m[2][2]],
+            ],
         }
     }
     /// `Rx(angle_rad)`: right-handed rotation about x.
     pub fn rot_x(angle_rad: f64) -> Mat3 {
         let (s, c) = angle_rad.sin_cos();
-        Mat3 { m: [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]] }
+        Mat3 {
+            m: [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]],
+        }
     }
     /// `Ry(angle_rad)`: right-handed rotation about y.
     pub fn rot_y(angle_rad: f64) -> Mat3 {
         let (s, c) = angle_rad.sin_cos();
-        Mat3 { m: [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]] }
+        Mat3 {
+            m: [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]],
+        }
     }
     /// `Rz(angle_rad)`: right-handed rotation about z.
     pub fn rot_z(angle_rad: f64) -> Mat3 {
         let (s, c) = angle_rad.sin_cos();
-        Mat3 { m: [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]] }
+        Mat3 {
+            m: [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]],
+        }
     }
     /// `Rz(z_rad) * Ry(y_rad) * Rx(x_rad)`: the aerospace order used for attitude
     /// (roll x, pitch y, heading z) and for the boresight.
@@ -151,7 +173,9 @@ impl Mat3 {
     }
     /// The skew-symmetric matrix `[w]x` with `[w]x * v = w x v`.
     pub fn skew(w: Vec3) -> Mat3 {
-        Mat3 { m: [[0.0, -w.z, w.y], [w.z, 0.0, -w.x], [-w.y, w.x, 0.0]] }
+        Mat3 {
+            m: [[0.0, -w.z, w.y], [w.z, 0.0, -w.x], [-w.y, w.x, 0.0]],
+        }
     }
     /// The rotation vector (axis times angle, radians) of a rotation matrix: the inverse of
     /// [`Mat3::exp`]. Accurate for angles well below pi, which is all it is used for (the
@@ -244,7 +268,11 @@ mod tests {
     use super::*;
 
     fn max_abs_diff(a: &Mat3, b: &Mat3) -> f64 {
-        a.m.iter().flatten().zip(b.m.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+        a.m.iter()
+            .flatten()
+            .zip(b.m.iter().flatten())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
     }
 
     #[test]

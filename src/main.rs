@@ -14,7 +14,11 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 #[derive(Parser)]
-#[command(name = "lidarmill", version, about = "Airborne LiDAR georeferencing, boresight calibration and accuracy reports")]
+#[command(
+    name = "lidarmill",
+    version,
+    about = "Airborne LiDAR georeferencing, boresight calibration and accuracy reports"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -98,7 +102,13 @@ struct Bar {
 
 impl Bar {
     fn new(label: &str) -> Self {
-        Bar { label: label.to_string(), total: 1, started: Instant::now(), last_draw: None, enabled: std::io::stderr().is_terminal() }
+        Bar {
+            label: label.to_string(),
+            total: 1,
+            started: Instant::now(),
+            last_draw: None,
+            enabled: std::io::stderr().is_terminal(),
+        }
     }
     fn done(&mut self) {
         if self.enabled {
@@ -116,7 +126,11 @@ impl Progress for Bar {
             return;
         }
         let now = Instant::now();
-        if self.last_draw.is_some_and(|t| now.duration_since(t).as_millis() < 100) && done < self.total {
+        if self
+            .last_draw
+            .is_some_and(|t| now.duration_since(t).as_millis() < 100)
+            && done < self.total
+        {
             return;
         }
         self.last_draw = Some(now);
@@ -139,7 +153,18 @@ impl Progress for Bar {
 }
 
 fn georef(cmd: Command) -> Result<()> {
-    let Command::Georef { sensor, trajectory, calibration, crs, format, las_version, out, chunk_pulses, scans } = cmd else {
+    let Command::Georef {
+        sensor,
+        trajectory,
+        calibration,
+        crs,
+        format,
+        las_version,
+        out,
+        chunk_pulses,
+        scans,
+    } = cmd
+    else {
         bail!("not a georef command");
     };
     let sensor = SensorConfig::load(&sensor)?;
@@ -189,7 +214,36 @@ fn georef(cmd: Command) -> Result<()> {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         c @ Command::Georef { .. } => georef(c),
-        _ => bail!("pending"),
+        Command::Simulate {
+            scenario,
+            out,
+            seed,
+            range_noise_m,
+        } => {
+            let mut bar = Bar::new("simulate");
+            let summary = lidarmill::pipeline::demo::simulate_named(
+                &scenario,
+                seed,
+                range_noise_m,
+                &out,
+                &mut bar,
+            )?;
+            bar.done();
+            println!("{summary}");
+            Ok(())
+        }
+        Command::Demo {
+            scenario,
+            data,
+            seed,
+        } => {
+            let summary =
+                lidarmill::pipeline::demo::run_demo(&scenario, seed, &data, &mut |label| {
+                    Box::new(Bar::new(label))
+                })?;
+            println!("{summary}");
+            Ok(())
+        }
     }
 }
 

@@ -30,11 +30,21 @@ pub const GPS_WEEK_S: f64 = 604_800.0;
 #[derive(Debug, thiserror::Error)]
 pub enum LasError {
     #[error("{file}: {source}")]
-    Io { file: String, source: std::io::Error },
+    Io {
+        file: String,
+        source: std::io::Error,
+    },
     #[error("{file}: {source}")]
     Las { file: String, source: las::Error },
-    #[error("{file}: point at E {easting_m:.3} N {northing_m:.3} h {h_m:.3} does not fit the LAS integer range around the offsets")]
-    OutOfRange { file: String, easting_m: f64, northing_m: f64, h_m: f64 },
+    #[error(
+        "{file}: point at E {easting_m:.3} N {northing_m:.3} h {h_m:.3} does not fit the LAS integer range around the offsets"
+    )]
+    OutOfRange {
+        file: String,
+        easting_m: f64,
+        northing_m: f64,
+        h_m: f64,
+    },
 }
 
 /// Which LAS flavour to write.
@@ -89,14 +99,23 @@ fn geotiff_key_directory(epsg: u16) -> Vec<u8> {
         [3072, 0, 1, epsg], // ProjectedCSTypeGeoKey
         [3076, 0, 1, 9001], // ProjLinearUnitsGeoKey = metre
     ];
-    keys.iter().flatten().flat_map(|v| v.to_le_bytes()).collect()
+    keys.iter()
+        .flatten()
+        .flat_map(|v| v.to_le_bytes())
+        .collect()
 }
 
 impl LasStripWriter {
     /// Creates `<path>.partial` and writes the header; LAZ when `path` ends in `.laz`.
     pub fn create(path: &Path, options: LasOptions) -> Result<Self, LasError> {
-        let compress = path.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("laz"));
-        let las_err = |source| LasError::Las { file: file_name(path), source };
+        let compress = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| e.eq_ignore_ascii_case("laz"));
+        let las_err = |source| LasError::Las {
+            file: file_name(path),
+            source,
+        };
         let (version, format_number) = match options.flavor {
             LasFlavor::Las14Format6 => ((1, 4), 6),
             LasFlavor::Las12Format1 => ((1, 2), 1),
@@ -110,9 +129,18 @@ impl LasStripWriter {
         builder.gps_time_type = las::GpsTimeType::Standard;
         builder.file_source_id = options.point_source_id;
         let transforms = Vector {
-            x: Transform { scale: LAS_SCALE_M, offset: options.offset_m[0] },
-            y: Transform { scale: LAS_SCALE_M, offset: options.offset_m[1] },
-            z: Transform { scale: LAS_SCALE_M, offset: options.offset_m[2] },
+            x: Transform {
+                scale: LAS_SCALE_M,
+                offset: options.offset_m[0],
+            },
+            y: Transform {
+                scale: LAS_SCALE_M,
+                offset: options.offset_m[1],
+            },
+            z: Transform {
+                scale: LAS_SCALE_M,
+                offset: options.offset_m[2],
+            },
         };
         builder.transforms = transforms;
         if options.flavor == LasFlavor::Las12Format1 {
@@ -125,20 +153,29 @@ impl LasStripWriter {
         }
         let mut header = builder.into_header().map_err(las_err)?;
         if options.flavor == LasFlavor::Las14Format6 {
-            header.set_wkt_crs(options.crs_wkt.as_bytes().to_vec()).map_err(las_err)?;
+            header
+                .set_wkt_crs(options.crs_wkt.as_bytes().to_vec())
+                .map_err(las_err)?;
         }
         let mut partial = path.as_os_str().to_owned();
         partial.push(".partial");
         let partial_path = PathBuf::from(partial);
-        let file = File::create(&partial_path).map_err(|source| LasError::Io { file: file_name(&partial_path), source })?;
-        let writer = las::Writer::new(BufWriter::with_capacity(1 << 20, file), header).map_err(las_err)?;
+        let file = File::create(&partial_path).map_err(|source| LasError::Io {
+            file: file_name(&partial_path),
+            source,
+        })?;
+        let writer =
+            las::Writer::new(BufWriter::with_capacity(1 << 20, file), header).map_err(las_err)?;
         Ok(LasStripWriter {
             writer: Some(writer),
             final_path: path.to_path_buf(),
             partial_path,
             options,
             format,
-            slab: PointDataBuilder::new().with_format(format).with_transforms(transforms).build(),
+            slab: PointDataBuilder::new()
+                .with_format(format)
+                .with_transforms(transforms)
+                .build(),
             points_written: 0,
         })
     }
@@ -155,7 +192,11 @@ impl LasStripWriter {
         let source_id = self.options.point_source_id.to_le_bytes();
         let dt = self.options.to_adjusted_gps_time_s;
         for (p, rec) in points.iter().zip(slab.chunks_exact_mut(record_len)) {
-            let (Some(x), Some(y), Some(z)) = (to_int(p.easting_m, ox), to_int(p.northing_m, oy), to_int(p.h_m, oz)) else {
+            let (Some(x), Some(y), Some(z)) = (
+                to_int(p.easting_m, ox),
+                to_int(p.northing_m, oy),
+                to_int(p.h_m, oz),
+            ) else {
                 return Err(LasError::OutOfRange {
                     file: file_name(&self.final_path),
                     easting_m: p.easting_m,
@@ -167,7 +208,8 @@ impl LasStripWriter {
             rec[4..8].copy_from_slice(&y.to_le_bytes());
             rec[8..12].copy_from_slice(&z.to_le_bytes());
             rec[12..14].copy_from_slice(&p.intensity.to_le_bytes());
-            let flags = (u8::from(p.scan_direction_positive) << 6) | (u8::from(p.edge_of_flight_line) << 7);
+            let flags =
+                (u8::from(p.scan_direction_positive) << 6) | (u8::from(p.edge_of_flight_line) << 7);
             let gps_time = (p.time_s + dt).to_le_bytes();
             match self.options.flavor {
                 LasFlavor::Las14Format6 => {
@@ -175,13 +217,16 @@ impl LasStripWriter {
                     rec[15] = flags; // classification flags 0, scanner channel 0
                     rec[16] = 0; // classification: created, never classified
                     rec[17] = 0; // user data
-                    let angle = (p.scan_angle_deg as f64 / 0.006).round().clamp(-30_000.0, 30_000.0) as i16;
+                    let angle = (p.scan_angle_deg as f64 / 0.006)
+                        .round()
+                        .clamp(-30_000.0, 30_000.0) as i16;
                     rec[18..20].copy_from_slice(&angle.to_le_bytes());
                     rec[20..22].copy_from_slice(&source_id);
                     rec[22..30].copy_from_slice(&gps_time);
                 }
                 LasFlavor::Las12Format1 => {
-                    rec[14] = (p.return_number & 0x07) | ((p.number_of_returns & 0x07) << 3) | flags;
+                    rec[14] =
+                        (p.return_number & 0x07) | ((p.number_of_returns & 0x07) << 3) | flags;
                     rec[15] = 0; // classification
                     rec[16] = (p.scan_angle_deg.round().clamp(-90.0, 90.0) as i8) as u8;
                     rec[17] = 0; // user data
@@ -191,7 +236,10 @@ impl LasStripWriter {
             }
         }
         if let Some(w) = self.writer.as_mut() {
-            w.write_points(&self.slab).map_err(|source| LasError::Las { file: file_name(&self.final_path), source })?;
+            w.write_points(&self.slab).map_err(|source| LasError::Las {
+                file: file_name(&self.final_path),
+                source,
+            })?;
         }
         self.points_written += points.len() as u64;
         Ok(())
@@ -200,10 +248,15 @@ impl LasStripWriter {
     /// Closes the file, writes the final header and renames it into place.
     pub fn finish(mut self) -> Result<u64, LasError> {
         if let Some(mut w) = self.writer.take() {
-            w.close().map_err(|source| LasError::Las { file: file_name(&self.final_path), source })?;
+            w.close().map_err(|source| LasError::Las {
+                file: file_name(&self.final_path),
+                source,
+            })?;
         }
-        std::fs::rename(&self.partial_path, &self.final_path)
-            .map_err(|source| LasError::Io { file: file_name(&self.final_path), source })?;
+        std::fs::rename(&self.partial_path, &self.final_path).map_err(|source| LasError::Io {
+            file: file_name(&self.final_path),
+            source,
+        })?;
         Ok(self.points_written)
     }
 }

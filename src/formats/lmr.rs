@@ -1526,6 +1526,13 @@ time,range_m,scan_angle_rad,along_angle_rad,intensity,return_number,number_of_re
     }
 
     #[test]
+    fn a_numeric_looking_strip_id_in_csv_stays_a_string() {
+        let text = HAND_MADE_CSV.replace("#strip=L1", "#strip=12");
+        let (h, _) = read_bytes(text.as_bytes(), false).unwrap();
+        assert_eq!(h.strip, "12");
+    }
+
+    #[test]
     fn a_csv_with_a_flags_column_reads_the_flags() {
         let text = HAND_MADE_CSV
             .replace("number_of_returns\n", "number_of_returns,flags\n")

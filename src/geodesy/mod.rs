@@ -10,8 +10,8 @@
 //! X = (N + h) cos lat cos lon,  Y = (N + h) cos lat sin lon,  Z = (N (1 - e^2) + h) sin lat
 //! ```
 //!
-//! The inverse is Heikkinen's closed form (Heikkinen 1982; as given by Zhu 1994), exact to
-//! rounding (better than 1e-9 m from -500 m to 20 km, tested below), with no iteration.
+//! The inverse is Bowring's (1976) formula, with square roots only
+//! ([`Ellipsoid::sin_cos_latitude`]); its error is below 4 micrometres from -500 m to 20 km.
 //!
 //! The local level frame at a point is north-east-down (NED): [`ned_to_ecef`] has as columns
 //! the north, east and down unit vectors in ECEF (FORMATS.md section 1). East-north-up (ENU),
@@ -19,6 +19,7 @@
 //! [`NED_TO_ENU`].
 
 pub mod crs;
+pub mod tmerc;
 
 use crate::linalg::{Mat3, Vec3};
 use serde::{Deserialize, Serialize};
@@ -31,9 +32,15 @@ pub struct Ellipsoid {
 }
 
 /// WGS84 (EPSG:7030): a = 6378137 m, 1/f = 298.257223563.
-pub const WGS84: Ellipsoid = Ellipsoid { a_m: 6_378_137.0, f: 1.0 / 298.257_223_563 };
+pub const WGS84: Ellipsoid = Ellipsoid {
+    a_m: 6_378_137.0,
+    f: 1.0 / 298.257_223_563,
+};
 /// GRS80 (EPSG:7019), the ellipsoid of CGCS2000 and ETRS89: 1/f = 298.257222101.
-pub const GRS80: Ellipsoid = Ellipsoid { a_m: 6_378_137.0, f: 1.0 / 298.257_222_101 };
+pub const GRS80: Ellipsoid = Ellipsoid {
+    a_m: 6_378_137.0,
+    f: 1.0 / 298.257_222_101,
+};
 
 impl Ellipsoid {
     /// Semi-minor axis (m).
@@ -69,38 +76,42 @@ impl Ellipsoid {
         ))
     }
 
-    /// ECEF to geodetic, Heikkinen's closed form. Valid everywhere but within a few kilometres of
-    /// the earth's centre.
-    #[allow(non_snake_case)]
+    /// ECEF to geodetic by Bowring's method (see [`Ellipsoid::sin_cos_latitude`]).
+    /// Valid everywhere but within a few kilometres of the earth's centre.
     pub fn to_geodetic(&self, p: Ecef) -> Geodetic {
         let Vec3 { x, y, z } = p.0;
-        let a = self.a_m;
-        let b = self.b_m();
-        let e2 = self.e2();
-        let ep2 = e2 / (1.0 - e2); // second eccentricity squared
-        let r2 = x * x + y * y;
-        let r = r2.sqrt(); // distance from the polar axis (m)
-        let z2 = z * z;
-        let F = 54.0 * b * b * z2;
-        let G = r2 + (1.0 - e2) * z2 - e2 * (a * a - b * b);
-        let c = e2 * e2 * F * r2 / (G * G * G);
-        let s = (1.0 + c + (c * c + 2.0 * c).sqrt()).cbrt();
-        let k = s + 1.0 + 1.0 / s;
-        let P = F / (3.0 * k * k * G * G);
-        let Q = (1.0 + 2.0 * e2 * e2 * P).sqrt();
-        let r0 = -(P * e2 * r) / (1.0 + Q)
-            + (0.5 * a * a * (1.0 + 1.0 / Q) - P * (1.0 - e2) * z2 / (Q * (1.0 + Q)) - 0.5 * P * r2)
-                .max(0.0)
-                .sqrt();
-        let dr = r - e2 * r0;
-        let U = (dr * dr + z2).sqrt();
-        let V = (dr * dr + (1.0 - e2) * z2).sqrt();
-        let z0 = b * b * z / (a * V);
-        let h_m = U * (1.0 - b * b / (a * V));
-        let lat_rad = (z + ep2 * z0).atan2(r);
-        let lon_rad = y.atan2(x);
-        Geodetic { lat_rad, lon_rad, h_m }
+        let r = (x * x + y * y).sqrt();
+        let (sin_lat, cos_lat) = self.sin_cos_latitude(r, z);
+        let h_m =
+            r * cos_lat + z * sin_lat - self.a_m * (1.0 - self.e2() * sin_lat * sin_lat).sqrt();
+        Geodetic {
+            lat_rad: sin_lat.atan2(cos_lat),
+            lon_rad: y.atan2(x),
+            h_m,
+        }
     }
+
+    /// Sine and cosine of the geodetic latitude of a point at distance `r_m` from the polar axis
+    /// and `z_m` from the equatorial plane, by Bowring's (1976) formula from the parametric
+    /// latitude `beta`, with square roots only:
+    /// `tan beta = a z / (b r)`, `phi = atan2(z + e'^2 b sin^3 beta, r - e^2 a cos^3 beta)`.
+    /// Its error is below 6e-13 rad (4 micrometres) from -500 m to 20 km height at every
+    /// latitude (Bowring 1976; tested here against PROJ and by round trips).
+    #[inline]
+    pub fn sin_cos_latitude(&self, r_m: f64, z_m: f64) -> (f64, f64) {
+        let (a, b) = (self.a_m, self.b_m());
+        let e2 = self.e2();
+        let ep2 = e2 / (1.0 - e2);
+        let (sb, cb) = unit(a * z_m, b * r_m);
+        unit(z_m + ep2 * b * sb * sb * sb, r_m - e2 * a * cb * cb * cb)
+    }
+}
+
+/// `(s, c) / |(s, c)|`.
+#[inline]
+fn unit(s: f64, c: f64) -> (f64, f64) {
+    let inv = 1.0 / (s * s + c * c).sqrt();
+    (s * inv, c * inv)
 }
 
 /// Geodetic coordinates: latitude and longitude in radians, ellipsoidal height in metres.
@@ -113,7 +124,11 @@ pub struct Geodetic {
 
 impl Geodetic {
     pub fn from_degrees(lat_deg: f64, lon_deg: f64, h_m: f64) -> Self {
-        Geodetic { lat_rad: lat_deg.to_radians(), lon_rad: lon_deg.to_radians(), h_m }
+        Geodetic {
+            lat_rad: lat_deg.to_radians(),
+            lon_rad: lon_deg.to_radians(),
+            h_m,
+        }
     }
 }
 
@@ -133,7 +148,9 @@ pub fn ned_to_ecef(lat_rad: f64, lon_rad: f64) -> Mat3 {
 }
 
 /// NED components to ENU components (and back: the matrix is its own inverse).
-pub const NED_TO_ENU: Mat3 = Mat3 { m: [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]] };
+pub const NED_TO_ENU: Mat3 = Mat3 {
+    m: [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]],
+};
 
 /// The rotation whose columns are the east, north and up unit vectors at `(lat, lon)` in ECEF.
 pub fn enu_to_ecef(lat_rad: f64, lon_rad: f64) -> Mat3 {
@@ -188,7 +205,11 @@ mod tests {
                     let back = WGS84.to_ecef(WGS84.to_geodetic(e));
                     worst_m = worst_m.max((back.0 - e.0).norm());
                     let g2 = WGS84.to_geodetic(e);
-                    assert!((g2.h_m - h_m).abs() < 1e-4, "h at lat {lat_i}: {} vs {h_m}", g2.h_m);
+                    assert!(
+                        (g2.h_m - h_m).abs() < 1e-4,
+                        "h at lat {lat_i}: {} vs {h_m}",
+                        g2.h_m
+                    );
                 }
             }
         }

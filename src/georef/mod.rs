@@ -65,7 +65,11 @@ impl Default for Calibration {
 impl Calibration {
     /// `R_b_s = Rz(d_heading) Ry(d_pitch) Rx(d_roll)`.
     pub fn scanner_to_body(&self) -> Mat3 {
-        Mat3::from_euler_zyx(self.boresight_roll_rad, self.boresight_pitch_rad, self.boresight_heading_rad)
+        Mat3::from_euler_zyx(
+            self.boresight_roll_rad,
+            self.boresight_pitch_rad,
+            self.boresight_heading_rad,
+        )
     }
 }
 
@@ -117,6 +121,32 @@ impl AddAssign for SkipCounts {
     }
 }
 
+/// `atan2(y, x)` to within 1e-5 rad (0.0006 deg, a tenth of the LAS 1.4 scan angle's
+/// 0.006 deg step), four times cheaper than the exact one: an odd polynomial for atan on
+/// [0, 1] (Abramowitz and Stegun 4.4.49's form, refitted) and the octant reduction.
+#[inline]
+pub fn atan2_approx(y: f64, x: f64) -> f64 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let (num, den) = if ay > ax { (ax, ay) } else { (ay, ax) };
+    if den == 0.0 {
+        return 0.0;
+    }
+    let a = num / den;
+    let s = a * a;
+    let mut r = a
+        * (0.999_977_26
+            + s * (-0.332_623_47
+                + s * (0.193_543_46
+                    + s * (-0.116_432_87 + s * (0.052_653_32 + s * -0.011_721_20)))));
+    if ay > ax {
+        r = std::f64::consts::FRAC_PI_2 - r;
+    }
+    if x < 0.0 {
+        r = std::f64::consts::PI - r;
+    }
+    r.copysign(y)
+}
+
 /// Pulses per parallel task: large enough to amortise scheduling, small enough to balance.
 const TASK_PULSES: usize = 16 * 1024;
 
@@ -130,7 +160,12 @@ pub struct Georeferencer<'a> {
 
 impl<'a> Georeferencer<'a> {
     pub fn new(trajectory: &'a Trajectory, calibration: Calibration, crs: &'a Crs) -> Self {
-        Georeferencer { trajectory, crs, calibration, scanner_to_body: calibration.scanner_to_body() }
+        Georeferencer {
+            trajectory,
+            crs,
+            calibration,
+            scanner_to_body: calibration.scanner_to_body(),
+        }
     }
 
     pub fn calibration(&self) -> &Calibration {
@@ -156,13 +191,24 @@ impl<'a> Georeferencer<'a> {
     /// in ECEF.
     #[inline]
     pub fn pulse_to_ecef(&self, pose: &Pose, pulse: &Pulse) -> (Ecef, Vec3) {
-        self.measurement_to_ecef(pose, pulse.range_m, pulse.scan_angle_rad as f64, pulse.along_angle_rad as f64)
+        self.measurement_to_ecef(
+            pose,
+            pulse.range_m,
+            pulse.scan_angle_rad as f64,
+            pulse.along_angle_rad as f64,
+        )
     }
 
     /// The lidar equation for a measurement given in `f64`: range (m), scan and along-track
     /// angles (rad) as measured, before the calibration's corrections.
     #[inline]
-    pub fn measurement_to_ecef(&self, pose: &Pose, range_m: f64, scan_angle_rad: f64, along_angle_rad: f64) -> (Ecef, Vec3) {
+    pub fn measurement_to_ecef(
+        &self,
+        pose: &Pose,
+        range_m: f64,
+        scan_angle_rad: f64,
+        along_angle_rad: f64,
+    ) -> (Ecef, Vec3) {
         let c = &self.calibration;
         let beam_body = self.scanner_to_body * self.beam_scanner(scan_angle_rad, along_angle_rad);
         let range_m = range_m + c.range_offset_m;
@@ -173,13 +219,20 @@ impl<'a> Georeferencer<'a> {
 
     /// Georeferences one pulse at its own time (no projection): the ECEF point, or why not.
     pub fn georeference_ecef(&self, pulse: &Pulse) -> Result<Ecef, Lookup> {
-        let pose = self.trajectory.pose(pulse.time_s + self.calibration.time_offset_s)?;
+        let pose = self
+            .trajectory
+            .pose(pulse.time_s + self.calibration.time_offset_s)?;
         Ok(self.pulse_to_ecef(&pose, pulse).0)
     }
 
     /// Georeferences a chunk of consecutive pulses of one strip, appending to `out` in order.
     /// `previous` is the pulse before the chunk, if any, for the scan direction flag.
-    pub fn run_chunk(&self, pulses: &[Pulse], previous: Option<&Pulse>, out: &mut Vec<GeorefPoint>) -> SkipCounts {
+    pub fn run_chunk(
+        &self,
+        pulses: &[Pulse],
+        previous: Option<&Pulse>,
+        out: &mut Vec<GeorefPoint>,
+    ) -> SkipCounts {
         self.run_range(pulses, 0..pulses.len(), previous, out)
     }
 
@@ -194,9 +247,8 @@ impl<'a> Georeferencer<'a> {
     ) -> SkipCounts {
         let mut skips = SkipCounts::default();
         let mut cursor = self.trajectory.cursor();
-        let ellipsoid = self.crs.ellipsoid();
         let start = out.len();
-        let mut lon_lat_h: Vec<(f64, f64, f64)> = Vec::with_capacity(range.len());
+        let mut xyz: Vec<(f64, f64, f64)> = Vec::with_capacity(range.len());
         for k in range {
             let pulse = &pulses[k];
             if pulse.flags & FLAG_NO_RETURN != 0 {
@@ -217,14 +269,18 @@ impl<'a> Georeferencer<'a> {
             };
             let pose = self.trajectory.pose_at(index, fraction);
             let (point, beam_ecef) = self.pulse_to_ecef(&pose, pulse);
-            let g = ellipsoid.to_geodetic(point);
-            lon_lat_h.push((g.lon_rad, g.lat_rad, g.h_m));
+            xyz.push((point.0.x, point.0.y, point.0.z));
 
             let down = self.trajectory.down_ecef(index);
             let right = pose.body_to_ecef.col(1);
-            let scan_angle_deg = beam_ecef.dot(right).atan2(beam_ecef.dot(down)).to_degrees() as f32;
+            let scan_angle_deg =
+                atan2_approx(beam_ecef.dot(right), beam_ecef.dot(down)).to_degrees() as f32;
             let theta = pulse.scan_angle_rad;
-            let prev_theta = if k > 0 { Some(pulses[k - 1].scan_angle_rad) } else { previous.map(|p| p.scan_angle_rad) };
+            let prev_theta = if k > 0 {
+                Some(pulses[k - 1].scan_angle_rad)
+            } else {
+                previous.map(|p| p.scan_angle_rad)
+            };
             let next_theta = pulses.get(k + 1).map(|p| p.scan_angle_rad);
             let scan_direction_positive = match (prev_theta, next_theta) {
                 (Some(p), _) if p != theta => theta > p,
@@ -238,7 +294,7 @@ impl<'a> Georeferencer<'a> {
             out.push(GeorefPoint {
                 easting_m: 0.0,
                 northing_m: 0.0,
-                h_m: g.h_m,
+                h_m: 0.0,
                 time_s,
                 intensity: pulse.intensity,
                 return_number: pulse.return_number,
@@ -248,9 +304,13 @@ impl<'a> Georeferencer<'a> {
                 edge_of_flight_line,
             });
         }
-        self.project(&mut lon_lat_h, &mut out[start..], &mut skips);
-        // drop points whose projection failed (marked with NaN)
-        if skips.projection_failed > 0 {
+        let failed = self.crs.project_ecef_in_place(&mut xyz);
+        for (p, v) in out[start..].iter_mut().zip(xyz.iter()) {
+            (p.easting_m, p.northing_m, p.h_m) = *v;
+        }
+        if failed > 0 {
+            skips.projection_failed += failed;
+            // drop the points whose projection failed (marked NaN)
             let mut w = start;
             for r in start..out.len() {
                 if out[r].easting_m.is_finite() {
@@ -263,32 +323,14 @@ impl<'a> Georeferencer<'a> {
         skips
     }
 
-    fn project(&self, lon_lat_h: &mut [(f64, f64, f64)], points: &mut [GeorefPoint], skips: &mut SkipCounts) {
-        if self.crs.project_in_place(lon_lat_h).is_err() {
-            // proj4rs stops at the first failure: redo point by point to count each failure
-            for (p, g) in points.iter_mut().zip(lon_lat_h.iter()) {
-                match self.crs.project(g.1, g.0) {
-                    Ok((e, n)) => {
-                        p.easting_m = e;
-                        p.northing_m = n;
-                    }
-                    Err(_) => {
-                        p.easting_m = f64::NAN;
-                        skips.projection_failed += 1;
-                    }
-                }
-            }
-            return;
-        }
-        for (p, g) in points.iter_mut().zip(lon_lat_h.iter()) {
-            p.easting_m = g.0;
-            p.northing_m = g.1;
-        }
-    }
-
     /// [`Georeferencer::run_chunk`] in parallel over tasks of 16 k pulses (rayon); the output
     /// order is the input order.
-    pub fn run_chunk_parallel(&self, pulses: &[Pulse], previous: Option<&Pulse>, out: &mut Vec<GeorefPoint>) -> SkipCounts {
+    pub fn run_chunk_parallel(
+        &self,
+        pulses: &[Pulse],
+        previous: Option<&Pulse>,
+        out: &mut Vec<GeorefPoint>,
+    ) -> SkipCounts {
         if pulses.len() <= TASK_PULSES {
             return self.run_chunk(pulses, previous, out);
         }
@@ -309,5 +351,21 @@ impl<'a> Georeferencer<'a> {
             skips += s;
         }
         skips
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_approximate_atan2_stays_within_1e_5_rad_all_round() {
+        let mut worst: f64 = 0.0;
+        for k in 0..100_000 {
+            let a = -std::f64::consts::PI + k as f64 * (2.0 * std::f64::consts::PI / 100_000.0);
+            let (y, x) = (a.sin() * 3.7, a.cos() * 3.7);
+            worst = worst.max((atan2_approx(y, x) - y.atan2(x)).abs());
+        }
+        assert!(worst < 1e-5, "worst {worst} rad");
     }
 }

@@ -15,7 +15,9 @@
 
 use super::{PipelineError, Progress};
 use crate::formats::calibration::CalibrationFile;
-use crate::formats::las::{ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter};
+use crate::formats::las::{
+    ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter,
+};
 use crate::formats::lmr::{LMR_MAGIC, LMR_RECORD_BYTES, Pulse, PulseReader, TimeSystem};
 use crate::formats::sbet::SbetReader;
 use crate::formats::sensor::SensorConfig;
@@ -120,9 +122,15 @@ impl From<&SensorConfig> for Calibration {
 /// last records of a binary file, the whole of a (small) CSV file.
 fn strip_time_span(path: &Path) -> Result<(Option<[f64; 2]>, PulseReaderInfo), PipelineError> {
     let file = path.display().to_string();
-    let io = |source| PipelineError::Io { file: file.clone(), source };
+    let io = |source| PipelineError::Io {
+        file: file.clone(),
+        source,
+    };
     let mut reader = PulseReader::open(path)?;
-    let info = PulseReaderInfo { time_system: reader.header().time_system, gps_week: reader.header().gps_week };
+    let info = PulseReaderInfo {
+        time_system: reader.header().time_system,
+        gps_week: reader.header().gps_week,
+    };
     let mut f = std::fs::File::open(path).map_err(io)?;
     let mut head = [0u8; 12];
     let binary = f.read_exact(&mut head).is_ok() && &head[0..8] == LMR_MAGIC;
@@ -172,7 +180,8 @@ fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (f64,
         TimeSystem::GpsSow => (0.0, info.gps_week),
         TimeSystem::GpsAdjusted => {
             let week = info.gps_week.or_else(|| {
-                first_time_s.map(|t| ((t + ADJUSTED_GPS_OFFSET_S) / GPS_WEEK_S).floor().max(0.0) as u32)
+                first_time_s
+                    .map(|t| ((t + ADJUSTED_GPS_OFFSET_S) / GPS_WEEK_S).floor().max(0.0) as u32)
             });
             match week {
                 Some(w) => (ADJUSTED_GPS_OFFSET_S - w as f64 * GPS_WEEK_S, Some(w)),
@@ -194,7 +203,10 @@ pub fn read_trajectory_windows(
     while reader.read_chunk(&mut chunk, 65_536)? > 0 {
         read += chunk.len() as u64;
         for r in &chunk {
-            if windows.iter().any(|w| r.time_s >= w[0] - WINDOW_MARGIN_S && r.time_s <= w[1] + WINDOW_MARGIN_S) {
+            if windows
+                .iter()
+                .any(|w| r.time_s >= w[0] - WINDOW_MARGIN_S && r.time_s <= w[1] + WINDOW_MARGIN_S)
+            {
                 kept.push(TrajectorySample::from_sbet(
                     r.time_s,
                     r.lat_rad,
@@ -214,28 +226,52 @@ pub fn read_trajectory_windows(
 /// The strip number for `point_source_id`: the header's strip id when it is a number that fits,
 /// else the strip's 1-based position on the command line.
 fn point_source_id(strip: &str, position: usize) -> u16 {
-    strip.trim().parse::<u16>().unwrap_or(position.min(u16::MAX as usize) as u16)
+    strip
+        .trim()
+        .parse::<u16>()
+        .unwrap_or(position.min(u16::MAX as usize) as u16)
 }
 
 /// The output name of a strip: its id, made safe for a file name.
 fn output_name(strip: &str, position: usize, ext: &str) -> String {
-    let clean: String = strip.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
-    if clean.is_empty() { format!("strip_{position}.{ext}") } else { format!("{clean}.{ext}") }
+    let clean: String = strip
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if clean.is_empty() {
+        format!("strip_{position}.{ext}")
+    } else {
+        format!("{clean}.{ext}")
+    }
 }
 
 /// Runs the whole job; writes the LAS/LAZ files and `georef.json` into `out_dir`.
-pub fn run_georef(req: &GeorefRequest, progress: &mut dyn Progress) -> Result<GeorefReport, PipelineError> {
+pub fn run_georef(
+    req: &GeorefRequest,
+    progress: &mut dyn Progress,
+) -> Result<GeorefReport, PipelineError> {
     let started = Instant::now();
     if req.scans.is_empty() {
-        return Err(PipelineError::Input { file: "georef".into(), message: "no scan files given".into() });
+        return Err(PipelineError::Input {
+            file: "georef".into(),
+            message: "no scan files given".into(),
+        });
     }
     let sensor = match &req.calibration {
         Some(c) => c.apply_to(&req.sensor),
         None => req.sensor.clone(),
     };
     let calibration = Calibration::from(&sensor);
-    std::fs::create_dir_all(&req.out_dir)
-        .map_err(|source| PipelineError::Io { file: req.out_dir.display().to_string(), source })?;
+    std::fs::create_dir_all(&req.out_dir).map_err(|source| PipelineError::Io {
+        file: req.out_dir.display().to_string(),
+        source,
+    })?;
 
     // 1. time spans of the strips, in seconds of week
     let mut spans = Vec::with_capacity(req.scans.len());
@@ -252,7 +288,14 @@ pub fn run_georef(req: &GeorefRequest, progress: &mut dyn Progress) -> Result<Ge
     }
     let windows: Vec<[f64; 2]> = spans
         .iter()
-        .filter_map(|(s, shift, _)| s.map(|[a, b]| [a + shift - calibration.time_offset_s.abs(), b + shift + calibration.time_offset_s.abs()]))
+        .filter_map(|(s, shift, _)| {
+            s.map(|[a, b]| {
+                [
+                    a + shift - calibration.time_offset_s.abs(),
+                    b + shift + calibration.time_offset_s.abs(),
+                ]
+            })
+        })
         .collect();
 
     // 2. the trajectory within those windows
@@ -266,9 +309,16 @@ pub fn run_georef(req: &GeorefRequest, progress: &mut dyn Progress) -> Result<Ge
             ),
         });
     }
-    let whole = Trajectory::new(samples).map_err(|e| PipelineError::Input { file: traj_file.clone(), message: e.to_string() })?;
+    let whole = Trajectory::new(samples).map_err(|e| PipelineError::Input {
+        file: traj_file.clone(),
+        message: e.to_string(),
+    })?;
     let (mean_lat_deg, mean_lon_deg) = whole.mean_lat_lon_deg();
-    let crs = Crs::resolve(req.crs, mean_lat_deg, mean_lon_deg).map_err(|source| PipelineError::Crs { file: traj_file.clone(), source })?;
+    let crs =
+        Crs::resolve(req.crs, mean_lat_deg, mean_lon_deg).map_err(|source| PipelineError::Crs {
+            file: traj_file.clone(),
+            source,
+        })?;
     let trajectory_report = TrajectoryReport {
         file: traj_file.clone(),
         records_read,
@@ -278,7 +328,15 @@ pub fn run_georef(req: &GeorefRequest, progress: &mut dyn Progress) -> Result<Ge
         gaps: whole.gaps().to_vec(),
     };
 
-    let total: u64 = req.scans.iter().map(|p| std::fs::metadata(p).map(|m| m.len() / LMR_RECORD_BYTES as u64).unwrap_or(0)).sum();
+    let total: u64 = req
+        .scans
+        .iter()
+        .map(|p| {
+            std::fs::metadata(p)
+                .map(|m| m.len() / LMR_RECORD_BYTES as u64)
+                .unwrap_or(0)
+        })
+        .sum();
     progress.set_total(total.max(1));
     let mut done = 0u64;
 
@@ -290,12 +348,20 @@ pub fn run_georef(req: &GeorefRequest, progress: &mut dyn Progress) -> Result<Ge
         let strip_samples: Vec<TrajectorySample> = match window {
             Some([a, b]) => {
                 let pad = WINDOW_MARGIN_S + calibration.time_offset_s.abs();
-                whole.samples().iter().filter(|s| s.time_s >= a - pad && s.time_s <= b + pad).copied().collect()
+                whole
+                    .samples()
+                    .iter()
+                    .filter(|s| s.time_s >= a - pad && s.time_s <= b + pad)
+                    .copied()
+                    .collect()
             }
             None => Vec::new(),
         };
         let trajectory = if strip_samples.len() >= 2 {
-            Trajectory::new(strip_samples).map_err(|e| PipelineError::Input { file: traj_file.clone(), message: e.to_string() })?
+            Trajectory::new(strip_samples).map_err(|e| PipelineError::Input {
+                file: traj_file.clone(),
+                message: e.to_string(),
+            })?
         } else {
             // no overlap with the trajectory: every pulse will be counted as outside it
             whole.clone()
@@ -324,7 +390,11 @@ pub fn run_georef(req: &GeorefRequest, progress: &mut dyn Progress) -> Result<Ge
         crs: crs.epsg().to_string(),
         crs_name: crs.name().to_string(),
         calibration,
-        calibration_source: if req.calibration.is_some() { "calibration file".into() } else { "sensor configuration".into() },
+        calibration_source: if req.calibration.is_some() {
+            "calibration file".into()
+        } else {
+            "sensor configuration".into()
+        },
         format: match (req.format, req.flavor) {
             (OutputFormat::Las, LasFlavor::Las14Format6) => "LAS 1.4 point format 6".into(),
             (OutputFormat::Laz, LasFlavor::Las14Format6) => "LAZ (LAS 1.4 point format 6)".into(),
@@ -336,10 +406,17 @@ pub fn run_georef(req: &GeorefRequest, progress: &mut dyn Progress) -> Result<Ge
         pulses_read,
         points_written,
         seconds,
-        pulses_per_second: if seconds > 0.0 { pulses_read as f64 / seconds } else { 0.0 },
+        pulses_per_second: if seconds > 0.0 {
+            pulses_read as f64 / seconds
+        } else {
+            0.0
+        },
     };
     let json_path = req.out_dir.join("georef.json");
-    let json = serde_json::to_string_pretty(&report).map_err(|e| PipelineError::Input { file: json_path.display().to_string(), message: e.to_string() })?;
+    let json = serde_json::to_string_pretty(&report).map_err(|e| PipelineError::Input {
+        file: json_path.display().to_string(),
+        message: e.to_string(),
+    })?;
     write_atomically(&json_path, json.as_bytes())?;
     Ok(report)
 }
@@ -350,7 +427,10 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), PipelineError> 
     partial.push(".partial");
     let partial = PathBuf::from(partial);
     let file = path.display().to_string();
-    std::fs::write(&partial, bytes).map_err(|source| PipelineError::Io { file: file.clone(), source })?;
+    std::fs::write(&partial, bytes).map_err(|source| PipelineError::Io {
+        file: file.clone(),
+        source,
+    })?;
     std::fs::rename(&partial, path).map_err(|source| PipelineError::Io { file, source })
 }
 
@@ -377,19 +457,32 @@ fn georef_strip(
     let out_path = req.out_dir.join(output_name(&header.strip, position, ext));
     // offsets near the data: the trajectory's first position, rounded to 1 km
     let first = trajectory.samples()[0];
-    let g = crate::geodesy::WGS84.to_ecef(crate::geodesy::Geodetic { lat_rad: first.lat_rad, lon_rad: first.lon_rad, h_m: 0.0 });
+    let g = crate::geodesy::WGS84.to_ecef(crate::geodesy::Geodetic {
+        lat_rad: first.lat_rad,
+        lon_rad: first.lon_rad,
+        h_m: 0.0,
+    });
     let g = crs.ellipsoid().to_geodetic(g);
     let (e0, n0) = crs
         .project(g.lat_rad, g.lon_rad)
-        .map_err(|source| PipelineError::Crs { file: req.trajectory_path.display().to_string(), source })?;
+        .map_err(|source| PipelineError::Crs {
+            file: req.trajectory_path.display().to_string(),
+            source,
+        })?;
     let options = LasOptions {
         flavor: req.flavor,
         crs_wkt: crs.wkt().to_string(),
         crs_epsg: crs.epsg().0,
-        offset_m: [(e0 / 1000.0).round() * 1000.0, (n0 / 1000.0).round() * 1000.0, 0.0],
+        offset_m: [
+            (e0 / 1000.0).round() * 1000.0,
+            (n0 / 1000.0).round() * 1000.0,
+            0.0,
+        ],
         point_source_id: source_id,
         // seconds of week back to adjusted standard GPS time
-        to_adjusted_gps_time_s: week.map(|w| w as f64 * GPS_WEEK_S - ADJUSTED_GPS_OFFSET_S).unwrap_or(0.0),
+        to_adjusted_gps_time_s: week
+            .map(|w| w as f64 * GPS_WEEK_S - ADJUSTED_GPS_OFFSET_S)
+            .unwrap_or(0.0),
     };
     let writer = LasStripWriter::create(&out_path, options)?;
     let georeferencer = Georeferencer::new(trajectory, calibration, crs);
@@ -438,7 +531,10 @@ fn georef_strip(
                     None => return Ok(writer.finish()?),
                 }
             }
-            Err(PipelineError::Input { file: writer_name, message: "strip not completed; no file written".into() })
+            Err(PipelineError::Input {
+                file: writer_name,
+                message: "strip not completed; no file written".into(),
+            })
         });
         let mut previous: Option<Pulse> = None;
         let mut failure: Option<PipelineError> = None;
@@ -481,7 +577,10 @@ fn georef_strip(
         }
         drop(point_tx);
         let written = writer_handle.join().unwrap_or_else(|_| {
-            Err(PipelineError::Input { file: out_path.display().to_string(), message: "writer thread panicked".into() })
+            Err(PipelineError::Input {
+                file: out_path.display().to_string(),
+                message: "writer thread panicked".into(),
+            })
         });
         match failure {
             Some(e) => Err(e),

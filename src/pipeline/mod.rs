@@ -4,9 +4,13 @@
 //! - [`georef`]: raw pulse files + SBET + sensor (+ calibration) -> LAS/LAZ per strip and
 //!   `georef.json`.
 //! - [`simulate`]: a scenario -> the files a flight would deliver, plus the truth.
+//! - [`compare`]: georeferenced points against the simulator's truth.
+//! - [`demo`]: the whole chain on a simulated flight.
 
+pub mod compare;
+pub mod demo;
 pub mod georef;
-// pub mod simulate;
+pub mod simulate;
 
 use crate::formats::FormatError;
 use crate::formats::las::LasError;
@@ -24,7 +28,10 @@ pub enum PipelineError {
     #[error("{file}: {message}")]
     Input { file: String, message: String },
     #[error("{file}: {source}")]
-    Io { file: String, source: std::io::Error },
+    Io {
+        file: String,
+        source: std::io::Error,
+    },
 }
 
 /// Progress of a job, for a progress bar: work done out of a total, in the job's own unit.

@@ -58,8 +58,9 @@
 //! central differences over 1 ms of `R_n_b`. None of these three enters the georeferencing.
 //!
 //! Interpolating the 200 Hz records linearly (as FORMATS.md section 1 prescribes) deviates from
-//! this analytic motion by at most `|angle''| dt^2 / 8`; with the built-in scenarios' motion that
-//! is below 2e-8 rad (0.1 mm at 5 km range), see the tests of [`super::scanner`].
+//! this analytic motion by at most `|angle''| dt^2 / 8`: with `mars-3000`'s roll (1.5 deg, 10 s
+//! period, plus a 0.2 share at 1.7 times the frequency) that is 4.5e-8 rad, 0.2 mm at the
+//! 4.6 km slant range of the swath edge; see the tests of [`super::scanner`].
 
 use crate::formats::sbet::SbetRecord;
 use crate::formats::smrmsg::SmrmsgRecord;
@@ -151,25 +152,44 @@ impl Default for AccuracySpec {
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum FlightError {
     #[error("{field} = {value}: {message}")]
-    Invalid { field: String, value: f64, message: &'static str },
+    Invalid {
+        field: String,
+        value: f64,
+        message: &'static str,
+    },
     #[error(
         "no turn from strip {from} to strip {to} within {max_bank_deg} deg of bank and \
          {max_climb_angle_deg} deg of climb: move the strips apart or lengthen line_extension_m"
     )]
-    NoTurn { from: usize, to: usize, max_bank_deg: f64, max_climb_angle_deg: f64 },
+    NoTurn {
+        from: usize,
+        to: usize,
+        max_bank_deg: f64,
+        max_climb_angle_deg: f64,
+    },
 }
 
 /// `a` wrapped into `(-pi, pi]`.
 pub fn wrap_pi(a: f64) -> f64 {
     let w = a - TAU * (a / TAU).round();
-    if w <= -PI { w + TAU } else if w > PI { w - TAU } else { w }
+    if w <= -PI {
+        w + TAU
+    } else if w > PI {
+        w - TAU
+    } else {
+        w
+    }
 }
 
 /// `h5(u) = 10u^3 - 15u^4 + 6u^5` with its first two derivatives.
 fn smoothstep5(u: f64) -> (f64, f64, f64) {
     let u2 = u * u;
     let u3 = u2 * u;
-    (u3 * (10.0 - 15.0 * u + 6.0 * u2), 30.0 * u2 * (1.0 - u) * (1.0 - u), 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u))
+    (
+        u3 * (10.0 - 15.0 * u + 6.0 * u2),
+        30.0 * u2 * (1.0 - u) * (1.0 - u),
+        60.0 * u * (1.0 - u) * (1.0 - 2.0 * u),
+    )
 }
 
 /// `integral_0^u h5 = 2.5u^4 - 3u^5 + u^6`.
@@ -220,9 +240,18 @@ fn gauss_legendre() -> &'static [(f64, f64); 20] {
 /// A horizontal piece of a leg.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Piece {
-    Straight { start: [f64; 2], chi_rad: f64, length_m: f64 },
+    Straight {
+        start: [f64; 2],
+        chi_rad: f64,
+        length_m: f64,
+    },
     /// Course change `delta_rad` over `length_m` with the smooth curvature profile.
-    Arc { start: [f64; 2], chi_in_rad: f64, delta_rad: f64, length_m: f64 },
+    Arc {
+        start: [f64; 2],
+        chi_in_rad: f64,
+        delta_rad: f64,
+        length_m: f64,
+    },
 }
 
 /// Where a piece puts the aircraft: horizontal position, course, curvature (1/m, positive
@@ -261,9 +290,18 @@ impl Piece {
         match *self {
             Piece::Straight { start, chi_rad, .. } => {
                 let d = heading_dir(chi_rad);
-                HorizontalState { xy: [start[0] + s_m * d[0], start[1] + s_m * d[1]], chi_rad, curvature_per_m: 0.0 }
+                HorizontalState {
+                    xy: [start[0] + s_m * d[0], start[1] + s_m * d[1]],
+                    chi_rad,
+                    curvature_per_m: 0.0,
+                }
             }
-            Piece::Arc { start, chi_in_rad, delta_rad, length_m } => {
+            Piece::Arc {
+                start,
+                chi_in_rad,
+                delta_rad,
+                length_m,
+            } => {
                 let u = (s_m / length_m).clamp(0.0, 1.0);
                 let off = arc_offset(chi_in_rad, delta_rad, length_m, u);
                 HorizontalState {
@@ -323,7 +361,11 @@ impl Leg {
         let extra_s = dt_s - tau * t; // beyond the ends: constant speed
         let v = v1 + (v2 - v1) * h;
         let s = t * (v1 * tau + (v2 - v1) * smoothstep5_integral(tau)) + v * extra_s;
-        let a = if extra_s == 0.0 { (v2 - v1) * dh / t } else { 0.0 };
+        let a = if extra_s == 0.0 {
+            (v2 - v1) * dh / t
+        } else {
+            0.0
+        };
         (s, v, a)
     }
 
@@ -349,7 +391,11 @@ impl Leg {
             }
             rest -= p.length_m();
         }
-        HorizontalState { xy: [0.0, 0.0], chi_rad: 0.0, curvature_per_m: 0.0 }
+        HorizontalState {
+            xy: [0.0, 0.0],
+            chi_rad: 0.0,
+            curvature_per_m: 0.0,
+        }
     }
 
     /// Height (m), dz/ds and d2z/ds2 at arc length `s_m`.
@@ -360,7 +406,11 @@ impl Leg {
         }
         let u = (s_m / self.length_m).clamp(0.0, 1.0);
         let (h, dh, ddh) = smoothstep5(u);
-        (self.z_start_m + dz * h, dz * dh / self.length_m, dz * ddh / (self.length_m * self.length_m))
+        (
+            self.z_start_m + dz * h,
+            dz * dh / self.length_m,
+            dz * ddh / (self.length_m * self.length_m),
+        )
     }
 }
 
@@ -410,11 +460,19 @@ pub struct Trajectory {
 }
 
 fn invalid(field: String, value: f64, message: &'static str) -> FlightError {
-    FlightError::Invalid { field, value, message }
+    FlightError::Invalid {
+        field,
+        value,
+        message,
+    }
 }
 
 fn check(field: &str, value: f64, ok: bool, message: &'static str) -> Result<(), FlightError> {
-    if ok && value.is_finite() { Ok(()) } else { Err(invalid(field.to_string(), value, message)) }
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err(invalid(field.to_string(), value, message))
+    }
 }
 
 /// Displacement of a whole arc (`u = 1`) of course change `delta` with peak curvature `k_max`.
@@ -424,7 +482,13 @@ fn arc_length_m(delta_rad: f64, k_max_per_m: f64) -> f64 {
 
 /// The shortest `arc(d1) straight(l) arc(d2)` from `(q1, chi1)` to `(p2, chi2)`, as
 /// `(d1, l, d2, total length)`.
-fn solve_csc(q1: [f64; 2], chi1: f64, p2: [f64; 2], chi2: f64, k_max: f64) -> Option<(f64, f64, f64, f64)> {
+fn solve_csc(
+    q1: [f64; 2],
+    chi1: f64,
+    p2: [f64; 2],
+    chi2: f64,
+    k_max: f64,
+) -> Option<(f64, f64, f64, f64)> {
     let delta0 = wrap_pi(chi2 - chi1);
     let limit = 1.8 * PI;
     let target = [p2[0] - q1[0], p2[1] - q1[1]];
@@ -436,9 +500,17 @@ fn solve_csc(q1: [f64; 2], chi1: f64, p2: [f64; 2], chi2: f64, k_max: f64) -> Op
         }
         let l1 = arc_length_m(d1, k_max);
         let l2 = arc_length_m(d2, k_max);
-        let a1 = if l1 > 0.0 { arc_offset(chi1, d1, l1, 1.0) } else { [0.0, 0.0] };
+        let a1 = if l1 > 0.0 {
+            arc_offset(chi1, d1, l1, 1.0)
+        } else {
+            [0.0, 0.0]
+        };
         let chi_mid = chi1 + d1;
-        let a2 = if l2 > 0.0 { arc_offset(chi_mid, d2, l2, 1.0) } else { [0.0, 0.0] };
+        let a2 = if l2 > 0.0 {
+            arc_offset(chi_mid, d2, l2, 1.0)
+        } else {
+            [0.0, 0.0]
+        };
         let r = [target[0] - a1[0] - a2[0], target[1] - a1[1] - a2[1]];
         let w = heading_dir(chi_mid);
         Some((cross2(w, r), w[0] * r[0] + w[1] * r[1]))
@@ -461,7 +533,9 @@ fn solve_csc(q1: [f64; 2], chi1: f64, p2: [f64; 2], chi2: f64, k_max: f64) -> Op
                 let (mut lo, mut hi, mut glo) = (da, db, ga);
                 for _ in 0..80 {
                     let mid = 0.5 * (lo + hi);
-                    let Some((gm, _)) = eval(total, mid) else { break };
+                    let Some((gm, _)) = eval(total, mid) else {
+                        break;
+                    };
                     if (gm <= 0.0) == (glo <= 0.0) {
                         lo = mid;
                         glo = gm;
@@ -511,12 +585,20 @@ fn plan_turn(
                 }
                 let mut pieces = Vec::new();
                 if run_out_m > 0.0 {
-                    pieces.push(Piece::Straight { start: p1, chi_rad: chi1, length_m: run_out_m });
+                    pieces.push(Piece::Straight {
+                        start: p1,
+                        chi_rad: chi1,
+                        length_m: run_out_m,
+                    });
                 }
                 let mut at = (q1, chi1);
                 for (delta, straight) in [(d1, None), (0.0, Some(l)), (d2, None)] {
                     let piece = match straight {
-                        Some(length_m) => Piece::Straight { start: at.0, chi_rad: at.1, length_m },
+                        Some(length_m) => Piece::Straight {
+                            start: at.0,
+                            chi_rad: at.1,
+                            length_m,
+                        },
                         None => Piece::Arc {
                             start: at.0,
                             chi_in_rad: at.1,
@@ -528,6 +610,14 @@ fn plan_turn(
                         at = piece.end();
                         pieces.push(piece);
                     }
+                }
+                if pieces.is_empty() {
+                    // the next line starts where this one ends: a turn of no length
+                    pieces.push(Piece::Straight {
+                        start: p1,
+                        chi_rad: chi1,
+                        length_m: 0.0,
+                    });
                 }
                 return Some(pieces);
             }
@@ -546,52 +636,154 @@ impl Trajectory {
         wander0_rad: f64,
         t0_s: f64,
     ) -> Result<Trajectory, FlightError> {
-        check("flight.speed_mps", flight.speed_mps, flight.speed_mps > 0.0 && flight.speed_mps < 400.0, "must be in (0, 400) m/s")?;
-        check("flight.line_extension_m", flight.line_extension_m, flight.line_extension_m >= 0.0 && flight.line_extension_m < 1e5, "must be in [0, 100 km)")?;
-        check("flight.max_bank_deg", flight.max_bank_deg, flight.max_bank_deg > 1.0 && flight.max_bank_deg <= 60.0, "must be in (1, 60] degrees")?;
+        check(
+            "flight.speed_mps",
+            flight.speed_mps,
+            flight.speed_mps > 0.0 && flight.speed_mps < 400.0,
+            "must be in (0, 400) m/s",
+        )?;
+        check(
+            "flight.line_extension_m",
+            flight.line_extension_m,
+            flight.line_extension_m >= 0.0 && flight.line_extension_m < 1e5,
+            "must be in [0, 100 km)",
+        )?;
+        check(
+            "flight.max_bank_deg",
+            flight.max_bank_deg,
+            flight.max_bank_deg > 1.0 && flight.max_bank_deg <= 60.0,
+            "must be in (1, 60] degrees",
+        )?;
         check(
             "flight.max_climb_angle_deg",
             flight.max_climb_angle_deg,
             flight.max_climb_angle_deg > 0.1 && flight.max_climb_angle_deg <= 30.0,
             "must be in (0.1, 30] degrees",
         )?;
-        check("flight.wind.speed_mps", flight.wind.speed_mps, flight.wind.speed_mps >= 0.0, "must be >= 0")?;
-        check("flight.wind.from_deg", flight.wind.from_deg, flight.wind.from_deg.abs() <= 720.0, "must be finite")?;
-        check("wander_rad", wander0_rad, wander0_rad.abs() <= TAU, "must be within +-2 pi")?;
-        check("time.start_sow_s", t0_s, (0.0..604_800.0).contains(&t0_s), "must be in [0, 604800) s")?;
+        check(
+            "flight.wind.speed_mps",
+            flight.wind.speed_mps,
+            flight.wind.speed_mps >= 0.0,
+            "must be >= 0",
+        )?;
+        check(
+            "flight.wind.from_deg",
+            flight.wind.from_deg,
+            flight.wind.from_deg.abs() <= 720.0,
+            "must be finite",
+        )?;
+        check(
+            "wander_rad",
+            wander0_rad,
+            wander0_rad.abs() <= TAU,
+            "must be within +-2 pi",
+        )?;
+        check(
+            "time.start_sow_s",
+            t0_s,
+            (0.0..604_800.0).contains(&t0_s),
+            "must be in [0, 604800) s",
+        )?;
         for (name, v, ok) in [
-            ("motion.roll_amplitude_deg", motion.roll_amplitude_deg, (0.0..=20.0).contains(&motion.roll_amplitude_deg)),
-            ("motion.pitch_amplitude_deg", motion.pitch_amplitude_deg, (0.0..=20.0).contains(&motion.pitch_amplitude_deg)),
+            (
+                "motion.roll_amplitude_deg",
+                motion.roll_amplitude_deg,
+                (0.0..=20.0).contains(&motion.roll_amplitude_deg),
+            ),
+            (
+                "motion.pitch_amplitude_deg",
+                motion.pitch_amplitude_deg,
+                (0.0..=20.0).contains(&motion.pitch_amplitude_deg),
+            ),
             (
                 "motion.heading_amplitude_deg",
                 motion.heading_amplitude_deg,
                 (0.0..=20.0).contains(&motion.heading_amplitude_deg),
             ),
-            ("motion.roll_period_s", motion.roll_period_s, motion.roll_period_s >= 0.5),
-            ("motion.pitch_period_s", motion.pitch_period_s, motion.pitch_period_s >= 0.5),
-            ("motion.heading_period_s", motion.heading_period_s, motion.heading_period_s >= 0.5),
-            ("motion.pitch_trim_deg", motion.pitch_trim_deg, motion.pitch_trim_deg.abs() <= 20.0),
+            (
+                "motion.roll_period_s",
+                motion.roll_period_s,
+                motion.roll_period_s >= 0.5,
+            ),
+            (
+                "motion.pitch_period_s",
+                motion.pitch_period_s,
+                motion.pitch_period_s >= 0.5,
+            ),
+            (
+                "motion.heading_period_s",
+                motion.heading_period_s,
+                motion.heading_period_s >= 0.5,
+            ),
+            (
+                "motion.pitch_trim_deg",
+                motion.pitch_trim_deg,
+                motion.pitch_trim_deg.abs() <= 20.0,
+            ),
         ] {
-            check(name, v, ok, "amplitudes must be in [0, 20] deg, periods at least 0.5 s")?;
+            check(
+                name,
+                v,
+                ok,
+                "amplitudes must be in [0, 20] deg, periods at least 0.5 s",
+            )?;
         }
         if flight.strips.is_empty() {
-            return Err(invalid("flight.strips".into(), 0.0, "needs at least one strip"));
+            return Err(invalid(
+                "flight.strips".into(),
+                0.0,
+                "needs at least one strip",
+            ));
         }
         let ext = flight.line_extension_m;
         let mut lines = Vec::with_capacity(flight.strips.len());
         for (i, s) in flight.strips.iter().enumerate() {
             let f = |name: &str| format!("flight.strips[{i}].{name}");
-            check(&f("start_enu_m[0]"), s.start_enu_m[0], s.start_enu_m[0].abs() < 1e6, "must be within 1000 km")?;
-            check(&f("start_enu_m[1]"), s.start_enu_m[1], s.start_enu_m[1].abs() < 1e6, "must be within 1000 km")?;
-            check(&f("azimuth_deg"), s.azimuth_deg, s.azimuth_deg.abs() <= 720.0, "must be finite")?;
-            check(&f("length_m"), s.length_m, s.length_m > 0.0 && s.length_m < 1e6, "must be in (0, 1000 km)")?;
-            check(&f("altitude_m"), s.altitude_m, s.altitude_m.abs() < 2e4, "must be within 20 km")?;
+            check(
+                &f("start_enu_m[0]"),
+                s.start_enu_m[0],
+                s.start_enu_m[0].abs() < 1e6,
+                "must be within 1000 km",
+            )?;
+            check(
+                &f("start_enu_m[1]"),
+                s.start_enu_m[1],
+                s.start_enu_m[1].abs() < 1e6,
+                "must be within 1000 km",
+            )?;
+            check(
+                &f("azimuth_deg"),
+                s.azimuth_deg,
+                s.azimuth_deg.abs() <= 720.0,
+                "must be finite",
+            )?;
+            check(
+                &f("length_m"),
+                s.length_m,
+                s.length_m > 0.0 && s.length_m < 1e6,
+                "must be in (0, 1000 km)",
+            )?;
+            check(
+                &f("altitude_m"),
+                s.altitude_m,
+                s.altitude_m.abs() < 2e4,
+                "must be within 20 km",
+            )?;
             let speed = s.speed_mps.unwrap_or(flight.speed_mps);
-            check(&f("speed_mps"), speed, speed > 0.0 && speed < 400.0, "must be in (0, 400) m/s")?;
+            check(
+                &f("speed_mps"),
+                speed,
+                speed > 0.0 && speed < 400.0,
+                "must be in (0, 400) m/s",
+            )?;
             let chi = s.azimuth_deg.to_radians();
             let d = heading_dir(chi);
             let start = [s.start_enu_m[0] - ext * d[0], s.start_enu_m[1] - ext * d[1]];
-            let piece = Piece::Straight { start, chi_rad: chi, length_m: s.length_m + 2.0 * ext };
+            let piece = Piece::Straight {
+                start,
+                chi_rad: chi,
+                length_m: s.length_m + 2.0 * ext,
+            };
             lines.push((piece, s.altitude_m, speed));
         }
         let mut legs: Vec<Leg> = Vec::new();
@@ -602,17 +794,23 @@ impl Trajectory {
                 let from = prev_piece.end();
                 let to = match piece {
                     Piece::Straight { start, chi_rad, .. } => (*start, *chi_rad),
-                    Piece::Arc { start, chi_in_rad, .. } => (*start, *chi_in_rad),
+                    Piece::Arc {
+                        start, chi_in_rad, ..
+                    } => (*start, *chi_in_rad),
                 };
                 let v_max = prev_speed.max(*speed);
-                let k_max = STANDARD_GRAVITY_MPS2 * flight.max_bank_deg.to_radians().tan() / (v_max * v_max);
-                let min_len = 1.875 * (z - prev_z).abs() / flight.max_climb_angle_deg.to_radians().tan();
-                let pieces = plan_turn(from, to, k_max, min_len, 0.5 / k_max).ok_or(FlightError::NoTurn {
-                    from: i,
-                    to: i + 1,
-                    max_bank_deg: flight.max_bank_deg,
-                    max_climb_angle_deg: flight.max_climb_angle_deg,
-                })?;
+                let k_max = STANDARD_GRAVITY_MPS2 * flight.max_bank_deg.to_radians().tan()
+                    / (v_max * v_max);
+                let min_len =
+                    1.875 * (z - prev_z).abs() / flight.max_climb_angle_deg.to_radians().tan();
+                let pieces = plan_turn(from, to, k_max, min_len, 0.5 / k_max).ok_or(
+                    FlightError::NoTurn {
+                        from: i,
+                        to: i + 1,
+                        max_bank_deg: flight.max_bank_deg,
+                        max_climb_angle_deg: flight.max_climb_angle_deg,
+                    },
+                )?;
                 legs.push(Leg::new(pieces, (prev_z, *z), (prev_speed, *speed)));
             }
             strip_legs.push(legs.len());
@@ -624,7 +822,11 @@ impl Trajectory {
             t_rel += leg.duration_s;
         }
         if t0_s + t_rel >= 604_800.0 || t_rel > 86_400.0 {
-            return Err(invalid("flight".into(), t_rel, "the flight must last under a day and end within its GPS week"));
+            return Err(invalid(
+                "flight".into(),
+                t_rel,
+                "the flight must last under a day and end within its GPS week",
+            ));
         }
         let strips = flight
             .strips
@@ -681,7 +883,7 @@ impl Trajectory {
     pub fn frame(&self) -> &LocalEnu {
         &self.frame
     }
-    /// Number of legs (lines and turns) and which leg each strip's line is.
+    /// Index among the flight's legs (lines and turns, in flying order) of a strip's line.
     pub fn strip_leg(&self, strip: usize) -> Option<usize> {
         self.strip_legs.get(strip).copied()
     }
@@ -722,10 +924,13 @@ impl Trajectory {
         let v = k.velocity_enu_mps;
         let v_h = v.x.hypot(v.y);
         let air = v - self.wind_enu_mps;
-        let heading = air.x.atan2(air.y) + m.heading_amplitude_deg.to_radians() * (TAU * t / m.heading_period_s + 2.1).sin();
+        let heading = air.x.atan2(air.y)
+            + m.heading_amplitude_deg.to_radians() * (TAU * t / m.heading_period_s + 2.1).sin();
         let bank = (v_h * v_h * k.curvature_per_m / STANDARD_GRAVITY_MPS2).atan();
         let wr = TAU * t / m.roll_period_s;
-        let roll = bank + m.roll_amplitude_deg.to_radians() * (0.8 * (wr + 0.3).sin() + 0.2 * (1.7 * wr + 1.1).sin());
+        let roll = bank
+            + m.roll_amplitude_deg.to_radians()
+                * (0.8 * (wr + 0.3).sin() + 0.2 * (1.7 * wr + 1.1).sin());
         let gamma = v.z.atan2(v_h);
         let pitch = m.pitch_trim_deg.to_radians()
             + gamma
@@ -768,7 +973,8 @@ impl Trajectory {
         let v_ned = ned_to_ecef_m.transpose() * (self.frame.enu_to_ecef * k.velocity_enu_mps);
         let (sa, ca) = wander.sin_cos();
         let body_to_ecef = ned_to_ecef_m * body_to_ned;
-        let acc_body = body_to_ecef.transpose() * (self.frame.enu_to_ecef * k.acceleration_enu_mps2);
+        let acc_body =
+            body_to_ecef.transpose() * (self.frame.enu_to_ecef * k.acceleration_enu_mps2);
         let dt = 1e-3;
         let r_minus = self.local_attitude(t_s - dt).1;
         let r_plus = self.local_attitude(t_s + dt).1;
@@ -809,7 +1015,10 @@ impl Trajectory {
         use rayon::prelude::*;
         let total = self.record_count(rate_hz);
         let last = (first.saturating_add(n as u64)).min(total);
-        (first.min(last)..last).into_par_iter().map(|i| self.sbet_record(self.record_time_s(i, rate_hz))).collect()
+        (first.min(last)..last)
+            .into_par_iter()
+            .map(|i| self.sbet_record(self.record_time_s(i, rate_hz)))
+            .collect()
     }
 
     /// SMRMSG records at `rate_hz` over the flight, the sigmas of `accuracy` varying slowly
@@ -886,12 +1095,16 @@ mod tests {
             line_extension_m: 300.0,
             max_bank_deg: 25.0,
             max_climb_angle_deg: 6.0,
-            wind: WindSpec { speed_mps: 7.0, from_deg: 355.0 },
+            wind: WindSpec {
+                speed_mps: 7.0,
+                from_deg: 355.0,
+            },
         }
     }
 
     fn trajectory() -> Trajectory {
-        Trajectory::new(frame(), &flight(), &motion(), 0.3, 302_400.0).unwrap_or_else(|e| panic!("{e}"))
+        Trajectory::new(frame(), &flight(), &motion(), 0.3, 302_400.0)
+            .unwrap_or_else(|e| panic!("{e}"))
     }
 
     fn records(t: &Trajectory, from_s: f64, to_s: f64) -> Vec<SbetRecord> {
@@ -927,10 +1140,22 @@ mod tests {
         for r in &recs {
             let heading = wrap_pi(r.platform_heading_rad - r.wander_rad);
             // within the yaw oscillation (0.8 deg) and the meridian convergence
-            assert!((heading - crab).abs() < 0.85f64.to_radians(), "heading {}", heading.to_degrees());
+            assert!(
+                (heading - crab).abs() < 0.85f64.to_radians(),
+                "heading {}",
+                heading.to_degrees()
+            );
         }
-        let mean = recs.iter().map(|r| wrap_pi(r.platform_heading_rad - r.wander_rad)).sum::<f64>() / recs.len() as f64;
-        assert!((mean - crab).abs() < 0.2f64.to_radians(), "mean heading {} deg", mean.to_degrees());
+        let mean = recs
+            .iter()
+            .map(|r| wrap_pi(r.platform_heading_rad - r.wander_rad))
+            .sum::<f64>()
+            / recs.len() as f64;
+        assert!(
+            (mean - crab).abs() < 0.2f64.to_radians(),
+            "mean heading {} deg",
+            mean.to_degrees()
+        );
     }
 
     #[test]
@@ -938,10 +1163,16 @@ mod tests {
         let t = trajectory();
         let w = t.strips()[1];
         let recs = records(&t, w.t_start_s, w.t_end_s);
-        let headings: Vec<f64> = recs.iter().map(|r| wrap_pi(r.platform_heading_rad - r.wander_rad)).collect();
+        let headings: Vec<f64> = recs
+            .iter()
+            .map(|r| wrap_pi(r.platform_heading_rad - r.wander_rad))
+            .collect();
         assert!(headings.iter().all(|h| h.abs() > 178f64.to_radians()));
         assert!(headings.iter().any(|&h| h > 0.0) && headings.iter().any(|&h| h < 0.0));
-        assert!(recs.iter().all(|r| r.platform_heading_rad > -PI && r.platform_heading_rad <= PI));
+        assert!(
+            recs.iter()
+                .all(|r| r.platform_heading_rad > -PI && r.platform_heading_rad <= PI)
+        );
     }
 
     #[test]
@@ -953,7 +1184,8 @@ mod tests {
         let last = recs.last().map(|r| r.wander_rad).unwrap_or(f64::NAN);
         assert!((first - 0.3).abs() < 1e-3 && first != 0.3);
         // about 2 km east: -dlon sin(lat0)
-        let dlon = recs.last().map(|r| r.lon_rad).unwrap_or(0.0) - recs.first().map(|r| r.lon_rad).unwrap_or(0.0);
+        let dlon = recs.last().map(|r| r.lon_rad).unwrap_or(0.0)
+            - recs.first().map(|r| r.lon_rad).unwrap_or(0.0);
         assert!(((last - first) + dlon * 30.5f64.to_radians().sin()).abs() < 1e-12);
         assert!(dlon > 2.5e-4);
     }
@@ -969,20 +1201,35 @@ mod tests {
         let mut max_roll_step_rad: f64 = 0.0;
         let mut max_bank_rad: f64 = 0.0;
         for (i, r) in recs.iter().enumerate() {
-            let p = WGS84.to_ecef(Geodetic { lat_rad: r.lat_rad, lon_rad: r.lon_rad, h_m: r.alt_m });
+            let p = WGS84.to_ecef(Geodetic {
+                lat_rad: r.lat_rad,
+                lon_rad: r.lon_rad,
+                h_m: r.alt_m,
+            });
             if let Some(q) = prev {
                 max_step_m = max_step_m.max((p.0 - q.0).norm());
-                max_roll_step_rad = max_roll_step_rad.max(wrap_pi(r.roll_rad - recs[i - 1].roll_rad).abs());
+                max_roll_step_rad =
+                    max_roll_step_rad.max(wrap_pi(r.roll_rad - recs[i - 1].roll_rad).abs());
             }
             max_bank_rad = max_bank_rad.max(r.roll_rad.abs());
             prev = Some(p);
         }
-        assert!(max_step_m < 60.0 * 0.005 * 1.5, "largest step {max_step_m} m");
+        assert!(
+            max_step_m < 60.0 * 0.005 * 1.5,
+            "largest step {max_step_m} m"
+        );
         // bank rises smoothly: never more than 0.05 deg per record
-        assert!(max_roll_step_rad < 0.05f64.to_radians(), "roll step {} deg", max_roll_step_rad.to_degrees());
+        assert!(
+            max_roll_step_rad < 0.05f64.to_radians(),
+            "roll step {} deg",
+            max_roll_step_rad.to_degrees()
+        );
         assert!(max_bank_rad < 27f64.to_radians() && max_bank_rad > 20f64.to_radians());
         // the climb to 3500 m happened
-        let top = recs.iter().map(|r| r.alt_m).fold(f64::NEG_INFINITY, f64::max);
+        let top = recs
+            .iter()
+            .map(|r| r.alt_m)
+            .fold(f64::NEG_INFINITY, f64::max);
         assert!(top > 3500.0 && top < 3530.0);
     }
 
@@ -992,10 +1239,17 @@ mod tests {
         for (i, s) in flight().strips.iter().enumerate() {
             let w = t.strips()[i];
             let a = t.kinematics(w.t_start_s).position_enu_m;
-            assert!((a - Vec3::new(s.start_enu_m[0], s.start_enu_m[1], s.altitude_m)).norm() < 1e-6, "strip {i}: {a:?}");
+            assert!(
+                (a - Vec3::new(s.start_enu_m[0], s.start_enu_m[1], s.altitude_m)).norm() < 1e-6,
+                "strip {i}: {a:?}"
+            );
             let d = heading_dir(s.azimuth_deg.to_radians());
             let b = t.kinematics(w.t_end_s).position_enu_m;
-            let end = Vec3::new(s.start_enu_m[0] + 2000.0 * d[0], s.start_enu_m[1] + 2000.0 * d[1], s.altitude_m);
+            let end = Vec3::new(
+                s.start_enu_m[0] + 2000.0 * d[0],
+                s.start_enu_m[1] + 2000.0 * d[1],
+                s.altitude_m,
+            );
             assert!((b - end).norm() < 1e-6);
         }
         // at each leg boundary the position is the same from both sides
@@ -1018,8 +1272,16 @@ mod tests {
             let v_fd = (p(ts + h) - p(ts - h)) * (0.5 / h);
             let a_fd = (p(ts + h) - p(ts) * 2.0 + p(ts - h)) * (1.0 / (h * h));
             let k = t.kinematics(ts);
-            assert!((v_fd - k.velocity_enu_mps).norm() < 1e-6, "{v_fd:?} vs {:?}", k.velocity_enu_mps);
-            assert!((a_fd - k.acceleration_enu_mps2).norm() < 1e-2, "{a_fd:?} vs {:?}", k.acceleration_enu_mps2);
+            assert!(
+                (v_fd - k.velocity_enu_mps).norm() < 1e-6,
+                "{v_fd:?} vs {:?}",
+                k.velocity_enu_mps
+            );
+            assert!(
+                (a_fd - k.acceleration_enu_mps2).norm() < 1e-2,
+                "{a_fd:?} vs {:?}",
+                k.acceleration_enu_mps2
+            );
         }
     }
 
@@ -1029,9 +1291,15 @@ mod tests {
         for ts in [t.strips()[0].t_start_s + 5.0, t.strips()[2].t_end_s - 1.0] {
             let r = t.sbet_record(ts);
             let heading = r.platform_heading_rad - r.wander_rad;
-            let rebuilt = ned_to_ecef(r.lat_rad, r.lon_rad) * Mat3::from_euler_zyx(r.roll_rad, r.pitch_rad, heading);
+            let rebuilt = ned_to_ecef(r.lat_rad, r.lon_rad)
+                * Mat3::from_euler_zyx(r.roll_rad, r.pitch_rad, heading);
             let pose = t.pose(ts);
-            let diff = rebuilt.m.iter().flatten().zip(pose.body_to_ecef.m.iter().flatten()).map(|(a, b)| (a - b).abs());
+            let diff = rebuilt
+                .m
+                .iter()
+                .flatten()
+                .zip(pose.body_to_ecef.m.iter().flatten())
+                .map(|(a, b)| (a - b).abs());
             assert!(diff.fold(0.0, f64::max) < 1e-14);
         }
     }
@@ -1044,7 +1312,10 @@ mod tests {
         // roll rate by finite difference of the SBET roll
         let dr = (t.sbet_record(ts + 1e-3).roll_rad - t.sbet_record(ts - 1e-3).roll_rad) / 2e-3;
         // with small pitch, the body x rate is the roll rate minus sin(pitch) * heading rate
-        let dh = wrap_pi(t.sbet_record(ts + 1e-3).platform_heading_rad - t.sbet_record(ts - 1e-3).platform_heading_rad) / 2e-3;
+        let dh = wrap_pi(
+            t.sbet_record(ts + 1e-3).platform_heading_rad
+                - t.sbet_record(ts - 1e-3).platform_heading_rad,
+        ) / 2e-3;
         assert!((r.rate_x_radps - (dr - r.pitch_rad.sin() * dh)).abs() < 1e-6);
     }
 
@@ -1052,7 +1323,9 @@ mod tests {
     fn a_plan_without_strips_or_with_a_nan_is_refused_with_the_field_named() {
         let mut f = flight();
         f.strips[1].length_m = f64::NAN;
-        let e = Trajectory::new(frame(), &f, &motion(), 0.3, 302_400.0).err().map(|e| e.to_string());
+        let e = Trajectory::new(frame(), &f, &motion(), 0.3, 302_400.0)
+            .err()
+            .map(|e| e.to_string());
         assert!(e.is_some_and(|m| m.contains("flight.strips[1].length_m")));
         f.strips.clear();
         assert!(Trajectory::new(frame(), &f, &motion(), 0.3, 302_400.0).is_err());

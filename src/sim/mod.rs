@@ -18,6 +18,20 @@
 //! | [`targets`] | calibration target polygons and check points |
 //! | [`rng`] | SplitMix64 / xoshiro256++ and Box-Muller, counter-based per pulse |
 //!
+//! # Built-in scenarios ([`Scenario::builtin`])
+//!
+//! | name | strips (flying order) | above ground | speed | FOV | pulse rate, lines/s | pulses | density |
+//! |---|---|---|---|---|---|---|---|
+//! | `mars-3000` | S, N at x = 0; S, N at x = 1300 m (2000 m long); E, W at y = 0 (2300 m) | 3000 m, 4000 m | 60 m/s | 60 deg | 30 kHz, 20 | 6.3 M | 0.144 /m^2, 0.108 /m^2 |
+//! | `uav-120` | S, N at x = 0; S, N at x = 60 m; E, W at y = 0 (all 250 m) | 120 m, 90 m | 10 m/s | 70 deg | 16 kHz, 30 | 2.4 M | 9.5 /m^2, 12.7 /m^2 |
+//! | `tiny`, `tiny-full` | S at x = 0, N at x = 6 m (60 m) | 60 m | 8 m/s | 60 deg | 5 kHz, 24 | 75 k | 9.0 /m^2 |
+//!
+//! `mars-3000` flies with boresight roll -2.4, pitch 2.205, heading 3.2 deg while its
+//! `sensor.json` believes 0; its 100 m pyramid gets about 900 to 1300 returns a pass, at nadir
+//! in strips 1, 2, 5, 6 and 23 deg off nadir in strips 3 and 4. `uav-120` has a few hundredths of
+//! a degree of boresight. `tiny` has `believed` = `truth` (nonzero boresight, lever arm, range
+//! offset), `tiny-full` adds a scan-angle scale and offset and a time offset.
+//!
 //! # Frames and conventions
 //!
 //! Exactly those of FORMATS.md section 1: scanner and body frames x forward, y right, z down;
@@ -47,12 +61,11 @@ pub mod scene;
 pub mod targets;
 
 pub use flight::{StripWindow, Trajectory};
-pub use scanner::{Calibration, PulseDetail, PulseModel, TruthPoint};
+pub use scanner::{Calibration, PulseChunk, PulseDetail, PulseModel, TruthPoint};
 pub use scenario::{CalibrationSpec, Scenario, ScenarioError};
 pub use scene::Scene;
 pub use targets::{CheckPoint, Target};
 
-use crate::formats::lmr::Pulse;
 use crate::formats::sbet::SbetRecord;
 use crate::formats::smrmsg::SmrmsgRecord;
 use crate::geodesy::crs::{Crs, EpsgCode};
@@ -86,45 +99,86 @@ pub struct Simulation {
 }
 
 fn invalid(field: &str, message: impl Into<String>) -> ScenarioError {
-    ScenarioError::Field { file: String::from("scenario"), field: field.to_string(), message: message.into() }
+    ScenarioError::Field {
+        file: String::from("scenario"),
+        field: field.to_string(),
+        message: message.into(),
+    }
 }
 
 impl Simulation {
     /// Validates the scenario, builds the scene and plans the flight. Errors name the field.
     pub fn new(scenario: &Scenario) -> Result<Simulation, ScenarioError> {
         let o = &scenario.origin;
-        let origin_ok = o.lat_deg.is_finite() && o.lat_deg.abs() <= 84.0 && o.lon_deg.is_finite() && o.lon_deg.abs() <= 180.0;
-        if !origin_ok {
-            return Err(invalid("origin", format!("lat {} lon {}: must be within +-84 and +-180 degrees", o.lat_deg, o.lon_deg)));
+        if !(o.lat_deg.is_finite() && o.lat_deg.abs() <= 84.0) {
+            return Err(invalid(
+                "origin.lat_deg",
+                format!("{}: must be within +-84 degrees (UTM)", o.lat_deg),
+            ));
+        }
+        if !(o.lon_deg.is_finite() && o.lon_deg.abs() <= 180.0) {
+            return Err(invalid(
+                "origin.lon_deg",
+                format!("{}: must be within +-180 degrees", o.lon_deg),
+            ));
         }
         if !(o.h_m.is_finite() && o.h_m.abs() < 1e4) {
-            return Err(invalid("origin.h_m", format!("{}: must be within +-10 km", o.h_m)));
+            return Err(invalid(
+                "origin.h_m",
+                format!("{}: must be within +-10 km", o.h_m),
+            ));
         }
         let t = &scenario.terrain;
-        for (name, v, limit) in [("z0_m", t.z0_m, 1e4), ("slope_east", t.slope_east, 1.0), ("slope_north", t.slope_north, 1.0)] {
+        for (name, v, limit) in [
+            ("z0_m", t.z0_m, 1e4),
+            ("slope_east", t.slope_east, 1.0),
+            ("slope_north", t.slope_north, 1.0),
+        ] {
             if !(v.is_finite() && v.abs() <= limit) {
-                return Err(invalid(&format!("terrain.{name}"), format!("{v}: must be finite, at most {limit} in size")));
+                return Err(invalid(
+                    &format!("terrain.{name}"),
+                    format!("{v}: must be finite, at most {limit} in size"),
+                ));
             }
         }
         let sc = &scenario.scanner;
         let scanner_checks = [
-            ("fov_deg", sc.fov_deg, sc.fov_deg > 0.0 && sc.fov_deg < 170.0, "must be in (0, 170) degrees"),
-            ("pulse_rate_hz", sc.pulse_rate_hz, sc.pulse_rate_hz > 0.0 && sc.pulse_rate_hz <= 1e7, "must be in (0, 10 MHz]"),
+            (
+                "fov_deg",
+                sc.fov_deg,
+                sc.fov_deg > 0.0 && sc.fov_deg < 170.0,
+                "must be in (0, 170) degrees",
+            ),
+            (
+                "pulse_rate_hz",
+                sc.pulse_rate_hz,
+                sc.pulse_rate_hz > 0.0 && sc.pulse_rate_hz <= 1e7,
+                "must be in (0, 10 MHz]",
+            ),
             (
                 "scan_rate_hz",
                 sc.scan_rate_hz,
                 sc.scan_rate_hz > 0.0 && sc.scan_rate_hz <= sc.pulse_rate_hz / 8.0,
                 "must be positive and at most an eighth of the pulse rate",
             ),
-            ("max_range_m", sc.max_range_m, sc.max_range_m > 0.0 && sc.max_range_m <= 1e5, "must be in (0, 100 km]"),
+            (
+                "max_range_m",
+                sc.max_range_m,
+                sc.max_range_m > 0.0 && sc.max_range_m <= 1e5,
+                "must be in (0, 100 km]",
+            ),
         ];
         for (name, v, ok, msg) in scanner_checks {
             if !(ok && v.is_finite()) {
                 return Err(invalid(&format!("scanner.{name}"), format!("{v}: {msg}")));
             }
         }
-        if !(scenario.range_noise_m.is_finite() && (0.0..=100.0).contains(&scenario.range_noise_m)) {
-            return Err(invalid("range_noise_m", format!("{}: must be in [0, 100] m", scenario.range_noise_m)));
+        if !(scenario.range_noise_m.is_finite() && (0.0..=100.0).contains(&scenario.range_noise_m))
+        {
+            return Err(invalid(
+                "range_noise_m",
+                format!("{}: must be in [0, 100] m", scenario.range_noise_m),
+            ));
         }
         let a = &scenario.accuracy;
         for (name, v) in [
@@ -135,22 +189,42 @@ impl Simulation {
             ("heading_sigma_deg", a.heading_sigma_deg),
         ] {
             if !(v.is_finite() && (0.0..1e3).contains(&v)) {
-                return Err(invalid(&format!("accuracy.{name}"), format!("{v}: must be in [0, 1000)")));
+                return Err(invalid(
+                    &format!("accuracy.{name}"),
+                    format!("{v}: must be in [0, 1000)"),
+                ));
             }
         }
         if scenario.check_point_count > 10_000 {
-            return Err(invalid("check_point_count", format!("{}: at most 10000", scenario.check_point_count)));
+            return Err(invalid(
+                "check_point_count",
+                format!("{}: at most 10000", scenario.check_point_count),
+            ));
         }
         scenario.truth.validate_prefixed("truth")?;
         scenario.believed.validate_prefixed("believed")?;
-        let scene = Scene::new(scenario.terrain, &scenario.objects)
-            .map_err(|e| invalid(&format!("objects[{}].{}", e.index, e.field), format!("{} ({}): {}", e.value, e.id, e.message)))?;
+        let scene = Scene::new(scenario.terrain, &scenario.objects).map_err(|e| {
+            invalid(
+                &format!("objects[{}].{}", e.index, e.field),
+                format!("{} ({}): {}", e.value, e.id, e.message),
+            )
+        })?;
         let frame = LocalEnu::new(WGS84, Geodetic::from_degrees(o.lat_deg, o.lon_deg, o.h_m));
-        let trajectory = Trajectory::new(frame, &scenario.flight, &scenario.motion, scenario.wander_rad, scenario.time.start_sow_s)
-            .map_err(|e| match e {
-                flight::FlightError::Invalid { field, value, message } => invalid(&field, format!("{value}: {message}")),
-                other => invalid("flight.strips", other.to_string()),
-            })?;
+        let trajectory = Trajectory::new(
+            frame,
+            &scenario.flight,
+            &scenario.motion,
+            scenario.wander_rad,
+            scenario.time.start_sow_s,
+        )
+        .map_err(|e| match e {
+            flight::FlightError::Invalid {
+                field,
+                value,
+                message,
+            } => invalid(&field, format!("{value}: {message}")),
+            other => invalid("flight.strips", other.to_string()),
+        })?;
         let crs = match scenario.crs_epsg {
             None => Crs::utm_for(o.lat_deg, o.lon_deg),
             Some(code) => Crs::from_epsg(EpsgCode(code)),
@@ -162,18 +236,31 @@ impl Simulation {
             let (sa, ca) = s.azimuth_deg.to_radians().sin_cos();
             for (px, py) in [(x, y), (x + s.length_m * sa, y + s.length_m * ca)] {
                 if s.altitude_m - scene.surface_height_m(px, py) < 1.0 {
-                    return Err(invalid(&format!("flight.strips[{i}].altitude_m"), format!("{}: below the ground", s.altitude_m)));
+                    return Err(invalid(
+                        &format!("flight.strips[{i}].altitude_m"),
+                        format!("{}: below the ground", s.altitude_m),
+                    ));
                 }
             }
         }
+        // from length and speed, not from the window's end times, which carry the rounding of
+        // a second of week (2000 m at 60 m/s and 30 kHz is 1e6 pulses, not 999999)
         let pulse_counts: Vec<u64> = trajectory
             .strips()
             .iter()
-            .map(|w| ((w.t_end_s - w.t_start_s) * scenario.scanner.pulse_rate_hz).floor().max(0.0) as u64)
+            .zip(&scenario.flight.strips)
+            .map(|(w, s)| {
+                (s.length_m * scenario.scanner.pulse_rate_hz / w.speed_mps + 1e-6)
+                    .floor()
+                    .max(0.0) as u64
+            })
             .collect();
         let total: u64 = pulse_counts.iter().sum();
         if total > MAX_TOTAL_PULSES {
-            return Err(invalid("scanner.pulse_rate_hz", format!("{total} pulses in all: at most {MAX_TOTAL_PULSES}")));
+            return Err(invalid(
+                "scanner.pulse_rate_hz",
+                format!("{total} pulses in all: at most {MAX_TOTAL_PULSES}"),
+            ));
         }
         let sim = Simulation {
             scenario: scenario.clone(),
@@ -187,10 +274,20 @@ impl Simulation {
         };
         // the scanned area must project in the output CRS
         for (i, s) in scenario.flight.strips.iter().enumerate() {
-            let g = WGS84.to_geodetic(sim.frame.to_ecef(crate::linalg::Vec3::new(s.start_enu_m[0], s.start_enu_m[1], 0.0)));
-            let ok = sim.crs.project(g.lat_rad, g.lon_rad).is_ok_and(|(e, n)| e.is_finite() && n.is_finite());
+            let g = WGS84.to_geodetic(sim.frame.to_ecef(crate::linalg::Vec3::new(
+                s.start_enu_m[0],
+                s.start_enu_m[1],
+                0.0,
+            )));
+            let ok = sim
+                .crs
+                .project(g.lat_rad, g.lon_rad)
+                .is_ok_and(|(e, n)| e.is_finite() && n.is_finite());
             if !ok {
-                return Err(invalid(&format!("flight.strips[{i}]"), format!("does not project in {}", sim.crs.epsg())));
+                return Err(invalid(
+                    &format!("flight.strips[{i}]"),
+                    format!("does not project in {}", sim.crs.epsg()),
+                ));
             }
         }
         Ok(sim)
@@ -263,13 +360,27 @@ impl Simulation {
 
     /// Pulses `first_pulse .. first_pulse + n` of strip `strip` (0-based), clipped to the strip,
     /// with their truth, generated in parallel; the noise comes from `seed`.
-    pub fn strip_chunk(&self, strip: usize, first_pulse: u64, n: usize, seed: u64) -> Result<(Vec<Pulse>, Vec<TruthPoint>), SimModelError> {
-        let (Some(window), count) = (self.strip_window(strip), self.strip_pulse_count(strip)) else {
+    pub fn strip_chunk(
+        &self,
+        strip: usize,
+        first_pulse: u64,
+        n: usize,
+        seed: u64,
+    ) -> Result<PulseChunk, SimModelError> {
+        let (Some(window), count) = (self.strip_window(strip), self.strip_pulse_count(strip))
+        else {
             return Ok((Vec::new(), Vec::new()));
         };
         let start = first_pulse.min(count);
         let end = first_pulse.saturating_add(n as u64).min(count);
-        scanner::simulate_pulses(&self.pulse_model(), &self.crs, &window, strip, start..end, seed)
+        scanner::simulate_pulses(
+            &self.pulse_model(),
+            &self.crs,
+            &window,
+            strip,
+            start..end,
+            seed,
+        )
     }
 
     /// SBET records at 200 Hz over the whole flight.
@@ -282,7 +393,8 @@ impl Simulation {
     }
     /// SMRMSG records at 1 Hz over the whole flight.
     pub fn smrmsg_records(&self) -> Vec<SmrmsgRecord> {
-        self.trajectory.smrmsg_records(&self.scenario.accuracy, SMRMSG_RATE_HZ)
+        self.trajectory
+            .smrmsg_records(&self.scenario.accuracy, SMRMSG_RATE_HZ)
     }
 
     /// Target polygons of all objects.
@@ -309,6 +421,7 @@ impl Simulation {
 
 impl CalibrationSpec {
     fn validate_prefixed(&self, prefix: &str) -> Result<(), ScenarioError> {
-        self.validate_fields(prefix).map_err(|(field, message)| invalid(&field, message))
+        self.validate_fields(prefix)
+            .map_err(|(field, message)| invalid(&field, message))
     }
 }

@@ -27,8 +27,16 @@ impl Rng {
     /// A generator whose 256-bit state is filled by SplitMix64 from `seed`.
     pub fn from_seed(seed: u64) -> Rng {
         let mut sm = seed;
-        let s = [splitmix64(&mut sm), splitmix64(&mut sm), splitmix64(&mut sm), splitmix64(&mut sm)];
-        Rng { s, spare_normal: None }
+        let s = [
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+        ];
+        Rng {
+            s,
+            spare_normal: None,
+        }
     }
 
     /// The generator of one pulse: independent streams per `(seed, strip, pulse_index)`.

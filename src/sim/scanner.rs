@@ -4,11 +4,12 @@
 //!
 //! Strip `k` is scanned from its window's start `t0` (true GPS time) at `pulse_rate_hz`: pulse
 //! `i` is emitted at `t_i = t0 + i / pulse_rate_hz`, for `i < floor((t1 - t0) pulse_rate_hz)`.
-//! The mirror swings with a triangle wave of `scan_rate_hz` full periods per second (two scan
-//! lines per period), across `+-fov/2`, starting at nadir:
+//! The mirror swings with a triangle wave across `+-fov/2`, starting at nadir, making
+//! `scan_rate_hz` sweeps (scan lines) per second, as `sensor.json`'s `scanner.scan_rate_hz`
+//! counts them: one full oscillation is two lines.
 //!
 //! ```text
-//! phase = frac(i * scan_rate_hz / pulse_rate_hz + 1/4),  theta_mirror = (fov/2) * (4 |phase - 1/2| - 1),  psi = 0
+//! phase = frac(i * (scan_rate_hz / 2) / pulse_rate_hz + 1/4),  theta_mirror = (fov/2) * (4 |phase - 1/2| - 1),  psi = 0
 //! ```
 //!
 //! # Encoder, calibration and what is written
@@ -75,7 +76,7 @@ pub struct ScannerSpec {
     /// Full field of view across track (degrees).
     pub fov_deg: f64,
     pub pulse_rate_hz: f64,
-    /// Full mirror oscillations per second (two scan lines each).
+    /// Sweeps (scan lines) per second; a full mirror oscillation is two.
     pub scan_rate_hz: f64,
     /// Longest range with a detectable return (m).
     pub max_range_m: f64,
@@ -97,7 +98,11 @@ pub struct Calibration {
 impl Calibration {
     /// `R_b_s = Rz(dh) Ry(dp) Rx(dr)`.
     pub fn scanner_to_body(&self) -> Mat3 {
-        Mat3::from_euler_zyx(self.boresight_roll_rad, self.boresight_pitch_rad, self.boresight_heading_rad)
+        Mat3::from_euler_zyx(
+            self.boresight_roll_rad,
+            self.boresight_pitch_rad,
+            self.boresight_heading_rad,
+        )
     }
 }
 
@@ -120,7 +125,12 @@ pub fn beam_scanner(theta_rad: f64, psi_rad: f64) -> Vec3 {
 }
 
 /// The scanner origin and the beam's unit direction in ECEF for a pose, calibration and angles.
-pub fn beam_ecef(pose: &Pose, calibration: &Calibration, theta_rad: f64, psi_rad: f64) -> (Ecef, Vec3) {
+pub fn beam_ecef(
+    pose: &Pose,
+    calibration: &Calibration,
+    theta_rad: f64,
+    psi_rad: f64,
+) -> (Ecef, Vec3) {
     let scanner_to_ecef = pose.body_to_ecef * calibration.scanner_to_body();
     let origin = Ecef(pose.position_ecef.0 + pose.body_to_ecef * calibration.lever_arm_body_m);
     (origin, scanner_to_ecef * beam_scanner(theta_rad, psi_rad))
@@ -128,7 +138,7 @@ pub fn beam_ecef(pose: &Pose, calibration: &Calibration, theta_rad: f64, psi_rad
 
 /// The mirror angle (rad) of pulse `index` for a scanner: the triangle wave from nadir.
 pub fn mirror_angle_rad(scanner: &ScannerSpec, index: u64) -> f64 {
-    let cycles = index as f64 * (scanner.scan_rate_hz / scanner.pulse_rate_hz) + 0.25;
+    let cycles = index as f64 * (0.5 * scanner.scan_rate_hz / scanner.pulse_rate_hz) + 0.25;
     let phase = cycles - cycles.floor();
     0.5 * scanner.fov_deg.to_radians() * (4.0 * (phase - 0.5).abs() - 1.0)
 }
@@ -170,7 +180,9 @@ impl PulseModel<'_> {
         let (origin_ecef, dir_ecef) = beam_ecef(&pose, cal, theta_rad, 0.0);
         let origin_enu_m = self.frame.from_ecef(origin_ecef);
         let direction_enu = self.frame.dir_from_ecef(dir_ecef);
-        let hit = self.scene.cast(origin_enu_m, direction_enu, self.scanner.max_range_m);
+        let hit = self
+            .scene
+            .cast(origin_enu_m, direction_enu, self.scanner.max_range_m);
         let mut rng = Rng::for_pulse(seed, strip, index);
         let range_noise = rng.normal() * self.range_noise_m;
         let speckle = rng.normal();
@@ -179,7 +191,8 @@ impl PulseModel<'_> {
             Some(h) => {
                 let cos_incidence = h.normal_enu.dot(direction_enu).abs();
                 let falloff = (self.reference_range_m / h.distance_m).powi(2);
-                let level = h.material.reflectance() * cos_incidence * falloff * (1.0 + 0.05 * speckle);
+                let level =
+                    h.material.reflectance() * cos_incidence * falloff * (1.0 + 0.05 * speckle);
                 Pulse {
                     time_s,
                     range_m: h.distance_m - cal.range_offset_m + range_noise,
@@ -202,9 +215,19 @@ impl PulseModel<'_> {
                 flags: FLAG_NO_RETURN,
             },
         };
-        PulseDetail { pulse, true_time_s, true_scan_angle_rad: theta_rad, origin_enu_m, direction_enu, hit }
+        PulseDetail {
+            pulse,
+            true_time_s,
+            true_scan_angle_rad: theta_rad,
+            origin_enu_m,
+            direction_enu,
+            hit,
+        }
     }
 }
+
+/// Pulses of a strip with the truth of each, in the same order.
+pub type PulseChunk = (Vec<Pulse>, Vec<TruthPoint>);
 
 /// Pulses per parallel work item.
 const BLOCK_PULSES: usize = 8192;
@@ -218,10 +241,10 @@ pub fn simulate_pulses(
     strip: usize,
     range: std::ops::Range<u64>,
     seed: u64,
-) -> Result<(Vec<Pulse>, Vec<TruthPoint>), SimModelError> {
+) -> Result<PulseChunk, SimModelError> {
     let ellipsoid = crs.ellipsoid();
     let starts: Vec<u64> = (range.start..range.end).step_by(BLOCK_PULSES).collect();
-    let blocks: Vec<Result<(Vec<Pulse>, Vec<TruthPoint>), SimModelError>> = starts
+    let blocks: Vec<Result<PulseChunk, SimModelError>> = starts
         .par_iter()
         .map(|&start| {
             let end = (start + BLOCK_PULSES as u64).min(range.end);
@@ -236,10 +259,19 @@ pub fn simulate_pulses(
                     slots.push(truth.len());
                     lon_lat_h.push((g.lon_rad, g.lat_rad, g.h_m));
                 }
-                truth.push(TruthPoint { time_s: d.pulse.time_s, easting_m: f64::NAN, northing_m: f64::NAN, h_m: f64::NAN });
+                truth.push(TruthPoint {
+                    time_s: d.pulse.time_s,
+                    easting_m: f64::NAN,
+                    northing_m: f64::NAN,
+                    h_m: f64::NAN,
+                });
                 pulses.push(d.pulse);
             }
-            crs.project_in_place(&mut lon_lat_h).map_err(|e| SimModelError::Projection { strip, message: e.to_string() })?;
+            crs.project_in_place(&mut lon_lat_h)
+                .map_err(|e| SimModelError::Projection {
+                    strip,
+                    message: e.to_string(),
+                })?;
             for (slot, (e, n, h)) in slots.into_iter().zip(lon_lat_h) {
                 truth[slot].easting_m = e;
                 truth[slot].northing_m = n;
@@ -274,13 +306,25 @@ mod tests {
 
     #[test]
     fn the_mirror_starts_at_nadir_and_sweeps_the_whole_field_of_view() {
-        let scanner = ScannerSpec { fov_deg: 60.0, pulse_rate_hz: 1000.0, scan_rate_hz: 10.0, max_range_m: 1e4 };
+        let scanner = ScannerSpec {
+            fov_deg: 60.0,
+            pulse_rate_hz: 1000.0,
+            scan_rate_hz: 20.0,
+            max_range_m: 1e4,
+        };
         assert!(mirror_angle_rad(&scanner, 0).abs() < 1e-15);
-        // a quarter period later (25 pulses) the mirror is at an edge
+        // 20 lines per second at 1 kHz: 50 pulses a line; half a line later (25 pulses) the
+        // mirror is at an edge
         assert!((mirror_angle_rad(&scanner, 25).abs() - 30f64.to_radians()).abs() < 1e-12);
-        let max = (0..100).map(|i| mirror_angle_rad(&scanner, i)).fold(f64::NEG_INFINITY, f64::max);
-        let min = (0..100).map(|i| mirror_angle_rad(&scanner, i)).fold(f64::INFINITY, f64::min);
-        assert!((max - 30f64.to_radians()).abs() < 1e-12 && (min + 30f64.to_radians()).abs() < 1e-12);
+        let max = (0..100)
+            .map(|i| mirror_angle_rad(&scanner, i))
+            .fold(f64::NEG_INFINITY, f64::max);
+        let min = (0..100)
+            .map(|i| mirror_angle_rad(&scanner, i))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            (max - 30f64.to_radians()).abs() < 1e-12 && (min + 30f64.to_radians()).abs() < 1e-12
+        );
     }
 
     #[test]
@@ -304,9 +348,16 @@ mod tests {
             time_offset_s: 0.0,
         };
         let (o, u) = beam_ecef(&pose, &zero, 0.0, 0.0);
-        let hit = s.scene().cast(frame.from_ecef(o), frame.dir_from_ecef(u), 1e4).unwrap_or_else(|| panic!("no hit"));
+        let hit = s
+            .scene()
+            .cast(frame.from_ecef(o), frame.dir_from_ecef(u), 1e4)
+            .unwrap_or_else(|| panic!("no hit"));
         let below = Vec3::new(3.0, -4.0, s.scene().surface_height_m(3.0, -4.0));
-        assert!((hit.point_enu_m - below).norm() < 1e-9, "{:?} vs {below:?}", hit.point_enu_m);
+        assert!(
+            (hit.point_enu_m - below).norm() < 1e-9,
+            "{:?} vs {below:?}",
+            hit.point_enu_m
+        );
         assert!((hit.distance_m - (100.0 - below.z)).abs() < 1e-9);
     }
 
@@ -326,7 +377,8 @@ mod tests {
                 assert!((d.pulse.range_m + rho0 - back).abs() < 1e-9);
                 // the scan angle in the file is what was cast
                 let cal = s.truth_calibration();
-                let cast = cal.scan_angle_scale * f64::from(d.pulse.scan_angle_rad) + cal.scan_angle_offset_rad;
+                let cast = cal.scan_angle_scale * f64::from(d.pulse.scan_angle_rad)
+                    + cal.scan_angle_offset_rad;
                 assert_eq!(cast, d.true_scan_angle_rad);
             }
         }
@@ -340,7 +392,9 @@ mod tests {
         let scenario = Scenario::builtin("tiny-full").unwrap_or_else(|e| panic!("{e}"));
         let s = Simulation::new(&scenario.with_range_noise(0.0)).unwrap_or_else(|e| panic!("{e}"));
         let cal = *s.truth_calibration();
-        let (pulses, truth) = s.strip_chunk(1, 1000, 50, 3).unwrap_or_else(|e| panic!("{e}"));
+        let (pulses, truth) = s
+            .strip_chunk(1, 1000, 50, 3)
+            .unwrap_or_else(|e| panic!("{e}"));
         let mut checked = 0;
         for (p, t) in pulses.iter().zip(&truth) {
             if p.flags & FLAG_NO_RETURN != 0 {
@@ -350,8 +404,15 @@ mod tests {
             let r = s.trajectory().sbet_record(p.time_s + cal.time_offset_s);
             let x = georef_equation(&r, &cal, p);
             let g = s.crs().ellipsoid().to_geodetic(x);
-            let (e, n) = s.crs().project(g.lat_rad, g.lon_rad).unwrap_or_else(|e| panic!("{e}"));
-            assert!((e - t.easting_m).abs() < 1e-6 && (n - t.northing_m).abs() < 1e-6 && (g.h_m - t.h_m).abs() < 1e-6);
+            let (e, n) = s
+                .crs()
+                .project(g.lat_rad, g.lon_rad)
+                .unwrap_or_else(|e| panic!("{e}"));
+            assert!(
+                (e - t.easting_m).abs() < 1e-6
+                    && (n - t.northing_m).abs() < 1e-6
+                    && (g.h_m - t.h_m).abs() < 1e-6
+            );
             checked += 1;
         }
         assert!(checked > 40);
@@ -365,10 +426,15 @@ mod tests {
             h_m: r.alt_m,
         });
         let r_e_n = ned_to_ecef(r.lat_rad, r.lon_rad);
-        let r_n_b = Mat3::from_euler_zyx(r.roll_rad, r.pitch_rad, r.platform_heading_rad - r.wander_rad);
+        let r_n_b = Mat3::from_euler_zyx(
+            r.roll_rad,
+            r.pitch_rad,
+            r.platform_heading_rad - r.wander_rad,
+        );
         let theta = cal.scan_angle_scale * f64::from(p.scan_angle_rad) + cal.scan_angle_offset_rad;
         let u_s = beam_scanner(theta, f64::from(p.along_angle_rad));
-        let in_body = cal.lever_arm_body_m + cal.scanner_to_body() * u_s * (p.range_m + cal.range_offset_m);
+        let in_body =
+            cal.lever_arm_body_m + cal.scanner_to_body() * u_s * (p.range_m + cal.range_offset_m);
         Ecef(p_e.0 + r_e_n * (r_n_b * in_body))
     }
 
@@ -391,14 +457,17 @@ mod tests {
     }
 
     #[test]
-    fn interpolating_the_200_hz_records_reproduces_the_mars_truth_to_a_few_tenths_of_a_millimetre() {
+    fn interpolating_the_200_hz_records_reproduces_the_mars_truth_to_a_few_tenths_of_a_millimetre()
+    {
         let scenario = Scenario::builtin("mars-3000").unwrap_or_else(|e| panic!("{e}"));
         let s = Simulation::new(&scenario.with_range_noise(0.0)).unwrap_or_else(|e| panic!("{e}"));
         let cal = *s.truth_calibration();
         let mut worst_m: f64 = 0.0;
         for strip in [0, 4] {
             let count = s.strip_pulse_count(strip);
-            let (pulses, truth) = s.strip_chunk(strip, count / 3, 4000, 1).unwrap_or_else(|e| panic!("{e}"));
+            let (pulses, truth) = s
+                .strip_chunk(strip, count / 3, 4000, 1)
+                .unwrap_or_else(|e| panic!("{e}"));
             for (p, t) in pulses.iter().zip(&truth).step_by(7) {
                 if p.flags & FLAG_NO_RETURN != 0 {
                     continue;
@@ -409,7 +478,10 @@ mod tests {
                 let r = interpolate(&recs[0], &recs[1], t_true);
                 let x = georef_equation(&r, &cal, p);
                 let g = s.crs().ellipsoid().to_geodetic(x);
-                let (e, n) = s.crs().project(g.lat_rad, g.lon_rad).unwrap_or_else(|e| panic!("{e}"));
+                let (e, n) = s
+                    .crs()
+                    .project(g.lat_rad, g.lon_rad)
+                    .unwrap_or_else(|e| panic!("{e}"));
                 let d = Vec3::new(e - t.easting_m, n - t.northing_m, g.h_m - t.h_m).norm();
                 worst_m = worst_m.max(d);
             }
@@ -420,29 +492,60 @@ mod tests {
     #[test]
     fn the_same_seed_gives_the_same_pulses_and_another_seed_other_noise() {
         let s = sim("tiny");
-        let (a, ta) = s.strip_chunk(0, 100, 20_000, 11).unwrap_or_else(|e| panic!("{e}"));
-        let (b, tb) = s.strip_chunk(0, 100, 20_000, 11).unwrap_or_else(|e| panic!("{e}"));
+        let (a, ta) = s
+            .strip_chunk(0, 100, 20_000, 11)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (b, tb) = s
+            .strip_chunk(0, 100, 20_000, 11)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(a, b);
         assert_eq!(ta.len(), tb.len());
-        assert!(ta.iter().zip(&tb).all(|(x, y)| x.easting_m.to_bits() == y.easting_m.to_bits()));
+        assert!(
+            ta.iter()
+                .zip(&tb)
+                .all(|(x, y)| x.easting_m.to_bits() == y.easting_m.to_bits())
+        );
         // chunking does not matter
-        let (c1, _) = s.strip_chunk(0, 100, 7_000, 11).unwrap_or_else(|e| panic!("{e}"));
-        let (c2, _) = s.strip_chunk(0, 7_100, 13_000, 11).unwrap_or_else(|e| panic!("{e}"));
+        let (c1, _) = s
+            .strip_chunk(0, 100, 7_000, 11)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (c2, _) = s
+            .strip_chunk(0, 7_100, 13_000, 11)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!([c1, c2].concat(), a);
-        let (d, td) = s.strip_chunk(0, 100, 20_000, 12).unwrap_or_else(|e| panic!("{e}"));
-        let differ = a.iter().zip(&d).filter(|(x, y)| x.range_m != y.range_m).count();
+        let (d, td) = s
+            .strip_chunk(0, 100, 20_000, 12)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let differ = a
+            .iter()
+            .zip(&d)
+            .filter(|(x, y)| x.range_m != y.range_m)
+            .count();
         assert!(differ > 19_000);
         // the truth does not depend on the noise
-        assert!(ta.iter().zip(&td).all(|(x, y)| x.easting_m.to_bits() == y.easting_m.to_bits()));
+        assert!(
+            ta.iter()
+                .zip(&td)
+                .all(|(x, y)| x.easting_m.to_bits() == y.easting_m.to_bits())
+        );
     }
 
     #[test]
     fn range_noise_has_the_scenario_sigma() {
         let s = sim("tiny");
         let clean = sim("tiny").with_range_noise(0.0);
-        let (a, _) = s.strip_chunk(0, 0, 20_000, 5).unwrap_or_else(|e| panic!("{e}"));
-        let (b, _) = clean.strip_chunk(0, 0, 20_000, 5).unwrap_or_else(|e| panic!("{e}"));
-        let d: Vec<f64> = a.iter().zip(&b).filter(|(x, _)| x.flags == 0).map(|(x, y)| x.range_m - y.range_m).collect();
+        let (a, _) = s
+            .strip_chunk(0, 0, 20_000, 5)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (b, _) = clean
+            .strip_chunk(0, 0, 20_000, 5)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let d: Vec<f64> = a
+            .iter()
+            .zip(&b)
+            .filter(|(x, _)| x.flags == 0)
+            .map(|(x, y)| x.range_m - y.range_m)
+            .collect();
         let rms = (d.iter().map(|v| v * v).sum::<f64>() / d.len() as f64).sqrt();
         let sigma = s.scenario().range_noise_m;
         assert!((rms - sigma).abs() < 0.03 * sigma, "rms {rms} vs {sigma}");
@@ -452,9 +555,13 @@ mod tests {
     fn pulses_beyond_the_strip_are_not_generated() {
         let s = sim("tiny");
         let n = s.strip_pulse_count(1);
-        let (p, t) = s.strip_chunk(1, n - 10, 1000, 1).unwrap_or_else(|e| panic!("{e}"));
+        let (p, t) = s
+            .strip_chunk(1, n - 10, 1000, 1)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!((p.len(), t.len()), (10, 10));
-        let (p, _) = s.strip_chunk(9, 0, 1000, 1).unwrap_or_else(|e| panic!("{e}"));
+        let (p, _) = s
+            .strip_chunk(9, 0, 1000, 1)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert!(p.is_empty());
     }
 }

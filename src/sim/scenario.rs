@@ -30,10 +30,19 @@ use serde_json::Value;
 pub enum ScenarioError {
     /// Not JSON at all.
     #[error("{file}: line {line}, column {column}: {message}")]
-    Syntax { file: String, line: usize, column: usize, message: String },
+    Syntax {
+        file: String,
+        line: usize,
+        column: usize,
+        message: String,
+    },
     /// A field is missing, unknown, of the wrong type or out of range.
     #[error("{file}: {field}: {message}")]
-    Field { file: String, field: String, message: String },
+    Field {
+        file: String,
+        field: String,
+        message: String,
+    },
     #[error("no built-in scenario {name:?}; there are {known}")]
     UnknownBuiltin { name: String, known: String },
 }
@@ -108,19 +117,62 @@ impl CalibrationSpec {
     pub(super) fn validate_fields(&self, prefix: &str) -> Result<(), (String, String)> {
         let b = &self.boresight_deg;
         let l = &self.lever_arm_m;
+        let norm_m = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt();
+        if norm_m >= 10.0 {
+            return Err((
+                format!("{prefix}.lever_arm_m"),
+                format!("length {norm_m} m: must be under 10 m"),
+            ));
+        }
+        // the limits of formats::sensor, so that `believed` always makes a valid sensor.json
         let checks: [(&str, f64, bool, &str); 10] = [
-            ("boresight_deg.roll", b.roll, b.roll.abs() <= 45.0, "must be within +-45 degrees"),
-            ("boresight_deg.pitch", b.pitch, b.pitch.abs() <= 45.0, "must be within +-45 degrees"),
-            ("boresight_deg.heading", b.heading, b.heading.abs() <= 45.0, "must be within +-45 degrees"),
-            ("lever_arm_m[0]", l[0], l[0].abs() <= 50.0, "must be within +-50 m"),
-            ("lever_arm_m[1]", l[1], l[1].abs() <= 50.0, "must be within +-50 m"),
-            ("lever_arm_m[2]", l[2], l[2].abs() <= 50.0, "must be within +-50 m"),
-            ("range_offset_m", self.range_offset_m, self.range_offset_m.abs() <= 100.0, "must be within +-100 m"),
+            (
+                "boresight_deg.roll",
+                b.roll,
+                b.roll.abs() <= 45.0,
+                "must be within +-45 degrees",
+            ),
+            (
+                "boresight_deg.pitch",
+                b.pitch,
+                b.pitch.abs() <= 45.0,
+                "must be within +-45 degrees",
+            ),
+            (
+                "boresight_deg.heading",
+                b.heading,
+                b.heading.abs() <= 45.0,
+                "must be within +-45 degrees",
+            ),
+            (
+                "lever_arm_m[0]",
+                l[0],
+                l[0].abs() < 10.0,
+                "must be within +-10 m",
+            ),
+            (
+                "lever_arm_m[1]",
+                l[1],
+                l[1].abs() < 10.0,
+                "must be within +-10 m",
+            ),
+            (
+                "lever_arm_m[2]",
+                l[2],
+                l[2].abs() < 10.0,
+                "must be within +-10 m",
+            ),
+            (
+                "range_offset_m",
+                self.range_offset_m,
+                self.range_offset_m.abs() < 100.0,
+                "must be within +-100 m",
+            ),
             (
                 "scan_angle_scale",
                 self.scan_angle_scale,
-                (0.5..=2.0).contains(&self.scan_angle_scale),
-                "must be in [0.5, 2]",
+                self.scan_angle_scale > 0.5 && self.scan_angle_scale < 1.5,
+                "must be in (0.5, 1.5)",
             ),
             (
                 "scan_angle_offset_deg",
@@ -128,7 +180,12 @@ impl CalibrationSpec {
                 self.scan_angle_offset_deg.abs() <= 10.0,
                 "must be within +-10 degrees",
             ),
-            ("time_offset_s", self.time_offset_s, self.time_offset_s.abs() <= 10.0, "must be within +-10 s"),
+            (
+                "time_offset_s",
+                self.time_offset_s,
+                self.time_offset_s.abs() <= 10.0,
+                "must be within +-10 s",
+            ),
         ];
         for (name, v, ok, msg) in checks {
             if !(ok && v.is_finite()) {
@@ -181,7 +238,11 @@ pub struct Scenario {
 pub const BUILTIN_NAMES: [&str; 4] = ["mars-3000", "uav-120", "tiny", "tiny-full"];
 
 fn field_error(file: &str, field: &str, message: impl Into<String>) -> ScenarioError {
-    ScenarioError::Field { file: file.to_string(), field: field.to_string(), message: message.into() }
+    ScenarioError::Field {
+        file: file.to_string(),
+        field: field.to_string(),
+        message: message.into(),
+    }
 }
 
 /// Deserializes `v` as a `T`, naming `path` on failure.
@@ -272,10 +333,12 @@ impl Scenario {
 
     /// Checks every value (building the scene and planning the flight); errors name `file`.
     pub fn validate_as(&self, file: &str) -> Result<(), ScenarioError> {
-        super::Simulation::new(self).map(|_| ()).map_err(|e| match e {
-            ScenarioError::Field { field, message, .. } => field_error(file, &field, message),
-            other => other,
-        })
+        super::Simulation::new(self)
+            .map(|_| ())
+            .map_err(|e| match e {
+                ScenarioError::Field { field, message, .. } => field_error(file, &field, message),
+                other => other,
+            })
     }
 
     /// The scenario as pretty-printed JSON (what `scenario.json` holds).
@@ -297,17 +360,35 @@ impl Scenario {
             "uav-120" => Ok(uav_120()),
             "tiny" => Ok(tiny()),
             "tiny-full" => Ok(tiny_full()),
-            _ => Err(ScenarioError::UnknownBuiltin { name: name.to_string(), known: BUILTIN_NAMES.join(", ") }),
+            _ => Err(ScenarioError::UnknownBuiltin {
+                name: name.to_string(),
+                known: BUILTIN_NAMES.join(", "),
+            }),
         }
     }
 }
 
 fn strip(x_m: f64, y_m: f64, azimuth_deg: f64, length_m: f64, altitude_m: f64) -> StripSpec {
-    StripSpec { start_enu_m: [x_m, y_m], azimuth_deg, length_m, altitude_m, speed_mps: None }
+    StripSpec {
+        start_enu_m: [x_m, y_m],
+        azimuth_deg,
+        length_m,
+        altitude_m,
+        speed_mps: None,
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
-fn gable(id: &str, x: f64, y: f64, az: f64, length_m: f64, width_m: f64, eave_m: f64, ridge_m: f64) -> SceneObject {
+fn gable(
+    id: &str,
+    x: f64,
+    y: f64,
+    az: f64,
+    length_m: f64,
+    width_m: f64,
+    eave_m: f64,
+    ridge_m: f64,
+) -> SceneObject {
     SceneObject::GableRoof {
         id: id.into(),
         center_enu_m: [x, y],
@@ -319,11 +400,34 @@ fn gable(id: &str, x: f64, y: f64, az: f64, length_m: f64, width_m: f64, eave_m:
     }
 }
 
-fn flat(id: &str, x: f64, y: f64, az: f64, length_m: f64, width_m: f64, height_m: f64) -> SceneObject {
-    SceneObject::FlatSurface { id: id.into(), center_enu_m: [x, y], azimuth_deg: az, length_m, width_m, height_m }
+fn flat(
+    id: &str,
+    x: f64,
+    y: f64,
+    az: f64,
+    length_m: f64,
+    width_m: f64,
+    height_m: f64,
+) -> SceneObject {
+    SceneObject::FlatSurface {
+        id: id.into(),
+        center_enu_m: [x, y],
+        azimuth_deg: az,
+        length_m,
+        width_m,
+        height_m,
+    }
 }
 
-fn pyramid(id: &str, x: f64, y: f64, az: f64, base_m: f64, height_m: f64, pad_m: f64) -> SceneObject {
+fn pyramid(
+    id: &str,
+    x: f64,
+    y: f64,
+    az: f64,
+    base_m: f64,
+    height_m: f64,
+    pad_m: f64,
+) -> SceneObject {
     SceneObject::Pyramid {
         id: id.into(),
         center_enu_m: [x, y],
@@ -341,14 +445,23 @@ fn pyramid(id: &str, x: f64, y: f64, az: f64, base_m: f64, height_m: f64, pad_m:
 fn mars_3000() -> Scenario {
     Scenario {
         name: "mars-3000".into(),
-        description: "Medium-range LiDAR at 3000 and 4000 m above ground; boresight to be calibrated \
+        description:
+            "Medium-range LiDAR at 3000 and 4000 m above ground; boresight to be calibrated \
                       from gable roofs, flat lots and a pyramid calibrator"
-            .into(),
-        origin: OriginSpec { lat_deg: 30.5, lon_deg: 114.3, h_m: 20.0 },
+                .into(),
+        origin: OriginSpec {
+            lat_deg: 30.5,
+            lon_deg: 114.3,
+            h_m: 20.0,
+        },
         crs_epsg: None,
-        terrain: TerrainSpec { z0_m: 0.0, slope_east: 0.008, slope_north: -0.006 },
+        terrain: TerrainSpec {
+            z0_m: 0.0,
+            slope_east: 0.008,
+            slope_north: -0.006,
+        },
         objects: vec![
-            pyramid("pyramid-1", 0.0, 0.0, 0.0, 90.0, 28.0, 120.0),
+            pyramid("pyramid-1", 0.0, 0.0, 0.0, 100.0, 30.0, 130.0),
             gable("roof-1", -350.0, 250.0, 0.0, 50.0, 30.0, 8.0, 16.0),
             gable("roof-2", 300.0, -300.0, 90.0, 60.0, 35.0, 10.0, 18.0),
             gable("roof-3", -300.0, -350.0, 45.0, 40.0, 30.0, 6.0, 13.0),
@@ -371,7 +484,10 @@ fn mars_3000() -> Scenario {
             line_extension_m: 600.0,
             max_bank_deg: 25.0,
             max_climb_angle_deg: 6.0,
-            wind: WindSpec { speed_mps: 7.0, from_deg: 355.0 },
+            wind: WindSpec {
+                speed_mps: 7.0,
+                from_deg: 355.0,
+            },
         },
         motion: MotionSpec {
             roll_amplitude_deg: 1.5,
@@ -383,13 +499,25 @@ fn mars_3000() -> Scenario {
             pitch_trim_deg: 2.0,
         },
         wander_rad: 0.3,
-        time: TimeSpec { gps_week: 2280, start_sow_s: 302_400.0 },
-        scanner: ScannerSpec { fov_deg: 60.0, pulse_rate_hz: 30_000.0, scan_rate_hz: 10.0, max_range_m: 8000.0 },
+        time: TimeSpec {
+            gps_week: 2280,
+            start_sow_s: 302_400.0,
+        },
+        scanner: ScannerSpec {
+            fov_deg: 60.0,
+            pulse_rate_hz: 30_000.0,
+            scan_rate_hz: 20.0,
+            max_range_m: 8000.0,
+        },
         range_noise_m: 0.02,
         accuracy: AccuracySpec::default(),
         sensor_name: "Mars-LiDAR SN01".into(),
         believed: CalibrationSpec {
-            boresight_deg: BoresightSpec { roll: 0.0, pitch: 0.0, heading: 0.0 },
+            boresight_deg: BoresightSpec {
+                roll: 0.0,
+                pitch: 0.0,
+                heading: 0.0,
+            },
             lever_arm_m: [0.12, -0.35, 0.21],
             range_offset_m: 0.0,
             scan_angle_scale: 1.0,
@@ -397,7 +525,11 @@ fn mars_3000() -> Scenario {
             time_offset_s: 0.0,
         },
         truth: CalibrationSpec {
-            boresight_deg: BoresightSpec { roll: -2.4, pitch: 2.205, heading: 3.2 },
+            boresight_deg: BoresightSpec {
+                roll: -2.4,
+                pitch: 2.205,
+                heading: 3.2,
+            },
             lever_arm_m: [0.12, -0.35, 0.21],
             range_offset_m: 0.0,
             scan_angle_scale: 1.0,
@@ -451,7 +583,7 @@ fn uav_120() -> Scenario {
         },
         wander_rad: -0.7,
         time: TimeSpec { gps_week: 2300, start_sow_s: 302_400.0 },
-        scanner: ScannerSpec { fov_deg: 70.0, pulse_rate_hz: 16_000.0, scan_rate_hz: 15.0, max_range_m: 400.0 },
+        scanner: ScannerSpec { fov_deg: 70.0, pulse_rate_hz: 16_000.0, scan_rate_hz: 30.0, max_range_m: 400.0 },
         range_noise_m: 0.01,
         accuracy: AccuracySpec {
             horizontal_sigma_m: 0.02,
@@ -484,7 +616,11 @@ fn uav_120() -> Scenario {
 /// For tests: two opposite strips at 60 m, about 75 thousand pulses, `believed` = `truth`.
 fn tiny() -> Scenario {
     let truth = CalibrationSpec {
-        boresight_deg: BoresightSpec { roll: 0.5, pitch: -0.3, heading: 0.8 },
+        boresight_deg: BoresightSpec {
+            roll: 0.5,
+            pitch: -0.3,
+            heading: 0.8,
+        },
         lever_arm_m: [0.1, -0.05, 0.2],
         range_offset_m: 0.05,
         scan_angle_scale: 1.0,
@@ -493,12 +629,21 @@ fn tiny() -> Scenario {
     };
     Scenario {
         name: "tiny".into(),
-        description: "Test flight: two opposite strips over a gable roof, a flat lot and a pyramid; \
+        description:
+            "Test flight: two opposite strips over a gable roof, a flat lot and a pyramid; \
                       sensor.json holds the true calibration"
-            .into(),
-        origin: OriginSpec { lat_deg: 30.5, lon_deg: 114.3, h_m: 20.0 },
+                .into(),
+        origin: OriginSpec {
+            lat_deg: 30.5,
+            lon_deg: 114.3,
+            h_m: 20.0,
+        },
         crs_epsg: None,
-        terrain: TerrainSpec { z0_m: 0.0, slope_east: 0.008, slope_north: -0.006 },
+        terrain: TerrainSpec {
+            z0_m: 0.0,
+            slope_east: 0.008,
+            slope_north: -0.006,
+        },
         objects: vec![
             gable("roof-1", -12.0, 8.0, 20.0, 10.0, 7.0, 3.0, 5.0),
             flat("lot-1", 14.0, -10.0, 0.0, 15.0, 10.0, 0.1),
@@ -506,11 +651,18 @@ fn tiny() -> Scenario {
         ],
         flight: FlightSpec {
             speed_mps: 8.0,
-            strips: vec![strip(0.0, 30.0, 180.0, 60.0, 60.0), strip(6.0, -30.0, 0.0, 60.0, 60.0)],
+            strips: vec![
+                strip(0.0, 30.0, 180.0, 60.0, 60.0),
+                strip(6.0, -30.0, 0.0, 60.0, 60.0),
+            ],
             line_extension_m: 10.0,
             max_bank_deg: 25.0,
             max_climb_angle_deg: 10.0,
-            wind: WindSpec { speed_mps: 1.0, from_deg: 300.0 },
+            // along the strips: no crab, so the south strip's heading swings across +-180 deg
+            wind: WindSpec {
+                speed_mps: 1.0,
+                from_deg: 0.0,
+            },
         },
         motion: MotionSpec {
             roll_amplitude_deg: 1.0,
@@ -522,8 +674,16 @@ fn tiny() -> Scenario {
             pitch_trim_deg: 1.0,
         },
         wander_rad: 0.45,
-        time: TimeSpec { gps_week: 2300, start_sow_s: 302_400.0 },
-        scanner: ScannerSpec { fov_deg: 60.0, pulse_rate_hz: 5000.0, scan_rate_hz: 12.0, max_range_m: 300.0 },
+        time: TimeSpec {
+            gps_week: 2300,
+            start_sow_s: 302_400.0,
+        },
+        scanner: ScannerSpec {
+            fov_deg: 60.0,
+            pulse_rate_hz: 5000.0,
+            scan_rate_hz: 24.0,
+            max_range_m: 300.0,
+        },
         range_noise_m: 0.005,
         accuracy: AccuracySpec::default(),
         sensor_name: "tiny-sensor".into(),
@@ -537,7 +697,8 @@ fn tiny() -> Scenario {
 fn tiny_full() -> Scenario {
     let mut s = tiny();
     s.name = "tiny-full".into();
-    s.description = "tiny with a scan-angle scale and offset and a time offset in the calibration".into();
+    s.description =
+        "tiny with a scan-angle scale and offset and a time offset in the calibration".into();
     s.truth.scan_angle_scale = 1.0004;
     s.truth.scan_angle_offset_deg = -0.012;
     s.truth.time_offset_s = 0.0015;
@@ -553,14 +714,19 @@ mod tests {
     fn every_builtin_round_trips_through_json_and_validates() {
         for name in BUILTIN_NAMES {
             let s = Scenario::builtin(name).unwrap_or_else(|e| panic!("{e}"));
-            let back = Scenario::from_json_str(name, &s.to_json_pretty()).unwrap_or_else(|e| panic!("{e}"));
+            let back = Scenario::from_json_str(name, &s.to_json_pretty())
+                .unwrap_or_else(|e| panic!("{e}"));
             assert_eq!(back, s);
         }
-        assert!(matches!(Scenario::builtin("nope"), Err(ScenarioError::UnknownBuiltin { .. })));
+        assert!(matches!(
+            Scenario::builtin("nope"),
+            Err(ScenarioError::UnknownBuiltin { .. })
+        ));
     }
 
     fn tiny_value() -> Value {
-        serde_json::to_value(Scenario::builtin("tiny").unwrap_or_else(|e| panic!("{e}"))).unwrap_or(Value::Null)
+        serde_json::to_value(Scenario::builtin("tiny").unwrap_or_else(|e| panic!("{e}")))
+            .unwrap_or(Value::Null)
     }
 
     fn error_of(v: &Value) -> String {
@@ -575,10 +741,17 @@ mod tests {
         let mut v = tiny_value();
         v["flight"]["strips"][1]["length_m"] = Value::String("long".into());
         let e = error_of(&v);
-        assert!(e.starts_with("s.json: flight.strips[1]:") && e.contains("invalid type"), "{e}");
+        assert!(
+            e.starts_with("s.json: flight.strips[1]:") && e.contains("invalid type"),
+            "{e}"
+        );
         let mut v = tiny_value();
         v["objects"][2]["base_m"] = Value::Null;
-        assert!(error_of(&v).starts_with("s.json: objects[2]:"), "{}", error_of(&v));
+        assert!(
+            error_of(&v).starts_with("s.json: objects[2]:"),
+            "{}",
+            error_of(&v)
+        );
     }
 
     #[test]
@@ -599,10 +772,25 @@ mod tests {
     fn out_of_range_values_are_refused_with_the_field_named() {
         let cases: [(&str, &str, Value, &str); 6] = [
             ("scanner", "fov_deg", Value::from(200.0), "scanner.fov_deg"),
-            ("scanner", "scan_rate_hz", Value::from(0.0), "scanner.scan_rate_hz"),
-            ("truth", "range_offset_m", Value::from(1e9), "truth.range_offset_m"),
+            (
+                "scanner",
+                "scan_rate_hz",
+                Value::from(0.0),
+                "scanner.scan_rate_hz",
+            ),
+            (
+                "truth",
+                "range_offset_m",
+                Value::from(1e9),
+                "truth.range_offset_m",
+            ),
             ("origin", "lat_deg", Value::from(95.0), "origin.lat_deg"),
-            ("time", "start_sow_s", Value::from(700_000.0), "time.start_sow_s"),
+            (
+                "time",
+                "start_sow_s",
+                Value::from(700_000.0),
+                "time.start_sow_s",
+            ),
             ("flight", "speed_mps", Value::from(-3.0), "flight.speed_mps"),
         ];
         for (outer, inner, value, field) in cases {
@@ -621,7 +809,15 @@ mod tests {
 
     #[test]
     fn garbage_never_panics() {
-        for text in ["", "[]", "{}", "null", "{\"name\": 3}", "{\"objects\": [{\"kind\": \"tower\"}]}", "\u{0}"] {
+        for text in [
+            "",
+            "[]",
+            "{}",
+            "null",
+            "{\"name\": 3}",
+            "{\"objects\": [{\"kind\": \"tower\"}]}",
+            "\u{0}",
+        ] {
             assert!(Scenario::from_json_str("g.json", text).is_err());
         }
         let e = Scenario::from_json_str("g.json", "{\n  \"name\": }").map_err(|e| e.to_string());
@@ -631,8 +827,11 @@ mod tests {
     #[test]
     fn an_absurd_pulse_count_is_refused() {
         let mut v = tiny_value();
-        v["scanner"]["pulse_rate_hz"] = Value::from(4e6);
-        v["flight"]["strips"][0]["length_m"] = Value::from(9e5);
+        v["scanner"]["pulse_rate_hz"] = Value::from(1e7);
+        v["flight"]["strips"][0]["length_m"] = Value::from(1e5);
+        v["flight"]["strips"][1]["length_m"] = Value::from(1e5);
+        v["terrain"]["slope_east"] = Value::from(0.0);
+        v["terrain"]["slope_north"] = Value::from(0.0);
         let e = error_of(&v);
         assert!(e.contains("pulses"), "{e}");
     }

@@ -70,7 +70,14 @@ pub enum SceneObject {
     },
     /// A horizontal rectangular slab (road, parking lot) with vertical sides, its top
     /// `height_m` above the highest terrain under its footprint.
-    FlatSurface { id: String, center_enu_m: [f64; 2], azimuth_deg: f64, length_m: f64, width_m: f64, height_m: f64 },
+    FlatSurface {
+        id: String,
+        center_enu_m: [f64; 2],
+        azimuth_deg: f64,
+        length_m: f64,
+        width_m: f64,
+        height_m: f64,
+    },
     /// A square pyramid calibrator standing on a square horizontal pad: pad top `pad_height_m`
     /// above the highest terrain under the pad, pyramid base `base_m` wide at the pad top, apex
     /// `height_m` above the pad top, base edges along `azimuth_deg`.
@@ -88,9 +95,9 @@ pub enum SceneObject {
 impl SceneObject {
     pub fn id(&self) -> &str {
         match self {
-            SceneObject::GableRoof { id, .. } | SceneObject::FlatSurface { id, .. } | SceneObject::Pyramid { id, .. } => {
-                id
-            }
+            SceneObject::GableRoof { id, .. }
+            | SceneObject::FlatSurface { id, .. }
+            | SceneObject::Pyramid { id, .. } => id,
         }
     }
     /// `gable_roof`, `flat_surface` or `pyramid` (the target kinds of FORMATS.md section 6).
@@ -118,9 +125,12 @@ impl SceneObject {
     /// Footprint side lengths `(along azimuth, across)` in metres: for a pyramid, its pad.
     pub fn footprint_m(&self) -> (f64, f64) {
         match self {
-            SceneObject::GableRoof { length_m, width_m, .. } | SceneObject::FlatSurface { length_m, width_m, .. } => {
-                (*length_m, *width_m)
+            SceneObject::GableRoof {
+                length_m, width_m, ..
             }
+            | SceneObject::FlatSurface {
+                length_m, width_m, ..
+            } => (*length_m, *width_m),
             SceneObject::Pyramid { pad_m, .. } => (*pad_m, *pad_m),
         }
     }
@@ -128,7 +138,12 @@ impl SceneObject {
     /// `margin_m` on every side.
     pub fn footprint_corners_enu_m(&self, margin_m: f64) -> [[f64; 2]; 4] {
         let (length_m, width_m) = self.footprint_m();
-        rectangle_corners(self.center_enu_m(), self.azimuth_deg(), length_m + 2.0 * margin_m, width_m + 2.0 * margin_m)
+        rectangle_corners(
+            self.center_enu_m(),
+            self.azimuth_deg(),
+            length_m + 2.0 * margin_m,
+            width_m + 2.0 * margin_m,
+        )
     }
 }
 
@@ -140,12 +155,27 @@ fn azimuth_axes(azimuth_deg: f64) -> (Vec3, Vec3) {
 
 /// Corners of a rectangle centred at `center`, `length_m` along the azimuth and `width_m`
 /// across, counter-clockwise seen from above (east-north plane).
-fn rectangle_corners(center: [f64; 2], azimuth_deg: f64, length_m: f64, width_m: f64) -> [[f64; 2]; 4] {
+fn rectangle_corners(
+    center: [f64; 2],
+    azimuth_deg: f64,
+    length_m: f64,
+    width_m: f64,
+) -> [[f64; 2]; 4] {
     let (along, right) = azimuth_axes(azimuth_deg);
     let (hl, hw) = (0.5 * length_m, 0.5 * width_m);
-    let corner = |a: f64, r: f64| [center[0] + a * along.x + r * right.x, center[1] + a * along.y + r * right.y];
+    let corner = |a: f64, r: f64| {
+        [
+            center[0] + a * along.x + r * right.x,
+            center[1] + a * along.y + r * right.y,
+        ]
+    };
     // along x right is "down" in ENU, so (+a,+r) -> (+a,-r) -> (-a,-r) -> (-a,+r) turns left
-    [corner(hl, hw), corner(hl, -hw), corner(-hl, -hw), corner(-hl, hw)]
+    [
+        corner(hl, hw),
+        corner(hl, -hw),
+        corner(-hl, -hw),
+        corner(-hl, hw),
+    ]
 }
 
 /// A bounding half-space `normal . p <= offset_m` with an outward unit normal.
@@ -160,7 +190,10 @@ impl HalfSpace {
     /// passes through `point_m`.
     pub fn through(normal: Vec3, point_m: Vec3) -> HalfSpace {
         let n = normal.normalized();
-        HalfSpace { normal: n, offset_m: n.dot(point_m) }
+        HalfSpace {
+            normal: n,
+            offset_m: n.dot(point_m),
+        }
     }
     /// Signed distance (m) of `p` from the boundary plane, positive outside.
     pub fn signed_distance_m(&self, p: Vec3) -> f64 {
@@ -210,15 +243,27 @@ impl Solid {
     fn new(object: usize, faces: Vec<(HalfSpace, Material)>, vertices: &[Vec3]) -> Solid {
         let n = vertices.len().max(1) as f64;
         let center = vertices.iter().fold(Vec3::ZERO, |acc, v| acc + *v) * (1.0 / n);
-        let radius = vertices.iter().map(|v| (*v - center).norm()).fold(0.0, f64::max);
+        let radius = vertices
+            .iter()
+            .map(|v| (*v - center).norm())
+            .fold(0.0, f64::max);
         let (faces, materials) = faces.into_iter().unzip();
         // a millimetre of slack so that rounding never rejects a grazing ray
-        Solid { object, faces, materials, bound_center_m: center, bound_radius_m: radius + 1e-3 }
+        Solid {
+            object,
+            faces,
+            materials,
+            bound_center_m: center,
+            bound_radius_m: radius + 1e-3,
+        }
     }
 
     /// The largest signed face distance: negative inside, zero on the surface.
     pub fn implicit_m(&self, p: Vec3) -> f64 {
-        self.faces.iter().map(|f| f.signed_distance_m(p)).fold(f64::NEG_INFINITY, f64::max)
+        self.faces
+            .iter()
+            .map(|f| f.signed_distance_m(p))
+            .fold(f64::NEG_INFINITY, f64::max)
     }
 
     /// Cyrus-Beck clipping: the entry distance and face of the ray `o + t u` (`u` unit), if the
@@ -305,13 +350,19 @@ impl Scene {
     /// than the eaves.
     pub fn new(terrain: TerrainSpec, objects: &[SceneObject]) -> Result<Scene, SceneError> {
         let terrain_normal = Vec3::new(-terrain.slope_east, -terrain.slope_north, 1.0);
-        let terrain_half_space = HalfSpace::through(terrain_normal, Vec3::new(0.0, 0.0, terrain.z0_m));
+        let terrain_half_space =
+            HalfSpace::through(terrain_normal, Vec3::new(0.0, 0.0, terrain.z0_m));
         let mut solids = Vec::new();
         for (index, object) in objects.iter().enumerate() {
             validate_object(index, object)?;
             build_solids(&terrain, index, object, &mut solids);
         }
-        Ok(Scene { terrain, terrain_half_space, objects: objects.to_vec(), solids })
+        Ok(Scene {
+            terrain,
+            terrain_half_space,
+            objects: objects.to_vec(),
+            solids,
+        })
     }
 
     /// The nearest hit of the ray from `origin_enu_m` along `direction_enu` (normalized here)
@@ -350,35 +401,55 @@ impl Scene {
         let (t, surface) = best?;
         let (normal_enu, material) = match surface {
             Surface::Terrain => (ths.normal, Material::Ground),
-            Surface::Solid { solid, face } => {
-                (self.solids[solid].faces[face].normal, self.solids[solid].materials[face])
-            }
+            Surface::Solid { solid, face } => (
+                self.solids[solid].faces[face].normal,
+                self.solids[solid].materials[face],
+            ),
         };
-        Some(Hit { distance_m: t, point_enu_m: origin_enu_m + u * t, normal_enu, surface, material })
+        Some(Hit {
+            distance_m: t,
+            point_enu_m: origin_enu_m + u * t,
+            normal_enu,
+            surface,
+            material,
+        })
     }
 
     /// The union's implicit function (m): negative inside, zero on the surface, positive in air.
     pub fn implicit_m(&self, p_enu_m: Vec3) -> f64 {
-        self.solids.iter().map(|s| s.implicit_m(p_enu_m)).fold(self.terrain_half_space.signed_distance_m(p_enu_m), f64::min)
+        self.solids
+            .iter()
+            .map(|s| s.implicit_m(p_enu_m))
+            .fold(self.terrain_half_space.signed_distance_m(p_enu_m), f64::min)
     }
 
     /// The height (ENU z, m) of the scene's top surface at `(x_m, y_m)`: terrain or object.
     pub fn surface_height_m(&self, x_m: f64, y_m: f64) -> f64 {
         let top = self.max_object_top_m().max(self.terrain.height_m(x_m, y_m)) + 100.0;
-        match self.cast(Vec3::new(x_m, y_m, top), Vec3::new(0.0, 0.0, -1.0), f64::INFINITY) {
+        match self.cast(
+            Vec3::new(x_m, y_m, top),
+            Vec3::new(0.0, 0.0, -1.0),
+            f64::INFINITY,
+        ) {
             Some(hit) => hit.point_enu_m.z,
             None => self.terrain.height_m(x_m, y_m),
         }
     }
 
     fn max_object_top_m(&self) -> f64 {
-        self.solids.iter().map(|s| s.bound_center_m.z + s.bound_radius_m).fold(f64::NEG_INFINITY, f64::max)
+        self.solids
+            .iter()
+            .map(|s| s.bound_center_m.z + s.bound_radius_m)
+            .fold(f64::NEG_INFINITY, f64::max)
     }
 
     /// Distance (m) from `(x_m, y_m)` to the nearest object's footprint (0 inside one); infinite
     /// when there are no objects.
     pub fn clearance_m(&self, x_m: f64, y_m: f64) -> f64 {
-        self.objects.iter().map(|o| distance_to_footprint_m(o, x_m, y_m)).fold(f64::INFINITY, f64::min)
+        self.objects
+            .iter()
+            .map(|o| distance_to_footprint_m(o, x_m, y_m))
+            .fold(f64::INFINITY, f64::min)
     }
 }
 
@@ -401,26 +472,72 @@ fn validate_object(index: usize, object: &SceneObject) -> Result<(), SceneError>
         message,
     };
     let c = object.center_enu_m();
-    for (field, v) in [("center_enu_m[0]", c[0]), ("center_enu_m[1]", c[1]), ("azimuth_deg", object.azimuth_deg())] {
+    for (field, v) in [
+        ("center_enu_m[0]", c[0]),
+        ("center_enu_m[1]", c[1]),
+        ("azimuth_deg", object.azimuth_deg()),
+    ] {
         if !v.is_finite() || v.abs() > 1e6 {
-            return Err(err(field, v, "must be finite and within 1000 km of the origin"));
+            return Err(err(
+                field,
+                v,
+                "must be finite and within 1000 km of the origin",
+            ));
         }
     }
     let positive: Vec<(&'static str, f64)> = match object {
-        SceneObject::GableRoof { length_m, width_m, eave_height_m, ridge_height_m, .. } => {
+        SceneObject::GableRoof {
+            length_m,
+            width_m,
+            eave_height_m,
+            ridge_height_m,
+            ..
+        } => {
             if ridge_height_m <= eave_height_m {
-                return Err(err("ridge_height_m", *ridge_height_m, "must exceed eave_height_m"));
+                return Err(err(
+                    "ridge_height_m",
+                    *ridge_height_m,
+                    "must exceed eave_height_m",
+                ));
             }
-            vec![("length_m", *length_m), ("width_m", *width_m), ("eave_height_m", *eave_height_m)]
+            vec![
+                ("length_m", *length_m),
+                ("width_m", *width_m),
+                ("eave_height_m", *eave_height_m),
+            ]
         }
-        SceneObject::FlatSurface { length_m, width_m, height_m, .. } => {
-            vec![("length_m", *length_m), ("width_m", *width_m), ("height_m", *height_m)]
+        SceneObject::FlatSurface {
+            length_m,
+            width_m,
+            height_m,
+            ..
+        } => {
+            vec![
+                ("length_m", *length_m),
+                ("width_m", *width_m),
+                ("height_m", *height_m),
+            ]
         }
-        SceneObject::Pyramid { base_m, height_m, pad_m, pad_height_m, .. } => {
+        SceneObject::Pyramid {
+            base_m,
+            height_m,
+            pad_m,
+            pad_height_m,
+            ..
+        } => {
             if pad_m < base_m {
-                return Err(err("pad_m", *pad_m, "the pad must be at least as wide as the pyramid's base"));
+                return Err(err(
+                    "pad_m",
+                    *pad_m,
+                    "the pad must be at least as wide as the pyramid's base",
+                ));
             }
-            vec![("base_m", *base_m), ("height_m", *height_m), ("pad_m", *pad_m), ("pad_height_m", *pad_height_m)]
+            vec![
+                ("base_m", *base_m),
+                ("height_m", *height_m),
+                ("pad_m", *pad_m),
+                ("pad_height_m", *pad_height_m),
+            ]
         }
     };
     for (field, v) in positive {
@@ -434,11 +551,21 @@ fn validate_object(index: usize, object: &SceneObject) -> Result<(), SceneError>
 /// Terrain heights at the corners of a footprint: (lowest, highest).
 fn terrain_range_m(terrain: &TerrainSpec, corners: &[[f64; 2]; 4]) -> (f64, f64) {
     let hs = corners.map(|c| terrain.height_m(c[0], c[1]));
-    (hs.iter().copied().fold(f64::INFINITY, f64::min), hs.iter().copied().fold(f64::NEG_INFINITY, f64::max))
+    (
+        hs.iter().copied().fold(f64::INFINITY, f64::min),
+        hs.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    )
 }
 
 /// A box-like prism: four vertical sides of a rectangle, a bottom, and the given top faces.
-fn rectangle_sides(center: Vec3, along: Vec3, right: Vec3, length_m: f64, width_m: f64, bottom_m: f64) -> Vec<HalfSpace> {
+fn rectangle_sides(
+    center: Vec3,
+    along: Vec3,
+    right: Vec3,
+    length_m: f64,
+    width_m: f64,
+    bottom_m: f64,
+) -> Vec<HalfSpace> {
     let down = Vec3::new(0.0, 0.0, -1.0);
     vec![
         HalfSpace::through(along, center + along * (0.5 * length_m)),
@@ -450,15 +577,34 @@ fn rectangle_sides(center: Vec3, along: Vec3, right: Vec3, length_m: f64, width_
 }
 
 fn prism_vertices(corners: &[[f64; 2]; 4], bottom_m: f64, top_m: f64) -> Vec<Vec3> {
-    corners.iter().flat_map(|c| [Vec3::new(c[0], c[1], bottom_m), Vec3::new(c[0], c[1], top_m)]).collect()
+    corners
+        .iter()
+        .flat_map(|c| {
+            [
+                Vec3::new(c[0], c[1], bottom_m),
+                Vec3::new(c[0], c[1], top_m),
+            ]
+        })
+        .collect()
 }
 
-fn build_solids(terrain: &TerrainSpec, index: usize, object: &SceneObject, solids: &mut Vec<Solid>) {
+fn build_solids(
+    terrain: &TerrainSpec,
+    index: usize,
+    object: &SceneObject,
+    solids: &mut Vec<Solid>,
+) {
     let (along, right) = azimuth_axes(object.azimuth_deg());
     let c2 = object.center_enu_m();
     let up = Vec3::new(0.0, 0.0, 1.0);
     match object {
-        SceneObject::GableRoof { length_m, width_m, eave_height_m, ridge_height_m, .. } => {
+        SceneObject::GableRoof {
+            length_m,
+            width_m,
+            eave_height_m,
+            ridge_height_m,
+            ..
+        } => {
             let corners = rectangle_corners(c2, object.azimuth_deg(), *length_m, *width_m);
             let (low_m, _) = terrain_range_m(terrain, &corners);
             let ground_m = terrain.height_m(c2[0], c2[1]);
@@ -471,29 +617,52 @@ fn build_solids(terrain: &TerrainSpec, index: usize, object: &SceneObject, solid
             // roof plane on the right side: z = ridge - rise * (right . (p - c)), outward normal
             // (rise*right + up) normalized; likewise on the left with -right
             let sides = rectangle_sides(center, along, right, *length_m, *width_m, bottom_m);
-            let mut faces: Vec<(HalfSpace, Material)> = sides.into_iter().map(|h| (h, Material::Wall)).collect();
+            let mut faces: Vec<(HalfSpace, Material)> =
+                sides.into_iter().map(|h| (h, Material::Wall)).collect();
             faces[4].1 = Material::Ground;
-            faces.push((HalfSpace::through(right * rise_per_m + up, ridge_point), Material::Roof));
-            faces.push((HalfSpace::through(-right * rise_per_m + up, ridge_point), Material::Roof));
+            faces.push((
+                HalfSpace::through(right * rise_per_m + up, ridge_point),
+                Material::Roof,
+            ));
+            faces.push((
+                HalfSpace::through(-right * rise_per_m + up, ridge_point),
+                Material::Roof,
+            ));
             let mut vertices = prism_vertices(&corners, bottom_m, eave_m);
             vertices.push(ridge_point + along * (0.5 * length_m));
             vertices.push(ridge_point - along * (0.5 * length_m));
             solids.push(Solid::new(index, faces, &vertices));
         }
-        SceneObject::FlatSurface { length_m, width_m, height_m, .. } => {
+        SceneObject::FlatSurface {
+            length_m,
+            width_m,
+            height_m,
+            ..
+        } => {
             let corners = rectangle_corners(c2, object.azimuth_deg(), *length_m, *width_m);
             let (low_m, high_m) = terrain_range_m(terrain, &corners);
             let top_m = high_m + height_m;
             let bottom_m = low_m - FOUNDATION_DEPTH_M;
             let center = Vec3::new(c2[0], c2[1], top_m);
-            let mut faces: Vec<(HalfSpace, Material)> = rectangle_sides(center, along, right, *length_m, *width_m, bottom_m)
-                .into_iter()
-                .map(|h| (h, Material::Concrete))
-                .collect();
+            let mut faces: Vec<(HalfSpace, Material)> =
+                rectangle_sides(center, along, right, *length_m, *width_m, bottom_m)
+                    .into_iter()
+                    .map(|h| (h, Material::Concrete))
+                    .collect();
             faces.push((HalfSpace::through(up, center), Material::Asphalt));
-            solids.push(Solid::new(index, faces, &prism_vertices(&corners, bottom_m, top_m)));
+            solids.push(Solid::new(
+                index,
+                faces,
+                &prism_vertices(&corners, bottom_m, top_m),
+            ));
         }
-        SceneObject::Pyramid { base_m, height_m, pad_m, pad_height_m, .. } => {
+        SceneObject::Pyramid {
+            base_m,
+            height_m,
+            pad_m,
+            pad_height_m,
+            ..
+        } => {
             let pad_corners = rectangle_corners(c2, object.azimuth_deg(), *pad_m, *pad_m);
             let (low_m, high_m) = terrain_range_m(terrain, &pad_corners);
             let pad_top_m = high_m + pad_height_m;
@@ -505,18 +674,31 @@ fn build_solids(terrain: &TerrainSpec, index: usize, object: &SceneObject, solid
                     .map(|h| (h, Material::Concrete))
                     .collect();
             pad_faces.push((HalfSpace::through(up, pad_center), Material::Concrete));
-            solids.push(Solid::new(index, pad_faces, &prism_vertices(&pad_corners, bottom_m, pad_top_m)));
+            solids.push(Solid::new(
+                index,
+                pad_faces,
+                &prism_vertices(&pad_corners, bottom_m, pad_top_m),
+            ));
             // the pyramid: four faces through the apex and a base edge, bottom at the pad top
             let apex = pad_center + up * *height_m;
             let half_base = 0.5 * base_m;
             let slope = height_m / half_base; // rise per metre towards the apex
             let mut faces = Vec::with_capacity(5);
             for dir in [along, -along, right, -right] {
-                faces.push((HalfSpace::through(dir * slope + up, apex), Material::CalibratorPanel));
+                faces.push((
+                    HalfSpace::through(dir * slope + up, apex),
+                    Material::CalibratorPanel,
+                ));
             }
-            faces.push((HalfSpace::through(-up, pad_center), Material::CalibratorPanel));
+            faces.push((
+                HalfSpace::through(-up, pad_center),
+                Material::CalibratorPanel,
+            ));
             let base_corners = rectangle_corners(c2, object.azimuth_deg(), *base_m, *base_m);
-            let mut vertices: Vec<Vec3> = base_corners.iter().map(|c| Vec3::new(c[0], c[1], pad_top_m)).collect();
+            let mut vertices: Vec<Vec3> = base_corners
+                .iter()
+                .map(|c| Vec3::new(c[0], c[1], pad_top_m))
+                .collect();
             vertices.push(apex);
             solids.push(Solid::new(index, faces, &vertices));
         }
@@ -528,7 +710,11 @@ mod tests {
     use super::*;
 
     fn terrain() -> TerrainSpec {
-        TerrainSpec { z0_m: 10.0, slope_east: 0.008, slope_north: -0.006 }
+        TerrainSpec {
+            z0_m: 10.0,
+            slope_east: 0.008,
+            slope_north: -0.006,
+        }
     }
 
     fn house() -> SceneObject {
@@ -576,7 +762,9 @@ mod tests {
     fn a_vertical_ray_hits_the_terrain_at_the_analytic_height() {
         let s = scene();
         let (x, y) = (-500.0, 400.0);
-        let hit = s.cast(Vec3::new(x, y, 3000.0), DOWN, 1e4).unwrap_or_else(|| panic!("no hit"));
+        let hit = s
+            .cast(Vec3::new(x, y, 3000.0), DOWN, 1e4)
+            .unwrap_or_else(|| panic!("no hit"));
         let z = 10.0 + 0.008 * x - 0.006 * y;
         assert!((hit.point_enu_m.z - z).abs() < 1e-9);
         assert!((hit.distance_m - (3000.0 - z)).abs() < 1e-9);
@@ -598,7 +786,11 @@ mod tests {
         let dir = Vec3::new(0.1, -0.2, -1.0).normalized();
         let origin = Vec3::new(p.x, p.y, z_roof) - dir * 2500.0;
         let hit = s.cast(origin, dir, 1e4).unwrap_or_else(|| panic!("no hit"));
-        assert!((hit.point_enu_m - Vec3::new(p.x, p.y, z_roof)).norm() < 1e-9, "{:?}", hit.point_enu_m);
+        assert!(
+            (hit.point_enu_m - Vec3::new(p.x, p.y, z_roof)).norm() < 1e-9,
+            "{:?}",
+            hit.point_enu_m
+        );
         assert!((hit.distance_m - 2500.0).abs() < 1e-9);
         let n = (right * 0.5 + Vec3::new(0.0, 0.0, 1.0)).normalized();
         assert!((hit.normal_enu - n).norm() < 1e-12);
@@ -612,12 +804,16 @@ mod tests {
         let (_, right) = azimuth_axes(30.0);
         // 10.5 m from the ridge line: half a metre outside the wall
         let p = Vec3::new(100.0, 50.0, 0.0) + right * 10.5;
-        let hit = s.cast(Vec3::new(p.x, p.y, 500.0), DOWN, 1e4).unwrap_or_else(|| panic!("no hit"));
+        let hit = s
+            .cast(Vec3::new(p.x, p.y, 500.0), DOWN, 1e4)
+            .unwrap_or_else(|| panic!("no hit"));
         assert_eq!(hit.surface, Surface::Terrain);
         assert!((hit.point_enu_m.z - terrain().height_m(p.x, p.y)).abs() < 1e-9);
         // and half a metre inside, the eave
         let q = Vec3::new(100.0, 50.0, 0.0) + right * 9.5;
-        let hit = s.cast(Vec3::new(q.x, q.y, 500.0), DOWN, 1e4).unwrap_or_else(|| panic!("no hit"));
+        let hit = s
+            .cast(Vec3::new(q.x, q.y, 500.0), DOWN, 1e4)
+            .unwrap_or_else(|| panic!("no hit"));
         assert_eq!(hit.material, Material::Roof);
         assert!((hit.point_enu_m.z - (terrain().height_m(100.0, 50.0) + 6.0 + 0.25)).abs() < 1e-9);
     }
@@ -629,7 +825,9 @@ mod tests {
         let ground = terrain().height_m(100.0, 50.0);
         // from 50 m to the right of the house, 3 m above ground, towards its centre line
         let origin = Vec3::new(100.0, 50.0, ground + 3.0) + right * 50.0 + along * 4.0;
-        let hit = s.cast(origin, -right, 1e4).unwrap_or_else(|| panic!("no hit"));
+        let hit = s
+            .cast(origin, -right, 1e4)
+            .unwrap_or_else(|| panic!("no hit"));
         assert_eq!(hit.material, Material::Wall);
         assert!((hit.distance_m - 40.0).abs() < 1e-9);
         assert!((hit.normal_enu - right).norm() < 1e-12);
@@ -641,14 +839,20 @@ mod tests {
         let pad_corners = rectangle_corners([-200.0, -100.0], 0.0, 30.0, 30.0);
         let (_, high) = terrain_range_m(&terrain(), &pad_corners);
         let apex_z = high + 0.2 + 8.0;
-        let hit = s.cast(Vec3::new(-200.0, -100.0, 1000.0), DOWN, 1e4).unwrap_or_else(|| panic!("no hit"));
+        let hit = s
+            .cast(Vec3::new(-200.0, -100.0, 1000.0), DOWN, 1e4)
+            .unwrap_or_else(|| panic!("no hit"));
         assert!((hit.point_enu_m.z - apex_z).abs() < 1e-9);
         assert_eq!(hit.material, Material::CalibratorPanel);
         // half-way down a face: 5 m east of the apex the face is 4 m lower
-        let hit = s.cast(Vec3::new(-195.0, -100.0, 1000.0), DOWN, 1e4).unwrap_or_else(|| panic!("no hit"));
+        let hit = s
+            .cast(Vec3::new(-195.0, -100.0, 1000.0), DOWN, 1e4)
+            .unwrap_or_else(|| panic!("no hit"));
         assert!((hit.point_enu_m.z - (apex_z - 4.0)).abs() < 1e-9);
         // on the pad, outside the base
-        let hit = s.cast(Vec3::new(-188.0, -100.0, 1000.0), DOWN, 1e4).unwrap_or_else(|| panic!("no hit"));
+        let hit = s
+            .cast(Vec3::new(-188.0, -100.0, 1000.0), DOWN, 1e4)
+            .unwrap_or_else(|| panic!("no hit"));
         assert!((hit.point_enu_m.z - (high + 0.2)).abs() < 1e-9);
     }
 
@@ -658,7 +862,9 @@ mod tests {
         let corners = rectangle_corners([0.0, 300.0], 90.0, 100.0, 60.0);
         let (_, high) = terrain_range_m(&terrain(), &corners);
         for (x, y) in [(-45.0, 280.0), (40.0, 320.0), (0.0, 300.0)] {
-            let hit = s.cast(Vec3::new(x, y, 900.0), Vec3::new(0.01, 0.0, -1.0), 1e4).unwrap_or_else(|| panic!("no hit"));
+            let hit = s
+                .cast(Vec3::new(x, y, 900.0), Vec3::new(0.01, 0.0, -1.0), 1e4)
+                .unwrap_or_else(|| panic!("no hit"));
             assert!((hit.point_enu_m.z - (high + 0.15)).abs() < 1e-9);
             assert_eq!(hit.material, Material::Asphalt);
         }
@@ -667,7 +873,10 @@ mod tests {
     #[test]
     fn rays_pointing_up_or_beyond_range_miss() {
         let s = scene();
-        assert!(s.cast(Vec3::new(0.0, 0.0, 100.0), Vec3::new(0.0, 0.3, 1.0), 1e4).is_none());
+        assert!(
+            s.cast(Vec3::new(0.0, 0.0, 100.0), Vec3::new(0.0, 0.3, 1.0), 1e4)
+                .is_none()
+        );
         assert!(s.cast(Vec3::new(0.0, 0.0, 3000.0), DOWN, 1000.0).is_none());
     }
 
@@ -689,7 +898,13 @@ mod tests {
     #[test]
     fn footprint_corners_run_counter_clockwise() {
         let c = house().footprint_corners_enu_m(2.0);
-        let area2: f64 = (0..4).map(|i| c[i][0] * c[(i + 1) % 4][1] - c[(i + 1) % 4][0] * c[i][1]).sum();
-        assert!((0.5 * area2 - 44.0 * 24.0).abs() < 1e-6, "signed area {}", 0.5 * area2);
+        let area2: f64 = (0..4)
+            .map(|i| c[i][0] * c[(i + 1) % 4][1] - c[(i + 1) % 4][0] * c[i][1])
+            .sum();
+        assert!(
+            (0.5 * area2 - 44.0 * 24.0).abs() < 1e-6,
+            "signed area {}",
+            0.5 * area2
+        );
     }
 }

@@ -65,12 +65,18 @@ pub fn targets(scene: &Scene, frame: &LocalEnu) -> Vec<Target> {
             let corners = object.footprint_corners_enu_m(margin_m);
             let mut ring: Vec<[f64; 2]> = corners
                 .iter()
-                .map(|c| lon_lat_deg(frame, Vec3::new(c[0], c[1], scene.terrain.height_m(c[0], c[1]))))
+                .map(|c| {
+                    lon_lat_deg(
+                        frame,
+                        Vec3::new(c[0], c[1], scene.terrain.height_m(c[0], c[1])),
+                    )
+                })
                 .collect();
             ring.push(ring[0]);
             let height_m = match object {
                 SceneObject::GableRoof { ridge_height_m, .. } => *ridge_height_m,
-                SceneObject::FlatSurface { height_m, .. } | SceneObject::Pyramid { height_m, .. } => *height_m,
+                SceneObject::FlatSurface { height_m, .. }
+                | SceneObject::Pyramid { height_m, .. } => *height_m,
             };
             Target {
                 id: object.id().to_string(),
@@ -87,7 +93,15 @@ pub fn targets(scene: &Scene, frame: &LocalEnu) -> Vec<Target> {
 }
 
 /// How many strips' swaths (90 % of the half width) cover the horizontal point `(x, y)`.
-fn coverage(strips: &[StripWindow], starts: &[[f64; 2]], lengths: &[f64], half_fov_rad: f64, scene: &Scene, x: f64, y: f64) -> usize {
+fn coverage(
+    strips: &[StripWindow],
+    starts: &[[f64; 2]],
+    lengths: &[f64],
+    half_fov_rad: f64,
+    scene: &Scene,
+    x: f64,
+    y: f64,
+) -> usize {
     strips
         .iter()
         .zip(starts)
@@ -119,11 +133,21 @@ pub fn check_points(
         return Ok(Vec::new());
     }
     // the scanned area's bounding box
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
     for ((w, s), len) in strips.iter().zip(starts).zip(lengths) {
         let (sa, ca) = w.azimuth_deg.to_radians().sin_cos();
         let half_m = 0.9 * (w.altitude_m - scene.terrain.z0_m).abs() * half_fov_rad.tan();
-        for (a, r) in [(0.0, -half_m), (0.0, half_m), (*len, -half_m), (*len, half_m)] {
+        for (a, r) in [
+            (0.0, -half_m),
+            (0.0, half_m),
+            (*len, -half_m),
+            (*len, half_m),
+        ] {
             let (x, y) = (s[0] + a * sa + r * ca, s[1] + a * ca - r * sa);
             x0 = x0.min(x);
             x1 = x1.max(x);
@@ -133,7 +157,12 @@ pub fn check_points(
     }
     // shrink to the objects' extent when they occupy less (the survey area)
     if !scene.objects.is_empty() {
-        let (mut ox0, mut ox1, mut oy0, mut oy1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        let (mut ox0, mut ox1, mut oy0, mut oy1) = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
         for o in &scene.objects {
             for c in o.footprint_corners_enu_m(0.0) {
                 ox0 = ox0.min(c[0]);
@@ -148,7 +177,10 @@ pub fn check_points(
         y0 = y0.max(oy0 - my);
         y1 = y1.min(oy1 + my);
     }
-    let lowest_agl_m = strips.iter().map(|w| w.altitude_m - scene.terrain.z0_m).fold(f64::INFINITY, f64::min);
+    let lowest_agl_m = strips
+        .iter()
+        .map(|w| w.altitude_m - scene.terrain.z0_m)
+        .fold(f64::INFINITY, f64::min);
     let clearance_m = (0.01 * lowest_agl_m).max(3.0);
     let n = 25;
     let mut candidates = Vec::new();
@@ -156,7 +188,9 @@ pub fn check_points(
         for i in 0..n {
             let x = x0 + (x1 - x0) * (i as f64 + 0.5) / n as f64;
             let y = y0 + (y1 - y0) * (j as f64 + 0.5) / n as f64;
-            if scene.clearance_m(x, y) >= clearance_m && coverage(strips, starts, lengths, half_fov_rad, scene, x, y) >= 2 {
+            if scene.clearance_m(x, y) >= clearance_m
+                && coverage(strips, starts, lengths, half_fov_rad, scene, x, y) >= 2
+            {
                 candidates.push((x, y));
             }
         }
@@ -168,10 +202,19 @@ pub fn check_points(
             let (x, y) = candidates[k * candidates.len() / take];
             let enu = Vec3::new(x, y, scene.terrain.height_m(x, y));
             let g = ellipsoid.to_geodetic(frame.to_ecef(enu));
-            let (easting_m, northing_m) = crs
-                .project(g.lat_rad, g.lon_rad)
-                .map_err(|e| SimModelError::Projection { strip: usize::MAX, message: e.to_string() })?;
-            Ok(CheckPoint { id: format!("CP{:02}", k + 1), easting_m, northing_m, h_m: g.h_m, enu_m: enu.to_array() })
+            let (easting_m, northing_m) =
+                crs.project(g.lat_rad, g.lon_rad)
+                    .map_err(|e| SimModelError::Projection {
+                        strip: usize::MAX,
+                        message: e.to_string(),
+                    })?;
+            Ok(CheckPoint {
+                id: format!("CP{:02}", k + 1),
+                easting_m,
+                northing_m,
+                h_m: g.h_m,
+                enu_m: enu.to_array(),
+            })
         })
         .collect()
 }
@@ -182,7 +225,8 @@ mod tests {
     use crate::sim::{Scenario, Simulation};
 
     fn sim(name: &str) -> Simulation {
-        Simulation::new(&Scenario::builtin(name).unwrap_or_else(|e| panic!("{e}"))).unwrap_or_else(|e| panic!("{e}"))
+        Simulation::new(&Scenario::builtin(name).unwrap_or_else(|e| panic!("{e}")))
+            .unwrap_or_else(|e| panic!("{e}"))
     }
 
     #[test]
@@ -195,7 +239,9 @@ mod tests {
                 let r = &t.ring_lon_lat_deg;
                 assert_eq!(r.len(), 5);
                 assert_eq!(r[0], r[4]);
-                let area2: f64 = (0..4).map(|i| r[i][0] * r[i + 1][1] - r[i + 1][0] * r[i][1]).sum();
+                let area2: f64 = (0..4)
+                    .map(|i| r[i][0] * r[i + 1][1] - r[i + 1][0] * r[i][1])
+                    .sum();
                 assert!(area2 > 0.0, "{} runs clockwise", t.id);
             }
             let kinds: Vec<&str> = targets.iter().map(|t| t.kind).collect();
@@ -213,13 +259,28 @@ mod tests {
             assert_eq!(cps.len(), s.scenario().check_point_count, "{name}");
             for cp in &cps {
                 let [x, y, z] = cp.enu_m;
-                assert!((s.scene().surface_height_m(x, y) - z).abs() < 1e-9, "{name} {} is on an object", cp.id);
+                assert!(
+                    (s.scene().surface_height_m(x, y) - z).abs() < 1e-9,
+                    "{name} {} is on an object",
+                    cp.id
+                );
                 assert!(s.scene().clearance_m(x, y) >= 3.0);
                 // back from the CRS to ENU
-                let (lat, lon) = s.crs().unproject(cp.easting_m, cp.northing_m).unwrap_or_else(|e| panic!("{e}"));
-                let g = crate::geodesy::Geodetic { lat_rad: lat, lon_rad: lon, h_m: cp.h_m };
+                let (lat, lon) = s
+                    .crs()
+                    .unproject(cp.easting_m, cp.northing_m)
+                    .unwrap_or_else(|e| panic!("{e}"));
+                let g = crate::geodesy::Geodetic {
+                    lat_rad: lat,
+                    lon_rad: lon,
+                    h_m: cp.h_m,
+                };
                 let back = s.frame().from_ecef(s.crs().ellipsoid().to_ecef(g));
-                assert!((back - Vec3::new(x, y, z)).norm() < 1e-4, "{name} {}: {back:?}", cp.id);
+                assert!(
+                    (back - Vec3::new(x, y, z)).norm() < 1e-4,
+                    "{name} {}: {back:?}",
+                    cp.id
+                );
             }
         }
     }

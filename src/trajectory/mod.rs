@@ -76,7 +76,11 @@ pub enum TrajectoryError {
     #[error("trajectory has {0} records; at least 2 are needed")]
     TooFewRecords(usize),
     #[error("trajectory record {index}: time {time_s} s does not increase from {previous_s} s")]
-    TimeNotIncreasing { index: usize, time_s: f64, previous_s: f64 },
+    TimeNotIncreasing {
+        index: usize,
+        time_s: f64,
+        previous_s: f64,
+    },
     #[error("trajectory record {index}: non-finite or out-of-range value")]
     BadValue { index: usize },
 }
@@ -129,9 +133,17 @@ impl Trajectory {
         let mut body_to_ecef = Vec::with_capacity(samples.len());
         let mut down_ecef = Vec::with_capacity(samples.len());
         for (index, s) in samples.iter().enumerate() {
-            let finite = [s.time_s, s.lat_rad, s.lon_rad, s.h_m, s.roll_rad, s.pitch_rad, s.heading_rad]
-                .iter()
-                .all(|v| v.is_finite());
+            let finite = [
+                s.time_s,
+                s.lat_rad,
+                s.lon_rad,
+                s.h_m,
+                s.roll_rad,
+                s.pitch_rad,
+                s.heading_rad,
+            ]
+            .iter()
+            .all(|v| v.is_finite());
             if !finite || s.lat_rad.abs() > std::f64::consts::FRAC_PI_2 {
                 return Err(TrajectoryError::BadValue { index });
             }
@@ -142,7 +154,11 @@ impl Trajectory {
                     previous_s: samples[index - 1].time_s,
                 });
             }
-            let Ecef(p) = WGS84.to_ecef(Geodetic { lat_rad: s.lat_rad, lon_rad: s.lon_rad, h_m: s.h_m });
+            let Ecef(p) = WGS84.to_ecef(Geodetic {
+                lat_rad: s.lat_rad,
+                lon_rad: s.lon_rad,
+                h_m: s.h_m,
+            });
             position_ecef_m.push(p);
             let body_to_ned = Mat3::from_euler_zyx(s.roll_rad, s.pitch_rad, s.heading_rad);
             let ned = ned_to_ecef(s.lat_rad, s.lon_rad);
@@ -157,10 +173,20 @@ impl Trajectory {
             let k = Mat3::skew(w);
             interval_skew.push((k, k * k, w.dot(w)));
             if samples[i + 1].time_s - samples[i].time_s > MAX_GAP_S {
-                gaps.push(Gap { start_s: samples[i].time_s, end_s: samples[i + 1].time_s });
+                gaps.push(Gap {
+                    start_s: samples[i].time_s,
+                    end_s: samples[i + 1].time_s,
+                });
             }
         }
-        Ok(Trajectory { samples, position_ecef_m, body_to_ecef, down_ecef, interval_skew, gaps })
+        Ok(Trajectory {
+            samples,
+            position_ecef_m,
+            body_to_ecef,
+            down_ecef,
+            interval_skew,
+            gaps,
+        })
     }
 
     pub fn samples(&self) -> &[TrajectorySample] {
@@ -187,10 +213,9 @@ impl Trajectory {
     pub fn mean_lat_lon_deg(&self) -> (f64, f64) {
         let n = self.samples.len() as f64;
         let lat = self.samples.iter().map(|s| s.lat_rad).sum::<f64>() / n;
-        let (sx, cx) = self
-            .samples
-            .iter()
-            .fold((0.0, 0.0), |(a, b), s| (a + s.lon_rad.sin(), b + s.lon_rad.cos()));
+        let (sx, cx) = self.samples.iter().fold((0.0, 0.0), |(a, b), s| {
+            (a + s.lon_rad.sin(), b + s.lon_rad.cos())
+        });
         (lat.to_degrees(), sx.atan2(cx).to_degrees())
     }
 
@@ -213,14 +238,23 @@ impl Trajectory {
         if dt > MAX_GAP_S {
             // a time exactly on a record bounding the gap is still a record
             if time_s == t0 {
-                return Lookup::Inside { index, fraction: 0.0 };
+                return Lookup::Inside {
+                    index,
+                    fraction: 0.0,
+                };
             }
             if time_s == t1 {
-                return Lookup::Inside { index, fraction: 1.0 };
+                return Lookup::Inside {
+                    index,
+                    fraction: 1.0,
+                };
             }
             return Lookup::InGap;
         }
-        Lookup::Inside { index, fraction: (time_s - t0) / dt }
+        Lookup::Inside {
+            index,
+            fraction: (time_s - t0) / dt,
+        }
     }
 
     /// The interpolated pose in interval `index` at `fraction` (see the module docs).
@@ -234,7 +268,10 @@ impl Trajectory {
         let a = f * (1.0 - f2 * angle2 / 6.0);
         let b = f2 * (0.5 - f2 * angle2 / 24.0);
         let e = Mat3::IDENTITY + k.scale(a) + k2.scale(b);
-        Pose { position_ecef_m: p0 + (p1 - p0) * f, body_to_ecef: self.body_to_ecef[index] * e }
+        Pose {
+            position_ecef_m: p0 + (p1 - p0) * f,
+            body_to_ecef: self.body_to_ecef[index] * e,
+        }
     }
 
     /// The local down direction (ECEF unit vector) at record `index`.
@@ -253,7 +290,10 @@ impl Trajectory {
 
     /// A cursor for lookups at non-decreasing times: O(1) per lookup.
     pub fn cursor(&self) -> Cursor<'_> {
-        Cursor { trajectory: self, index: 0 }
+        Cursor {
+            trajectory: self,
+            index: 0,
+        }
     }
 }
 
@@ -270,7 +310,10 @@ impl Cursor<'_> {
         let i = self.index;
         let last = s.len() - 2;
         // intervals are half-open [t_i, t_i+1), but for the last, as in `Trajectory::lookup`
-        let inside = |j: usize| time_s >= s[j].time_s && (time_s < s[j + 1].time_s || j == last && time_s == s[j + 1].time_s);
+        let inside = |j: usize| {
+            time_s >= s[j].time_s
+                && (time_s < s[j + 1].time_s || j == last && time_s == s[j + 1].time_s)
+        };
         if inside(i) {
             return self.trajectory.classify(i, time_s);
         }
@@ -304,7 +347,9 @@ mod tests {
 
     /// Heading of an interpolated pose, from `R_n_b = R_e_n^T R_e_b`.
     fn heading_deg(t: &Trajectory, time_s: f64) -> f64 {
-        let pose = t.pose(time_s).unwrap_or_else(|l| panic!("no pose at {time_s}: {l:?}"));
+        let pose = t
+            .pose(time_s)
+            .unwrap_or_else(|l| panic!("no pose at {time_s}: {l:?}"));
         let s = t.samples()[0];
         let body_to_ned = ned_to_ecef(s.lat_rad, s.lon_rad).transpose() * pose.body_to_ecef;
         body_to_ned.m[1][0].atan2(body_to_ned.m[0][0]).to_degrees()
@@ -312,11 +357,15 @@ mod tests {
 
     #[test]
     fn a_heading_crossing_180_degrees_interpolates_along_the_short_arc() {
-        let t = Trajectory::new(vec![level(0.0, 179.9), level(0.005, -179.9)]).unwrap_or_else(|e| panic!("{e}"));
+        let t = Trajectory::new(vec![level(0.0, 179.9), level(0.005, -179.9)])
+            .unwrap_or_else(|e| panic!("{e}"));
         let mid = heading_deg(&t, 0.0025);
         assert!((mid.abs() - 180.0).abs() < 1e-10, "mid heading {mid}");
         let quarter = heading_deg(&t, 0.00125);
-        assert!((quarter - 179.95).abs() < 1e-10, "quarter heading {quarter}");
+        assert!(
+            (quarter - 179.95).abs() < 1e-10,
+            "quarter heading {quarter}"
+        );
     }
 
     #[test]
@@ -333,7 +382,8 @@ mod tests {
         b.roll_rad = 0.02;
         let t = Trajectory::new(vec![a, b]).unwrap_or_else(|e| panic!("{e}"));
         let pose = t.pose(10.002).unwrap_or_else(|l| panic!("{l:?}"));
-        let expect = ned_to_ecef(a.lat_rad, a.lon_rad) * Mat3::from_euler_zyx(0.014, 0.0, 30f64.to_radians());
+        let expect = ned_to_ecef(a.lat_rad, a.lon_rad)
+            * Mat3::from_euler_zyx(0.014, 0.0, 30f64.to_radians());
         let worst = pose
             .body_to_ecef
             .m
@@ -347,22 +397,39 @@ mod tests {
 
     #[test]
     fn times_outside_and_in_gaps_have_no_pose() {
-        let t = Trajectory::new(vec![level(0.0, 0.0), level(0.005, 0.0), level(0.5, 0.0), level(0.505, 0.0)])
-            .unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(t.gaps(), &[Gap { start_s: 0.005, end_s: 0.5 }]);
+        let t = Trajectory::new(vec![
+            level(0.0, 0.0),
+            level(0.005, 0.0),
+            level(0.5, 0.0),
+            level(0.505, 0.0),
+        ])
+        .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(
+            t.gaps(),
+            &[Gap {
+                start_s: 0.005,
+                end_s: 0.5
+            }]
+        );
         assert_eq!(t.lookup(-0.001), Lookup::Outside);
         assert_eq!(t.lookup(0.506), Lookup::Outside);
         assert_eq!(t.lookup(0.2), Lookup::InGap);
         assert!(matches!(t.lookup(0.502), Lookup::Inside { index: 2, .. }));
-        assert!(matches!(t.lookup(0.505), Lookup::Inside { index: 2, fraction } if fraction == 1.0));
+        assert!(
+            matches!(t.lookup(0.505), Lookup::Inside { index: 2, fraction } if fraction == 1.0)
+        );
     }
 
     #[test]
     fn cursor_agrees_with_binary_search_on_sequential_and_jumping_times() {
-        let samples: Vec<_> = (0..1000).map(|i| level(i as f64 * 0.005, i as f64 * 0.1)).collect();
+        let samples: Vec<_> = (0..1000)
+            .map(|i| level(i as f64 * 0.005, i as f64 * 0.1))
+            .collect();
         let t = Trajectory::new(samples).unwrap_or_else(|e| panic!("{e}"));
         let mut c = t.cursor();
-        let times = (0..20000).map(|k| k as f64 * 0.00025).chain([3.0, 0.1, 4.99, 7.0, 0.0]);
+        let times = (0..20000)
+            .map(|k| k as f64 * 0.00025)
+            .chain([3.0, 0.1, 4.99, 7.0, 0.0]);
         for time_s in times {
             assert_eq!(c.lookup(time_s), t.lookup(time_s), "at {time_s}");
         }
@@ -371,7 +438,13 @@ mod tests {
     #[test]
     fn times_that_do_not_increase_are_refused() {
         let e = Trajectory::new(vec![level(1.0, 0.0), level(1.0, 0.0)]);
-        assert!(matches!(e, Err(TrajectoryError::TimeNotIncreasing { index: 1, .. })));
-        assert_eq!(Trajectory::new(vec![level(1.0, 0.0)]).err(), Some(TrajectoryError::TooFewRecords(1)));
+        assert!(matches!(
+            e,
+            Err(TrajectoryError::TimeNotIncreasing { index: 1, .. })
+        ));
+        assert_eq!(
+            Trajectory::new(vec![level(1.0, 0.0)]).err(),
+            Some(TrajectoryError::TooFewRecords(1))
+        );
     }
 }

@@ -1,0 +1,216 @@
+//! `lidarmill demo`: a simulated flight georeferenced end to end, each result checked against
+//! the simulator's truth.
+//!
+//! 1. simulate the scenario into `DATA/input` (the operator's `sensor.json`, the true
+//!    calibration in `truth.json`);
+//! 2. georeference with the operator's calibration into `DATA/georef-operator`;
+//! 3. georeference with the true calibration into `DATA/georef-true`;
+//! 4. compare every point of both with its true position and print the differences.
+
+use super::compare::{ErrorAccumulator, ErrorStats, compare_las_with_truth};
+use super::georef::{DEFAULT_CHUNK_PULSES, GeorefReport, GeorefRequest, OutputFormat, run_georef};
+use super::simulate::{SimSummary, simulate};
+use super::{PipelineError, Progress};
+use crate::formats::las::LasFlavor;
+use crate::formats::sensor::SensorConfig;
+use crate::geodesy::crs::CrsSpec;
+use crate::sim::Scenario;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Loads a built-in scenario by name or a scenario JSON file.
+pub fn load_scenario(name_or_file: &str) -> Result<Scenario, PipelineError> {
+    if Scenario::builtin(name_or_file).is_ok() || !Path::new(name_or_file).exists() {
+        return Scenario::builtin(name_or_file).map_err(|e| PipelineError::Input {
+            file: name_or_file.to_string(),
+            message: format!(
+                "{e} (built-in scenarios: {})",
+                crate::sim::scenario::BUILTIN_NAMES.join(", ")
+            ),
+        });
+    }
+    let text = std::fs::read_to_string(name_or_file).map_err(|source| PipelineError::Io {
+        file: name_or_file.to_string(),
+        source,
+    })?;
+    Scenario::from_json_str(name_or_file, &text).map_err(|e| PipelineError::Input {
+        file: name_or_file.to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// `lidarmill simulate`: a named or file scenario, optionally with another range noise.
+pub fn simulate_named(
+    name_or_file: &str,
+    seed: u64,
+    range_noise_m: Option<f64>,
+    out_dir: &Path,
+    progress: &mut dyn Progress,
+) -> Result<String, PipelineError> {
+    let mut scenario = load_scenario(name_or_file)?;
+    if let Some(sigma_m) = range_noise_m {
+        scenario = scenario.with_range_noise(sigma_m);
+    }
+    let summary = run_simulation(&scenario, seed, out_dir, progress)?;
+    Ok(format!(
+        "simulated {} (seed {}): {} strips, {} pulses, {} trajectory records, EPSG:{} -> {}",
+        summary.scenario,
+        summary.seed,
+        summary.strips.len(),
+        summary.total_pulses,
+        summary.sbet_records,
+        summary.crs_epsg,
+        out_dir.display()
+    ))
+}
+
+fn run_simulation(
+    scenario: &Scenario,
+    seed: u64,
+    out_dir: &Path,
+    progress: &mut dyn Progress,
+) -> Result<SimSummary, PipelineError> {
+    let mut total_set = false;
+    simulate(scenario, seed, out_dir, &mut |done, total| {
+        if !total_set {
+            progress.set_total(total);
+            total_set = true;
+        }
+        progress.advance(done);
+    })
+    .map_err(|e| PipelineError::Input {
+        file: out_dir.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// The strips' `.lmr` files of a simulation, in order.
+fn strip_files(summary_dir: &Path, n: usize) -> Vec<PathBuf> {
+    (1..=n)
+        .map(|i| summary_dir.join(format!("strip_{i}.lmr")))
+        .collect()
+}
+
+/// Georeferences a simulated flight with `sensor` and compares every strip with its truth.
+pub fn georef_and_compare(
+    input: &Path,
+    strips: usize,
+    sensor: SensorConfig,
+    out_dir: &Path,
+    progress: &mut dyn Progress,
+) -> Result<(GeorefReport, ErrorStats), PipelineError> {
+    let req = GeorefRequest {
+        sensor,
+        calibration: None,
+        trajectory_path: input.join("trajectory.sbet"),
+        crs: CrsSpec::Auto,
+        format: OutputFormat::Las,
+        flavor: LasFlavor::Las14Format6,
+        out_dir: out_dir.to_path_buf(),
+        scans: strip_files(input, strips),
+        chunk_pulses: DEFAULT_CHUNK_PULSES,
+    };
+    let report = run_georef(&req, progress)?;
+    let mut acc = ErrorAccumulator::default();
+    for (i, s) in report.strips.iter().enumerate() {
+        let truth = input.join(format!("truth_{}.bin", i + 1));
+        acc.merge(&compare_las_with_truth(
+            Path::new(&s.output),
+            &truth,
+            report.calibration.time_offset_s,
+        )?);
+    }
+    Ok((report, acc.stats()))
+}
+
+fn stats_line(label: &str, s: &ErrorStats) -> String {
+    format!(
+        "  {label:<28} RMSE E {:>9.4} m  N {:>9.4} m  h {:>9.4} m   max 3D {:>9.4} m   ({} points)",
+        s.rmse_easting_m, s.rmse_northing_m, s.rmse_h_m, s.max_3d_m, s.matched
+    )
+}
+
+/// Runs the demo; `bar(label)` makes a progress display for each stage.
+pub fn run_demo(
+    scenario_name: &str,
+    seed: u64,
+    data_dir: &Path,
+    bar: &mut dyn FnMut(&str) -> Box<dyn Progress>,
+) -> Result<String, PipelineError> {
+    let scenario = load_scenario(scenario_name)?;
+    let input = data_dir.join("input");
+    let summary = {
+        let mut p = bar("simulate");
+        run_simulation(&scenario, seed, &input, p.as_mut())?
+    };
+    let operator = SensorConfig::load(&input.join("sensor.json"))?;
+    let truth_path = input.join("truth.json");
+    let truth_text = std::fs::read_to_string(&truth_path).map_err(|source| PipelineError::Io {
+        file: truth_path.display().to_string(),
+        source,
+    })?;
+    let truth_json: serde_json::Value =
+        serde_json::from_str(&truth_text).map_err(|e| PipelineError::Input {
+            file: truth_path.display().to_string(),
+            message: e.to_string(),
+        })?;
+    let true_sensor: SensorConfig = serde_json::from_value(truth_json["calibration"].clone())
+        .map_err(|e| PipelineError::Input {
+            file: format!("{}: calibration", truth_path.display()),
+            message: e.to_string(),
+        })?;
+
+    let n = summary.strips.len();
+    let (op_report, op_stats) = {
+        let mut p = bar("georef (operator)");
+        georef_and_compare(
+            &input,
+            n,
+            operator.clone(),
+            &data_dir.join("georef-operator"),
+            p.as_mut(),
+        )?
+    };
+    let (true_report, true_stats) = {
+        let mut p = bar("georef (true)");
+        georef_and_compare(
+            &input,
+            n,
+            true_sensor.clone(),
+            &data_dir.join("georef-true"),
+            p.as_mut(),
+        )?
+    };
+
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\nlidarmill demo: scenario {} (seed {seed}), {} strips, {} pulses, {}",
+        summary.scenario, n, summary.total_pulses, op_report.crs
+    );
+    let b = |s: &SensorConfig| {
+        format!(
+            "roll {:+.4} pitch {:+.4} heading {:+.4} deg",
+            s.boresight_deg.roll, s.boresight_deg.pitch, s.boresight_deg.heading
+        )
+    };
+    let _ = writeln!(out, "  boresight in sensor.json     {}", b(&operator));
+    let _ = writeln!(out, "  true boresight               {}", b(&true_sensor));
+    let _ = writeln!(out, "points against the truth (point minus truth):");
+    let _ = writeln!(out, "{}", stats_line("operator's calibration", &op_stats));
+    let _ = writeln!(out, "{}", stats_line("true calibration", &true_stats));
+    let _ = writeln!(
+        out,
+        "georef throughput: {:.1} M pulses/s (operator run), {:.1} M pulses/s (true run)",
+        op_report.pulses_per_second / 1e6,
+        true_report.pulses_per_second / 1e6
+    );
+    let _ = writeln!(
+        out,
+        "files: {} (inputs), {}, {}",
+        input.display(),
+        data_dir.join("georef-operator").display(),
+        data_dir.join("georef-true").display()
+    );
+    Ok(out)
+}
