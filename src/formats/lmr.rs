@@ -586,14 +586,26 @@ impl PulseReader {
         let text_like = first
             .iter()
             .all(|&b| b >= 0x20 && b != 0x7f || matches!(b, b'\t' | b'\n' | b'\r'));
-        if !text_like || first.starts_with(b"LMRAW") {
+        // the CSV form starts with `#key=value` lines or the column line (after an optional
+        // byte-order mark and blank lines): anything else is a binary file with a bad magic
+        let body = first
+            .strip_prefix(b"\xEF\xBB\xBF".as_slice())
+            .unwrap_or(first);
+        let body: &[u8] = match body.iter().position(|b| !b.is_ascii_whitespace()) {
+            Some(i) => &body[i..],
+            None => &[],
+        };
+        let csv_like =
+            body.is_empty() || body[0] == b'#' || b"time".starts_with(&body[..body.len().min(4)]);
+        if !text_like || !csv_like || first.starts_with(b"LM") {
             let hex: Vec<String> = first.iter().map(|b| format!("{b:02X}")).collect();
             return Err(invalid(
                 name,
                 Place::byte(0),
                 format!(
                     "magic {} is not LMRAW01\\n (4C 4D 52 41 57 30 31 0A): not a lidarmill raw \
-                     file of version 1",
+                     file of version 1 (nor its CSV form, which starts with #key=value lines or \
+                     the column line)",
                     hex.join(" ")
                 ),
             ));
@@ -1222,6 +1234,17 @@ mod tests {
         let mut bytes = lmr_bytes(&header(), &pulses(3));
         bytes[6] = b'2';
         assert!(error_of(&bytes).contains("byte 0: magic 4C 4D 52 41 57 30 32 0A is not"));
+    }
+
+    #[test]
+    fn a_magic_corrupted_into_printable_text_is_still_a_bad_magic_not_a_csv_error() {
+        // regression: `LMRXW01\n` passed the text test and was reported as a CSV column error
+        let mut bytes = lmr_bytes(&header(), &pulses(3));
+        bytes[3] = b'X';
+        assert!(error_of(&bytes).contains("byte 0: magic 4C 4D 52 58 57 30 31 0A is not"));
+        let mut bytes = lmr_bytes(&header(), &pulses(3));
+        bytes[0..3].copy_from_slice(b"abc");
+        assert!(error_of(&bytes).contains("byte 0: magic"));
     }
 
     #[test]

@@ -1,7 +1,10 @@
 //! Integration tests: one binary, a module per area.
 
+mod cli;
+mod end_to_end;
 mod geodesy_reference;
 mod georef_vectors;
+mod las_output;
 
 use std::path::PathBuf;
 
@@ -40,4 +43,27 @@ pub fn num(row: &std::collections::HashMap<String, String>, key: &str) -> f64 {
     row.get(key)
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| panic!("no number {key} in {row:?}"))
+}
+
+/// A fresh, empty folder for one test under the system's temporary folder.
+pub fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("lidarmill-it-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    dir
+}
+
+/// Simulates a built-in scenario (optionally without range noise) into `dir`.
+pub fn simulate_into(
+    name: &str,
+    range_noise_m: Option<f64>,
+    seed: u64,
+    dir: &std::path::Path,
+) -> lidarmill::pipeline::simulate::SimSummary {
+    let mut scenario = lidarmill::sim::Scenario::builtin(name).unwrap_or_else(|e| panic!("{e}"));
+    if let Some(s) = range_noise_m {
+        scenario = scenario.with_range_noise(s);
+    }
+    lidarmill::pipeline::simulate::simulate(&scenario, seed, dir, &mut |_, _| {})
+        .unwrap_or_else(|e| panic!("{e}"))
 }

@@ -1,0 +1,197 @@
+//! The command line as a user runs it: exit codes, one-line errors naming the file and place,
+//! and the skip counts of georef.json.
+
+use crate::{temp_dir, test_data};
+use lidarmill::formats::sbet::{SbetWriter, read_sbet};
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn lidarmill(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_lidarmill"))
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap_or_else(|| panic!("non-UTF-8 path"))
+}
+
+fn simulate_tiny(dir: &Path) {
+    let o = lidarmill(&[
+        "simulate",
+        "--scenario",
+        "tiny",
+        "--out",
+        p(dir),
+        "--seed",
+        "5",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn simulate_then_georef_succeeds_quietly_and_writes_georef_json() {
+    let dir = temp_dir("cli-ok");
+    let input = dir.join("in");
+    simulate_tiny(&input);
+    let out = dir.join("out");
+    let o = lidarmill(&[
+        "georef",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--trajectory",
+        p(&input.join("trajectory.sbet")),
+        "--out",
+        p(&out),
+        p(&input.join("strip_1.lmr")),
+        p(&input.join("strip_2.lmr")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        stderr(&o),
+        "",
+        "no progress bar when stderr is not a terminal"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("georef.json")).unwrap_or_default())
+            .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(report["strips"].as_array().map(|a| a.len()), Some(2));
+    assert_eq!(report["crs"], "EPSG:32650");
+    assert!(out.join("1.las").exists() && out.join("2.las").exists());
+    assert!(report["pulses_per_second"].as_f64().unwrap_or(0.0) > 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_truncated_sbet_is_rejected_with_its_byte_offset_in_one_line() {
+    let dir = temp_dir("cli-badsbet");
+    let input = dir.join("in");
+    simulate_tiny(&input);
+    let bad = test_data("sbet/badfile.sbet");
+    let o = lidarmill(&[
+        "georef",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--trajectory",
+        p(&bad),
+        "--out",
+        p(&dir.join("out")),
+        p(&input.join("strip_1.lmr")),
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert_eq!(e.trim_end().lines().count(), 1, "{e}");
+    assert!(
+        e.contains("badfile.sbet") && e.contains("271") && e.contains("136"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_scan_with_a_bad_magic_is_rejected_naming_the_file_and_byte_0() {
+    let dir = temp_dir("cli-badlmr");
+    let input = dir.join("in");
+    simulate_tiny(&input);
+    let mut bytes = std::fs::read(input.join("strip_1.lmr")).unwrap_or_default();
+    bytes[3] = b'X';
+    let bad = dir.join("broken.lmr");
+    std::fs::write(&bad, &bytes).unwrap_or_else(|e| panic!("{e}"));
+    let o = lidarmill(&[
+        "georef",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--trajectory",
+        p(&input.join("trajectory.sbet")),
+        "--out",
+        p(&dir.join("out")),
+        p(&bad),
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("broken.lmr") && e.contains("byte 0"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn pulses_in_a_trajectory_gap_or_beyond_its_end_are_counted_not_dropped_silently() {
+    let dir = temp_dir("cli-gap");
+    let input = dir.join("in");
+    simulate_tiny(&input);
+    let records = read_sbet(&input.join("trajectory.sbet")).unwrap_or_else(|e| panic!("{e}"));
+    let strip1: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(input.join("truth.json")).unwrap_or_default(),
+    )
+    .unwrap_or_default();
+    let w = &strip1["strips"][0];
+    let (t0, t1) = (
+        w["file_t_start_s"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("no strip window in {w}")),
+        w["file_t_end_s"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("no strip window in {w}")),
+    );
+    let mid = 0.5 * (t0 + t1);
+    // a 0.5 s hole in the middle of the strip, and nothing after three quarters of it
+    let cut: Vec<_> = records
+        .iter()
+        .filter(|r| !(r.time_s > mid && r.time_s < mid + 0.5) && r.time_s < t0 + 0.75 * (t1 - t0))
+        .copied()
+        .collect();
+    let holed = dir.join("holed.sbet");
+    let mut wtr = SbetWriter::create(&holed).unwrap_or_else(|e| panic!("{e}"));
+    wtr.write(&cut).unwrap_or_else(|e| panic!("{e}"));
+    wtr.finish().unwrap_or_else(|e| panic!("{e}"));
+    let out = dir.join("out");
+    let o = lidarmill(&[
+        "georef",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--trajectory",
+        p(&holed),
+        "--out",
+        p(&out),
+        p(&input.join("strip_1.lmr")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("georef.json")).unwrap_or_default())
+            .unwrap_or_else(|e| panic!("{e}"));
+    let s = &report["strips"][0];
+    let skipped = &s["pulses_skipped"];
+    let gap = skipped["in_trajectory_gap"].as_u64().unwrap_or(0);
+    let outside = skipped["outside_trajectory"].as_u64().unwrap_or(0);
+    let no_return = skipped["no_return"].as_u64().unwrap_or(0);
+    let read = s["pulses_read"].as_u64().unwrap_or(0);
+    let written = s["points_written"].as_u64().unwrap_or(0);
+    // the tiny scanner fires 5000 pulses a second
+    assert!((2000..=2600).contains(&gap), "0.5 s gap: {gap} pulses");
+    assert!(outside > 5000, "{outside} pulses beyond the trajectory");
+    assert_eq!(
+        read,
+        written + gap + outside + no_return + skipped["projection_failed"].as_u64().unwrap_or(0)
+    );
+    assert_eq!(
+        report["trajectory"]["gaps"].as_array().map(|g| g.len()),
+        Some(1)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn an_unknown_scenario_names_the_built_in_ones() {
+    let dir = temp_dir("cli-scenario");
+    let o = lidarmill(&["simulate", "--scenario", "mars-9000", "--out", p(&dir)]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("mars-9000") && e.contains("mars-3000") && e.contains("tiny"),
+        "{e}"
+    );
+}
