@@ -314,18 +314,26 @@ impl Crs {
     pub fn project_ecef_in_place(&self, points: &mut [(f64, f64, f64)]) -> u64 {
         let mut failed = 0;
         if let Some(tm) = &self.tmerc {
-            for p in points.iter_mut() {
-                match tm.from_ecef(crate::linalg::Vec3::new(p.0, p.1, p.2)) {
-                    Some(v) => *p = v,
-                    None => match self
-                        .project_ecef_general(Ecef(crate::linalg::Vec3::new(p.0, p.1, p.2)))
+            const BLOCK: usize = 256;
+            let mut ok = [false; BLOCK];
+            let mut saved = [(0.0f64, 0.0f64, 0.0f64); BLOCK];
+            for block in points.chunks_mut(BLOCK) {
+                let n = block.len();
+                saved[..n].copy_from_slice(block);
+                tm.project_block(block, &mut ok[..n]);
+                for i in (0..n).filter(|&i| !ok[i]) {
+                    let (x, y, z) = saved[i];
+                    let p = crate::linalg::Vec3::new(x, y, z);
+                    match tm
+                        .from_ecef(p)
+                        .or_else(|| self.project_ecef_general(Ecef(p)))
                     {
-                        Some(v) => *p = v,
+                        Some(v) => block[i] = v,
                         None => {
-                            *p = (f64::NAN, f64::NAN, f64::NAN);
+                            block[i] = (f64::NAN, f64::NAN, f64::NAN);
                             failed += 1;
                         }
-                    },
+                    }
                 }
             }
             return failed;

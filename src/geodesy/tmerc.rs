@@ -91,24 +91,119 @@ impl TransverseMercator {
         self.ellipsoid
     }
 
-    /// ECEF (m) to `(easting_m, northing_m, h_m)`; `None` within 10 km of the poles' axis or
+    /// ECEF (m) to `(easting_m, northing_m, h_m)`; `None` within 10 km of the polar axis or
     /// more than 90 degrees from the central meridian, where the caller falls back to proj4rs.
     #[inline]
     pub fn from_ecef(&self, p: Vec3) -> Option<(f64, f64, f64)> {
-        let Vec3 { x, y, z } = p;
-        let r = (x * x + y * y).sqrt(); // distance from the polar axis
-        if r < 1.0e4 {
+        self.from_ecef_near(p, &mut None)
+    }
+
+    /// [`TransverseMercator::from_ecef`] for a run of nearby points: the two transcendental
+    /// functions of the series, `xi' = atan2(tau', cos lambda)` and `eta' = asinh(q)`, are
+    /// evaluated exactly for the first point (the reference) and, for the points after it, as
+    /// the reference's value plus the difference by the addition formulas
+    /// `atan2(y, x) - xi'_0 = atan((y c0 - x s0) / (x c0 + y s0))` and
+    /// `asinh(q) - asinh(q0) = asinh(q sqrt(1 + q0^2) - q0 sqrt(1 + q^2))`, whose small arguments
+    /// (below 0.01, i.e. within 60 km of the reference) take their odd Taylor series to the 11th
+    /// power, exact to 1e-23. A point further away becomes the new reference.
+    #[inline]
+    pub fn from_ecef_near(
+        &self,
+        p: Vec3,
+        reference: &mut Option<TmReference>,
+    ) -> Option<(f64, f64, f64)> {
+        let g = self.gauss_schreiber_inputs(p.x, p.y, p.z);
+        if !g.valid {
             return None;
         }
+        let (xi_p, eta_p) = match reference.and_then(|r| r.near(&g)) {
+            Some(v) => v,
+            None => exact_xi_eta(&g, reference),
+        };
+        let (e, n) = self.series(&g, xi_p, eta_p);
+        Some((e, n, g.h_m))
+    }
+
+    /// Projects a block of ECEF points in place into `(easting_m, northing_m, h_m)`, in a form
+    /// the compiler vectorises: the same arithmetic as [`TransverseMercator::from_ecef_near`]
+    /// with the block's first point as the reference, over fixed-size lanes. Points the fast
+    /// form cannot take (far from the reference, near the poles or beyond 90 degrees from the
+    /// central meridian) are marked `false` in `ok` for the caller.
+    pub fn project_block(&self, xyz: &mut [(f64, f64, f64)], ok: &mut [bool]) {
+        for (chunk, ok_chunk) in xyz.chunks_mut(LANES).zip(ok.chunks_mut(LANES)) {
+            self.project_lanes(chunk, ok_chunk);
+        }
+    }
+
+    #[inline(always)]
+    fn project_lanes(&self, xyz: &mut [(f64, f64, f64)], ok: &mut [bool]) {
+        let n = xyz.len().min(LANES);
+        // structure of arrays, so that each loop below runs over lanes of f64
+        let (mut xs, mut ys, mut zs) = ([0.0f64; LANES], [0.0f64; LANES], [1.0e7f64; LANES]);
+        for i in 0..n {
+            (xs[i], ys[i], zs[i]) = xyz[i];
+        }
+        let mut h = [0.0f64; LANES];
+        let mut tau_c = [0.0f64; LANES];
+        let mut cos_l = [0.0f64; LANES];
+        let mut q = [0.0f64; LANES];
+        let mut cosh_eta = [0.0f64; LANES];
+        let mut inv_rr = [0.0f64; LANES];
+        let mut valid = [false; LANES];
+        for i in 0..LANES {
+            let g = self.gauss_schreiber_inputs(xs[i], ys[i], zs[i]);
+            h[i] = g.h_m;
+            tau_c[i] = g.tau_c;
+            cos_l[i] = g.cos_l;
+            q[i] = g.q;
+            cosh_eta[i] = g.cosh_eta;
+            inv_rr[i] = g.inv_rr;
+            valid[i] = g.valid;
+        }
+        let lane = |i: usize| GaussSchreiberInputs {
+            h_m: h[i],
+            tau_c: tau_c[i],
+            cos_l: cos_l[i],
+            q: q[i],
+            cosh_eta: cosh_eta[i],
+            inv_rr: inv_rr[i],
+            valid: valid[i],
+        };
+        let Some(first) = (0..n).find(|&i| valid[i]) else {
+            ok[..n].iter_mut().for_each(|o| *o = false);
+            return;
+        };
+        let mut reference = None;
+        exact_xi_eta(&lane(first), &mut reference);
+        let Some(r) = reference else {
+            return;
+        };
+        let mut e = [0.0f64; LANES];
+        let mut nn = [0.0f64; LANES];
+        let mut good = [false; LANES];
+        for i in 0..LANES {
+            let v = lane(i);
+            let (dx, dq) = r.differences(&v);
+            good[i] = dx.abs() < 0.01 && dq.abs() < 0.01 && v.valid;
+            (e[i], nn[i]) = self.series(&v, r.xi0 + atan_small(dx), r.eta0 + asinh_small(dq));
+        }
+        for i in 0..n {
+            xyz[i] = (e[i], nn[i], h[i]);
+            ok[i] = good[i];
+        }
+    }
+
+    /// Everything before the two transcendental functions: height, conformal latitude, and
+    /// the arguments of `xi'` and `eta'`.
+    #[inline(always)]
+    fn gauss_schreiber_inputs(&self, x: f64, y: f64, z: f64) -> GaussSchreiberInputs {
+        let r = (x * x + y * y).sqrt(); // distance from the polar axis
         // longitude from the central meridian
         let inv_r = 1.0 / r;
         let cos_l_abs = x * inv_r;
         let sin_l_abs = y * inv_r;
         let cos_l = cos_l_abs * self.cos_lon0 + sin_l_abs * self.sin_lon0;
         let sin_l = sin_l_abs * self.cos_lon0 - cos_l_abs * self.sin_lon0;
-        if cos_l <= 0.0 {
-            return None;
-        }
         // geodetic latitude (Bowring) and height
         let (sp, cp) = self.ellipsoid.sin_cos_latitude(r, z);
         let h_m = r * cp + z * sp - self.a_m * (1.0 - self.e2 * sp * sp).sqrt();
@@ -132,19 +227,29 @@ impl TransverseMercator {
         let tau = sp * inv_cp;
         // sqrt(1 + tau^2) = 1 / cos phi
         let tau_c = tau * (1.0 + sigma * sigma).sqrt() - sigma * inv_cp.abs();
-        // Gauss-Schreiber coordinates xi', eta'
         let rr = (tau_c * tau_c + cos_l * cos_l).sqrt();
         let inv_rr = 1.0 / rr;
-        let xi_p = tau_c.atan2(cos_l);
         let q = sin_l * inv_rr;
-        let ch1 = (1.0 + q * q).sqrt(); // cosh eta'
-        // asinh(q) = ln(|q| + sqrt(1 + q^2)), sign restored: absolute error ~1e-16
-        let eta_p = (q.abs() + ch1).ln().copysign(q);
+        GaussSchreiberInputs {
+            h_m,
+            tau_c,
+            cos_l,
+            q,
+            cosh_eta: (1.0 + q * q).sqrt(),
+            inv_rr,
+            valid: r >= 1.0e4 && cos_l > 0.0 && cp > 0.0,
+        }
+    }
+
+    /// Krüger's series from `xi'`, `eta'` to easting and northing (m).
+    #[inline(always)]
+    fn series(&self, g: &GaussSchreiberInputs, xi_p: f64, eta_p: f64) -> (f64, f64) {
         // sin/cos(2 xi') and sinh/cosh(2 eta') without more transcendentals
-        let (s1, c1) = (tau_c * inv_rr, cos_l * inv_rr);
+        let (s1, c1) = (g.tau_c * g.inv_rr, g.cos_l * g.inv_rr);
+        let q = g.q;
         let s2x = 2.0 * s1 * c1;
         let c2x = c1 * c1 - s1 * s1;
-        let sh2e = 2.0 * q * ch1;
+        let sh2e = 2.0 * q * g.cosh_eta;
         let ch2e = 1.0 + 2.0 * q * q;
         // Clenshaw: sum_j alpha_j sin(j z) with z = 2 zeta' (complex)
         // cos z = cos 2xi' cosh 2eta' - i sin 2xi' sinh 2eta'; sin z = sin 2xi' cosh 2eta' + i cos 2xi' sinh 2eta'
@@ -162,12 +267,99 @@ impl TransverseMercator {
         let (sr, si) = (s2x * ch2e, c2x * sh2e);
         let xi = xi_p + (b1r * sr - b1i * si);
         let eta = eta_p + (b1r * si + b1i * sr);
-        Some((
+        (
             self.false_easting_m + self.k0_a_m * eta,
             self.false_northing_m + self.k0_a_m * xi,
-            h_m,
-        ))
+        )
     }
+}
+
+/// Points per vector block of [`TransverseMercator::project_block`].
+const LANES: usize = 16;
+
+/// The quantities of one point before `xi'` and `eta'`.
+#[derive(Clone, Copy, Debug, Default)]
+struct GaussSchreiberInputs {
+    h_m: f64,
+    /// tan of the conformal latitude
+    tau_c: f64,
+    /// cos of the longitude from the central meridian
+    cos_l: f64,
+    /// sinh(eta')
+    q: f64,
+    /// cosh(eta')
+    cosh_eta: f64,
+    /// 1 / sqrt(tau'^2 + cos^2 lambda)
+    inv_rr: f64,
+    valid: bool,
+}
+
+/// The reference point of [`TransverseMercator::from_ecef_near`]: its `xi'`, `eta'` and their
+/// sines and cosines (hyperbolic for `eta'`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TmReference {
+    xi0: f64,
+    sin_xi0: f64,
+    cos_xi0: f64,
+    eta0: f64,
+    sinh_eta0: f64,
+    cosh_eta0: f64,
+}
+
+impl TmReference {
+    /// The arguments of the small-angle series for a point: `tan(xi' - xi'_0)` and
+    /// `sinh(eta' - eta'_0)`.
+    #[inline(always)]
+    fn differences(&self, g: &GaussSchreiberInputs) -> (f64, f64) {
+        let dx = (g.tau_c * self.cos_xi0 - g.cos_l * self.sin_xi0)
+            / (g.cos_l * self.cos_xi0 + g.tau_c * self.sin_xi0);
+        let dq = g.q * self.cosh_eta0 - self.sinh_eta0 * g.cosh_eta;
+        (dx, dq)
+    }
+
+    /// `xi'` and `eta'` of a point near the reference, or `None` when it is not near.
+    #[inline(always)]
+    fn near(&self, g: &GaussSchreiberInputs) -> Option<(f64, f64)> {
+        let (dx, dq) = self.differences(g);
+        (dx.abs() < 0.01 && dq.abs() < 0.01)
+            .then(|| (self.xi0 + atan_small(dx), self.eta0 + asinh_small(dq)))
+    }
+}
+
+/// `xi' = atan2(tau', cos lambda)` and `eta' = asinh(q)` exactly, and the point as the new
+/// reference.
+#[inline(never)]
+fn exact_xi_eta(g: &GaussSchreiberInputs, reference: &mut Option<TmReference>) -> (f64, f64) {
+    let xi = g.tau_c.atan2(g.cos_l);
+    // asinh(q) = ln(|q| + sqrt(1 + q^2)), sign restored: absolute error ~1e-16
+    let eta = (g.q.abs() + g.cosh_eta).ln().copysign(g.q);
+    *reference = Some(TmReference {
+        xi0: xi,
+        sin_xi0: g.tau_c * g.inv_rr,
+        cos_xi0: g.cos_l * g.inv_rr,
+        eta0: eta,
+        sinh_eta0: g.q,
+        cosh_eta0: g.cosh_eta,
+    });
+    (xi, eta)
+}
+
+/// `atan(x)` for `|x| < 0.01` by its series to `x^11` (error below 1e-23).
+#[inline]
+fn atan_small(x: f64) -> f64 {
+    let x2 = x * x;
+    x * (1.0
+        - x2 * (1.0 / 3.0 - x2 * (1.0 / 5.0 - x2 * (1.0 / 7.0 - x2 * (1.0 / 9.0 - x2 / 11.0)))))
+}
+
+/// `asinh(x)` for `|x| < 0.01` by its series to `x^11` (error below 1e-23).
+#[inline]
+fn asinh_small(x: f64) -> f64 {
+    let x2 = x * x;
+    x * (1.0
+        - x2 * (1.0 / 6.0
+            - x2 * (3.0 / 40.0
+                - x2 * (15.0 / 336.0 - x2 * (105.0 / 3456.0 - x2 * 945.0 / 42240.0)))))
 }
 
 #[cfg(test)]
@@ -220,6 +412,43 @@ mod tests {
         check(32650, 117.0, false);
         check(32733, 15.0, true);
         check(32601, -177.0, false);
+    }
+
+    #[test]
+    fn a_run_of_nearby_points_projects_as_each_point_alone_does() {
+        let crs = Crs::from_epsg(EpsgCode(32650)).unwrap_or_else(|e| panic!("{e}"));
+        let tm = crs
+            .transverse_mercator()
+            .copied()
+            .unwrap_or_else(|| panic!("no fast path"));
+        let mut reference = None;
+        let mut worst_m: f64 = 0.0;
+        // a swath: 5 km across, 2 km along, heights 0 to 600 m, then a jump to the zone's edge
+        let mut points: Vec<Geodetic> = (0..20_000)
+            .map(|k| {
+                let across = (k % 200) as f64 / 200.0 - 0.5;
+                let along = (k / 200) as f64 / 100.0;
+                Geodetic::from_degrees(
+                    30.5 + along * 0.018,
+                    114.3 + across * 0.052,
+                    (k % 7) as f64 * 100.0,
+                )
+            })
+            .collect();
+        points.push(Geodetic::from_degrees(-10.0, 119.9, 50.0));
+        points.push(Geodetic::from_degrees(-10.0001, 119.9002, 50.0));
+        for g in points {
+            let p = crs.ellipsoid().to_ecef(g).0;
+            let a = tm
+                .from_ecef_near(p, &mut reference)
+                .unwrap_or_else(|| panic!("{g:?}"));
+            let b = tm.from_ecef(p).unwrap_or_else(|| panic!("{g:?}"));
+            worst_m = worst_m
+                .max((a.0 - b.0).abs())
+                .max((a.1 - b.1).abs())
+                .max((a.2 - b.2).abs());
+        }
+        assert!(worst_m < 1e-8, "worst {worst_m} m");
     }
 
     #[test]

@@ -147,6 +147,9 @@ pub fn atan2_approx(y: f64, x: f64) -> f64 {
     r.copysign(y)
 }
 
+/// Points projected together from a buffer on the stack.
+const PROJECT_BLOCK: usize = 256;
+
 /// Pulses per parallel task: large enough to amortise scheduling, small enough to balance.
 const TASK_PULSES: usize = 16 * 1024;
 
@@ -233,22 +236,29 @@ impl<'a> Georeferencer<'a> {
         previous: Option<&Pulse>,
         out: &mut Vec<GeorefPoint>,
     ) -> SkipCounts {
-        self.run_range(pulses, 0..pulses.len(), previous, out)
+        let start = out.len();
+        out.resize(start + pulses.len(), GeorefPoint::default());
+        let (n, skips) = self.run_range(pulses, 0..pulses.len(), previous, &mut out[start..]);
+        out.truncate(start + n);
+        skips
     }
 
-    /// Georeferences `pulses[range]`; the neighbours outside the range still set the scan
-    /// direction and edge flags.
+    /// Georeferences `pulses[range]` into the front of `out` (at least `range.len()` long) and
+    /// returns how many points it wrote; the neighbours outside the range still set the scan
+    /// direction and edge flags. Points are projected in blocks of [`PROJECT_BLOCK`] from a
+    /// buffer on the stack, so nothing is allocated.
     fn run_range(
         &self,
         pulses: &[Pulse],
         range: std::ops::Range<usize>,
         previous: Option<&Pulse>,
-        out: &mut Vec<GeorefPoint>,
-    ) -> SkipCounts {
+        out: &mut [GeorefPoint],
+    ) -> (usize, SkipCounts) {
         let mut skips = SkipCounts::default();
         let mut cursor = self.trajectory.cursor();
-        let start = out.len();
-        let mut xyz: Vec<(f64, f64, f64)> = Vec::with_capacity(range.len());
+        let mut block = [(0.0f64, 0.0f64, 0.0f64); PROJECT_BLOCK];
+        let mut in_block = 0usize;
+        let mut written = 0usize;
         for k in range {
             let pulse = &pulses[k];
             if pulse.flags & FLAG_NO_RETURN != 0 {
@@ -269,7 +279,8 @@ impl<'a> Georeferencer<'a> {
             };
             let pose = self.trajectory.pose_at(index, fraction);
             let (point, beam_ecef) = self.pulse_to_ecef(&pose, pulse);
-            xyz.push((point.0.x, point.0.y, point.0.z));
+            block[in_block] = (point.0.x, point.0.y, point.0.z);
+            in_block += 1;
 
             let down = self.trajectory.down_ecef(index);
             let right = pose.body_to_ecef.col(1);
@@ -291,7 +302,7 @@ impl<'a> Georeferencer<'a> {
                 (Some(p), Some(n)) => (theta - p) * (n - theta) < 0.0,
                 _ => false,
             };
-            out.push(GeorefPoint {
+            out[written + in_block - 1] = GeorefPoint {
                 easting_m: 0.0,
                 northing_m: 0.0,
                 h_m: 0.0,
@@ -302,25 +313,50 @@ impl<'a> Georeferencer<'a> {
                 scan_angle_deg,
                 scan_direction_positive,
                 edge_of_flight_line,
-            });
+            };
+            if in_block == PROJECT_BLOCK {
+                written += self.project_block(
+                    &mut block,
+                    &mut out[written..written + in_block],
+                    &mut skips,
+                );
+                in_block = 0;
+            }
         }
-        let failed = self.crs.project_ecef_in_place(&mut xyz);
-        for (p, v) in out[start..].iter_mut().zip(xyz.iter()) {
+        if in_block > 0 {
+            written += self.project_block(
+                &mut block[..in_block],
+                &mut out[written..written + in_block],
+                &mut skips,
+            );
+        }
+        (written, skips)
+    }
+
+    /// Projects a block of ECEF points into its points; drops (compacts away) the ones that
+    /// cannot be projected and returns how many remain.
+    fn project_block(
+        &self,
+        xyz: &mut [(f64, f64, f64)],
+        points: &mut [GeorefPoint],
+        skips: &mut SkipCounts,
+    ) -> usize {
+        let failed = self.crs.project_ecef_in_place(xyz);
+        for (p, v) in points.iter_mut().zip(xyz.iter()) {
             (p.easting_m, p.northing_m, p.h_m) = *v;
         }
-        if failed > 0 {
-            skips.projection_failed += failed;
-            // drop the points whose projection failed (marked NaN)
-            let mut w = start;
-            for r in start..out.len() {
-                if out[r].easting_m.is_finite() {
-                    out[w] = out[r];
-                    w += 1;
-                }
-            }
-            out.truncate(w);
+        if failed == 0 {
+            return points.len();
         }
-        skips
+        skips.projection_failed += failed;
+        let mut w = 0;
+        for r in 0..points.len() {
+            if points[r].easting_m.is_finite() {
+                points[w] = points[r];
+                w += 1;
+            }
+        }
+        w
     }
 
     /// [`Georeferencer::run_chunk`] in parallel over tasks of 16 k pulses (rayon); the output
@@ -334,22 +370,28 @@ impl<'a> Georeferencer<'a> {
         if pulses.len() <= TASK_PULSES {
             return self.run_chunk(pulses, previous, out);
         }
-        let tasks = pulses.len().div_ceil(TASK_PULSES);
-        let parts: Vec<(Vec<GeorefPoint>, SkipCounts)> = (0..tasks)
-            .into_par_iter()
-            .map(|i| {
-                let range = i * TASK_PULSES..((i + 1) * TASK_PULSES).min(pulses.len());
-                let mut v = Vec::with_capacity(range.len());
-                let skips = self.run_range(pulses, range, previous, &mut v);
-                (v, skips)
+        // each task writes into its own slice of the output, then the slices are compacted
+        let start = out.len();
+        out.resize(start + pulses.len(), GeorefPoint::default());
+        let results: Vec<(usize, SkipCounts)> = out[start..]
+            .par_chunks_mut(TASK_PULSES)
+            .enumerate()
+            .map(|(i, slot)| {
+                let range = i * TASK_PULSES..(i * TASK_PULSES + slot.len());
+                self.run_range(pulses, range, previous, slot)
             })
             .collect();
         let mut skips = SkipCounts::default();
-        out.reserve(pulses.len());
-        for (v, s) in parts {
-            out.extend_from_slice(&v);
+        let mut w = start;
+        for (i, (n, s)) in results.into_iter().enumerate() {
+            let from = start + i * TASK_PULSES;
+            if from != w {
+                out.copy_within(from..from + n, w);
+            }
+            w += n;
             skips += s;
         }
+        out.truncate(w);
         skips
     }
 }
