@@ -73,6 +73,14 @@ pub struct LasOptions {
     pub to_adjusted_gps_time_s: f64,
 }
 
+/// What a finished LAS file holds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LasSummary {
+    pub points: u64,
+    /// `[min, max]` of x, y, z (m) as the header has them, absent for an empty file.
+    pub bounds_m: Option<[[f64; 3]; 2]>,
+}
+
 /// Streams georeferenced points of one strip into a LAS or LAZ file.
 pub struct LasStripWriter {
     writer: Option<las::Writer<BufWriter<File>>>,
@@ -246,18 +254,26 @@ impl LasStripWriter {
     }
 
     /// Closes the file, writes the final header and renames it into place.
-    pub fn finish(mut self) -> Result<u64, LasError> {
+    pub fn finish(mut self) -> Result<LasSummary, LasError> {
+        let mut bounds_m = None;
         if let Some(mut w) = self.writer.take() {
             w.close().map_err(|source| LasError::Las {
                 file: file_name(&self.final_path),
                 source,
             })?;
+            if self.points_written > 0 {
+                let b = w.header().bounds();
+                bounds_m = Some([[b.min.x, b.min.y, b.min.z], [b.max.x, b.max.y, b.max.z]]);
+            }
         }
         std::fs::rename(&self.partial_path, &self.final_path).map_err(|source| LasError::Io {
             file: file_name(&self.final_path),
             source,
         })?;
-        Ok(self.points_written)
+        Ok(LasSummary {
+            points: self.points_written,
+            bounds_m,
+        })
     }
 }
 

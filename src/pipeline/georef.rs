@@ -16,7 +16,7 @@
 use super::{PipelineError, Progress};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{
-    ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter,
+    ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter, LasSummary,
 };
 use crate::formats::lmr::{LMR_MAGIC, LMR_RECORD_BYTES, Pulse, PulseReader, TimeSystem};
 use crate::formats::sbet::SbetReader;
@@ -495,9 +495,8 @@ fn georef_strip(
     let mut skipped = SkipCounts::default();
     let mut pulses_read = 0u64;
     let mut time_span: Option<[f64; 2]> = None;
-    let mut bounds: Option<[[f64; 3]; 2]> = None;
 
-    let result: Result<u64, PipelineError> = std::thread::scope(|scope| {
+    let result: Result<LasSummary, PipelineError> = std::thread::scope(|scope| {
         // reader
         scope.spawn(move || {
             loop {
@@ -523,7 +522,7 @@ fn georef_strip(
         });
         // writer
         let writer_name = out_path.display().to_string();
-        let writer_handle = scope.spawn(move || -> Result<u64, PipelineError> {
+        let writer_handle = scope.spawn(move || -> Result<LasSummary, PipelineError> {
             let mut writer = writer;
             for msg in point_rx {
                 match msg {
@@ -557,16 +556,6 @@ fn georef_strip(
             let mut points = Vec::with_capacity(pulses.len());
             skipped += georeferencer.run_chunk_parallel(&pulses, previous.as_ref(), &mut points);
             previous = pulses.last().copied();
-            for p in &points {
-                let v = [p.easting_m, p.northing_m, p.h_m];
-                bounds = Some(match bounds {
-                    None => [v, v],
-                    Some([lo, hi]) => [
-                        [lo[0].min(v[0]), lo[1].min(v[1]), lo[2].min(v[2])],
-                        [hi[0].max(v[0]), hi[1].max(v[1]), hi[2].max(v[2])],
-                    ],
-                });
-            }
             advance(pulses.len() as u64);
             if point_tx.send(Some(points)).is_err() {
                 break;
@@ -587,16 +576,16 @@ fn georef_strip(
             None => written,
         }
     });
-    let points_written = result?;
+    let las = result?;
     Ok(StripReport {
         input: path.display().to_string(),
         strip: header.strip.clone(),
         output: out_path.display().to_string(),
         point_source_id: source_id,
         pulses_read,
-        points_written,
+        points_written: las.points,
         pulses_skipped: skipped,
-        bounds_m: bounds,
+        bounds_m: las.bounds_m,
         time_span_s: time_span,
         time_system: match header.time_system {
             TimeSystem::GpsSow => "gps_sow".into(),
