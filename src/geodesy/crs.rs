@@ -96,6 +96,7 @@ impl fmt::Display for CrsSpec {
 }
 
 /// A projected CRS, ready to project.
+#[derive(Clone)]
 pub struct Crs {
     epsg: EpsgCode,
     name: String,
@@ -112,14 +113,6 @@ impl fmt::Debug for Crs {
             .field("epsg", &self.epsg)
             .field("name", &self.name)
             .finish()
-    }
-}
-
-impl Clone for Crs {
-    fn clone(&self) -> Self {
-        // Both definitions were built from strings that parsed once; rebuilding cannot fail.
-        Crs::from_epsg(self.epsg)
-            .unwrap_or_else(|_| unreachable!("EPSG:{} parsed before", self.epsg.0))
     }
 }
 

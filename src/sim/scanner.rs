@@ -65,7 +65,7 @@ use super::scene::{Hit, Scene};
 use crate::formats::lmr::{FLAG_NO_RETURN, Pulse};
 use crate::geodesy::crs::Crs;
 use crate::geodesy::{Ecef, LocalEnu};
-use crate::linalg::{Mat3, Vec3};
+use crate::linalg::Vec3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -82,29 +82,9 @@ pub struct ScannerSpec {
     pub max_range_m: f64,
 }
 
-/// A calibration in working units (radians, metres), built from a scenario's degrees.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Calibration {
-    pub boresight_roll_rad: f64,
-    pub boresight_pitch_rad: f64,
-    pub boresight_heading_rad: f64,
-    pub lever_arm_body_m: Vec3,
-    pub range_offset_m: f64,
-    pub scan_angle_scale: f64,
-    pub scan_angle_offset_rad: f64,
-    pub time_offset_s: f64,
-}
-
-impl Calibration {
-    /// `R_b_s = Rz(dh) Ry(dp) Rx(dr)`.
-    pub fn scanner_to_body(&self) -> Mat3 {
-        Mat3::from_euler_zyx(
-            self.boresight_roll_rad,
-            self.boresight_pitch_rad,
-            self.boresight_heading_rad,
-        )
-    }
-}
+/// The calibration in working units (radians, metres): the georeferencing's own type, used
+/// here as plain values.
+pub use crate::georef::Calibration;
 
 /// The true position of a pulse's hit in the output CRS (NaN without return) and the file's
 /// time of the pulse.
@@ -296,6 +276,7 @@ mod tests {
     use super::*;
     use crate::formats::sbet::SbetRecord;
     use crate::geodesy::ned_to_ecef;
+    use crate::linalg::Mat3;
     use crate::sim::flight::wrap_pi;
     use crate::sim::{Scenario, Simulation};
 
