@@ -29,6 +29,7 @@ use std::path::{Path, PathBuf};
 pub mod calibration;
 pub mod las;
 pub mod lmr;
+pub mod records;
 pub mod sbet;
 pub mod sensor;
 pub mod smrmsg;

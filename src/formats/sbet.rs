@@ -21,13 +21,13 @@
 //! outside [-2 pi, 2 pi], or when the times are not strictly increasing.
 
 use std::f64::consts::{FRAC_PI_2, PI};
-use std::fs::File;
-use std::io::{Read, Write};
+use std::io::Write;
 use std::path::Path;
 
-use super::{
-    BlockReader, FormatError, PartialFile, Place, display_name, f64s_from_le, f64s_to_le, io_error,
+use super::records::{
+    F64Record, RecordReader, RecordWriter, f64_array, read_records, write_records_to,
 };
+use super::{FormatError, Place, f64s_from_le, f64s_to_le};
 
 /// Bytes per SBET record: 17 `f64`.
 pub const SBET_RECORD_BYTES: usize = 136;
@@ -166,50 +166,40 @@ impl SbetRecord {
     }
 }
 
-/// The per-record rules, carrying the previous time across chunks.
-#[derive(Default)]
-struct SbetChecker {
-    previous_time_s: Option<f64>,
-}
+impl F64Record for SbetRecord {
+    const FIELDS: usize = SBET_FIELD_COUNT;
+    const FIELD_NAMES: &'static [&'static str] = &SBET_FIELD_NAMES;
 
-impl SbetChecker {
-    fn check(&mut self, file: &str, offset_bytes: u64, r: &SbetRecord) -> Result<(), FormatError> {
-        for (value, field) in r.to_array().into_iter().zip(SBET_FIELD_NAMES) {
-            if !value.is_finite() {
-                return Err(FormatError::NonFinite {
-                    file: file.to_string(),
-                    place: Place::byte_field(offset_bytes, field),
-                    value,
-                });
-            }
-        }
-        if r.lat_rad.abs() > FRAC_PI_2 {
+    fn from_le_slice(bytes: &[u8]) -> Self {
+        Self::from_array(f64_array(bytes))
+    }
+
+    fn append_le(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+
+    fn field(&self, i: usize) -> f64 {
+        self.to_array()[i]
+    }
+
+    /// Latitude within +-pi/2, longitude within +-2 pi.
+    fn check(&self, file: &str, offset_bytes: u64) -> Result<(), FormatError> {
+        if self.lat_rad.abs() > FRAC_PI_2 {
             return Err(FormatError::OutOfRange {
                 file: file.to_string(),
                 place: Place::byte_field(offset_bytes, "lat_rad"),
-                value: r.lat_rad,
+                value: self.lat_rad,
                 allowed: "[-pi/2, pi/2] rad".to_string(),
             });
         }
-        if r.lon_rad.abs() > 2.0 * PI {
+        if self.lon_rad.abs() > 2.0 * PI {
             return Err(FormatError::OutOfRange {
                 file: file.to_string(),
                 place: Place::byte_field(offset_bytes, "lon_rad"),
-                value: r.lon_rad,
+                value: self.lon_rad,
                 allowed: "[-2*pi, 2*pi] rad".to_string(),
             });
         }
-        if let Some(previous_time_s) = self.previous_time_s
-            && r.time_s <= previous_time_s
-        {
-            return Err(FormatError::TimeNotIncreasing {
-                file: file.to_string(),
-                place: Place::byte(offset_bytes),
-                time_s: r.time_s,
-                previous_time_s,
-            });
-        }
-        self.previous_time_s = Some(r.time_s);
         Ok(())
     }
 }
@@ -225,136 +215,20 @@ impl SbetChecker {
 /// }
 /// # Ok::<(), lidarmill::formats::FormatError>(())
 /// ```
-pub struct SbetReader {
-    name: String,
-    blocks: BlockReader,
-    checker: SbetChecker,
-}
+pub type SbetReader = RecordReader<SbetRecord>;
 
-impl SbetReader {
-    /// Opens a file; rejects a size that is not a multiple of 136 bytes before reading.
-    pub fn open(path: &Path) -> Result<Self, FormatError> {
-        let name = display_name(path);
-        let file = File::open(path).map_err(io_error(&name))?;
-        let size_bytes = file.metadata().map_err(io_error(&name))?.len();
-        Self::from_reader(&name, Box::new(file), Some(size_bytes))
-    }
-
-    /// Reads from any stream; `total_bytes` is its size when known (else a partial record is
-    /// found when it is met). `name` is used in messages.
-    pub fn from_reader(
-        name: &str,
-        r: Box<dyn Read + Send>,
-        total_bytes: Option<u64>,
-    ) -> Result<Self, FormatError> {
-        Ok(SbetReader {
-            name: name.to_string(),
-            blocks: BlockReader::new(name, r, SBET_RECORD_BYTES, 0, total_bytes)?,
-            checker: SbetChecker::default(),
-        })
-    }
-
-    pub fn name(&self) -> &str {
-        &self.name
-    }
-
-    /// Number of records, when the size is known.
-    pub fn record_count(&self) -> Option<u64> {
-        self.blocks.record_count
-    }
-
-    /// Clears `out` and fills it with up to `max` checked records (fewer only at the end of the
-    /// file); returns how many, 0 at the end.
-    pub fn read_chunk(
-        &mut self,
-        out: &mut Vec<SbetRecord>,
-        max: usize,
-    ) -> Result<usize, FormatError> {
-        out.clear();
-        while out.len() < max {
-            let (offset_bytes, bytes) = self.blocks.next_block(max - out.len())?;
-            if bytes.is_empty() {
-                break;
-            }
-            let (records, _) = bytes.as_chunks::<SBET_RECORD_BYTES>();
-            for (i, bytes) in records.iter().enumerate() {
-                let record = SbetRecord::from_le_bytes(bytes);
-                let record_offset_bytes = offset_bytes + (i * SBET_RECORD_BYTES) as u64;
-                self.checker
-                    .check(&self.name, record_offset_bytes, &record)?;
-                out.push(record);
-            }
-        }
-        Ok(out.len())
-    }
-}
+/// Writes an SBET file as `<path>.partial`, renamed by `finish`; records are checked with the
+/// reader's rules.
+pub type SbetWriter = RecordWriter<SbetRecord>;
 
 /// Reads and checks a whole SBET file.
 pub fn read_sbet(path: &Path) -> Result<Vec<SbetRecord>, FormatError> {
-    let mut reader = SbetReader::open(path)?;
-    let mut all = Vec::with_capacity(
-        reader
-            .record_count()
-            .and_then(|n| usize::try_from(n).ok())
-            .unwrap_or(0),
-    );
-    let mut chunk = Vec::new();
-    while reader.read_chunk(&mut chunk, 1 << 16)? > 0 {
-        all.extend_from_slice(&chunk);
-    }
-    Ok(all)
-}
-
-/// Writes an SBET file as `<path>.partial`, renamed to `<path>` by [`SbetWriter::finish`].
-/// Records are checked with the reader's rules.
-pub struct SbetWriter {
-    file: PartialFile,
-    checker: SbetChecker,
-    buf: Vec<u8>,
-    records_written: u64,
-}
-
-impl SbetWriter {
-    pub fn create(path: &Path) -> Result<Self, FormatError> {
-        Ok(SbetWriter {
-            file: PartialFile::create(path)?,
-            checker: SbetChecker::default(),
-            buf: Vec::new(),
-            records_written: 0,
-        })
-    }
-
-    /// Checks and appends a block of records, in one write call.
-    pub fn write(&mut self, records: &[SbetRecord]) -> Result<(), FormatError> {
-        self.buf.clear();
-        self.buf.reserve(records.len() * SBET_RECORD_BYTES);
-        for (i, r) in records.iter().enumerate() {
-            let offset_bytes = (self.records_written + i as u64) * SBET_RECORD_BYTES as u64;
-            self.checker.check(&self.file.name, offset_bytes, r)?;
-            self.buf.extend_from_slice(&r.to_le_bytes());
-        }
-        self.file.write_all(&self.buf)?;
-        self.records_written += records.len() as u64;
-        Ok(())
-    }
-
-    /// Syncs and renames the file into place; returns the number of records written.
-    pub fn finish(self) -> Result<u64, FormatError> {
-        self.file.finish()?;
-        Ok(self.records_written)
-    }
+    read_records(path)
 }
 
 /// Encodes records as SBET to any writer, unchecked (for tests and uploads).
-pub fn write_sbet_to<W: Write>(mut w: W, records: &[SbetRecord]) -> std::io::Result<()> {
-    for block in records.chunks(1 << 14) {
-        let mut buf = Vec::with_capacity(block.len() * SBET_RECORD_BYTES);
-        for r in block {
-            buf.extend_from_slice(&r.to_le_bytes());
-        }
-        w.write_all(&buf)?;
-    }
-    w.flush()
+pub fn write_sbet_to<W: Write>(w: W, records: &[SbetRecord]) -> std::io::Result<()> {
+    write_records_to(w, records)
 }
 
 #[cfg(test)]
