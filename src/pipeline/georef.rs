@@ -342,6 +342,7 @@ pub fn run_georef(
 
     // 3. strip by strip
     let mut strips = Vec::with_capacity(req.scans.len());
+    let mut taken_names = std::collections::HashSet::new();
     for (i, path) in req.scans.iter().enumerate() {
         let (span, shift_s, week) = spans[i];
         let window = span.map(|[a, b]| [a + shift_s, b + shift_s]);
@@ -375,6 +376,7 @@ pub fn run_georef(
             req,
             shift_s,
             week,
+            &mut taken_names,
             &mut |n| {
                 done += n;
                 progress.advance(done);
@@ -444,6 +446,7 @@ fn georef_strip(
     req: &GeorefRequest,
     shift_s: f64,
     week: Option<u32>,
+    taken_names: &mut std::collections::HashSet<String>,
     advance: &mut dyn FnMut(u64),
 ) -> Result<StripReport, PipelineError> {
     let started = Instant::now();
@@ -454,7 +457,13 @@ fn georef_strip(
         OutputFormat::Las => "las",
         OutputFormat::Laz => "laz",
     };
-    let out_path = req.out_dir.join(output_name(&header.strip, position, ext));
+    // two inputs with the same strip id must not overwrite each other's output
+    let mut name = output_name(&header.strip, position, ext);
+    if !taken_names.insert(name.clone()) {
+        name = output_name(&format!("{}_{position}", header.strip), position, ext);
+        taken_names.insert(name.clone());
+    }
+    let out_path = req.out_dir.join(name);
     // offsets near the data: the trajectory's first position, rounded to 1 km
     let first = trajectory.samples()[0];
     let g = crate::geodesy::WGS84.to_ecef(crate::geodesy::Geodetic {

@@ -245,3 +245,31 @@ fn an_output_crs_that_needs_a_datum_shift_is_refused_before_anything_is_written(
     assert!(!out.join("1.las").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn two_inputs_with_the_same_strip_id_do_not_overwrite_each_others_output() {
+    let dir = temp_dir("same-strip");
+    let input = dir.join("input");
+    simulate_into("tiny", None, 6, &input);
+    let copy = dir.join("again.lmr");
+    std::fs::copy(input.join("strip_1.lmr"), &copy).unwrap_or_else(|e| panic!("{e}"));
+    let sensor = SensorConfig::load(&input.join("sensor.json")).unwrap_or_else(|e| panic!("{e}"));
+    let req = GeorefRequest {
+        sensor,
+        calibration: None,
+        trajectory_path: input.join("trajectory.sbet"),
+        crs: CrsSpec::Auto,
+        format: OutputFormat::Las,
+        flavor: LasFlavor::Las14Format6,
+        out_dir: dir.join("out"),
+        scans: vec![input.join("strip_1.lmr"), copy],
+        chunk_pulses: 50_000,
+    };
+    let report = run_georef(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
+    assert_ne!(report.strips[0].output, report.strips[1].output);
+    for s in &report.strips {
+        let (header, _) = read_points(&s.output);
+        assert_eq!(header.number_of_points(), s.points_written);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
