@@ -195,3 +195,77 @@ fn an_unknown_scenario_names_the_built_in_ones() {
         "{e}"
     );
 }
+
+#[test]
+fn a_calibration_file_replaces_a_wrong_boresight_and_the_points_come_back_to_the_truth() {
+    let dir = temp_dir("cli-calibration");
+    let input = dir.join("in");
+    let o = lidarmill(&[
+        "simulate",
+        "--scenario",
+        "tiny",
+        "--out",
+        p(&input),
+        "--range-noise-m",
+        "0",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // the operator believes a boresight 0.5 deg off in every angle ...
+    let truth: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(input.join("truth.json")).unwrap_or_default(),
+    )
+    .unwrap_or_default();
+    let true_sensor: lidarmill::formats::sensor::SensorConfig =
+        serde_json::from_value(truth["calibration"].clone()).unwrap_or_else(|e| panic!("{e}"));
+    let mut wrong = true_sensor.clone();
+    wrong.boresight_deg.roll += 0.5;
+    wrong.boresight_deg.pitch -= 0.5;
+    wrong.boresight_deg.heading += 0.5;
+    std::fs::write(dir.join("wrong.json"), wrong.to_json_pretty())
+        .unwrap_or_else(|e| panic!("{e}"));
+    // ... and a calibration file holds the true values
+    let calibration = serde_json::json!({
+        "method": "planes",
+        "boresight_deg": true_sensor.boresight_deg,
+        "lever_arm_m": true_sensor.lever_arm_m,
+        "range_offset_m": true_sensor.range_offset_m,
+    });
+    std::fs::write(dir.join("calibration.json"), calibration.to_string())
+        .unwrap_or_else(|e| panic!("{e}"));
+    let run = |with_calibration: bool, out: &Path| {
+        let sensor = dir.join("wrong.json");
+        let trajectory = input.join("trajectory.sbet");
+        let cal = dir.join("calibration.json");
+        let strip = input.join("strip_1.lmr");
+        let mut a: Vec<&str> = vec![
+            "georef",
+            "--sensor",
+            p(&sensor),
+            "--trajectory",
+            p(&trajectory),
+            "--out",
+            p(out),
+        ];
+        if with_calibration {
+            a.extend(["--calibration", p(&cal)]);
+        }
+        a.push(p(&strip));
+        let o = lidarmill(&a);
+        assert!(o.status.success(), "{}", stderr(&o));
+        lidarmill::pipeline::compare::compare_las_with_truth(
+            &out.join("1.las"),
+            &input.join("truth_1.bin"),
+            0.0,
+        )
+        .unwrap_or_else(|e| panic!("{e}"))
+        .stats()
+    };
+    let before = run(false, &dir.join("wrong"));
+    let after = run(true, &dir.join("right"));
+    assert!(
+        before.max_3d_m > 0.2,
+        "0.5 deg at 60 m is decimetres: {before:?}"
+    );
+    assert!(after.max_3d_m < 0.002, "{after:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
