@@ -9,5 +9,6 @@ pub mod geodesy;
 pub mod georef;
 pub mod linalg;
 pub mod pipeline;
+pub mod report;
 pub mod sim;
 pub mod trajectory;

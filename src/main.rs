@@ -8,6 +8,8 @@ use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::geodesy::crs::CrsSpec;
 use lidarmill::pipeline::Progress;
 use lidarmill::pipeline::georef::{DEFAULT_CHUNK_PULSES, GeorefRequest, OutputFormat, run_georef};
+use lidarmill::pipeline::report::{ReportOptions, ReportRequest, run_report};
+use lidarmill::report::base_qc::BaseQcLimits;
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -73,6 +75,53 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Pulses per streamed chunk.
+        #[arg(long, default_value_t = DEFAULT_CHUNK_PULSES)]
+        chunk_pulses: usize,
+        /// Raw pulse files (.lmr or CSV), one per strip.
+        #[arg(required = true)]
+        scans: Vec<PathBuf>,
+    },
+    /// The accuracy and QC report of a flight: report.json, report.html and PNG plots.
+    Report {
+        #[arg(long)]
+        sensor: PathBuf,
+        #[arg(long)]
+        trajectory: PathBuf,
+        /// SMRMSG trajectory sigmas, used by the error propagation instead of the budget's.
+        #[arg(long)]
+        smrmsg: Option<PathBuf>,
+        /// A calibration.json: the report compares the sensor's values (before) with it (after).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// Check points, CSV `id,x,y,z` in the output CRS.
+        #[arg(long)]
+        checkpoints: Option<PathBuf>,
+        /// Calibration targets, GeoJSON polygons.
+        #[arg(long)]
+        targets: Option<PathBuf>,
+        /// The GNSS base station's RINEX observation file (2.x-4.x, CRINEX, gzip).
+        #[arg(long)]
+        base: Option<PathBuf>,
+        /// Also write <strip>_tpu.las with per-point sigmas as LAS 1.4 extra bytes.
+        #[arg(long)]
+        tpu: bool,
+        /// auto (WGS84 UTM zone of the trajectory) or EPSG:<code> of a projected CRS.
+        #[arg(long, default_value = "auto")]
+        crs: String,
+        /// Grid cell for the overlap and precision measurements (m); automatic by default.
+        #[arg(long)]
+        cell_m: Option<f64>,
+        /// Base logging wanted before and after the trajectory (minutes).
+        #[arg(long, default_value_t = 30.0)]
+        base_margin_min: f64,
+        /// Largest base-to-aircraft distance before a warning (km).
+        #[arg(long, default_value_t = 30.0)]
+        max_baseline_km: f64,
+        /// The check points' own vertical accuracy (m, 1 sigma), for the ASPRS 2023 statement.
+        #[arg(long, default_value_t = 0.0)]
+        checkpoint_sigma_m: f64,
+        #[arg(long)]
+        out: PathBuf,
         #[arg(long, default_value_t = DEFAULT_CHUNK_PULSES)]
         chunk_pulses: usize,
         /// Raw pulse files (.lmr or CSV), one per strip.
@@ -211,9 +260,100 @@ fn georef(cmd: Command) -> Result<()> {
     Ok(())
 }
 
+fn report(cmd: Command) -> Result<()> {
+    let Command::Report {
+        sensor,
+        trajectory,
+        smrmsg,
+        calibration,
+        checkpoints,
+        targets,
+        base,
+        tpu,
+        crs,
+        cell_m,
+        base_margin_min,
+        max_baseline_km,
+        checkpoint_sigma_m,
+        out,
+        chunk_pulses,
+        scans,
+    } = cmd
+    else {
+        bail!("not a report command");
+    };
+    let config = SensorConfig::load(&sensor)?;
+    let calibration = calibration
+        .map(|p| CalibrationFile::load(&p).map(|c| (c, p)))
+        .transpose()?;
+    let crs: CrsSpec = crs.parse().context("--crs")?;
+    let options = ReportOptions {
+        cell_m,
+        checkpoint_sigma_m,
+        base_limits: BaseQcLimits {
+            coverage_margin_s: base_margin_min * 60.0,
+            max_baseline_m: max_baseline_km * 1000.0,
+        },
+        ..ReportOptions::default()
+    };
+    let req = ReportRequest {
+        sensor: config,
+        sensor_path: sensor,
+        calibration,
+        trajectory_path: trajectory,
+        smrmsg_path: smrmsg,
+        checkpoints_path: checkpoints,
+        targets_path: targets,
+        base_path: base,
+        tpu_las: tpu,
+        crs,
+        out_dir: out.clone(),
+        scans,
+        chunk_pulses,
+        options,
+    };
+    let mut bar = Bar::new("report");
+    let r = run_report(&req, &mut bar)?;
+    bar.done();
+    let a = &r.accuracy;
+    println!(
+        "{} strips, {} pulses, {} points; interswath RMSDz {:.1} cm over {} cells{}{}",
+        r.flight.strips.len(),
+        r.flight.pulses,
+        r.flight.points,
+        a.interswath.overall.rms_m * 100.0,
+        a.interswath.overall.count,
+        r.before
+            .as_ref()
+            .map(|b| format!(
+                " (before the calibration {:.1} cm)",
+                b.interswath.overall.rms_m * 100.0
+            ))
+            .unwrap_or_default(),
+        a.checkpoints
+            .as_ref()
+            .map(|c| format!(
+                "; RMSEz {:.1} cm at {} check points",
+                c.rmse_z_m * 100.0,
+                c.used
+            ))
+            .unwrap_or_default()
+    );
+    for w in &r.warnings {
+        println!("warning: {w}");
+    }
+    println!(
+        "report in {:.1} s -> {}",
+        r.seconds,
+        out.join("report.html").display()
+    );
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         c @ Command::Georef { .. } => georef(c),
+        c @ Command::Report { .. } => report(c),
         Command::Simulate {
             scenario,
             out,

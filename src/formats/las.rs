@@ -71,6 +71,44 @@ pub struct LasOptions {
     pub point_source_id: u16,
     /// Added to each point's time to give adjusted standard GPS time (s).
     pub to_adjusted_gps_time_s: f64,
+    /// Append two `f32` extra bytes per point, `sigma_horizontal_m` and `sigma_vertical_m`
+    /// (LAS 1.4 only), described by an extra bytes VLR (user id `LASF_Spec`, record id 4).
+    pub tpu_extra_bytes: bool,
+}
+
+/// Bytes of the two TPU extra fields.
+pub const TPU_EXTRA_BYTES: u16 = 8;
+
+/// One LAS 1.4 extra bytes descriptor (R15 table 24, 192 bytes): an `f32` (data type 9) with
+/// its name and description, no options.
+fn extra_bytes_descriptor(name: &str, description: &str) -> [u8; 192] {
+    let mut d = [0u8; 192];
+    d[2] = 9; // float
+    d[3] = 0; // options: no no_data, min, max, scale or offset
+    let n = name.as_bytes();
+    d[4..4 + n.len().min(32)].copy_from_slice(&n[..n.len().min(32)]);
+    let t = description.as_bytes();
+    d[160..160 + t.len().min(32)].copy_from_slice(&t[..t.len().min(32)]);
+    d
+}
+
+/// The extra bytes VLR of the TPU fields.
+pub fn tpu_extra_bytes_vlr() -> Vlr {
+    let mut data = Vec::with_capacity(384);
+    data.extend_from_slice(&extra_bytes_descriptor(
+        "sigma_horizontal_m",
+        "TPU horizontal 1-sigma (m)",
+    ));
+    data.extend_from_slice(&extra_bytes_descriptor(
+        "sigma_vertical_m",
+        "TPU vertical 1-sigma (m)",
+    ));
+    Vlr {
+        user_id: "LASF_Spec".to_string(),
+        record_id: 4,
+        description: "Extra Bytes Record".to_string(),
+        data,
+    }
 }
 
 /// Streams georeferenced points of one strip into a LAS or LAZ file.
@@ -122,6 +160,10 @@ impl LasStripWriter {
         };
         let mut format = las::point::Format::new(format_number).map_err(las_err)?;
         format.is_compressed = compress;
+        let extra = options.tpu_extra_bytes && options.flavor == LasFlavor::Las14Format6;
+        if extra {
+            format.extra_bytes = TPU_EXTRA_BYTES;
+        }
         let mut builder = Builder::from(version);
         builder.point_format = format;
         builder.system_identifier = "lidarmill".to_string();
@@ -150,6 +192,9 @@ impl LasStripWriter {
                 description: "GeoKeyDirectoryTag".to_string(),
                 data: geotiff_key_directory(options.crs_epsg),
             });
+        }
+        if extra {
+            builder.vlrs.push(tpu_extra_bytes_vlr());
         }
         let mut header = builder.into_header().map_err(las_err)?;
         if options.flavor == LasFlavor::Las14Format6 {
@@ -182,7 +227,19 @@ impl LasStripWriter {
 
     /// Appends points (in acquisition order).
     pub fn write(&mut self, points: &[GeorefPoint]) -> Result<(), LasError> {
+        self.write_with_sigmas(points, None)
+    }
+
+    /// Appends points with their TPU sigmas `[horizontal, vertical]` (m) when the writer was
+    /// created with `tpu_extra_bytes`; `sigmas` must then have one entry per point (missing
+    /// entries are written as NaN).
+    pub fn write_with_sigmas(
+        &mut self,
+        points: &[GeorefPoint],
+        sigmas: Option<&[[f32; 2]]>,
+    ) -> Result<(), LasError> {
         let record_len = self.format.len() as usize;
+        let base_len = record_len - self.format.extra_bytes as usize;
         let slab = self.slab.resize_for(points.len());
         let [ox, oy, oz] = self.options.offset_m;
         let to_int = |v: f64, o: f64| -> Option<i32> {
@@ -191,7 +248,19 @@ impl LasStripWriter {
         };
         let source_id = self.options.point_source_id.to_le_bytes();
         let dt = self.options.to_adjusted_gps_time_s;
-        for (p, rec) in points.iter().zip(slab.chunks_exact_mut(record_len)) {
+        for (k, (p, rec)) in points
+            .iter()
+            .zip(slab.chunks_exact_mut(record_len))
+            .enumerate()
+        {
+            if base_len + 8 <= record_len {
+                let s = sigmas
+                    .and_then(|s| s.get(k))
+                    .copied()
+                    .unwrap_or([f32::NAN; 2]);
+                rec[base_len..base_len + 4].copy_from_slice(&s[0].to_le_bytes());
+                rec[base_len + 4..base_len + 8].copy_from_slice(&s[1].to_le_bytes());
+            }
             let (Some(x), Some(y), Some(z)) = (
                 to_int(p.easting_m, ox),
                 to_int(p.northing_m, oy),

@@ -7,6 +7,7 @@
 //! | [`smrmsg`] | Applanix trajectory accuracy (`.smrmsg`) | headerless, 10 little-endian `f64` per 80-byte record |
 //! | [`sensor`] | sensor configuration (`sensor.json`) | JSON |
 //! | [`calibration`] | calibration result (`calibration.json`) | JSON |
+//! | [`rinex`] | GNSS observations of the base station (RINEX 2-4, CRINEX 1/3, gzip) | text, scanned as a stream |
 //!
 //! Conventions shared by every format here:
 //!
@@ -29,6 +30,7 @@ use std::path::{Path, PathBuf};
 pub mod calibration;
 pub mod las;
 pub mod lmr;
+pub mod rinex;
 pub mod sbet;
 pub mod sensor;
 pub mod smrmsg;

@@ -33,7 +33,7 @@ use std::time::Instant;
 /// Pulses per chunk: 512 k pulses are 16 MiB of records.
 pub const DEFAULT_CHUNK_PULSES: usize = 512 * 1024;
 /// Trajectory kept around each strip's time span (s).
-const WINDOW_MARGIN_S: f64 = 2.0;
+pub const WINDOW_MARGIN_S: f64 = 2.0;
 
 /// Output file format.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -120,7 +120,7 @@ impl From<&SensorConfig> for Calibration {
 
 /// A strip's first and last pulse time (s) and its time system, read cheaply: the first and
 /// last records of a binary file, the whole of a (small) CSV file.
-fn strip_time_span(path: &Path) -> Result<(Option<[f64; 2]>, PulseReaderInfo), PipelineError> {
+pub fn strip_time_span(path: &Path) -> Result<(Option<[f64; 2]>, PulseReaderInfo), PipelineError> {
     let file = path.display().to_string();
     let io = |source| PipelineError::Io {
         file: file.clone(),
@@ -168,14 +168,15 @@ fn strip_time_span(path: &Path) -> Result<(Option<[f64; 2]>, PulseReaderInfo), P
     Ok((span, info))
 }
 
+/// A strip's time system and GPS week, from its header.
 #[derive(Clone, Copy, Debug)]
-struct PulseReaderInfo {
-    time_system: TimeSystem,
-    gps_week: Option<u32>,
+pub struct PulseReaderInfo {
+    pub time_system: TimeSystem,
+    pub gps_week: Option<u32>,
 }
 
 /// Shift (s) that takes a strip's times to GPS seconds of week, and the GPS week.
-fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (f64, Option<u32>) {
+pub fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (f64, Option<u32>) {
     match info.time_system {
         TimeSystem::GpsSow => (0.0, info.gps_week),
         TimeSystem::GpsAdjusted => {
@@ -225,7 +226,7 @@ pub fn read_trajectory_windows(
 
 /// The strip number for `point_source_id`: the header's strip id when it is a number that fits,
 /// else the strip's 1-based position on the command line.
-fn point_source_id(strip: &str, position: usize) -> u16 {
+pub fn point_source_id(strip: &str, position: usize) -> u16 {
     strip
         .trim()
         .parse::<u16>()
@@ -233,7 +234,7 @@ fn point_source_id(strip: &str, position: usize) -> u16 {
 }
 
 /// The output name of a strip: its id, made safe for a file name.
-fn output_name(strip: &str, position: usize, ext: &str) -> String {
+pub fn output_name(strip: &str, position: usize, ext: &str) -> String {
     let clean: String = strip
         .chars()
         .map(|c| {
@@ -248,6 +249,121 @@ fn output_name(strip: &str, position: usize, ext: &str) -> String {
         format!("strip_{position}.{ext}")
     } else {
         format!("{clean}.{ext}")
+    }
+}
+
+/// A strip's time span as written, and how its times become GPS seconds of week.
+#[derive(Clone, Copy, Debug)]
+pub struct StripSpan {
+    /// First and last pulse time in the strip's own time system (s).
+    pub span_s: Option<[f64; 2]>,
+    /// Added to the strip's times to give GPS seconds of week (s).
+    pub shift_s: f64,
+    pub gps_week: Option<u32>,
+}
+
+/// What every job over a flight needs first: the strips' spans, the trajectory around them and
+/// the output CRS.
+#[derive(Clone, Debug)]
+pub struct PreparedFlight {
+    pub spans: Vec<StripSpan>,
+    pub trajectory: Trajectory,
+    pub crs: Crs,
+    pub records_read: u64,
+}
+
+/// Reads the strips' time spans and the trajectory within them, and resolves the CRS.
+pub fn prepare_flight(
+    scans: &[PathBuf],
+    trajectory_path: &Path,
+    crs_spec: CrsSpec,
+    calibration: &Calibration,
+) -> Result<PreparedFlight, PipelineError> {
+    let mut spans = Vec::with_capacity(scans.len());
+    for path in scans {
+        let (span, info) = strip_time_span(path)?;
+        let (shift_s, week) = to_seconds_of_week(info, span.map(|s| s[0]));
+        if info.time_system == TimeSystem::GpsSow && week.is_none() {
+            return Err(PipelineError::Input {
+                file: path.display().to_string(),
+                message: "time_system gps_sow needs gps_week in the header".into(),
+            });
+        }
+        spans.push(StripSpan {
+            span_s: span,
+            shift_s,
+            gps_week: week,
+        });
+    }
+    let windows: Vec<[f64; 2]> = spans
+        .iter()
+        .filter_map(|s| {
+            s.span_s.map(|[a, b]| {
+                [
+                    a + s.shift_s - calibration.time_offset_s.abs(),
+                    b + s.shift_s + calibration.time_offset_s.abs(),
+                ]
+            })
+        })
+        .collect();
+    let traj_file = trajectory_path.display().to_string();
+    let (samples, records_read) = read_trajectory_windows(trajectory_path, &windows)?;
+    if samples.len() < 2 {
+        return Err(PipelineError::Input {
+            file: traj_file,
+            message: format!(
+                "no trajectory records within {WINDOW_MARGIN_S} s of the strips' pulse times ({records_read} records read); is it the flight's trajectory?"
+            ),
+        });
+    }
+    let whole = Trajectory::new(samples).map_err(|e| PipelineError::Input {
+        file: traj_file.clone(),
+        message: e.to_string(),
+    })?;
+    let (mean_lat_deg, mean_lon_deg) = whole.mean_lat_lon_deg();
+    let crs = Crs::resolve(crs_spec, mean_lat_deg, mean_lon_deg).map_err(|source| {
+        PipelineError::Crs {
+            file: traj_file.clone(),
+            source,
+        }
+    })?;
+    Ok(PreparedFlight {
+        spans,
+        trajectory: whole,
+        crs,
+        records_read,
+    })
+}
+
+/// The trajectory of one strip: the records within the margin of its span (seconds of week);
+/// the whole trajectory when none are (then every pulse counts as outside it).
+pub fn strip_trajectory(
+    whole: &Trajectory,
+    span_s: Option<[f64; 2]>,
+    shift_s: f64,
+    calibration: &Calibration,
+    traj_file: &str,
+) -> Result<Trajectory, PipelineError> {
+    let window = span_s.map(|[a, b]| [a + shift_s, b + shift_s]);
+    let strip_samples: Vec<TrajectorySample> = match window {
+        Some([a, b]) => {
+            let pad = WINDOW_MARGIN_S + calibration.time_offset_s.abs();
+            whole
+                .samples()
+                .iter()
+                .filter(|s| s.time_s >= a - pad && s.time_s <= b + pad)
+                .copied()
+                .collect()
+        }
+        None => Vec::new(),
+    };
+    if strip_samples.len() >= 2 {
+        Trajectory::new(strip_samples).map_err(|e| PipelineError::Input {
+            file: traj_file.to_string(),
+            message: e.to_string(),
+        })
+    } else {
+        Ok(whole.clone())
     }
 }
 
@@ -273,55 +389,12 @@ pub fn run_georef(
         source,
     })?;
 
-    // 1. time spans of the strips, in seconds of week
-    let mut spans = Vec::with_capacity(req.scans.len());
-    for path in &req.scans {
-        let (span, info) = strip_time_span(path)?;
-        let (shift_s, week) = to_seconds_of_week(info, span.map(|s| s[0]));
-        if info.time_system == TimeSystem::GpsSow && week.is_none() {
-            return Err(PipelineError::Input {
-                file: path.display().to_string(),
-                message: "time_system gps_sow needs gps_week in the header".into(),
-            });
-        }
-        spans.push((span, shift_s, week));
-    }
-    let windows: Vec<[f64; 2]> = spans
-        .iter()
-        .filter_map(|(s, shift, _)| {
-            s.map(|[a, b]| {
-                [
-                    a + shift - calibration.time_offset_s.abs(),
-                    b + shift + calibration.time_offset_s.abs(),
-                ]
-            })
-        })
-        .collect();
-
-    // 2. the trajectory within those windows
+    let flight = prepare_flight(&req.scans, &req.trajectory_path, req.crs, &calibration)?;
+    let (spans, whole, crs) = (&flight.spans, &flight.trajectory, &flight.crs);
     let traj_file = req.trajectory_path.display().to_string();
-    let (samples, records_read) = read_trajectory_windows(&req.trajectory_path, &windows)?;
-    if samples.len() < 2 {
-        return Err(PipelineError::Input {
-            file: traj_file,
-            message: format!(
-                "no trajectory records within {WINDOW_MARGIN_S} s of the strips' pulse times ({records_read} records read); is it the flight's trajectory?"
-            ),
-        });
-    }
-    let whole = Trajectory::new(samples).map_err(|e| PipelineError::Input {
-        file: traj_file.clone(),
-        message: e.to_string(),
-    })?;
-    let (mean_lat_deg, mean_lon_deg) = whole.mean_lat_lon_deg();
-    let crs =
-        Crs::resolve(req.crs, mean_lat_deg, mean_lon_deg).map_err(|source| PipelineError::Crs {
-            file: traj_file.clone(),
-            source,
-        })?;
     let trajectory_report = TrajectoryReport {
         file: traj_file.clone(),
-        records_read,
+        records_read: flight.records_read,
         records_used: whole.len() as u64,
         start_s: whole.start_s(),
         end_s: whole.end_s(),
@@ -343,35 +416,18 @@ pub fn run_georef(
     // 3. strip by strip
     let mut strips = Vec::with_capacity(req.scans.len());
     for (i, path) in req.scans.iter().enumerate() {
-        let (span, shift_s, week) = spans[i];
-        let window = span.map(|[a, b]| [a + shift_s, b + shift_s]);
-        let strip_samples: Vec<TrajectorySample> = match window {
-            Some([a, b]) => {
-                let pad = WINDOW_MARGIN_S + calibration.time_offset_s.abs();
-                whole
-                    .samples()
-                    .iter()
-                    .filter(|s| s.time_s >= a - pad && s.time_s <= b + pad)
-                    .copied()
-                    .collect()
-            }
-            None => Vec::new(),
-        };
-        let trajectory = if strip_samples.len() >= 2 {
-            Trajectory::new(strip_samples).map_err(|e| PipelineError::Input {
-                file: traj_file.clone(),
-                message: e.to_string(),
-            })?
-        } else {
-            // no overlap with the trajectory: every pulse will be counted as outside it
-            whole.clone()
-        };
+        let StripSpan {
+            span_s: span,
+            shift_s,
+            gps_week: week,
+        } = spans[i];
+        let trajectory = strip_trajectory(whole, span, shift_s, &calibration, &traj_file)?;
         let report = georef_strip(
             path,
             i + 1,
             &trajectory,
             calibration,
-            &crs,
+            crs,
             req,
             shift_s,
             week,
@@ -483,6 +539,7 @@ fn georef_strip(
         to_adjusted_gps_time_s: week
             .map(|w| w as f64 * GPS_WEEK_S - ADJUSTED_GPS_OFFSET_S)
             .unwrap_or(0.0),
+        tpu_extra_bytes: false,
     };
     let writer = LasStripWriter::create(&out_path, options)?;
     let georeferencer = Georeferencer::new(trajectory, calibration, crs);

@@ -6,10 +6,12 @@
 //! - [`simulate`]: a scenario -> the files a flight would deliver, plus the truth.
 //! - [`compare`]: georeferenced points against the simulator's truth.
 //! - [`demo`]: the whole chain on a simulated flight.
+//! - [`report`]: the accuracy and QC report (`report.json`, `report.html`, PNG plots).
 
 pub mod compare;
 pub mod demo;
 pub mod georef;
+pub mod report;
 pub mod simulate;
 
 use crate::formats::FormatError;
