@@ -2,6 +2,7 @@
 
 mod geodesy_reference;
 mod georef_vectors;
+mod report;
 
 use std::path::PathBuf;
 

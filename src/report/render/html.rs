@@ -388,11 +388,18 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
         cm(t.rms_vertical_m),
         cm(t.max_vertical_m)
     );
-    h.push_str(&image(
-        plots,
-        "tpu.png",
-        "Horizontal and vertical sigma against scan angle, per strip (flying height)",
-    ));
+    h.push_str("<div class=\"grid\">");
+    for (file, what) in [
+        ("tpu_horizontal.png", "Horizontal"),
+        ("tpu_vertical.png", "Vertical"),
+    ] {
+        h.push_str(&image(
+            plots,
+            file,
+            &format!("{what} sigma against scan angle, per strip (flying height)"),
+        ));
+    }
+    h.push_str("</div>");
     if !t.las_files.is_empty() {
         h.push_str("<p>Per-point sigmas written as LAS 1.4 extra bytes (sigma_horizontal_m, sigma_vertical_m) into: ");
         h.push_str(
