@@ -214,6 +214,21 @@ pub fn base_qc(
     })
 }
 
+/// A signed duration for people: seconds, minutes, hours or days.
+pub fn duration(seconds: f64) -> String {
+    let a = seconds.abs();
+    let sign = if seconds < 0.0 { "-" } else { "" };
+    if a < 120.0 {
+        format!("{sign}{a:.0} s")
+    } else if a < 7200.0 {
+        format!("{sign}{:.0} min", a / 60.0)
+    } else if a < 172_800.0 {
+        format!("{sign}{:.1} h", a / 3600.0)
+    } else {
+        format!("{sign}{:.0} days", a / 86_400.0)
+    }
+}
+
 impl BaseQc {
     /// Checks the base's logging against the trajectory's span (GPS seconds since 1980-01-06)
     /// and the largest base-to-aircraft distance (m).
@@ -230,8 +245,10 @@ impl BaseQc {
             let covered = before >= limits.coverage_margin_s && after >= limits.coverage_margin_s;
             if !covered {
                 self.warnings.push(format!(
-                    "the base logged {:.0} s before and {:.0} s after the trajectory; survey practice wants {:.0} s each",
-                    before, after, limits.coverage_margin_s
+                    "the base logged {} before and {} after the trajectory; survey practice wants {} each",
+                    duration(before),
+                    duration(after),
+                    duration(limits.coverage_margin_s)
                 ));
             }
             self.coverage = Some(Coverage {

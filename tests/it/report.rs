@@ -175,6 +175,9 @@ fn a_roll_error_gives_the_interswath_rmsdz_the_geometry_predicts_and_calibration
         (meas / pred - 1.0).abs() < 0.10,
         "RMSDz {meas} m, predicted {pred} m"
     );
+    eprintln!(
+        "interswath RMSDz with a {ROLL_ERROR_DEG} deg roll error: {meas:.4} m, geometry predicts {pred:.4} m"
+    );
     assert!(meas > 0.02, "the roll error must show: {meas} m");
 
     // after the calibration: the noise of two plane heights, sigma sqrt(2 / n) for n points a
@@ -184,6 +187,7 @@ fn a_roll_error_gives_the_interswath_rmsdz_the_geometry_predicts_and_calibration
     let cell_m2 = f.report.settings.cell_m.powi(2);
     let mean_density = strips.iter().map(|s| s.density_per_m2).sum::<f64>() / strips.len() as f64;
     let noise = 0.95 * RANGE_NOISE_M * (2.0 / (mean_density * cell_m2)).sqrt();
+    eprintln!("interswath RMSDz after calibration: {after:.4} m, noise level {noise:.4} m");
     assert!(
         after > 0.6 * noise && after < 1.4 * noise,
         "after calibration RMSDz {after} m, noise level {noise} m"
@@ -220,6 +224,10 @@ fn check_points_give_the_rmsez_the_range_noise_predicts() {
         c.rmse_z_m > 0.6 * predicted && c.rmse_z_m < 1.5 * predicted,
         "RMSEz {} m, predicted {predicted} m",
         c.rmse_z_m
+    );
+    eprintln!(
+        "RMSEz {:.4} m at {} check points, range noise predicts {predicted:.4} m",
+        c.rmse_z_m, c.used
     );
     assert!((c.nva_95_m - 1.96 * c.rmse_z_m).abs() < 1e-12);
     assert_eq!(c.asprs_2023.enough_check_points, c.used >= 30);
@@ -389,6 +397,13 @@ fn tpu_sigmas_agree_with_a_monte_carlo_run_of_the_simulator_within_10_percent() 
             }
             let (mc_h, mc_v) = ((b[0] / b[4]).sqrt(), (b[1] / b[4]).sqrt());
             let (tpu_h, tpu_v) = ((b[2] / b[4]).sqrt(), (b[3] / b[4]).sqrt());
+            eprintln!(
+                "strip {} |scan| {}-{} deg, {} pulses: Monte Carlo h {mc_h:.4} v {mc_v:.4} m, TPU h {tpu_h:.4} v {tpu_v:.4} m",
+                strip + 1,
+                k * 10,
+                k * 10 + 10,
+                b[4]
+            );
             assert!(
                 (mc_h / tpu_h - 1.0).abs() < 0.10 && (mc_v / tpu_v - 1.0).abs() < 0.10,
                 "strip {strip}, {}-{} deg ({} points): MC {mc_h:.4}/{mc_v:.4} m, TPU {tpu_h:.4}/{tpu_v:.4} m",

@@ -150,7 +150,7 @@ fn accuracy_section(
     if let Some(c) = &a.checkpoints {
         let _ = write!(
             h,
-            "<h3>Absolute accuracy against check points{label}</h3>\
+            "<h3 id=\"checkpoints{label}\">Absolute accuracy against check points{label}</h3>\
              <p>dz = lidar surface (local plane of nearby points) minus check point height. {} check points, {} used.</p>\
              <table><tr><th>RMSEz (cm)</th><th>mean (cm)</th><th>std (cm)</th><th>max |dz| (cm)</th><th>NVA 95 % = 1.96 &times; RMSEz (cm), ASPRS 2014 / NSSDA</th></tr>\
              <tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr></table>\
@@ -220,7 +220,7 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
     let f = &r.flight;
     let _ = write!(
         h,
-        "<h2>1. Flight summary</h2><p>{} pulses, {} points; trajectory {} records used of {} read, {:.1} s to {:.1} s, {} gap(s).</p>\
+        "<h2 id=\"flight\">1. Flight summary</h2><p>{} pulses, {} points; trajectory {} records used of {} read, {:.1} s to {:.1} s, {} gap(s).</p>\
          <table><tr><th>strip</th><th>direction</th><th>heading (&deg;)</th><th>length (m)</th><th>time span (s)</th><th>duration (s)</th><th>flying height above ground (m)</th><th>swath width (m)</th><th>points</th><th>density (/m&sup2;)</th><th>no return</th><th>outside trajectory</th><th>in gap</th><th>not projectable</th></tr>",
         f.pulses,
         f.points,
@@ -271,7 +271,7 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
         h.push_str("</table>");
     }
     // 2-4. accuracy
-    h.push_str("<h2>2&ndash;4. Accuracy of the delivered points</h2>");
+    h.push_str("<h2 id=\"accuracy\">2&ndash;4. Accuracy of the delivered points</h2>");
     let _ = write!(
         h,
         "<p>Georeferenced with {}.</p>",
@@ -282,7 +282,7 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
     if let (Some(c), Some(before)) = (&r.calibration, &r.before) {
         let _ = write!(
             h,
-            "<h2>5. Calibration evidence</h2><p>Calibration file {}: before = the sensor's own values, after = the calibration.</p>\
+            "<h2 id=\"calibration\">5. Calibration evidence</h2><p>Calibration file {}: before = the sensor's own values, after = the calibration.</p>\
              <table><tr><th>metric</th><th>before</th><th>after</th><th>unit</th></tr>",
             escape(&c.file)
         );
@@ -379,7 +379,7 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
     let t = &r.tpu;
     let _ = write!(
         h,
-        "<h2>6. Propagated uncertainty (TPU)</h2><p>The {} propagated through the lidar equation by its Jacobian, every {} pulse(s): {} points, RMS horizontal sigma {} cm (max {}), RMS vertical sigma {} cm (max {}).</p>",
+        "<h2 id=\"tpu\">6. Propagated uncertainty (TPU)</h2><p>The {} propagated through the lidar equation by its Jacobian, every {} pulse(s): {} points, RMS horizontal sigma {} cm (max {}), RMS vertical sigma {} cm (max {}).</p>",
         escape(&t.source),
         t.sampled_every,
         t.points,
@@ -424,7 +424,7 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
             .unwrap_or_else(|| "&ndash;".into());
         let _ = write!(
             h,
-            "<h2>7. GNSS base station</h2><table>\
+            "<h2 id=\"base\">7. GNSS base station</h2><table>\
              <tr><td>file</td><td>{}</td></tr><tr><td>RINEX version</td><td>{:.2}{}{}</td></tr>\
              <tr><td>marker</td><td>{} {}</td></tr><tr><td>receiver</td><td>{} {}</td></tr>\
              <tr><td>antenna</td><td>{} (height {} m)</td></tr><tr><td>approx. position XYZ (m)</td><td>{}</td></tr>\
