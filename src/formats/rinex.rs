@@ -882,6 +882,32 @@ BASE2                                                       MARKER NAME
     }
 
     #[test]
+    fn a_rinex_4_file_reads_like_rinex_3() {
+        let text =
+            "     4.01           OBSERVATION DATA    M                   RINEX VERSION / TYPE
+BASE4                                                       MARKER NAME
+  4000000.0000  1000000.0000  4800000.0000                  APPROX POSITION XYZ
+G    2 C1C L1C                                              SYS / # / OBS TYPES
+                                                            END OF HEADER
+> 2024 05 06 07 08  9.0000000  0  2
+G01  20000000.000 100000000.000
+G02  21000000.000 110000000.000
+> 2024 05 06 07 08 10.0000000  0  1
+G01  20000000.000 100000000.000
+";
+        let reader: Box<dyn BufRead + Send> =
+            Box::new(std::io::Cursor::new(text.as_bytes().to_vec()));
+        let mut s = RinexScanner::from_reader("b.rnx", reader).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(s.header().version, 4.01);
+        assert_eq!(s.header().marker_name, "BASE4");
+        let mut counts = Vec::new();
+        while let Some(e) = s.next_epoch().unwrap_or_else(|e| panic!("{e}")) {
+            counts.push(e.count);
+        }
+        assert_eq!(counts, [2, 1]);
+    }
+
+    #[test]
     fn random_garbage_never_panics() {
         let mut state = 12345u64;
         for _ in 0..200 {

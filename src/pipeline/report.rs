@@ -465,6 +465,22 @@ fn target_measure(t: &TargetPolygon, a: &[[f64; 3]], b: &[[f64; 3]]) -> TargetMe
         if let (Some(pa), Some(pb)) = (apex_of_points(a), apex_of_points(b)) {
             m.apex_shift_m = Some((pa[0] - pb[0]).hypot(pa[1] - pb[1]));
         }
+    } else if t.kind == "flat_surface" {
+        let c = t.centre_m();
+        let fit = |pts: &[[f64; 3]]| {
+            let mut m = crate::report::surface::PlaneMoments::default();
+            for p in pts {
+                m.add(p[0] - c[0], p[1] - c[1], p[2]);
+            }
+            m.fit()
+        };
+        if let (Some(fa), Some(fb)) = (fit(a), fit(b)) {
+            // the angle between the planes' normals (-gx, -gy, 1)
+            let na = crate::linalg::Vec3::new(-fa.gradient[0], -fa.gradient[1], 1.0).normalized();
+            let nb = crate::linalg::Vec3::new(-fb.gradient[0], -fb.gradient[1], 1.0).normalized();
+            m.tilt_difference_deg = Some(na.cross(nb).norm().atan2(na.dot(nb)).to_degrees());
+            m.height_offset_m = Some(fa.z0_m - fb.z0_m);
+        }
     } else if t.kind == "gable_roof" {
         let ra = ridge_of_profile(&profile(t, a));
         let rb = ridge_of_profile(&profile(t, b));
@@ -965,6 +981,19 @@ pub fn run_report(
                         before: x * 100.0,
                         after: y * 100.0,
                         unit: "cm".into(),
+                    });
+                }
+                if let (Some(x), Some(y)) =
+                    (before_m.tilt_difference_deg, after_m.tilt_difference_deg)
+                {
+                    comparison.push(Comparison {
+                        metric: format!(
+                            "{} tilt between strips {} / {}",
+                            target.id, ids[a], ids[bb]
+                        ),
+                        before: x,
+                        after: y,
+                        unit: "deg".into(),
                     });
                 }
                 if let (Some(x), Some(y)) = (before_m.apex_shift_m, after_m.apex_shift_m) {

@@ -47,7 +47,7 @@
 //! - `before`: with a calibration, the same object as `accuracy` for the sensor's own values.
 //! - `calibration`: with a calibration: `file`, `values` (the calibration.json as read),
 //!   `comparison[]` {`metric`, `before`, `after`, `unit`}, `targets[]` {`id`, `kind`, `strips`,
-//!   `before`/`after` {`ridge_offset_m` or `apex_shift_m`, `points` [a, b]}, `plot`},
+//!   `before`/`after` {`ridge_offset_m` (gable roof), `apex_shift_m` (pyramid), `tilt_difference_deg` and `height_offset_m` (flat surface), `points` [a, b]}, `plot`},
 //!   `target_measurements` (the estimator's, as it wrote them, when present).
 //! - `tpu`: `sigmas` (the inputs' one-sigma values, radians and metres), `source`, `sampled_every`
 //!   (pulses), `points`, `rms_horizontal_m`, `rms_vertical_m`, `max_horizontal_m`,
@@ -197,6 +197,11 @@ pub struct TargetMeasure {
     pub ridge_offset_m: Option<f64>,
     /// Pyramid: horizontal distance between the strips' apex estimates (m).
     pub apex_shift_m: Option<f64>,
+    /// Flat surface: angle between the two strips' fitted planes (deg), the tilt a roll error
+    /// leaves between opposite passes.
+    pub tilt_difference_deg: Option<f64>,
+    /// Flat surface: plane height of strip a minus strip b at the polygon's centre (m).
+    pub height_offset_m: Option<f64>,
     /// Points of each strip in the polygon.
     pub points: [u64; 2],
 }

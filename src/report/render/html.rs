@@ -85,7 +85,7 @@ fn accuracy_section(
         h,
         "<h3>Relative accuracy between strips (interswath){label}</h3>\
          <p>Height differences of overlapping strips on smooth, open cells ({} m; at least {} points, roughness &le; {} cm, slope &le; {}&deg; in both strips). Values in cm.</p>\
-         <table><tr><th>pair</th><th>overlap cells</th><th>smooth cells</th><th>RMSDz</th><th>mean</th><th>std</th><th>max |dz|</th></tr>",
+         <table><tr><th>pair</th><th>overlap cells</th><th>smooth cells</th><th>RMSDz</th><th>mean</th><th>std</th><th>max |dz|</th><th>USGS LBS RMSDz met</th></tr>",
         r.settings.cell_m,
         r.settings.cell_criteria.min_points,
         cm(r.settings.cell_criteria.max_roughness_m),
@@ -93,13 +93,25 @@ fn accuracy_section(
     );
     for p in &a.interswath.pairs {
         let s = &p.overlap.stats;
+        let met: Vec<&str> = a
+            .interswath
+            .usgs_lbs
+            .iter()
+            .filter(|v| s.count > 0 && s.rms_m <= v.limit_m)
+            .map(|v| v.quality_level.as_str())
+            .collect();
         let _ = write!(
             h,
-            "<tr><td>{} &ndash; {}</td><td>{}</td>{}</tr>",
+            "<tr><td>{} &ndash; {}</td><td>{}</td>{}<td>{}</td></tr>",
             escape(&p.overlap.strip_ids[0]),
             escape(&p.overlap.strip_ids[1]),
             p.overlap.overlap_cells,
-            stats_cells(s)
+            stats_cells(s),
+            if met.is_empty() {
+                "none".to_string()
+            } else {
+                met.join(", ")
+            }
         );
     }
     let _ = write!(
@@ -189,6 +201,85 @@ fn accuracy_section(
         }
         h.push_str("</table></details>");
     }
+}
+
+/// The calibration's values with their sigmas, and the correlation matrix, as the file gives
+/// them.
+fn calibration_values(v: &serde_json::Value) -> String {
+    let num = |x: &serde_json::Value| {
+        x.as_f64()
+            .map(|f| format!("{f}"))
+            .unwrap_or_else(|| "&ndash;".into())
+    };
+    let mut h = format!(
+        "<p>method: {}</p><table><tr><th>boresight</th><th>value (&deg;)</th><th>sigma (&deg;)</th></tr>",
+        escape(v["method"].as_str().unwrap_or(""))
+    );
+    for k in ["roll", "pitch", "heading"] {
+        let _ = write!(
+            h,
+            "<tr><td>{k}</td><td>{}</td><td>{}</td></tr>",
+            num(&v["boresight_deg"][k]),
+            num(&v["sigma_deg"][k])
+        );
+    }
+    h.push_str("</table>");
+    let mut extras = String::new();
+    for (k, s) in [
+        ("lever_arm_m", "lever_arm_sigma_m"),
+        ("range_offset_m", "range_offset_sigma_m"),
+        ("scan_angle_scale", ""),
+        ("scan_angle_offset_deg", ""),
+        ("time_offset_s", ""),
+        ("observations", ""),
+        ("iterations", ""),
+    ] {
+        if let Some(x) = v.get(k) {
+            let sigma = v
+                .get(s)
+                .map(|x| escape(&x.to_string()))
+                .unwrap_or_else(|| "&ndash;".into());
+            let _ = write!(
+                extras,
+                "<tr><td>{k}</td><td>{}</td><td>{sigma}</td></tr>",
+                escape(&x.to_string())
+            );
+        }
+    }
+    if !extras.is_empty() {
+        h.push_str("<table><tr><th>term</th><th>value</th><th>sigma</th></tr>");
+        h.push_str(&extras);
+        h.push_str("</table>");
+    }
+    if let Some(rows) = v["correlation"].as_array() {
+        h.push_str("<table><tr><th>correlation</th>");
+        let names = ["roll", "pitch", "heading"];
+        for j in 0..rows.len() {
+            let _ = write!(h, "<th>{}</th>", names.get(j).copied().unwrap_or("extra"));
+        }
+        h.push_str("</tr>");
+        for (i, row) in rows.iter().enumerate() {
+            let _ = write!(
+                h,
+                "<tr><td>{}</td>",
+                names.get(i).copied().unwrap_or("extra")
+            );
+            for x in row.as_array().map(Vec::as_slice).unwrap_or(&[]) {
+                let _ = write!(h, "<td>{}</td>", num(x));
+            }
+            h.push_str("</tr>");
+        }
+        h.push_str("</table>");
+    }
+    if let Some(r) = v.get("residual_rmse_m") {
+        let _ = write!(
+            h,
+            "<p>residual RMSE of the adjustment: before {} m, after {} m</p>",
+            num(&r["before"]),
+            num(&r["after"])
+        );
+    }
+    h
 }
 
 /// The page. `plots` maps each PNG file name of `report.plots` to its bytes.
@@ -296,11 +387,8 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
                 escape(&m.unit)
             );
         }
-        h.push_str("</table><h3>Estimated values</h3><pre>");
-        h.push_str(&escape(
-            &serde_json::to_string_pretty(&c.values).unwrap_or_default(),
-        ));
-        h.push_str("</pre>");
+        h.push_str("</table><h3>Estimated values</h3>");
+        h.push_str(&calibration_values(&c.values));
         if let Some(tm) = &c.target_measurements {
             h.push_str("<h3>Target measurements of the estimator</h3><table><tr><th>id</th><th>kind</th><th>strips</th><th>quantity</th><th>value</th><th>height (m)</th><th>cross track (m)</th><th>residual RMSE (m)</th><th>angle (&deg;)</th></tr>");
             for m in tm.as_array().map(Vec::as_slice).unwrap_or(&[]) {
@@ -329,30 +417,42 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
             h.push_str("</table>");
         }
         if !c.targets.is_empty() {
-            h.push_str("<h3>Targets in opposite strips</h3><table><tr><th>target</th><th>kind</th><th>strips</th><th>before (cm)</th><th>after (cm)</th><th>measure</th></tr>");
+            h.push_str("<h3>Targets in opposite strips</h3><table><tr><th>target</th><th>kind</th><th>strips</th><th>before</th><th>after</th><th>unit</th><th>measure</th></tr>");
+            let deg = |v: Option<f64>| {
+                v.map(|x| format!("{x:.4}"))
+                    .unwrap_or_else(|| "&ndash;".into())
+            };
             for t in &c.targets {
-                let (b, a, what) = if t.kind == "pyramid" {
-                    (
-                        t.before.apex_shift_m,
-                        t.after.apex_shift_m,
+                let (b, a, unit, what) = match t.kind.as_str() {
+                    "pyramid" => (
+                        opt_cm(t.before.apex_shift_m),
+                        opt_cm(t.after.apex_shift_m),
+                        "cm",
                         "apex shift (centroid of the top 5 % of returns)",
-                    )
-                } else {
-                    (
-                        t.before.ridge_offset_m,
-                        t.after.ridge_offset_m,
+                    ),
+                    "flat_surface" => (
+                        deg(t.before.tilt_difference_deg),
+                        deg(t.after.tilt_difference_deg),
+                        "deg",
+                        "tilt between the strips' planes",
+                    ),
+                    _ => (
+                        opt_cm(t.before.ridge_offset_m),
+                        opt_cm(t.after.ridge_offset_m),
+                        "cm",
                         "ridge offset across the ridge",
-                    )
+                    ),
                 };
                 let _ = write!(
                     h,
-                    "<tr><td>{}</td><td>{}</td><td>{} / {}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                    "<tr><td>{}</td><td>{}</td><td>{} / {}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
                     escape(&t.id),
                     escape(&t.kind),
                     escape(&t.strips[0]),
                     escape(&t.strips[1]),
-                    opt_cm(b),
-                    opt_cm(a),
+                    b,
+                    a,
+                    unit,
                     what
                 );
             }
@@ -486,6 +586,40 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
             );
         }
         h.push_str("</table>");
+        if !b.events.is_empty() {
+            h.push_str(
+                "<table><tr><th>event at line</th><th>time</th><th>kind</th><th>records</th></tr>",
+            );
+            for e in &b.events {
+                let _ = write!(
+                    h,
+                    "<tr><td>{}</td><td>{}</td><td>{:?}</td><td style=\"text-align:left\"><pre>{}</pre></td></tr>",
+                    e.line,
+                    e.time
+                        .as_deref()
+                        .map(escape)
+                        .unwrap_or_else(|| "&ndash;".into()),
+                    e.kind,
+                    escape(&e.lines.join("\n"))
+                );
+            }
+            h.push_str("</table>");
+        }
+        if !b.gaps.is_empty() {
+            h.push_str(
+                "<table><tr><th>gap after</th><th>length (s)</th><th>epochs missing</th></tr>",
+            );
+            for g in &b.gaps {
+                let _ = write!(
+                    h,
+                    "<tr><td>{}</td><td>{:.1}</td><td>{}</td></tr>",
+                    escape(&g.after),
+                    g.seconds,
+                    g.missing_epochs
+                );
+            }
+            h.push_str("</table>");
+        }
         for w in &b.warnings {
             let _ = write!(h, "<p class=\"warn\">{}</p>", escape(w));
         }
