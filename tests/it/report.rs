@@ -23,8 +23,10 @@ const ROLL_ERROR_DEG: f64 = 0.05;
 /// Range noise of the test flight (m).
 const RANGE_NOISE_M: f64 = 0.03;
 
+/// A fresh folder under cargo's per-target temporary directory (reused, not piled up, by the
+/// next run).
 fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lidarmill-it-report-{}-{name}", std::process::id()));
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("report-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display()));
     d
