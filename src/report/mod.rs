@@ -62,6 +62,25 @@
 //! - `plots[]` {`file`, `title`}: the PNG files written beside report.json.
 //! - `warnings[]`: everything a reader should look at first.
 
+//! # Decisions where FORMATS.md is silent
+//!
+//! - `error_budget.gnss_horizontal_m` is taken per axis (north and east each), as SMRMSG gives
+//!   its north and east sigmas and the simulator fills both from it; the report's horizontal
+//!   sigma is the radial one, `sqrt(s_N^2 + s_E^2)`.
+//! - `error_budget.beam_divergence_mrad` is the full angle; it enters as an angular uncertainty
+//!   of a quarter of it across and along the beam (Glennie 2007).
+//! - `calibration.json`'s `sigma_deg`, when given, replaces the budget's `boresight_deg` sigma in
+//!   the TPU; its `target_measurements` (the estimator's, not in FORMATS.md section 5) are shown
+//!   as written.
+//! - The targets' `azimuth_deg` and `length_m` properties (written by the simulator, not in
+//!   section 6) are used when present; otherwise the polygon's longest edge gives them.
+//! - RINEX epochs are calendar GPS time; they are compared with the SBET's seconds of week
+//!   through the strips' `gps_week`.
+//! - Trajectory gaps are those inside a strip's time span: the trajectory is read in windows
+//!   around the strips, and the spaces between windows are not gaps.
+//! - The TPU LAS (`--tpu`) carries two `f32` extra bytes per point (LAS 1.4 R15 extra bytes VLR);
+//!   section 7 names no extra bytes.
+
 pub mod base_qc;
 pub mod checkpoints;
 pub mod interswath;

@@ -426,9 +426,30 @@ fn tpu_las_files_carry_the_sigmas_as_extra_bytes() {
     let mut req = request(&dir, &out, false);
     req.scans.truncate(2);
     req.tpu_las = true;
-    req.base_path = None;
+    req.base_path = Some(write_base_rinex(&dir, &scenario));
     req.smrmsg_path = Some(dir.join("trajectory.smrmsg"));
     let report = run_report(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
+    // the base logged 11:00 to 13:00 GPS time around the flight at 12:00 (week 2300, Wednesday)
+    let base = report.base.as_ref().unwrap_or_else(|| panic!("no base QC"));
+    assert!(base.header.gzip);
+    assert_eq!(
+        (base.epochs, base.epochs_expected, base.epochs_missing),
+        (240, 241, 1)
+    );
+    let coverage = base
+        .coverage
+        .as_ref()
+        .unwrap_or_else(|| panic!("no coverage"));
+    assert!(coverage.covered, "{coverage:?}");
+    assert!(coverage.before_s > 3000.0 && coverage.after_s > 3000.0);
+    let baseline = base
+        .baseline
+        .as_ref()
+        .unwrap_or_else(|| panic!("no baseline"));
+    assert!(
+        baseline.within_limit && baseline.max_m < 500.0,
+        "{baseline:?}"
+    );
     assert_eq!(report.tpu.sampled_every, 1);
     assert_eq!(report.tpu.las_files.len(), 2);
     let mut reader =
@@ -460,4 +481,56 @@ fn tpu_las_files_carry_the_sigmas_as_extra_bytes() {
         report.flight.strips.iter().map(|s| s.points).sum::<u64>()
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A gzipped RINEX 3 base file at the scenario's origin, 11:00 to 13:00 GPS time of the flight's
+/// day at 30 s, with the epoch of 12:30 missing.
+fn write_base_rinex(dir: &Path, scenario: &Scenario) -> PathBuf {
+    use std::io::Write;
+    let o = &scenario.origin;
+    let xyz = WGS84.to_ecef(lidarmill::geodesy::Geodetic::from_degrees(
+        o.lat_deg, o.lon_deg, o.h_m,
+    ));
+    let line = |content: String, label: &str| format!("{content:<60}{label}\n");
+    let mut t = String::new();
+    t += &line(
+        format!(
+            "{:>9}{:11}{:<20}{:<20}",
+            "3.04", "", "OBSERVATION DATA", "M"
+        ),
+        "RINEX VERSION / TYPE",
+    );
+    t += &line("BASE".into(), "MARKER NAME");
+    t += &line(
+        format!("{:14.4}{:14.4}{:14.4}", xyz.0.x, xyz.0.y, xyz.0.z),
+        "APPROX POSITION XYZ",
+    );
+    t += &line(
+        format!("{:14.4}{:14.4}{:14.4}", 1.5, 0.0, 0.0),
+        "ANTENNA: DELTA H/E/N",
+    );
+    t += &line("G    1 C1C".into(), "SYS / # / OBS TYPES");
+    t += &line(format!("{:10.3}", 30.0), "INTERVAL");
+    t += &line(
+        "  2024     2     7    11     0    0.0000000     GPS".into(),
+        "TIME OF FIRST OBS",
+    );
+    t += &line(String::new(), "END OF HEADER");
+    for k in 0..241 {
+        if k == 180 {
+            continue;
+        }
+        let s = k * 30;
+        t += &format!(
+            "> 2024 02 07 {:02} {:02} {:02}.0000000  0  1\nG01  20000000.000\n",
+            11 + s / 3600,
+            s % 3600 / 60,
+            s % 60
+        );
+    }
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    gz.write_all(t.as_bytes()).unwrap_or_else(|e| panic!("{e}"));
+    let path = dir.join("base.24o.gz");
+    std::fs::write(&path, gz.finish().unwrap_or_default()).unwrap_or_else(|e| panic!("{e}"));
+    path
 }
