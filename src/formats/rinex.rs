@@ -791,6 +791,35 @@ mod tests {
         let _ = std::fs::remove_file(path);
     }
 
+    #[test]
+    fn a_gzipped_crinex_file_decodes_like_its_plain_twin() {
+        use std::io::Write;
+        let plain = std::fs::read(test_data("rinex/sample.crx")).unwrap_or_default();
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        gz.write_all(&plain).unwrap_or_else(|e| panic!("{e}"));
+        let path = crate::formats::test_support::temp_file(
+            "sample.crx.gz",
+            &gz.finish().unwrap_or_default(),
+        );
+        let (h, crx) = scan_all(&path);
+        let (_, rnx) = scan_all(&test_data("rinex/sample.rnx"));
+        assert!(h.gzip && h.crinex_version.is_some());
+        // the same epochs; the CRINEX header is two lines longer
+        let strip = |v: &[EpochRecord]| -> Vec<(Option<RinexTime>, EpochKind, usize, u64)> {
+            v.iter()
+                .map(|e| (e.time, e.kind, e.count, e.line))
+                .collect()
+        };
+        assert_eq!(
+            strip(&crx),
+            strip(&rnx)
+                .into_iter()
+                .map(|(t, k, c, l)| (t, k, c, l + 2))
+                .collect::<Vec<_>>()
+        );
+        let _ = std::fs::remove_file(path);
+    }
+
     const HEADER2: &str =
         "     2.11           OBSERVATION DATA    G (GPS)             RINEX VERSION / TYPE
 BASE                                                        MARKER NAME
