@@ -25,6 +25,8 @@ pub enum PipelineError {
     Format(#[from] FormatError),
     #[error(transparent)]
     Las(#[from] LasError),
+    #[error(transparent)]
+    Report(#[from] crate::report::ReportError),
     #[error("{file}: {source}")]
     Crs { file: String, source: CrsError },
     #[error("{file}: {message}")]

@@ -358,8 +358,7 @@ fn project_ecef(crs: &Crs, p: Ecef) -> Option<[f64; 2]> {
 /// Reads the targets and projects their polygons.
 fn load_targets(path: &Path, crs: &Crs) -> Result<Vec<TargetPolygon>, PipelineError> {
     let text = std::fs::read_to_string(path).map_err(io_err(path))?;
-    let features = parse_targets_geojson(&path.display().to_string(), &text)
-        .map_err(|e| input_err(path, e.to_string()))?;
+    let features = parse_targets_geojson(&path.display().to_string(), &text)?;
     let mut out = Vec::new();
     for f in features {
         let mut ring = Vec::with_capacity(f.ring_lon_lat_deg.len());
@@ -564,8 +563,7 @@ pub fn run_report(
     let checkpoints: Vec<CheckPoint> = match &req.checkpoints_path {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(io_err(p))?;
-            parse_checkpoints_csv(&p.display().to_string(), &text)
-                .map_err(|e| input_err(p, e.to_string()))?
+            parse_checkpoints_csv(&p.display().to_string(), &text)?
         }
         None => Vec::new(),
     };
