@@ -6,10 +6,12 @@
 //! - [`simulate`]: a scenario -> the files a flight would deliver, plus the truth.
 //! - [`compare`]: georeferenced points against the simulator's truth.
 //! - [`demo`]: the whole chain on a simulated flight.
+//! - [`report`]: the accuracy and QC report (`report.json`, `report.html`, PNG plots).
 
 pub mod compare;
 pub mod demo;
 pub mod georef;
+pub mod report;
 pub mod simulate;
 
 use crate::formats::FormatError;
@@ -23,6 +25,8 @@ pub enum PipelineError {
     Format(#[from] FormatError),
     #[error(transparent)]
     Las(#[from] LasError),
+    #[error(transparent)]
+    Report(#[from] crate::report::ReportError),
     #[error("{file}: {source}")]
     Crs { file: String, source: CrsError },
     #[error("{file}: {message}")]

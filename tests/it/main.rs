@@ -5,6 +5,7 @@ mod end_to_end;
 mod geodesy_reference;
 mod georef_vectors;
 mod las_output;
+mod report;
 
 use std::path::PathBuf;
 
