@@ -23,7 +23,7 @@ use crate::formats::sbet::SbetReader;
 use crate::formats::sensor::SensorConfig;
 use crate::geodesy::crs::{Crs, CrsSpec};
 use crate::georef::{Calibration, GeorefPoint, Georeferencer, SkipCounts};
-use crate::trajectory::{Gap, Trajectory, TrajectorySample};
+use crate::trajectory::{Gap, MAX_GAP_S, Trajectory, TrajectorySample};
 use serde::Serialize;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -196,18 +196,34 @@ pub fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (
 pub fn read_trajectory_windows(
     path: &Path,
     windows: &[[f64; 2]],
-) -> Result<(Vec<TrajectorySample>, u64), PipelineError> {
+) -> Result<TrajectoryWindows, PipelineError> {
     let mut reader = SbetReader::open(path)?;
     let mut chunk = Vec::new();
     let mut kept = Vec::new();
+    let mut gaps = Vec::new();
     let mut read = 0u64;
+    let mut previous_s: Option<f64> = None;
+    let in_windows = |a: f64, b: f64| {
+        windows
+            .iter()
+            .any(|w| a <= w[1] + WINDOW_MARGIN_S && b >= w[0] - WINDOW_MARGIN_S)
+    };
     while reader.read_chunk(&mut chunk, 65_536)? > 0 {
         read += chunk.len() as u64;
         for r in &chunk {
-            if windows
-                .iter()
-                .any(|w| r.time_s >= w[0] - WINDOW_MARGIN_S && r.time_s <= w[1] + WINDOW_MARGIN_S)
+            // a gap of the file itself, where it touches a window (the spaces between the
+            // windows are not gaps of the trajectory)
+            if let Some(p) = previous_s
+                && r.time_s - p > MAX_GAP_S
+                && in_windows(p, r.time_s)
             {
+                gaps.push(Gap {
+                    start_s: p,
+                    end_s: r.time_s,
+                });
+            }
+            previous_s = Some(r.time_s);
+            if in_windows(r.time_s, r.time_s) {
                 kept.push(TrajectorySample::from_sbet(
                     r.time_s,
                     r.lat_rad,
@@ -221,7 +237,22 @@ pub fn read_trajectory_windows(
             }
         }
     }
-    Ok((kept, read))
+    Ok(TrajectoryWindows {
+        samples: kept,
+        records_read: read,
+        gaps,
+    })
+}
+
+/// The trajectory records kept around the strips, and the file's gaps there.
+#[derive(Clone, Debug)]
+pub struct TrajectoryWindows {
+    pub samples: Vec<TrajectorySample>,
+    /// Records in the whole file.
+    pub records_read: u64,
+    /// Gaps longer than 0.1 s between consecutive records of the file, where they touch a
+    /// window.
+    pub gaps: Vec<Gap>,
 }
 
 /// The strip number for `point_source_id`: the header's strip id when it is a number that fits,
@@ -270,6 +301,8 @@ pub struct PreparedFlight {
     pub trajectory: Trajectory,
     pub crs: Crs,
     pub records_read: u64,
+    /// The trajectory file's gaps around the strips ([`TrajectoryWindows::gaps`]).
+    pub gaps: Vec<Gap>,
 }
 
 /// Reads the strips' time spans and the trajectory within them, and resolves the CRS.
@@ -307,7 +340,11 @@ pub fn prepare_flight(
         })
         .collect();
     let traj_file = trajectory_path.display().to_string();
-    let (samples, records_read) = read_trajectory_windows(trajectory_path, &windows)?;
+    let TrajectoryWindows {
+        samples,
+        records_read,
+        gaps,
+    } = read_trajectory_windows(trajectory_path, &windows)?;
     if samples.len() < 2 {
         return Err(PipelineError::Input {
             file: traj_file,
@@ -332,6 +369,7 @@ pub fn prepare_flight(
         trajectory: whole,
         crs,
         records_read,
+        gaps,
     })
 }
 
@@ -398,7 +436,7 @@ pub fn run_georef(
         records_used: whole.len() as u64,
         start_s: whole.start_s(),
         end_s: whole.end_s(),
-        gaps: whole.gaps().to_vec(),
+        gaps: flight.gaps.clone(),
     };
 
     let total: u64 = req

@@ -1195,21 +1195,7 @@ pub fn run_report(
                 records_used: flight.trajectory.len() as u64,
                 start_s: flight.trajectory.start_s(),
                 end_s: flight.trajectory.end_s(),
-                // gaps inside a strip's time span; the spaces between the windows read
-                // around the strips are not gaps of the trajectory
-                gaps: flight
-                    .trajectory
-                    .gaps()
-                    .iter()
-                    .filter(|g| {
-                        flight.spans.iter().any(|s| {
-                            s.span_s.is_some_and(|[a, b]| {
-                                g.start_s < b + s.shift_s && g.end_s > a + s.shift_s
-                            })
-                        })
-                    })
-                    .copied()
-                    .collect(),
+                gaps: flight.gaps.clone(),
             },
             pulses: pulses_all,
             points: points_all,

@@ -63,6 +63,8 @@ fn simulate_then_georef_succeeds_quietly_and_writes_georef_json() {
     assert_eq!(report["strips"].as_array().map(|a| a.len()), Some(2));
     assert_eq!(report["crs"], "EPSG:32650");
     assert!(out.join("1.las").exists() && out.join("2.las").exists());
+    // regression: the time between the two strips' trajectory windows was reported as a gap
+    assert_eq!(report["trajectory"]["gaps"].as_array().map(|g| g.len()), Some(0), "{}", report["trajectory"]);
     assert!(report["pulses_per_second"].as_f64().unwrap_or(0.0) > 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
