@@ -1,9 +1,10 @@
 //! lidarmill: airborne LiDAR georeferencing, boresight calibration and accuracy reports.
 //!
 //! The numeric core is pure and synchronous (`linalg`, `geodesy`, `trajectory`, `georef`,
-//! `sim`): slices and values in, values out. `formats` reads and writes files; `pipeline` streams
+//! `calib`, `sim`): slices and values in, values out. `formats` reads and writes files; `pipeline` streams
 //! strips from files through the core and is what the command line runs.
 
+pub mod calib;
 pub mod formats;
 pub mod geodesy;
 pub mod georef;

@@ -120,7 +120,9 @@ impl From<&SensorConfig> for Calibration {
 
 /// A strip's first and last pulse time (s) and its time system, read cheaply: the first and
 /// last records of a binary file, the whole of a (small) CSV file.
-fn strip_time_span(path: &Path) -> Result<(Option<[f64; 2]>, PulseReaderInfo), PipelineError> {
+pub(crate) fn strip_time_span(
+    path: &Path,
+) -> Result<(Option<[f64; 2]>, PulseReaderInfo), PipelineError> {
     let file = path.display().to_string();
     let io = |source| PipelineError::Io {
         file: file.clone(),
@@ -169,13 +171,13 @@ fn strip_time_span(path: &Path) -> Result<(Option<[f64; 2]>, PulseReaderInfo), P
 }
 
 #[derive(Clone, Copy, Debug)]
-struct PulseReaderInfo {
-    time_system: TimeSystem,
-    gps_week: Option<u32>,
+pub(crate) struct PulseReaderInfo {
+    pub(crate) time_system: TimeSystem,
+    pub(crate) gps_week: Option<u32>,
 }
 
 /// Shift (s) that takes a strip's times to GPS seconds of week, and the GPS week.
-fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (f64, Option<u32>) {
+pub(crate) fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (f64, Option<u32>) {
     match info.time_system {
         TimeSystem::GpsSow => (0.0, info.gps_week),
         TimeSystem::GpsAdjusted => {

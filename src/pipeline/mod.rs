@@ -4,14 +4,17 @@
 //! - [`georef`]: raw pulse files + SBET + sensor (+ calibration) -> LAS/LAZ per strip and
 //!   `georef.json`.
 //! - [`simulate`]: a scenario -> the files a flight would deliver, plus the truth.
+//! - [`calibrate`]: raw pulse files + SBET + sensor (+ targets) -> `calibration.json`.
 //! - [`compare`]: georeferenced points against the simulator's truth.
 //! - [`demo`]: the whole chain on a simulated flight.
 
+pub mod calibrate;
 pub mod compare;
 pub mod demo;
 pub mod georef;
 pub mod simulate;
 
+use crate::calib::CalibError;
 use crate::formats::FormatError;
 use crate::formats::las::LasError;
 use crate::geodesy::crs::CrsError;
@@ -23,6 +26,8 @@ pub enum PipelineError {
     Format(#[from] FormatError),
     #[error(transparent)]
     Las(#[from] LasError),
+    #[error(transparent)]
+    Calib(#[from] CalibError),
     #[error("{file}: {source}")]
     Crs { file: String, source: CrsError },
     #[error("{file}: {message}")]

@@ -1,5 +1,6 @@
 //! Integration tests: one binary, a module per area.
 
+mod calib;
 mod geodesy_reference;
 mod georef_vectors;
 

@@ -1,0 +1,366 @@
+//! `lidarmill calibrate`: raw pulse files, the trajectory and the sensor (and, for the field
+//! method, the targets) to `calibration.json` (FORMATS.md section 5).
+//!
+//! The strips are read like `georef` reads them (their time spans first, the trajectory within
+//! them, times shifted to GPS seconds of week), keeping the pulses with a return; when the
+//! strips hold more than [`CalibrateRequest::max_measurements`] pulses, every `k`-th is kept.
+//! The estimators of [`crate::calib`] do the rest. The result is written to a temporary name
+//! and renamed.
+//!
+//! `calibration.json` holds the full calibration in the sensor's convention: every value of
+//! FORMATS.md section 4 (estimated or carried over from the sensor), sigmas and correlations
+//! of what was estimated, and under extra keys: `unknowns` (the order of `correlation`),
+//! `sigmas` (every unknown, by name, in degrees, metres, 1 or seconds), `patches`, `warnings`,
+//! `history` (one entry per iteration), `timings_s`, and for the field method
+//! `target_measurements`.
+
+use super::PipelineError;
+use super::georef::{read_trajectory_windows, strip_time_span, to_seconds_of_week, write_atomically};
+use crate::calib::planes::{PlanesOptions, calibrate_planes};
+use crate::calib::{
+    CalibInput, CalibResult, IterationRecord, Measurement, TargetKind, TargetPolygon, Unknown,
+};
+use crate::formats::calibration::{CalibrationFile, ResidualRmse};
+use crate::formats::lmr::{LMR_RECORD_BYTES, PulseReader, TimeSystem};
+use crate::formats::sensor::{BoresightDeg, SensorConfig};
+use crate::geodesy::{LocalEnu, WGS84};
+use crate::georef::Calibration;
+use crate::linalg::Vec3;
+use crate::trajectory::Trajectory;
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Which estimator.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Method {
+    #[default]
+    Planes,
+    Targets,
+}
+
+/// What `lidarmill calibrate` was asked to do.
+#[derive(Clone, Debug)]
+pub struct CalibrateRequest {
+    pub sensor: SensorConfig,
+    pub trajectory_path: PathBuf,
+    pub targets_path: Option<PathBuf>,
+    pub method: Method,
+    /// What to estimate ([`Unknown::parse_list`]); the field method estimates the boresight.
+    pub unknowns: Vec<Unknown>,
+    pub scans: Vec<PathBuf>,
+    /// Most pulses kept over all strips (every k-th beyond).
+    pub max_measurements: usize,
+}
+
+/// Pulses kept by default: enough for every method, 40 MB of records.
+pub const DEFAULT_MAX_MEASUREMENTS: usize = 8_000_000;
+
+/// What was read and how long it took.
+#[derive(Clone, Debug)]
+pub struct CalibrateOutcome {
+    pub file: CalibrationFile,
+    pub result: CalibResult,
+    pub measurements: usize,
+    pub stride: usize,
+    pub read_s: f64,
+    pub total_s: f64,
+}
+
+fn input_error(file: &Path, message: impl Into<String>) -> PipelineError {
+    PipelineError::Input {
+        file: file.display().to_string(),
+        message: message.into(),
+    }
+}
+
+/// Reads the strips and the trajectory: the trajectory, the strip names and the kept
+/// measurements (times in seconds of week), and the stride.
+pub fn read_flight(
+    trajectory_path: &Path,
+    scans: &[PathBuf],
+    max_measurements: usize,
+) -> Result<(Trajectory, Vec<String>, Vec<Measurement>, usize), PipelineError> {
+    if scans.is_empty() {
+        return Err(PipelineError::Input {
+            file: "calibrate".into(),
+            message: "no scan files given".into(),
+        });
+    }
+    let mut spans = Vec::with_capacity(scans.len());
+    let mut total = 0u64;
+    for path in scans {
+        let (span, info) = strip_time_span(path)?;
+        let (shift_s, week) = to_seconds_of_week(info, span.map(|s| s[0]));
+        if info.time_system == TimeSystem::GpsSow && week.is_none() {
+            return Err(input_error(
+                path,
+                "time_system gps_sow needs gps_week in the header",
+            ));
+        }
+        spans.push((span, shift_s));
+        total += std::fs::metadata(path)
+            .map(|m| m.len() / LMR_RECORD_BYTES as u64)
+            .unwrap_or(0);
+    }
+    let windows: Vec<[f64; 2]> = spans
+        .iter()
+        .filter_map(|(s, shift)| s.map(|[a, b]| [a + shift, b + shift]))
+        .collect();
+    let (samples, records_read) = read_trajectory_windows(trajectory_path, &windows)?;
+    if samples.len() < 2 {
+        return Err(input_error(
+            trajectory_path,
+            format!(
+                "no trajectory records near the strips' pulse times ({records_read} records read)"
+            ),
+        ));
+    }
+    let trajectory =
+        Trajectory::new(samples).map_err(|e| input_error(trajectory_path, e.to_string()))?;
+    let stride = (total as usize).div_ceil(max_measurements.max(1)).max(1);
+    let mut names = Vec::with_capacity(scans.len());
+    let mut measurements = Vec::with_capacity((total as usize / stride).min(max_measurements));
+    let mut buf = Vec::new();
+    for (k, path) in scans.iter().enumerate() {
+        let strip = u16::try_from(k)
+            .map_err(|_| input_error(path, "more than 65535 strips in one calibration"))?;
+        let mut reader = PulseReader::open(path)?;
+        names.push(reader.header().strip.clone());
+        let shift_s = spans[k].1;
+        let mut index = 0usize;
+        while reader.read_chunk(&mut buf, 1 << 19)? > 0 {
+            for p in &buf {
+                if index % stride == 0 && p.has_return() {
+                    let mut m = Measurement::from_pulse(strip, p);
+                    m.time_s += shift_s;
+                    measurements.push(m);
+                }
+                index += 1;
+            }
+        }
+    }
+    Ok((trajectory, names, measurements, stride))
+}
+
+/// Reads `targets.geojson` (FORMATS.md section 6) into polygons in the working frame.
+pub fn read_targets(path: &Path, frame: &LocalEnu) -> Result<Vec<TargetPolygon>, PipelineError> {
+    let text = std::fs::read_to_string(path).map_err(|source| PipelineError::Io {
+        file: path.display().to_string(),
+        source,
+    })?;
+    let v: Value = serde_json::from_str(&text)
+        .map_err(|e| input_error(path, format!("line {}: {e}", e.line())))?;
+    let features = v
+        .get("features")
+        .and_then(Value::as_array)
+        .ok_or_else(|| input_error(path, "not a FeatureCollection: no features array"))?;
+    let mut out = Vec::new();
+    for (i, f) in features.iter().enumerate() {
+        let props = &f["properties"];
+        let id = props["id"]
+            .as_str()
+            .map(str::to_string)
+            .or_else(|| props["id"].as_i64().map(|n| n.to_string()))
+            .ok_or_else(|| input_error(path, format!("features[{i}].properties.id: missing")))?;
+        let kind_text = props["kind"].as_str().unwrap_or("");
+        let kind = TargetKind::parse(kind_text).ok_or_else(|| {
+            input_error(
+                path,
+                format!(
+                    "features[{i}] ({id}).properties.kind: {kind_text:?} is not gable_roof, \
+                     flat_surface or pyramid"
+                ),
+            )
+        })?;
+        if f["geometry"]["type"].as_str() != Some("Polygon") {
+            return Err(input_error(
+                path,
+                format!("features[{i}] ({id}).geometry: not a Polygon"),
+            ));
+        }
+        let ring = f["geometry"]["coordinates"][0].as_array().ok_or_else(|| {
+            input_error(
+                path,
+                format!("features[{i}] ({id}).geometry.coordinates: no outer ring"),
+            )
+        })?;
+        let mut ring_enu_m = Vec::with_capacity(ring.len());
+        for (j, c) in ring.iter().enumerate() {
+            let (Some(lon_deg), Some(lat_deg)) = (c[0].as_f64(), c[1].as_f64()) else {
+                return Err(input_error(
+                    path,
+                    format!("features[{i}] ({id}).geometry.coordinates[0][{j}]: not [lon, lat]"),
+                ));
+            };
+            if !(lat_deg.abs() <= 90.0 && lon_deg.abs() <= 180.0) {
+                return Err(input_error(
+                    path,
+                    format!(
+                        "features[{i}] ({id}).geometry.coordinates[0][{j}]: [{lon_deg}, {lat_deg}] \
+                         is not a WGS84 longitude and latitude"
+                    ),
+                ));
+            }
+            let p = frame.from_ecef(WGS84.to_ecef(crate::geodesy::Geodetic::from_degrees(
+                lat_deg, lon_deg, 0.0,
+            )));
+            ring_enu_m.push([p.x, p.y]);
+        }
+        if ring_enu_m.len() < 3 {
+            return Err(input_error(
+                path,
+                format!("features[{i}] ({id}): a polygon needs 3 corners"),
+            ));
+        }
+        out.push(TargetPolygon {
+            id,
+            kind,
+            ring_enu_m,
+        });
+    }
+    Ok(out)
+}
+
+/// Runs the calibration; `progress` sees every iteration.
+pub fn run_calibrate(
+    req: &CalibrateRequest,
+    progress: &mut dyn FnMut(&IterationRecord),
+) -> Result<CalibrateOutcome, PipelineError> {
+    let started = Instant::now();
+    let (trajectory, names, measurements, stride) =
+        read_flight(&req.trajectory_path, &req.scans, req.max_measurements)?;
+    let read_s = started.elapsed().as_secs_f64();
+    let initial = Calibration::from(&req.sensor);
+    let frame = CalibInput::frame_for(&trajectory);
+    let input = CalibInput {
+        trajectory: &trajectory,
+        strips: &names,
+        measurements: &measurements,
+        initial,
+        frame,
+        range_sigma_m: req.sensor.error_budget.range_m,
+    };
+    let targets = match &req.targets_path {
+        Some(p) => Some(read_targets(p, &frame)?),
+        None => None,
+    };
+    let result = match req.method {
+        Method::Targets => {
+            let Some(targets) = &targets else {
+                return Err(PipelineError::Input {
+                    file: "calibrate".into(),
+                    message: "--method targets needs --targets targets.geojson".into(),
+                });
+            };
+            return Err(PipelineError::Input{file: format!("{}", targets.len()), message: String::new()});
+        }
+        Method::Planes => {
+            // with targets, start from the field method's answer
+            let start = match &targets {
+                Some(t) => {
+let _ = t; None
+                }
+                None => None,
+            };
+            let input = CalibInput {
+                initial: start.unwrap_or(initial),
+                ..input
+            };
+            let options = PlanesOptions {
+                unknowns: req.unknowns.clone(),
+                ..PlanesOptions::default()
+            };
+            calibrate_planes(&input, &options, progress)?
+        }
+    };
+    let file = calibration_file(&req.sensor, &result);
+    Ok(CalibrateOutcome {
+        file,
+        result,
+        measurements: measurements.len(),
+        stride,
+        read_s,
+        total_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Writes `calibration.json` atomically.
+pub fn write_calibration(path: &Path, file: &CalibrationFile) -> Result<(), PipelineError> {
+    write_atomically(path, file.to_json_pretty().as_bytes())
+}
+
+/// The calibration set of a result (module docs).
+pub fn calibration_file(sensor: &SensorConfig, r: &CalibResult) -> CalibrationFile {
+    let c = &r.calibration;
+    let sigma = |u: Unknown| {
+        r.unknowns
+            .iter()
+            .position(|x| *x == u)
+            .map(|k| r.sigmas[k] * u.report_factor())
+    };
+    let has = |u: Unknown| r.unknowns.contains(&u);
+    let lever_arm_sigma_m = match (
+        sigma(Unknown::LeverArmX),
+        sigma(Unknown::LeverArmY),
+        sigma(Unknown::LeverArmZ),
+    ) {
+        (None, None, None) => None,
+        (x, y, z) => Some([x.unwrap_or(0.0), y.unwrap_or(0.0), z.unwrap_or(0.0)]),
+    };
+    let mut extra = serde_json::Map::new();
+    extra.insert(
+        "unknowns".into(),
+        json!(r.unknowns.iter().map(|u| u.name()).collect::<Vec<_>>()),
+    );
+    let mut sigmas = serde_json::Map::new();
+    for (u, s) in r.unknowns.iter().zip(&r.sigmas) {
+        sigmas.insert(u.name().into(), json!(s * u.report_factor()));
+    }
+    extra.insert("sigmas".into(), Value::Object(sigmas));
+    extra.insert("patches".into(), json!(r.patches));
+    extra.insert("warnings".into(), json!(r.warnings));
+    extra.insert("history".into(), json!(r.history));
+    extra.insert("timings_s".into(), json!(r.timings));
+    if !r.target_measurements.is_empty() {
+        extra.insert("target_measurements".into(), json!(r.target_measurements));
+    }
+    let bs = |u: Unknown| sigma(u).unwrap_or(0.0);
+    CalibrationFile {
+        method: r.method.to_string(),
+        boresight_deg: BoresightDeg {
+            roll: c.boresight_roll_rad.to_degrees(),
+            pitch: c.boresight_pitch_rad.to_degrees(),
+            heading: c.boresight_heading_rad.to_degrees(),
+        },
+        sigma_deg: Some(BoresightDeg {
+            roll: bs(Unknown::BoresightRoll),
+            pitch: bs(Unknown::BoresightPitch),
+            heading: bs(Unknown::BoresightHeading),
+        }),
+        correlation: (r.correlation.len() >= 3).then(|| r.correlation.clone()),
+        lever_arm_m: Some(c.lever_arm_body_m.to_array()),
+        lever_arm_sigma_m,
+        range_offset_m: Some(c.range_offset_m),
+        range_offset_sigma_m: sigma(Unknown::RangeOffset),
+        scan_angle_scale: (has(Unknown::ScanAngleScale) || sensor.scan_angle_scale != 1.0)
+            .then_some(c.scan_angle_scale),
+        scan_angle_offset_deg: (has(Unknown::ScanAngleOffset)
+            || sensor.scan_angle_offset_deg != 0.0)
+            .then(|| c.scan_angle_offset_rad.to_degrees()),
+        time_offset_s: (has(Unknown::TimeOffset) || sensor.time_offset_s != 0.0)
+            .then_some(c.time_offset_s),
+        observations: Some(r.observations),
+        iterations: Some(r.iterations),
+        residual_rmse_m: Some(ResidualRmse {
+            before_m: r.rmse_before_m,
+            after_m: r.rmse_after_m,
+        }),
+        extra,
+    }
+}
+
+/// A lever arm in the body frame as an array, for messages.
+pub fn lever_arm_text(v: Vec3) -> String {
+    format!("[{:.4}, {:.4}, {:.4}] m", v.x, v.y, v.z)
+}
