@@ -65,15 +65,17 @@
 //!
 //! Over flat ground at depth `H` below the scanner, a beam at the true scan angle `theta`
 //! meets the ground at range `H / cos theta`. Georeferenced with a roll error `e` (the believed
-//! boresight roll minus the true one, the beam drawn at `theta + e`), the point lands at
-//! cross-track `y = H (tan theta cos e + sin e)` and depth `z = H (cos e - tan theta sin e)`
-//! (`y` to the right of the flight direction, `z` down): eliminating `tan theta`, the
-//! georeferenced ground is the plane `z cos e + y sin e = H`, tilted by exactly `e` about the
-//! flight axis, its right side raised for `e > 0`. The same surface flown in the opposite
-//! direction tilts the other way in the map, so the difference of the cross-track slopes of the
-//! two strips' planes, each measured in its own strip's right direction, is
-//! `tan(e_a) + tan(e_b) = 2 tan e`: `e = atan(delta_slope / 2)`, independent of the flying
-//! height and of the surface's own slope (it cancels in the difference, to first order).
+//! boresight roll minus the true one), the beam is drawn at `theta - e` (`Rx(e)` turns the
+//! scanner's y axis towards its z axis), and the point lands at cross-track
+//! `y = H (tan theta cos e - sin e)` and depth `z = H (cos e + tan theta sin e)` (`y` to the
+//! right of the body's x axis, `z` down). Eliminating `tan theta`, the georeferenced ground is
+//! the plane `z cos e - y sin e = H`: tilted by exactly `e` about the flight axis, its right
+//! side lowered for `e > 0`, whatever the flying height. Its height slope along the strip's
+//! right direction is `-tan e` plus the surface's own slope. The same surface flown in the
+//! opposite direction tilts the other way in the map, so with both slopes `s_a`, `s_b` taken
+//! along the first strip's right direction the surface's own slope cancels:
+//! `s_a - s_b = -2 tan e`, and the roll correction (true minus believed) is
+//! `-e = atan((s_a - s_b) / 2)`.
 //!
 //! # Assumptions
 //!
@@ -84,6 +86,7 @@
 
 pub mod linalg;
 pub mod planes;
+pub mod targets;
 
 
 use crate::formats::lmr::Pulse;

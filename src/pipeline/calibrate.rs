@@ -17,6 +17,7 @@
 use super::PipelineError;
 use super::georef::{read_trajectory_windows, strip_time_span, to_seconds_of_week, write_atomically};
 use crate::calib::planes::{PlanesOptions, calibrate_planes};
+use crate::calib::targets::{TargetsOptions, calibrate_targets};
 use crate::calib::{
     CalibInput, CalibResult, IterationRecord, Measurement, TargetKind, TargetPolygon, Unknown,
 };
@@ -253,13 +254,14 @@ pub fn run_calibrate(
                     message: "--method targets needs --targets targets.geojson".into(),
                 });
             };
-            return Err(PipelineError::Input{file: format!("{}", targets.len()), message: String::new()});
+            calibrate_targets(&input, targets, &TargetsOptions::default(), progress)?
         }
         Method::Planes => {
             // with targets, start from the field method's answer
             let start = match &targets {
                 Some(t) => {
-let _ = t; None
+let r = calibrate_targets(&input, t, &TargetsOptions::default(), progress)?;
+                    Some(r.calibration)
                 }
                 None => None,
             };

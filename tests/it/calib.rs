@@ -136,3 +136,22 @@ fn planes_recovers_the_mars_3000_boresight_from_zero_within_two_thousandths_of_a
     eprintln!("{stats:?}");
     assert!(stats.rmse_horizontal_m < 0.05 && stats.rmse_h_m < 0.03, "{stats:?}");
 }
+
+#[test]
+fn targets_recovers_the_mars_3000_boresight_from_zero_within_a_hundredth_of_a_degree() {
+    let scenario = Scenario::builtin("mars-3000").unwrap_or_else(|e| panic!("{e}"));
+    let flight = fly("mars-targets", &scenario, 8);
+    let out = flight.calibrate(Method::Targets, Unknown::BORESIGHT.to_vec(), true);
+    let err = angle_errors_deg(&out.file, &flight.truth);
+    eprintln!(
+        "targets mars-3000: {:?} errors {err:?} sigmas {:?} warnings {:?}",
+        out.file.boresight_deg, out.file.sigma_deg, out.result.warnings
+    );
+    for m in &out.result.target_measurements {
+        eprintln!("{m:?}");
+    }
+    for e in err {
+        assert!(e.abs() < 0.01, "{err:?}");
+    }
+    assert!(out.file.extra.contains_key("target_measurements"));
+}
