@@ -6,7 +6,11 @@ use lidarmill::formats::calibration::CalibrationFile;
 use lidarmill::formats::las::LasFlavor;
 use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::geodesy::crs::CrsSpec;
+use lidarmill::calib::{IterationRecord, Unknown};
 use lidarmill::pipeline::Progress;
+use lidarmill::pipeline::calibrate::{
+    CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate, write_calibration,
+};
 use lidarmill::pipeline::georef::{DEFAULT_CHUNK_PULSES, GeorefRequest, OutputFormat, run_georef};
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
@@ -28,6 +32,12 @@ struct Cli {
 enum FormatArg {
     Las,
     Laz,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodArg {
+    Planes,
+    Targets,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -75,6 +85,31 @@ enum Command {
         /// Pulses per streamed chunk.
         #[arg(long, default_value_t = DEFAULT_CHUNK_PULSES)]
         chunk_pulses: usize,
+        /// Raw pulse files (.lmr or CSV), one per strip.
+        #[arg(required = true)]
+        scans: Vec<PathBuf>,
+    },
+    /// Estimate the boresight (and optionally more calibration terms) from overlapping strips
+    /// or calibration targets; writes calibration.json.
+    Calibrate {
+        #[arg(long)]
+        sensor: PathBuf,
+        #[arg(long)]
+        trajectory: PathBuf,
+        /// Calibration targets (GeoJSON); needed by --method targets, a starting value for planes.
+        #[arg(long)]
+        targets: Option<PathBuf>,
+        #[arg(long, value_enum, default_value_t = MethodArg::Planes)]
+        method: MethodArg,
+        /// Terms to estimate besides the boresight: lever_arm, lever_arm_xy, range_offset,
+        /// scan_angle_scale, scan_angle_offset, time_offset (comma-separated).
+        #[arg(long, default_value = "boresight")]
+        estimate: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// Most pulses used over all strips (every k-th beyond).
+        #[arg(long, default_value_t = DEFAULT_MAX_MEASUREMENTS)]
+        max_pulses: usize,
         /// Raw pulse files (.lmr or CSV), one per strip.
         #[arg(required = true)]
         scans: Vec<PathBuf>,
@@ -211,9 +246,88 @@ fn georef(cmd: Command) -> Result<()> {
     Ok(())
 }
 
+fn calibrate(cmd: Command) -> Result<()> {
+    let Command::Calibrate {
+        sensor,
+        trajectory,
+        targets,
+        method,
+        estimate,
+        out,
+        max_pulses,
+        scans,
+    } = cmd
+    else {
+        bail!("not a calibrate command");
+    };
+    let req = CalibrateRequest {
+        sensor: SensorConfig::load(&sensor)?,
+        trajectory_path: trajectory,
+        targets_path: targets,
+        method: match method {
+            MethodArg::Planes => Method::Planes,
+            MethodArg::Targets => Method::Targets,
+        },
+        unknowns: Unknown::parse_list(&estimate)?,
+        scans,
+        max_measurements: max_pulses,
+    };
+    let terminal = std::io::stderr().is_terminal();
+    let mut show = |r: &IterationRecord| {
+        if terminal {
+            eprintln!(
+                "round {} iteration {:>2}  cells {:>7.1} m  {:>6} patches  {:>8} obs  rmse {:.4} m  \
+                 roll {:+.5} pitch {:+.5} heading {:+.5} deg  step {:.6} deg",
+                r.round,
+                r.iteration,
+                r.cell_m,
+                r.patches,
+                r.observations,
+                r.rmse_m,
+                r.boresight_deg[0],
+                r.boresight_deg[1],
+                r.boresight_deg[2],
+                r.step_deg
+            );
+        }
+    };
+    let outcome = run_calibrate(&req, &mut show)?;
+    write_calibration(&out, &outcome.file)?;
+    let b = &outcome.file.boresight_deg;
+    let s = outcome.file.sigma_deg.clone().unwrap_or(b.clone());
+    println!(
+        "{}: boresight roll {:+.5} +- {:.5}, pitch {:+.5} +- {:.5}, heading {:+.5} +- {:.5} deg",
+        outcome.result.method, b.roll, s.roll, b.pitch, s.pitch, b.heading, s.heading
+    );
+    for (u, sigma) in outcome.result.unknowns.iter().zip(&outcome.result.sigmas).skip(3) {
+        println!(
+            "  {} {:+.5} +- {:.5}",
+            u.name(),
+            u.get(&outcome.result.calibration) * u.report_factor(),
+            sigma * u.report_factor()
+        );
+    }
+    println!(
+        "{} observations, {} iterations, residual RMSE {:.4} m -> {:.4} m; {} pulses used (every {}), {:.1} s",
+        outcome.result.observations,
+        outcome.result.iterations,
+        outcome.result.rmse_before_m,
+        outcome.result.rmse_after_m,
+        outcome.measurements,
+        outcome.stride,
+        outcome.total_s
+    );
+    for w in &outcome.result.warnings {
+        eprintln!("warning: {w}");
+    }
+    println!("-> {}", out.display());
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         c @ Command::Georef { .. } => georef(c),
+        c @ Command::Calibrate { .. } => calibrate(c),
         Command::Simulate {
             scenario,
             out,

@@ -43,6 +43,8 @@
 //! (`n` observations, `P` patches, `u` unknowns).
 
 use super::linalg::{Plane, SymMatrix, fit_plane};
+use super::LocalPose;
+use crate::trajectory::Lookup;
 use super::{
     CalibError, CalibInput, CalibResult, IterationRecord, Measurement, Model, PoseSource,
     Timings, Unknown, georeference_all, has_opposite_strips, strip_directions,
@@ -92,6 +94,39 @@ struct Patch {
     members: Vec<u32>,
     weights: Vec<f64>,
     sloped: bool,
+    /// Trajectory interval and fraction of each member, while the time offset is fixed.
+    lookups: Vec<Option<(u32, f64)>>,
+}
+
+impl Patch {
+    /// The pose of member `k`: from the cached lookup unless `fresh` (time offset estimated).
+    #[inline]
+    fn pose(
+        &self,
+        poses: &PoseSource<'_>,
+        m: &Measurement,
+        k: usize,
+        dt: f64,
+        rates: bool,
+        fresh: bool,
+    ) -> Option<LocalPose> {
+        if fresh {
+            poses.pose(m.time_s + dt, rates)
+        } else {
+            self.lookups[k].map(|(i, f)| poses.pose_at(i as usize, f, rates))
+        }
+    }
+
+    fn cache_lookups(&mut self, poses: &PoseSource<'_>, measurements: &[Measurement], dt: f64) {
+        self.lookups = self
+            .members
+            .iter()
+            .map(|&i| match poses.trajectory().lookup(measurements[i as usize].time_s + dt) {
+                Lookup::Inside { index, fraction } => Some((index as u32, fraction)),
+                _ => None,
+            })
+            .collect();
+    }
 }
 
 /// Huber's weight with cut-off.
@@ -199,6 +234,7 @@ fn find_patches(
                     members,
                     weights,
                     sloped,
+                    lookups: Vec::new(),
                 }),
                 strip_groups,
                 strip_points,
@@ -231,13 +267,15 @@ fn patch_points(
     patch: &Patch,
 ) -> Vec<Vec3> {
     let dt = model.calibration.time_offset_s;
+    let fresh = patch.lookups.len() != patch.members.len();
     patch
         .members
         .iter()
-        .map(|&i| {
+        .enumerate()
+        .map(|(k, &i)| {
             let m = &measurements[i as usize];
-            poses
-                .pose(m.time_s + dt, false)
+            patch
+                .pose(poses, m, k, dt, false, fresh)
                 .map_or(Vec3::new(f64::NAN, f64::NAN, f64::NAN), |p| {
                     model.point(&p, m)
                 })
@@ -292,28 +330,29 @@ fn normal_equations(
     measurements: &[Measurement],
     patches: &[Patch],
     unknowns: &[Unknown],
-) -> (SymMatrix, Vec<f64>) {
+) -> (SymMatrix, Vec<f64>, f64) {
     let u = unknowns.len();
     let rates = unknowns.contains(&Unknown::TimeOffset);
     let dt = model.calibration.time_offset_s;
-    let parts: Vec<(SymMatrix, Vec<f64>)> = patches
+    let parts: Vec<(SymMatrix, Vec<f64>, f64)> = patches
         .par_iter()
         .map(|patch| {
             let mut n_red = SymMatrix::zeros(u);
             let mut g = vec![0.0; u];
             let mut jac = vec![Vec3::ZERO; u];
             let mut pts = Vec::with_capacity(patch.members.len());
-            let mut rows: Vec<Vec<Vec3>> = Vec::with_capacity(patch.members.len());
-            for &i in &patch.members {
+            let mut rows: Vec<Vec3> = Vec::with_capacity(patch.members.len() * u);
+            let fresh = patch.lookups.len() != patch.members.len();
+            for (k, &i) in patch.members.iter().enumerate() {
                 let m = &measurements[i as usize];
-                match poses.pose(m.time_s + dt, rates) {
+                match patch.pose(poses, m, k, dt, rates, fresh) {
                     Some(pose) => {
                         pts.push(model.point_and_jacobian(&pose, m, unknowns, &mut jac));
-                        rows.push(jac.clone());
+                        rows.extend_from_slice(&jac);
                     }
                     None => {
                         pts.push(Vec3::new(f64::NAN, f64::NAN, f64::NAN));
-                        rows.push(vec![Vec3::ZERO; u]);
+                        rows.extend(std::iter::repeat_n(Vec3::ZERO, u));
                     }
                 }
             }
@@ -325,18 +364,20 @@ fn normal_equations(
                 .collect();
             let (okp, okw): (Vec<Vec3>, Vec<f64>) = ok.into_iter().unzip();
             let Some(plane) = fit_plane(&okp, Some(&okw)) else {
-                return (n_red, g);
+                return (n_red, g, 0.0);
             };
+            let mut cost = 0.0;
             let [t1, t2] = plane.axes;
             let mut npp = SymMatrix::zeros(3);
             let mut npx = vec![0.0; 3 * u];
             let mut b = vec![0.0; u];
-            for ((x, row), &w) in pts.iter().zip(&rows).zip(&patch.weights) {
+            for ((x, row), &w) in pts.iter().zip(rows.chunks_exact(u)).zip(&patch.weights) {
                 if !x.is_finite() || w == 0.0 {
                     continue;
                 }
                 let d = *x - plane.centroid_m;
                 let r = plane.normal.dot(d);
+                cost += w * r * r;
                 let a = [t1.dot(d), t2.dot(d), -1.0];
                 for (k, bk) in b.iter_mut().enumerate() {
                     *bk = plane.normal.dot(row[k]);
@@ -357,7 +398,7 @@ fn normal_equations(
                 }
             }
             let Some(inv) = npp.inverse() else {
-                return (SymMatrix::zeros(u), vec![0.0; u]);
+                return (SymMatrix::zeros(u), vec![0.0; u], 0.0);
             };
             // N_red -= N_px^T N_pp^-1 N_px
             for k in 0..u {
@@ -371,12 +412,14 @@ fn normal_equations(
                     n_red.add(k, l, -s);
                 }
             }
-            (n_red, g)
+            (n_red, g, cost)
         })
         .collect();
     let mut n = SymMatrix::zeros(u);
     let mut g = vec![0.0; u];
-    for (pn, pg) in parts {
+    let mut cost = 0.0;
+    for (pn, pg, pc) in parts {
+        cost += pc;
         for (a, b) in n.a.iter_mut().zip(&pn.a) {
             *a += b;
         }
@@ -384,7 +427,7 @@ fn normal_equations(
             *a += b;
         }
     }
-    (n, g)
+    (n, g, cost)
 }
 
 /// Robust sigma (m) from the median absolute residual, and the new weights.
@@ -489,6 +532,12 @@ pub fn calibrate_planes(
         let (mut patches, density) =
             find_patches(&points, ms, cell_m, roughness_m, tolerance_rad, options);
         drop(points);
+        if !unknowns.contains(&Unknown::TimeOffset) {
+            let dt = cal.time_offset_s;
+            patches
+                .par_iter_mut()
+                .for_each(|p| p.cache_lookups(&poses, ms, dt));
+        }
         timings.patch_search_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
         if min_cell_m.is_none() && density > 0.0 {
@@ -516,13 +565,12 @@ pub fn calibrate_planes(
             let model = Model::new(cal);
             let res = residuals(&poses, &model, ms, &patches);
             reweight(&mut patches, &res, 0.5 * sigma_range_m);
-            let res = residuals(&poses, &model, ms, &patches);
-            let (cost, sw) = weighted_cost(&patches, &res);
+            let (n, g, cost) = normal_equations(&poses, &model, ms, &patches, unknowns);
+            let sw: f64 = patches.iter().flat_map(|p| p.weights.iter()).sum();
             let rmse_m = (cost / sw.max(1e-300)).sqrt();
             if rmse_before_m.is_nan() {
                 rmse_before_m = rmse_m;
             }
-            let (n, g) = normal_equations(&poses, &model, ms, &patches, unknowns);
             let mut accepted = None;
             for _ in 0..8 {
                 let mut damped = n.clone();
@@ -576,9 +624,7 @@ pub fn calibrate_planes(
         if last_round {
             // final statistics with the last weights
             let model = Model::new(cal);
-            let res = residuals(&poses, &model, ms, &patches);
-            let (cost, _) = weighted_cost(&patches, &res);
-            let (n, _) = normal_equations(&poses, &model, ms, &patches, unknowns);
+            let (n, _, cost) = normal_equations(&poses, &model, ms, &patches, unknowns);
             let observations: usize = patches
                 .iter()
                 .map(|p| p.weights.iter().filter(|w| **w > 0.0).count())
