@@ -2,11 +2,11 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
+use lidarmill::calib::{IterationRecord, Unknown};
 use lidarmill::formats::calibration::CalibrationFile;
 use lidarmill::formats::las::LasFlavor;
 use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::geodesy::crs::CrsSpec;
-use lidarmill::calib::{IterationRecord, Unknown};
 use lidarmill::pipeline::Progress;
 use lidarmill::pipeline::calibrate::{
     CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate, write_calibration,
@@ -299,7 +299,13 @@ fn calibrate(cmd: Command) -> Result<()> {
         "{}: boresight roll {:+.5} +- {:.5}, pitch {:+.5} +- {:.5}, heading {:+.5} +- {:.5} deg",
         outcome.result.method, b.roll, s.roll, b.pitch, s.pitch, b.heading, s.heading
     );
-    for (u, sigma) in outcome.result.unknowns.iter().zip(&outcome.result.sigmas).skip(3) {
+    for (u, sigma) in outcome
+        .result
+        .unknowns
+        .iter()
+        .zip(&outcome.result.sigmas)
+        .skip(3)
+    {
         println!(
             "  {} {:+.5} +- {:.5}",
             u.name(),

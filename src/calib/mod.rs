@@ -88,7 +88,6 @@ pub mod linalg;
 pub mod planes;
 pub mod targets;
 
-
 use crate::formats::lmr::Pulse;
 use crate::geodesy::{Geodetic, LocalEnu, WGS84};
 use crate::georef::Calibration;
@@ -369,7 +368,9 @@ pub struct Timings {
 pub enum CalibError {
     #[error("no measurements: {0}")]
     NoData(String),
-    #[error("too few planar patches: {found} found where strips overlap, {needed} needed ({detail})")]
+    #[error(
+        "too few planar patches: {found} found where strips overlap, {needed} needed ({detail})"
+    )]
     TooFewPatches {
         found: usize,
         needed: usize,
@@ -538,8 +539,7 @@ impl Model {
                 }
                 Unknown::ScanAngleOffset => r * (self.scanner_to_body * du) * q,
                 Unknown::TimeOffset => {
-                    pose.velocity_mps
-                        + r * pose.rate_body_radps.cross(c.lever_arm_body_m + v * q)
+                    pose.velocity_mps + r * pose.rate_body_radps.cross(c.lever_arm_body_m + v * q)
                 }
             };
         }

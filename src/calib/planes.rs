@@ -42,15 +42,15 @@
 //! The a-posteriori covariance is `sigma0^2 N^-1` with `sigma0^2 = sum w r^2 / (n - 3 P - u)`
 //! (`n` observations, `P` patches, `u` unknowns).
 
-use super::linalg::{Plane, SymMatrix, fit_plane};
 use super::LocalPose;
-use crate::trajectory::Lookup;
+use super::linalg::{Plane, SymMatrix, fit_plane};
 use super::{
-    CalibError, CalibInput, CalibResult, IterationRecord, Measurement, Model, PoseSource,
-    Timings, Unknown, georeference_all, has_opposite_strips, strip_directions,
+    CalibError, CalibInput, CalibResult, IterationRecord, Measurement, Model, PoseSource, Timings,
+    Unknown, georeference_all, has_opposite_strips, strip_directions,
 };
 use crate::georef::Calibration;
 use crate::linalg::Vec3;
+use crate::trajectory::Lookup;
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -121,9 +121,14 @@ impl Patch {
         self.lookups = self
             .members
             .iter()
-            .map(|&i| match poses.trajectory().lookup(measurements[i as usize].time_s + dt) {
-                Lookup::Inside { index, fraction } => Some((index as u32, fraction)),
-                _ => None,
+            .map(|&i| {
+                match poses
+                    .trajectory()
+                    .lookup(measurements[i as usize].time_s + dt)
+                {
+                    Lookup::Inside { index, fraction } => Some((index as u32, fraction)),
+                    _ => None,
+                }
             })
             .collect();
     }
@@ -165,7 +170,11 @@ fn find_patches(
             if !(0..1i64 << 32).contains(&ix) || !(0..1i64 << 32).contains(&iy) {
                 return None;
             }
-            Some((((ix as u64) << 32) | iy as u64, measurements[i].strip, i as u32))
+            Some((
+                ((ix as u64) << 32) | iy as u64,
+                measurements[i].strip,
+                i as u32,
+            ))
         })
         .collect();
     keys.par_sort_unstable();
@@ -201,10 +210,7 @@ fn find_patches(
                 }
                 let step = members.len().div_ceil(options.max_points_per_strip);
                 let chosen: Vec<u32> = members.iter().step_by(step).map(|m| m.2).collect();
-                let pts: Vec<Vec3> = chosen
-                    .iter()
-                    .filter_map(|&i| points[i as usize])
-                    .collect();
+                let pts: Vec<Vec3> = chosen.iter().filter_map(|&i| points[i as usize]).collect();
                 let Some(plane) = fit_plane(&pts, None) else {
                     continue;
                 };
@@ -485,7 +491,9 @@ pub fn calibrate_planes(
     let u = unknowns.len();
     let ms = input.measurements;
     if ms.is_empty() {
-        return Err(CalibError::NoData("no pulse with a return in any strip".into()));
+        return Err(CalibError::NoData(
+            "no pulse with a return in any strip".into(),
+        ));
     }
     let poses = PoseSource::new(input.trajectory, &input.frame);
     let directions = strip_directions(&poses, input.strips.len(), ms);
@@ -688,8 +696,7 @@ pub fn calibrate_planes(
     }
     if !patches.iter().any(|p| p.sloped) {
         warnings.push(
-            "no sloped patches (roofs): pitch and heading rest on the terrain's slope alone"
-                .into(),
+            "no sloped patches (roofs): pitch and heading rest on the terrain's slope alone".into(),
         );
     }
     let sw: f64 = patches.iter().flat_map(|p| p.weights.iter()).sum();

@@ -237,7 +237,9 @@ pub fn calibrate_targets(
 ) -> Result<CalibResult, CalibError> {
     let ms = input.measurements;
     if ms.is_empty() {
-        return Err(CalibError::NoData("no pulse with a return in any strip".into()));
+        return Err(CalibError::NoData(
+            "no pulse with a return in any strip".into(),
+        ));
     }
     for kind in [
         TargetKind::GableRoof,
@@ -281,7 +283,9 @@ pub fn calibrate_targets(
                 .enumerate()
                 .filter_map(|(i, p)| {
                     let p = (*p)?;
-                    (p.x >= x0 - wide_m && p.x <= x1 + wide_m && p.y >= y0 - wide_m
+                    (p.x >= x0 - wide_m
+                        && p.x <= x1 + wide_m
+                        && p.y >= y0 - wide_m
                         && p.y <= y1 + wide_m)
                         .then_some(i as u32)
                 })
@@ -325,7 +329,11 @@ pub fn calibrate_targets(
         let before = cal;
         measurements_out.clear();
         let mut rms_all = Vec::new();
-        for step in [TargetKind::GableRoof, TargetKind::FlatSurface, TargetKind::Pyramid] {
+        for step in [
+            TargetKind::GableRoof,
+            TargetKind::FlatSurface,
+            TargetKind::Pyramid,
+        ] {
             let model = Model::new(cal);
             let mut values: Vec<(f64, f64)> = Vec::new(); // (observation, coefficient)
             let mut reasons: Vec<String> = Vec::new();
@@ -709,7 +717,8 @@ fn tilt_difference(a: &View, b: &View) -> Result<Measured, String> {
         fit_plane(&inliers, None).ok_or_else(|| format!("strip {}: no plane", v.strip + 1))
     };
     let (pa, pb) = (fit(a)?, fit(b)?);
-    let slope = |p: &Plane, dir: [f64; 2]| -(p.normal.x * dir[0] + p.normal.y * dir[1]) / p.normal.z;
+    let slope =
+        |p: &Plane, dir: [f64; 2]| -(p.normal.x * dir[0] + p.normal.y * dir[1]) / p.normal.z;
     let (sa, sb) = (slope(&pa, a.right), slope(&pb, a.right));
     let diff = sa - sb;
     let correction = (0.5 * diff).atan();
@@ -772,6 +781,9 @@ mod tests {
         let ((_, _, correction), m) = ridge_offset(&a, &b, 10).unwrap_or_else(|e| panic!("{e}"));
         // D = 2 H e with H = 2984 m; the correction undoes e
         assert!((m.height_m - 2984.0).abs() < 1e-6, "{m:?}");
-        assert!((correction + 0.5 / (2.0 * 2984.0)).abs() < 1e-9, "{correction}");
+        assert!(
+            (correction + 0.5 / (2.0 * 2984.0)).abs() < 1e-9,
+            "{correction}"
+        );
     }
 }

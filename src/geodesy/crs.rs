@@ -184,8 +184,10 @@ fn datum_is_wgs84_compatible(proj4: &str) -> bool {
     if proj4_param(proj4, "nadgrids").is_some() {
         return false;
     }
-    let shift_is_zero = proj4_param(proj4, "towgs84")
-        .is_none_or(|t| t.split(',').all(|v| v.trim().parse::<f64>().is_ok_and(|x| x == 0.0)));
+    let shift_is_zero = proj4_param(proj4, "towgs84").is_none_or(|t| {
+        t.split(',')
+            .all(|v| v.trim().parse::<f64>().is_ok_and(|x| x == 0.0))
+    });
     shift_is_zero
         && matches!(
             (proj4_param(proj4, "datum"), proj4_param(proj4, "ellps")),

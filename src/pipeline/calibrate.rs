@@ -15,7 +15,9 @@
 //! `target_measurements`.
 
 use super::PipelineError;
-use super::georef::{read_trajectory_windows, strip_time_span, to_seconds_of_week, write_atomically};
+use super::georef::{
+    read_trajectory_windows, strip_time_span, to_seconds_of_week, write_atomically,
+};
 use crate::calib::planes::{PlanesOptions, calibrate_planes};
 use crate::calib::targets::{TargetsOptions, calibrate_targets};
 use crate::calib::{
@@ -260,7 +262,7 @@ pub fn run_calibrate(
             // with targets, start from the field method's answer
             let start = match &targets {
                 Some(t) => {
-let r = calibrate_targets(&input, t, &TargetsOptions::default(), progress)?;
+                    let r = calibrate_targets(&input, t, &TargetsOptions::default(), progress)?;
                     Some(r.calibration)
                 }
                 None => None,

@@ -177,7 +177,10 @@ pub(crate) struct PulseReaderInfo {
 }
 
 /// Shift (s) that takes a strip's times to GPS seconds of week, and the GPS week.
-pub(crate) fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (f64, Option<u32>) {
+pub(crate) fn to_seconds_of_week(
+    info: PulseReaderInfo,
+    first_time_s: Option<f64>,
+) -> (f64, Option<u32>) {
     match info.time_system {
         TimeSystem::GpsSow => (0.0, info.gps_week),
         TimeSystem::GpsAdjusted => {

@@ -42,12 +42,11 @@ fn fly(name: &str, scenario: &Scenario, seed: u64) -> Flight {
     let dir = temp_dir(name);
     let summary = simulate(scenario, seed, &dir, &mut |_, _| {}).unwrap_or_else(|e| panic!("{e}"));
     let sensor = SensorConfig::load(&dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}"));
-    let truth_json: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("truth.json")).unwrap_or_default(),
-    )
-    .unwrap_or(serde_json::Value::Null);
-    let truth: SensorConfig = serde_json::from_value(truth_json["calibration"].clone())
-        .unwrap_or_else(|e| panic!("{e}"));
+    let truth_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("truth.json")).unwrap_or_default())
+            .unwrap_or(serde_json::Value::Null);
+    let truth: SensorConfig =
+        serde_json::from_value(truth_json["calibration"].clone()).unwrap_or_else(|e| panic!("{e}"));
     Flight {
         dir,
         strips: summary.strips.len(),
@@ -76,8 +75,16 @@ impl Flight {
         let mut show = |r: &IterationRecord| {
             eprintln!(
                 "round {} it {} cell {:.1} m: {} patches, {} obs, rmse {:.4} m, boresight {:.5} {:.5} {:.5} step {:.6}",
-                r.round, r.iteration, r.cell_m, r.patches, r.observations, r.rmse_m,
-                r.boresight_deg[0], r.boresight_deg[1], r.boresight_deg[2], r.step_deg
+                r.round,
+                r.iteration,
+                r.cell_m,
+                r.patches,
+                r.observations,
+                r.rmse_m,
+                r.boresight_deg[0],
+                r.boresight_deg[1],
+                r.boresight_deg[2],
+                r.step_deg
             )
         };
         run_calibrate(&req, &mut show).unwrap_or_else(|e| panic!("{e}"))
@@ -128,13 +135,19 @@ fn planes_recovers_the_mars_3000_boresight_from_zero_within_two_thousandths_of_a
     let flight = fly("mars-planes", &scenario, 7);
     let out = flight.calibrate(Method::Planes, Unknown::BORESIGHT.to_vec(), false);
     let err = angle_errors_deg(&out.file, &flight.truth);
-    eprintln!("planes mars-3000: {:?} errors {err:?} sigmas {:?} timings {:?}", out.file.boresight_deg, out.file.sigma_deg, out.result.timings);
+    eprintln!(
+        "planes mars-3000: {:?} errors {err:?} sigmas {:?} timings {:?}",
+        out.file.boresight_deg, out.file.sigma_deg, out.result.timings
+    );
     for e in err {
         assert!(e.abs() < 0.002, "{err:?}");
     }
     let stats = flight.check(&out.file);
     eprintln!("{stats:?}");
-    assert!(stats.rmse_horizontal_m < 0.05 && stats.rmse_h_m < 0.03, "{stats:?}");
+    assert!(
+        stats.rmse_horizontal_m < 0.05 && stats.rmse_h_m < 0.03,
+        "{stats:?}"
+    );
 }
 
 #[test]
@@ -154,4 +167,139 @@ fn targets_recovers_the_mars_3000_boresight_from_zero_within_a_hundredth_of_a_de
         assert!(e.abs() < 0.01, "{err:?}");
     }
     assert!(out.file.extra.contains_key("target_measurements"));
+}
+
+#[test]
+fn planes_recovers_the_small_uav_120_boresight_within_a_thousandth_of_a_degree() {
+    let scenario = Scenario::builtin("uav-120").unwrap_or_else(|e| panic!("{e}"));
+    let flight = fly("uav-planes", &scenario, 3);
+    let out = flight.calibrate(Method::Planes, Unknown::BORESIGHT.to_vec(), false);
+    let err = angle_errors_deg(&out.file, &flight.truth);
+    eprintln!(
+        "planes uav-120: {:?} errors {err:?} sigmas {:?}",
+        out.file.boresight_deg, out.file.sigma_deg
+    );
+    for e in err {
+        assert!(e.abs() < 0.001, "{err:?}");
+    }
+    let r =
+        out.file
+            .residual_rmse_m
+            .clone()
+            .unwrap_or(lidarmill::formats::calibration::ResidualRmse {
+                before_m: 0.0,
+                after_m: 1.0,
+            });
+    assert!(r.after_m < r.before_m && r.after_m < 0.015, "{r:?}");
+}
+
+/// uav-120 with a quarter of the pulses and 2 cm range noise: fast, and noisy enough that the
+/// errors are mostly noise.
+fn sparse_uav() -> Scenario {
+    let mut s = Scenario::builtin("uav-120").unwrap_or_else(|e| panic!("{e}"));
+    s.name = "uav-120-sparse".into();
+    s.scanner.pulse_rate_hz = 6000.0;
+    s.with_range_noise(0.02)
+}
+
+#[test]
+fn with_range_noise_the_errors_stay_within_three_sigma_over_several_seeds() {
+    let scenario = sparse_uav();
+    let mut normalized = Vec::new();
+    for seed in [1, 2, 3] {
+        let flight = fly(&format!("uav-seed-{seed}"), &scenario, seed);
+        let out = flight.calibrate(Method::Planes, Unknown::BORESIGHT.to_vec(), false);
+        let err = angle_errors_deg(&out.file, &flight.truth);
+        let s = out
+            .file
+            .sigma_deg
+            .clone()
+            .unwrap_or_else(|| panic!("no sigmas"));
+        let z = [err[0] / s.roll, err[1] / s.pitch, err[2] / s.heading];
+        eprintln!("seed {seed}: errors {err:?} deg, sigmas {s:?}, error/sigma {z:?}");
+        normalized.extend(z);
+    }
+    for z in &normalized {
+        assert!(z.abs() < 3.0, "{normalized:?}");
+    }
+}
+
+#[test]
+fn lever_arm_and_range_offset_are_recovered_within_two_centimetres_on_a_flight_at_two_heights() {
+    let mut scenario = sparse_uav();
+    scenario.name = "uav-120-lever".into();
+    // the operator believes the old lever arm and no range offset
+    scenario.truth.lever_arm_m = [0.082, -0.051, 0.102];
+    scenario.truth.range_offset_m = 0.04;
+    let flight = fly("uav-lever", &scenario, 5);
+    let unknowns = Unknown::parse_list("lever_arm,range_offset").unwrap_or_else(|e| panic!("{e}"));
+    let out = flight.calibrate(Method::Planes, unknowns, false);
+    let r = &out.result;
+    let c = &r.calibration;
+    let truth = &flight.truth;
+    eprintln!(
+        "lever arm {:?} (truth {:?}), range offset {} (truth {}), sigmas {:?}, warnings {:?}",
+        c.lever_arm_body_m,
+        truth.lever_arm_m,
+        c.range_offset_m,
+        truth.range_offset_m,
+        r.sigmas,
+        r.warnings
+    );
+    let dx = c.lever_arm_body_m.x - truth.lever_arm_m[0];
+    let dy = c.lever_arm_body_m.y - truth.lever_arm_m[1];
+    let dz = c.lever_arm_body_m.z - truth.lever_arm_m[2];
+    let dr = c.range_offset_m - truth.range_offset_m;
+    assert!(
+        dx.abs() < 0.02 && dy.abs() < 0.02 && dr.abs() < 0.02,
+        "{dx} {dy} {dr}"
+    );
+    // the vertical lever arm moves every strip alike: planes see it only through attitude
+    // changes, and say so by its sigma
+    assert!(
+        dz.abs() < 3.0 * r.sigmas[5],
+        "{dz} vs sigma {}",
+        r.sigmas[5]
+    );
+    assert!(out.file.lever_arm_sigma_m.is_some() && out.file.range_offset_sigma_m.is_some());
+    let err = angle_errors_deg(&out.file, truth);
+    for e in err {
+        assert!(e.abs() < 0.005, "{err:?}");
+    }
+}
+
+#[test]
+fn a_single_strip_or_a_target_seen_once_is_an_error_that_says_what_is_missing() {
+    let mut scenario = Scenario::builtin("tiny").unwrap_or_else(|e| panic!("{e}"));
+    scenario.believed.boresight_deg.roll = 0.0;
+    let flight = fly("tiny-errors", &scenario, 1);
+    let one = CalibrateRequest {
+        sensor: flight.sensor.clone(),
+        trajectory_path: flight.dir.join("trajectory.sbet"),
+        targets_path: None,
+        method: Method::Planes,
+        unknowns: Unknown::BORESIGHT.to_vec(),
+        scans: vec![flight.dir.join("strip_1.lmr")],
+        max_measurements: DEFAULT_MAX_MEASUREMENTS,
+    };
+    let e = run_calibrate(&one, &mut |_| {})
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(
+        e.contains("1 strip(s)") && e.contains("overlapping strips"),
+        "{e}"
+    );
+    // tiny's pyramid is seen at nadir by both strips, never from the side
+    let targets = CalibrateRequest {
+        method: Method::Targets,
+        targets_path: Some(flight.dir.join("targets.geojson")),
+        scans: flight.scans(),
+        ..one
+    };
+    let e = run_calibrate(&targets, &mut |_| {})
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(e.contains("pyramid") && e.contains("pyramid-1"), "{e}");
 }
