@@ -68,8 +68,8 @@ impl SymMatrix {
             e.iter_mut().for_each(|v| *v = 0.0);
             e[j] = 1.0;
             let col = cholesky_solve(&l, n, &e);
-            for i in 0..n {
-                inv.a[i * n + j] = col[i];
+            for (i, c) in col.iter().enumerate() {
+                inv.a[i * n + j] = *c;
             }
         }
         Some(inv)
@@ -96,6 +96,7 @@ fn cholesky_solve(l: &[f64], n: usize, b: &[f64]) -> Vec<f64> {
 }
 
 /// Eigenvalues (ascending) and unit eigenvectors of a symmetric 3x3 matrix (cyclic Jacobi).
+#[allow(clippy::needless_range_loop)] // the rotation's formulas index rows and columns
 pub fn sym3_eigen(m: [[f64; 3]; 3]) -> ([f64; 3], [Vec3; 3]) {
     let mut a = m;
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -325,6 +326,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[allow(clippy::needless_range_loop)]
     fn cholesky_solves_and_inverts_a_small_system() {
         let mut m = SymMatrix::zeros(3);
         let vals = [[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]];

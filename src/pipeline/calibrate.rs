@@ -134,7 +134,7 @@ pub fn read_flight(
         let mut index = 0usize;
         while reader.read_chunk(&mut buf, 1 << 19)? > 0 {
             for p in &buf {
-                if index % stride == 0 && p.has_return() {
+                if index.is_multiple_of(stride) && p.has_return() {
                     let mut m = Measurement::from_pulse(strip, p);
                     m.time_s += shift_s;
                     measurements.push(m);
