@@ -532,14 +532,31 @@ pub fn calibrate_planes(
         round += 1;
         let model = Model::new(cal);
         let clock = Instant::now();
-        let points = georeference_all(&poses, &model, ms);
+        // a large cell needs only a fraction of the points: about four times the cap per strip
+        let stride = match min_cell_m {
+            Some(min_cell) => ((cell_m / min_cell).powi(2) / 4.0).floor().max(1.0) as usize,
+            None => (ms.len() / 400_000).max(1),
+        };
+        let sub: Option<Vec<Measurement>> =
+            (stride > 1).then(|| ms.iter().step_by(stride).copied().collect());
+        let search = sub.as_deref().unwrap_or(ms);
+        let points = georeference_all(&poses, &model, search);
         timings.georef_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
         let tolerance_rad = if round == 1 { 20f64 } else { 8.0 }.to_radians();
         let roughness_m = 3.0 * sigma_range_m + 0.002 * cell_m;
         let (mut patches, density) =
-            find_patches(&points, ms, cell_m, roughness_m, tolerance_rad, options);
+            find_patches(&points, search, cell_m, roughness_m, tolerance_rad, options);
+        let density = density * stride as f64;
+        if stride > 1 {
+            for p in patches.iter_mut() {
+                for m in p.members.iter_mut() {
+                    *m *= stride as u32;
+                }
+            }
+        }
         drop(points);
+        drop(sub);
         if !unknowns.contains(&Unknown::TimeOffset) {
             let dt = cal.time_offset_s;
             patches
