@@ -734,3 +734,59 @@ pub fn calibrate_planes(
         timings,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn huber_weights_are_one_inside_fall_off_outside_and_vanish_beyond_the_cutoff() {
+        assert_eq!(robust_weight(0.01, 0.01), 1.0);
+        assert!((robust_weight(0.04, 0.01) - 0.5).abs() < 1e-12);
+        assert_eq!(robust_weight(-0.09, 0.01), 0.0);
+    }
+
+    fn measurement(strip: u16) -> Measurement {
+        Measurement {
+            strip,
+            time_s: 0.0,
+            range_m: 100.0,
+            scan_angle_rad: 0.0,
+            along_angle_rad: 0.0,
+        }
+    }
+
+    /// Two strips' points over two 10 m cells: a flat one and one with a 3 m step (a wall).
+    #[test]
+    fn a_flat_overlap_becomes_a_patch_and_a_cell_across_a_wall_does_not() {
+        let mut points = Vec::new();
+        let mut ms = Vec::new();
+        for strip in 0..2u16 {
+            for i in 0..20 {
+                for j in 0..10 {
+                    let (x, y) = (0.25 + i as f64 * 0.5, 0.25 + j as f64 * 1.0);
+                    let noise = 0.002 * (((i * 7 + j * 3 + strip as usize) % 5) as f64 - 2.0);
+                    points.push(Some(Vec3::new(x, y, 0.01 * x + noise)));
+                    ms.push(measurement(strip));
+                    let step = if x > 5.0 { 3.0 } else { 0.0 };
+                    points.push(Some(Vec3::new(x + 10.0, y, step + noise)));
+                    ms.push(measurement(strip));
+                }
+            }
+        }
+        let options = PlanesOptions {
+            max_points_per_strip: 200,
+            ..PlanesOptions::default()
+        };
+        let (patches, density) = find_patches(&points, &ms, 10.0, 0.05, 0.2, &options);
+        assert_eq!(patches.len(), 1, "{patches:?}");
+        assert_eq!(patches[0].members.len(), 400);
+        assert!(
+            patches[0]
+                .members
+                .iter()
+                .all(|&m| points[m as usize].is_some_and(|p| p.x < 10.0))
+        );
+        assert!((density - 2.0).abs() < 1e-9, "{density}");
+    }
+}

@@ -142,7 +142,14 @@ fn planes_recovers_the_mars_3000_boresight_from_zero_within_two_thousandths_of_a
     for e in err {
         assert!(e.abs() < 0.002, "{err:?}");
     }
-    let stats = flight.check(&out.file);
+    // the file written is a valid calibration set that georef reads back
+    let path = flight.dir.join("calibration.json");
+    lidarmill::pipeline::calibrate::write_calibration(&path, &out.file)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let back = CalibrationFile::load(&path).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(back.boresight_deg, out.file.boresight_deg);
+    assert!(back.extra.contains_key("history") && back.extra.contains_key("warnings"));
+    let stats = flight.check(&back);
     eprintln!("{stats:?}");
     assert!(
         stats.rmse_horizontal_m < 0.05 && stats.rmse_h_m < 0.03,
