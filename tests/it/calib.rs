@@ -129,10 +129,11 @@ fn angle_errors_deg(c: &CalibrationFile, truth: &SensorConfig) -> [f64; 3] {
     ]
 }
 
+/// One mars-3000 flight for both methods, each starting from sensor.json's zero boresight.
 #[test]
-fn planes_recovers_the_mars_3000_boresight_from_zero_within_two_thousandths_of_a_degree() {
+fn mars_3000_planes_recovers_the_boresight_within_0_002_deg_and_targets_within_0_01_deg() {
     let scenario = Scenario::builtin("mars-3000").unwrap_or_else(|e| panic!("{e}"));
-    let flight = fly("mars-planes", &scenario, 7);
+    let flight = fly("mars", &scenario, 7);
     let out = flight.calibrate(Method::Planes, Unknown::BORESIGHT.to_vec(), false);
     let err = angle_errors_deg(&out.file, &flight.truth);
     eprintln!(
@@ -155,12 +156,8 @@ fn planes_recovers_the_mars_3000_boresight_from_zero_within_two_thousandths_of_a
         stats.rmse_horizontal_m < 0.05 && stats.rmse_h_m < 0.03,
         "{stats:?}"
     );
-}
 
-#[test]
-fn targets_recovers_the_mars_3000_boresight_from_zero_within_a_hundredth_of_a_degree() {
-    let scenario = Scenario::builtin("mars-3000").unwrap_or_else(|e| panic!("{e}"));
-    let flight = fly("mars-targets", &scenario, 8);
+    // the field method on the same flight
     let out = flight.calibrate(Method::Targets, Unknown::BORESIGHT.to_vec(), true);
     let err = angle_errors_deg(&out.file, &flight.truth);
     eprintln!(
@@ -174,6 +171,12 @@ fn targets_recovers_the_mars_3000_boresight_from_zero_within_a_hundredth_of_a_de
         assert!(e.abs() < 0.01, "{err:?}");
     }
     assert!(out.file.extra.contains_key("target_measurements"));
+    let stats = flight.check(&out.file);
+    eprintln!("targets: {stats:?}");
+    assert!(
+        stats.rmse_horizontal_m < 0.05 && stats.rmse_h_m < 0.03,
+        "{stats:?}"
+    );
 }
 
 #[test]
