@@ -323,6 +323,11 @@ fn calibrate(cmd: Command) -> Result<()> {
         outcome.stride,
         outcome.total_s
     );
+    let t = &outcome.result.timings;
+    println!(
+        "time: reading {:.2} s, georeferencing {:.2} s, patch search {:.2} s, adjustment {:.2} s",
+        outcome.read_s, t.georef_s, t.patch_search_s, t.adjustment_s
+    );
     for w in &outcome.result.warnings {
         eprintln!("warning: {w}");
     }

@@ -313,3 +313,33 @@ fn a_single_strip_or_a_target_seen_once_is_an_error_that_says_what_is_missing() 
         .unwrap_or_default();
     assert!(e.contains("pyramid") && e.contains("pyramid-1"), "{e}");
 }
+
+#[test]
+fn a_scan_angle_scale_and_a_time_offset_are_recovered_with_the_boresight() {
+    let mut scenario = sparse_uav();
+    scenario.name = "uav-120-scan".into();
+    scenario.scanner.pulse_rate_hz = 3000.0;
+    scenario.truth.scan_angle_scale = 1.0005;
+    scenario.truth.time_offset_s = 0.002;
+    let flight = fly("uav-scan", &scenario, 2);
+    let unknowns =
+        Unknown::parse_list("scan_angle_scale,time_offset").unwrap_or_else(|e| panic!("{e}"));
+    let out = flight.calibrate(Method::Planes, unknowns, false);
+    let c = &out.result.calibration;
+    eprintln!(
+        "scale {} time offset {} s, sigmas {:?}",
+        c.scan_angle_scale, c.time_offset_s, out.result.sigmas
+    );
+    assert!(
+        (c.scan_angle_scale - 1.0005).abs() < 1e-4,
+        "{}",
+        c.scan_angle_scale
+    );
+    assert!(
+        (c.time_offset_s - 0.002).abs() < 5e-4,
+        "{}",
+        c.time_offset_s
+    );
+    assert_eq!(out.file.scan_angle_scale, Some(c.scan_angle_scale));
+    assert_eq!(out.file.time_offset_s, Some(c.time_offset_s));
+}
