@@ -31,7 +31,10 @@
 //! Targets are found although the starting boresight may be degrees off: the first sweep
 //! searches a window around each polygon as wide as 7 % of the range (4 degrees), takes the
 //! ground plane out by RANSAC and keeps the cluster of points above it nearest the polygon;
-//! later sweeps search the polygon itself, widened by 0.3 % of the range.
+//! later sweeps widen the polygon by three times the last sweep's largest angle change times
+//! the range (at least 0.3 % of the range). The first sweep's pitch is poor when the roll is
+//! degrees off (a cross-track shift of an oblique ridge looks like an along-track offset); the
+//! sweeps that follow, on data with the roll corrected, put it right.
 
 use super::linalg::{Plane, fit_plane, intersect_planes, intersect_two_planes, ransac_plane};
 use super::{
@@ -323,9 +326,15 @@ pub fn calibrate_targets(
     let mut total_obs = 0usize;
     let mut rmse_before_m = f64::NAN;
     let mut rmse_after_m;
+    let mut last_step_rad = 1.0f64;
     loop {
         sweep += 1;
-        let window_m = if sweep == 1 { wide_m } else { narrow_m };
+        // wide while the angles still move: three times the last sweep's largest change
+        let window_m = if sweep == 1 {
+            wide_m
+        } else {
+            (3.0 * last_step_rad * range_m).clamp(narrow_m, wide_m)
+        };
         let before = cal;
         measurements_out.clear();
         let mut rms_all = Vec::new();
@@ -595,6 +604,7 @@ pub fn calibrate_targets(
         };
         progress(&record);
         history.push(record);
+        last_step_rad = step_deg.to_radians();
         if step_deg < options.tolerance_deg && sweep > 1 {
             break;
         }
