@@ -28,7 +28,6 @@ use crate::formats::lmr::{LMR_RECORD_BYTES, PulseReader, TimeSystem};
 use crate::formats::sensor::{BoresightDeg, SensorConfig};
 use crate::geodesy::{LocalEnu, WGS84};
 use crate::georef::Calibration;
-use crate::linalg::Vec3;
 use crate::trajectory::Trajectory;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
@@ -362,9 +361,4 @@ pub fn calibration_file(sensor: &SensorConfig, r: &CalibResult) -> CalibrationFi
         }),
         extra,
     }
-}
-
-/// A lever arm in the body frame as an array, for messages.
-pub fn lever_arm_text(v: Vec3) -> String {
-    format!("[{:.4}, {:.4}, {:.4}] m", v.x, v.y, v.z)
 }
