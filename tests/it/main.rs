@@ -1,5 +1,6 @@
 //! Integration tests: one binary, a module per area.
 
+mod calib;
 mod cli;
 mod end_to_end;
 mod geodesy_reference;
