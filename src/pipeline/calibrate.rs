@@ -241,12 +241,20 @@ pub fn run_calibrate(
             calibrate_targets(&input, targets, &TargetsOptions::default(), progress)?
         }
         Method::Planes => {
-            // with targets, start from the field method's answer
+            // with targets, start from the field method's answer; targets too few or too
+            // sparse for it leave the start at the sensor's values, said in a warning
+            let mut start_warning = None;
             let start = match &targets {
-                Some(t) => {
-                    let r = calibrate_targets(&input, t, &TargetsOptions::default(), progress)?;
-                    Some(r.calibration)
-                }
+                Some(t) => match calibrate_targets(&input, t, &TargetsOptions::default(), progress)
+                {
+                    Ok(r) => Some(r.calibration),
+                    Err(e) => {
+                        start_warning = Some(format!(
+                            "the field method could not give a starting value ({e}); started from the sensor's values"
+                        ));
+                        None
+                    }
+                },
                 None => None,
             };
             let input = CalibInput {
@@ -257,7 +265,9 @@ pub fn run_calibrate(
                 unknowns: req.unknowns.clone(),
                 ..PlanesOptions::default()
             };
-            calibrate_planes(&input, &options, progress)?
+            let mut r = calibrate_planes(&input, &options, progress)?;
+            r.warnings.extend(start_warning);
+            r
         }
     };
     let file = calibration_file(&req.sensor, &result);

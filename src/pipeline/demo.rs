@@ -1,16 +1,25 @@
-//! `lidarmill demo`: a simulated flight georeferenced end to end, each result checked against
-//! the simulator's truth.
+//! `lidarmill demo`: the Mars-LiDAR workflow on a simulated flight, end to end, each result
+//! checked against the simulator's truth.
 //!
 //! 1. simulate the scenario into `DATA/input` (the operator's `sensor.json`, the true
 //!    calibration in `truth.json`);
 //! 2. georeference with the operator's calibration into `DATA/georef-operator`;
-//! 3. georeference with the true calibration into `DATA/georef-true`;
-//! 4. compare every point of both with its true position and print the differences.
+//! 3. calibrate the boresight (`planes`, started from the field method on the targets) into
+//!    `DATA/calibration.json`;
+//! 4. georeference with the estimated calibration into `DATA/georef-calibrated`;
+//! 5. compare every point of both with its true position;
+//! 6. write the accuracy report (before and after) into `DATA/report`.
 
+use super::calibrate::{
+    CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate, write_calibration,
+};
 use super::compare::{ErrorAccumulator, ErrorStats, compare_las_with_truth};
 use super::georef::{DEFAULT_CHUNK_PULSES, GeorefReport, GeorefRequest, OutputFormat, run_georef};
+use super::report::{ReportOptions, ReportRequest, run_report};
 use super::simulate::{SimSummary, simulate};
 use super::{PipelineError, Progress};
+use crate::calib::Unknown;
+use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::LasFlavor;
 use crate::formats::sensor::SensorConfig;
 use crate::geodesy::crs::CrsSpec;
@@ -99,9 +108,21 @@ pub fn georef_and_compare(
     out_dir: &Path,
     progress: &mut dyn Progress,
 ) -> Result<(GeorefReport, ErrorStats), PipelineError> {
+    georef_calibrated_and_compare(input, strips, sensor, None, out_dir, progress)
+}
+
+/// [`georef_and_compare`] with a calibration file replacing the sensor's values.
+pub fn georef_calibrated_and_compare(
+    input: &Path,
+    strips: usize,
+    sensor: SensorConfig,
+    calibration: Option<CalibrationFile>,
+    out_dir: &Path,
+    progress: &mut dyn Progress,
+) -> Result<(GeorefReport, ErrorStats), PipelineError> {
     let req = GeorefRequest {
         sensor,
-        calibration: None,
+        calibration,
         trajectory_path: input.join("trajectory.sbet"),
         crs: CrsSpec::Auto,
         format: OutputFormat::Las,
@@ -159,8 +180,10 @@ pub fn run_demo(
             file: format!("{}: calibration", truth_path.display()),
             message: e.to_string(),
         })?;
-
     let n = summary.strips.len();
+    let scans = strip_files(&input, n);
+    let targets = input.join("targets.geojson");
+
     let (op_report, op_stats) = {
         let mut p = bar("georef (operator)");
         georef_and_compare(
@@ -171,13 +194,55 @@ pub fn run_demo(
             p.as_mut(),
         )?
     };
-    let (true_report, true_stats) = {
-        let mut p = bar("georef (true)");
-        georef_and_compare(
+    let calibrated = {
+        let mut p = bar("calibrate");
+        p.set_total(1);
+        let req = CalibrateRequest {
+            sensor: operator.clone(),
+            trajectory_path: input.join("trajectory.sbet"),
+            targets_path: targets.exists().then(|| targets.clone()),
+            method: Method::Planes,
+            unknowns: Unknown::BORESIGHT.to_vec(),
+            scans: scans.clone(),
+            max_measurements: DEFAULT_MAX_MEASUREMENTS,
+        };
+        let outcome = run_calibrate(&req, &mut |_| {})?;
+        p.advance(1);
+        outcome
+    };
+    let calibration_path = data_dir.join("calibration.json");
+    write_calibration(&calibration_path, &calibrated.file)?;
+    let (cal_report, cal_stats) = {
+        let mut p = bar("georef (calibrated)");
+        georef_calibrated_and_compare(
             &input,
             n,
-            true_sensor.clone(),
-            &data_dir.join("georef-true"),
+            operator.clone(),
+            Some(calibrated.file.clone()),
+            &data_dir.join("georef-calibrated"),
+            p.as_mut(),
+        )?
+    };
+    let report = {
+        let mut p = bar("report");
+        let checkpoints = input.join("checkpoints.csv");
+        run_report(
+            &ReportRequest {
+                sensor: operator.clone(),
+                sensor_path: input.join("sensor.json"),
+                calibration: Some((calibrated.file.clone(), calibration_path.clone())),
+                trajectory_path: input.join("trajectory.sbet"),
+                smrmsg_path: Some(input.join("trajectory.smrmsg")),
+                checkpoints_path: checkpoints.exists().then_some(checkpoints),
+                targets_path: targets.exists().then(|| targets.clone()),
+                base_path: None,
+                tpu_las: false,
+                crs: CrsSpec::Auto,
+                out_dir: data_dir.join("report"),
+                scans,
+                chunk_pulses: DEFAULT_CHUNK_PULSES,
+                options: ReportOptions::default(),
+            },
             p.as_mut(),
         )?
     };
@@ -188,29 +253,73 @@ pub fn run_demo(
         "\nlidarmill demo: scenario {} (seed {seed}), {} strips, {} pulses, {}",
         summary.scenario, n, summary.total_pulses, op_report.crs
     );
-    let b = |s: &SensorConfig| {
-        format!(
-            "roll {:+.4} pitch {:+.4} heading {:+.4} deg",
-            s.boresight_deg.roll, s.boresight_deg.pitch, s.boresight_deg.heading
-        )
-    };
-    let _ = writeln!(out, "  boresight in sensor.json     {}", b(&operator));
-    let _ = writeln!(out, "  true boresight               {}", b(&true_sensor));
-    let _ = writeln!(out, "points against the truth (point minus truth):");
-    let _ = writeln!(out, "{}", stats_line("operator's calibration", &op_stats));
-    let _ = writeln!(out, "{}", stats_line("true calibration", &true_stats));
-    let _ = writeln!(
-        out,
-        "georef throughput: {:.1} M pulses/s (operator run), {:.1} M pulses/s (true run)",
-        op_report.pulses_per_second / 1e6,
-        true_report.pulses_per_second / 1e6
+    let b = |r: f64, p: f64, h: f64| format!("roll {r:+.5} pitch {p:+.5} heading {h:+.5} deg");
+    let small =
+        |r: f64, p: f64, h: f64| format!("roll {r:+.1e} pitch {p:+.1e} heading {h:+.1e} deg");
+    let (o, t, e) = (
+        &operator.boresight_deg,
+        &true_sensor.boresight_deg,
+        &calibrated.file.boresight_deg,
     );
     let _ = writeln!(
         out,
-        "files: {} (inputs), {}, {}",
-        input.display(),
-        data_dir.join("georef-operator").display(),
-        data_dir.join("georef-true").display()
+        "  boresight in sensor.json     {}",
+        b(o.roll, o.pitch, o.heading)
+    );
+    let _ = writeln!(
+        out,
+        "  estimated (planes)           {}",
+        b(e.roll, e.pitch, e.heading)
+    );
+    let _ = writeln!(
+        out,
+        "  true                         {}",
+        b(t.roll, t.pitch, t.heading)
+    );
+    let _ = writeln!(
+        out,
+        "  estimate - truth             {}",
+        small(e.roll - t.roll, e.pitch - t.pitch, e.heading - t.heading)
+    );
+    if let Some(s) = &calibrated.file.sigma_deg {
+        let _ = writeln!(
+            out,
+            "  sigma                        {}",
+            small(s.roll, s.pitch, s.heading).replace('+', "")
+        );
+    }
+    let _ = writeln!(out, "points against the truth (point minus truth):");
+    let _ = writeln!(out, "{}", stats_line("operator's calibration", &op_stats));
+    let _ = writeln!(out, "{}", stats_line("estimated calibration", &cal_stats));
+    let a = &report.accuracy;
+    let before = report
+        .before
+        .as_ref()
+        .map(|b| b.interswath.overall.rms_m)
+        .unwrap_or(f64::NAN);
+    let _ = writeln!(
+        out,
+        "strip to strip (interswath RMSDz): {:.3} m before, {:.3} m after the calibration",
+        before, a.interswath.overall.rms_m
+    );
+    if let Some(c) = &a.checkpoints {
+        let _ = writeln!(
+            out,
+            "check points: RMSEz {:.3} m at {} points",
+            c.rmse_z_m, c.used
+        );
+    }
+    let _ = writeln!(
+        out,
+        "georef throughput: {:.1} M pulses/s; calibration {:.1} s",
+        cal_report.pulses_per_second / 1e6,
+        calibrated.total_s
+    );
+    let _ = writeln!(out, "calibration: {}", calibration_path.display());
+    let _ = writeln!(
+        out,
+        "report:      {}",
+        data_dir.join("report").join("report.html").display()
     );
     Ok(out)
 }

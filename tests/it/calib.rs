@@ -343,3 +343,34 @@ fn a_scan_angle_scale_and_a_time_offset_are_recovered_with_the_boresight() {
     assert_eq!(out.file.scan_angle_scale, Some(c.scan_angle_scale));
     assert_eq!(out.file.time_offset_s, Some(c.time_offset_s));
 }
+
+#[test]
+fn planes_with_targets_too_sparse_for_the_field_method_starts_from_the_sensor_and_says_so() {
+    use lidarmill::pipeline::calibrate::{
+        CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate,
+    };
+    let dir = crate::temp_dir("calib-sparse-targets");
+    let input = dir.join("in");
+    crate::simulate_into("tiny", None, 2, &input);
+    let req = CalibrateRequest {
+        sensor: lidarmill::formats::sensor::SensorConfig::load(&input.join("sensor.json"))
+            .unwrap_or_else(|e| panic!("{e}")),
+        trajectory_path: input.join("trajectory.sbet"),
+        targets_path: Some(input.join("targets.geojson")),
+        method: Method::Planes,
+        unknowns: lidarmill::calib::Unknown::BORESIGHT.to_vec(),
+        scans: vec![input.join("strip_1.lmr"), input.join("strip_2.lmr")],
+        max_measurements: DEFAULT_MAX_MEASUREMENTS,
+    };
+    let outcome = run_calibrate(&req, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        outcome
+            .result
+            .warnings
+            .iter()
+            .any(|w| w.contains("field method could not give a starting value")),
+        "{:?}",
+        outcome.result.warnings
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
