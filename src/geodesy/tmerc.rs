@@ -129,7 +129,32 @@ impl TransverseMercator {
     /// with the block's first point as the reference, over fixed-size lanes. Points the fast
     /// form cannot take (far from the reference, near the poles or beyond 90 degrees from the
     /// central meridian) are marked `false` in `ok` for the caller.
+    ///
+    /// On x86-64 processors with AVX2 and FMA the same code runs compiled for them (four lanes
+    /// a vector instead of two), chosen at run time; the arithmetic, and so the result, is the
+    /// same operation for operation.
     pub fn project_block(&self, xyz: &mut [(f64, f64, f64)], ok: &mut [bool]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the processor has just been found to support AVX2 and FMA.
+                unsafe { self.project_block_avx2(xyz, ok) };
+                return;
+            }
+        }
+        self.project_block_portable(xyz, ok);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn project_block_avx2(&self, xyz: &mut [(f64, f64, f64)], ok: &mut [bool]) {
+        self.project_block_portable(xyz, ok);
+    }
+
+    #[inline(always)]
+    fn project_block_portable(&self, xyz: &mut [(f64, f64, f64)], ok: &mut [bool]) {
         for (chunk, ok_chunk) in xyz.chunks_mut(LANES).zip(ok.chunks_mut(LANES)) {
             self.project_lanes(chunk, ok_chunk);
         }

@@ -277,15 +277,23 @@ impl<'a> Georeferencer<'a> {
                     continue;
                 }
             };
-            let pose = self.trajectory.pose_at(index, fraction);
-            let (point, beam_ecef) = self.pulse_to_ecef(&pose, pulse);
-            block[in_block] = (point.0.x, point.0.y, point.0.z);
+            // the equation with the interpolated pose applied to vectors:
+            // X = P(f) + R_i E(f) (a_b + R_b_s (rho + rho0) u_s), E the small step of slerp
+            let step = self.trajectory.interval_step(index, fraction);
+            let c = &self.calibration;
+            let beam_body = self.scanner_to_body
+                * self.beam_scanner(pulse.scan_angle_rad as f64, pulse.along_angle_rad as f64);
+            let in_body = c.lever_arm_body_m + beam_body * (pulse.range_m + c.range_offset_m);
+            let point = self.trajectory.position_at(index, fraction)
+                + *self.trajectory.record_body_to_ecef(index) * step.apply(in_body);
+            block[in_block] = (point.x, point.y, point.z);
             in_block += 1;
 
-            let down = self.trajectory.down_ecef(index);
-            let right = pose.body_to_ecef.col(1);
+            // scan angle: beam against the local vertical in the body's y-z plane, in the body
+            // frame (the beam's component along body y is its y, rotations keep dot products)
+            let down_body = step.apply_transpose(self.trajectory.down_body(index));
             let scan_angle_deg =
-                atan2_approx(beam_ecef.dot(right), beam_ecef.dot(down)).to_degrees() as f32;
+                atan2_approx(beam_body.y, beam_body.dot(down_body)).to_degrees() as f32;
             let theta = pulse.scan_angle_rad;
             let prev_theta = if k > 0 {
                 Some(pulses[k - 1].scan_angle_rad)

@@ -118,6 +118,10 @@ pub struct Trajectory {
     body_to_ecef: Vec<Mat3>,
     /// Local down (ellipsoid normal, inward) at each record, ECEF.
     down_ecef: Vec<Vec3>,
+    /// The same in the record's body frame, `R_i^T down_i`.
+    down_body: Vec<Vec3>,
+    /// The rotation vector `w_i` of each interval (body frame, rad).
+    interval_rotation: Vec<Vec3>,
     /// `[w_i]x`, `[w_i]x^2` and `|w_i|^2` of each interval, for the exponential.
     interval_skew: Vec<(Mat3, Mat3, f64)>,
     gaps: Vec<Gap>,
@@ -132,6 +136,7 @@ impl Trajectory {
         let mut position_ecef_m = Vec::with_capacity(samples.len());
         let mut body_to_ecef = Vec::with_capacity(samples.len());
         let mut down_ecef = Vec::with_capacity(samples.len());
+        let mut down_body = Vec::with_capacity(samples.len());
         for (index, s) in samples.iter().enumerate() {
             let finite = [
                 s.time_s,
@@ -163,15 +168,18 @@ impl Trajectory {
             let body_to_ned = Mat3::from_euler_zyx(s.roll_rad, s.pitch_rad, s.heading_rad);
             let ned = ned_to_ecef(s.lat_rad, s.lon_rad);
             down_ecef.push(ned.col(2));
+            down_body.push(body_to_ned.transpose() * Vec3::new(0.0, 0.0, 1.0));
             body_to_ecef.push(ned * body_to_ned);
         }
         let mut interval_skew = Vec::with_capacity(samples.len() - 1);
+        let mut interval_rotation = Vec::with_capacity(samples.len() - 1);
         let mut gaps = Vec::new();
         for i in 0..samples.len() - 1 {
             let relative = body_to_ecef[i].transpose() * body_to_ecef[i + 1];
             let w = relative.log_rotation();
             let k = Mat3::skew(w);
             interval_skew.push((k, k * k, w.dot(w)));
+            interval_rotation.push(w);
             if samples[i + 1].time_s - samples[i].time_s > MAX_GAP_S {
                 gaps.push(Gap {
                     start_s: samples[i].time_s,
@@ -184,6 +192,8 @@ impl Trajectory {
             position_ecef_m,
             body_to_ecef,
             down_ecef,
+            down_body,
+            interval_rotation,
             interval_skew,
             gaps,
         })
@@ -274,6 +284,40 @@ impl Trajectory {
         }
     }
 
+    /// The rotation from record `index`'s body frame to the interpolated one at `fraction`
+    /// (`exp(f [w_i]x)`, the same series as [`Trajectory::pose_at`]), to apply to vectors: the
+    /// interpolated pose is `R_i * E`.
+    #[inline]
+    pub fn interval_step(&self, index: usize, fraction: f64) -> SmallRotation {
+        let w = self.interval_rotation[index];
+        let angle2 = self.interval_skew[index].2;
+        let f2 = fraction * fraction;
+        SmallRotation {
+            w,
+            a: fraction * (1.0 - f2 * angle2 / 6.0),
+            b: f2 * (0.5 - f2 * angle2 / 24.0),
+        }
+    }
+
+    /// ECEF position (m) at record `index`, `fraction` of the way to the next.
+    #[inline]
+    pub fn position_at(&self, index: usize, fraction: f64) -> Vec3 {
+        let p0 = self.position_ecef_m[index];
+        p0 + (self.position_ecef_m[index + 1] - p0) * fraction
+    }
+
+    /// Body-to-ECEF rotation of record `index`.
+    #[inline]
+    pub fn record_body_to_ecef(&self, index: usize) -> &Mat3 {
+        &self.body_to_ecef[index]
+    }
+
+    /// The local down direction at record `index` in that record's body frame.
+    #[inline]
+    pub fn down_body(&self, index: usize) -> Vec3 {
+        self.down_body[index]
+    }
+
     /// The local down direction (ECEF unit vector) at record `index`.
     #[inline]
     pub fn down_ecef(&self, index: usize) -> Vec3 {
@@ -294,6 +338,30 @@ impl Trajectory {
             trajectory: self,
             index: 0,
         }
+    }
+}
+
+/// A small rotation `E = I + a [w]x + b [w]x^2` (Rodrigues' form), applied to vectors with two
+/// cross products instead of a matrix.
+#[derive(Clone, Copy, Debug)]
+pub struct SmallRotation {
+    w: Vec3,
+    a: f64,
+    b: f64,
+}
+
+impl SmallRotation {
+    /// `E v`.
+    #[inline]
+    pub fn apply(&self, v: Vec3) -> Vec3 {
+        let wv = self.w.cross(v);
+        v + wv * self.a + self.w.cross(wv) * self.b
+    }
+    /// `E^T v` (the inverse rotation: `[w]x` is antisymmetric, `[w]x^2` symmetric).
+    #[inline]
+    pub fn apply_transpose(&self, v: Vec3) -> Vec3 {
+        let wv = self.w.cross(v);
+        v - wv * self.a + self.w.cross(wv) * self.b
     }
 }
 
@@ -393,6 +461,32 @@ mod tests {
             .map(|(x, y)| (x - y).abs())
             .fold(0.0, f64::max);
         assert!(worst < 1e-12, "worst {worst}");
+    }
+
+    #[test]
+    fn the_interval_step_applied_to_vectors_equals_the_interpolated_pose() {
+        let mut a = level(10.0, 30.0);
+        let mut b = level(10.005, 30.3);
+        a.roll_rad = 0.01;
+        b.roll_rad = 0.03;
+        b.pitch_rad = -0.02;
+        let t = Trajectory::new(vec![a, b]).unwrap_or_else(|e| panic!("{e}"));
+        let v = Vec3::new(3.0, -40.0, 2900.0);
+        for f in [0.0, 0.3, 0.77, 1.0] {
+            let pose = t.pose_at(0, f);
+            let e = t.interval_step(0, f);
+            let fast = *t.record_body_to_ecef(0) * e.apply(v);
+            assert!((fast - pose.body_to_ecef * v).norm() < 1e-9, "f {f}");
+            // E^T E = I to the series' order: |f w|^5 / 120 relative, here (a very fast
+            // 0.03 rad in 5 ms) 2e-10 of the 2.9 km vector
+            let back = e.apply_transpose(e.apply(v));
+            assert!((back - v).norm() < 1e-6);
+            assert!((t.position_at(0, f) - pose.position_ecef_m).norm() < 1e-9);
+            // the body-frame down of the interpolated pose
+            let down_e = t.down_ecef(0);
+            let down_b = e.apply_transpose(t.down_body(0));
+            assert!((down_b - pose.body_to_ecef.transpose() * down_e).norm() < 1e-12);
+        }
     }
 
     #[test]
