@@ -15,6 +15,7 @@
 
 use crate::georef::GeorefPoint;
 use las::{Builder, PointDataBuilder, Transform, Vector, Vlr};
+use rayon::prelude::*;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
@@ -108,6 +109,92 @@ pub fn tpu_extra_bytes_vlr() -> Vlr {
         record_id: 4,
         description: "Extra Bytes Record".to_string(),
         data,
+    }
+}
+
+/// Encodes points into LAS records of one file's layout.
+#[derive(Clone, Copy, Debug)]
+struct RecordEncoder {
+    flavor: LasFlavor,
+    offset_m: [f64; 3],
+    source_id: u16,
+    to_adjusted_gps_time_s: f64,
+    record_len: usize,
+    /// Where the extra bytes (the TPU sigmas) start.
+    base_len: usize,
+}
+
+impl RecordEncoder {
+    /// `(v - offset) / scale` to the nearest integer (half away from zero), if it fits an i32.
+    #[inline]
+    fn to_int(v: f64, offset: f64) -> Option<i32> {
+        let q = (v - offset) / LAS_SCALE_M;
+        let n = q + 0.5f64.copysign(q); // the cast truncates towards zero
+        (n > i32::MIN as f64 - 1.0 && n < i32::MAX as f64 + 1.0).then_some(n as i32)
+    }
+
+    /// Encodes `points` (with their sigmas when the layout has extra bytes) into `out`, one
+    /// record each; returns the first point that does not fit the integer range.
+    fn encode(
+        &self,
+        points: &[GeorefPoint],
+        sigmas: Option<&[[f32; 2]]>,
+        out: &mut [u8],
+    ) -> Option<GeorefPoint> {
+        let [ox, oy, oz] = self.offset_m;
+        let source_id = self.source_id.to_le_bytes();
+        let (record_len, base_len) = (self.record_len, self.base_len);
+        for (k, (p, rec)) in points
+            .iter()
+            .zip(out.chunks_exact_mut(record_len))
+            .enumerate()
+        {
+            if base_len + 8 <= record_len {
+                let s = sigmas
+                    .and_then(|s| s.get(k))
+                    .copied()
+                    .unwrap_or([f32::NAN; 2]);
+                rec[base_len..base_len + 4].copy_from_slice(&s[0].to_le_bytes());
+                rec[base_len + 4..base_len + 8].copy_from_slice(&s[1].to_le_bytes());
+            }
+            let (Some(x), Some(y), Some(z)) = (
+                Self::to_int(p.easting_m, ox),
+                Self::to_int(p.northing_m, oy),
+                Self::to_int(p.h_m, oz),
+            ) else {
+                return Some(*p);
+            };
+            rec[0..4].copy_from_slice(&x.to_le_bytes());
+            rec[4..8].copy_from_slice(&y.to_le_bytes());
+            rec[8..12].copy_from_slice(&z.to_le_bytes());
+            rec[12..14].copy_from_slice(&p.intensity.to_le_bytes());
+            let flags =
+                (u8::from(p.scan_direction_positive) << 6) | (u8::from(p.edge_of_flight_line) << 7);
+            let gps_time = (p.time_s + self.to_adjusted_gps_time_s).to_le_bytes();
+            match self.flavor {
+                LasFlavor::Las14Format6 => {
+                    rec[14] = (p.return_number & 0x0f) | ((p.number_of_returns & 0x0f) << 4);
+                    rec[15] = flags; // classification flags 0, scanner channel 0
+                    rec[16] = 0; // classification: created, never classified
+                    rec[17] = 0; // user data
+                    let units = p.scan_angle_deg as f64 / 0.006;
+                    let angle = (units + 0.5f64.copysign(units)).clamp(-30_000.0, 30_000.0) as i16;
+                    rec[18..20].copy_from_slice(&angle.to_le_bytes());
+                    rec[20..22].copy_from_slice(&source_id);
+                    rec[22..30].copy_from_slice(&gps_time);
+                }
+                LasFlavor::Las12Format1 => {
+                    rec[14] =
+                        (p.return_number & 0x07) | ((p.number_of_returns & 0x07) << 3) | flags;
+                    rec[15] = 0; // classification
+                    rec[16] = (p.scan_angle_deg.round().clamp(-90.0, 90.0) as i8) as u8;
+                    rec[17] = 0; // user data
+                    rec[18..20].copy_from_slice(&source_id);
+                    rec[20..28].copy_from_slice(&gps_time);
+                }
+            }
+        }
+        None
     }
 }
 
@@ -247,70 +334,38 @@ impl LasStripWriter {
         sigmas: Option<&[[f32; 2]]>,
     ) -> Result<(), LasError> {
         let record_len = self.format.len() as usize;
-        let base_len = record_len - self.format.extra_bytes as usize;
-        let slab = self.slab.resize_for(points.len());
-        let [ox, oy, oz] = self.options.offset_m;
-        let to_int = |v: f64, o: f64| -> Option<i32> {
-            let n = ((v - o) / LAS_SCALE_M).round();
-            (n >= i32::MIN as f64 && n <= i32::MAX as f64).then_some(n as i32)
+        let encoder = RecordEncoder {
+            flavor: self.options.flavor,
+            offset_m: self.options.offset_m,
+            source_id: self.options.point_source_id,
+            to_adjusted_gps_time_s: self.options.to_adjusted_gps_time_s,
+            record_len,
+            base_len: record_len - self.format.extra_bytes as usize,
         };
-        let source_id = self.options.point_source_id.to_le_bytes();
-        let dt = self.options.to_adjusted_gps_time_s;
-        for (k, (p, rec)) in points
-            .iter()
-            .zip(slab.chunks_exact_mut(record_len))
+        let slab = self.slab.resize_for(points.len());
+        // encode in parallel, in blocks of records
+        const BLOCK: usize = 32 * 1024;
+        let bad = slab
+            .par_chunks_mut(BLOCK * record_len)
             .enumerate()
-        {
-            if base_len + 8 <= record_len {
-                let s = sigmas
-                    .and_then(|s| s.get(k))
-                    .copied()
-                    .unwrap_or([f32::NAN; 2]);
-                rec[base_len..base_len + 4].copy_from_slice(&s[0].to_le_bytes());
-                rec[base_len + 4..base_len + 8].copy_from_slice(&s[1].to_le_bytes());
-            }
-            let (Some(x), Some(y), Some(z)) = (
-                to_int(p.easting_m, ox),
-                to_int(p.northing_m, oy),
-                to_int(p.h_m, oz),
-            ) else {
-                return Err(LasError::OutOfRange {
-                    file: file_name(&self.final_path),
-                    easting_m: p.easting_m,
-                    northing_m: p.northing_m,
-                    h_m: p.h_m,
-                });
-            };
-            rec[0..4].copy_from_slice(&x.to_le_bytes());
-            rec[4..8].copy_from_slice(&y.to_le_bytes());
-            rec[8..12].copy_from_slice(&z.to_le_bytes());
-            rec[12..14].copy_from_slice(&p.intensity.to_le_bytes());
-            let flags =
-                (u8::from(p.scan_direction_positive) << 6) | (u8::from(p.edge_of_flight_line) << 7);
-            let gps_time = (p.time_s + dt).to_le_bytes();
-            match self.options.flavor {
-                LasFlavor::Las14Format6 => {
-                    rec[14] = (p.return_number & 0x0f) | ((p.number_of_returns & 0x0f) << 4);
-                    rec[15] = flags; // classification flags 0, scanner channel 0
-                    rec[16] = 0; // classification: created, never classified
-                    rec[17] = 0; // user data
-                    let angle = (p.scan_angle_deg as f64 / 0.006)
-                        .round()
-                        .clamp(-30_000.0, 30_000.0) as i16;
-                    rec[18..20].copy_from_slice(&angle.to_le_bytes());
-                    rec[20..22].copy_from_slice(&source_id);
-                    rec[22..30].copy_from_slice(&gps_time);
-                }
-                LasFlavor::Las12Format1 => {
-                    rec[14] =
-                        (p.return_number & 0x07) | ((p.number_of_returns & 0x07) << 3) | flags;
-                    rec[15] = 0; // classification
-                    rec[16] = (p.scan_angle_deg.round().clamp(-90.0, 90.0) as i8) as u8;
-                    rec[17] = 0; // user data
-                    rec[18..20].copy_from_slice(&source_id);
-                    rec[20..28].copy_from_slice(&gps_time);
-                }
-            }
+            .map(|(i, out)| {
+                let first = i * BLOCK;
+                let n = out.len() / record_len;
+                encoder.encode(
+                    &points[first..first + n],
+                    sigmas.map(|s| &s[first.min(s.len())..]),
+                    out,
+                )
+            })
+            .find_any(|r| r.is_some())
+            .flatten();
+        if let Some(p) = bad {
+            return Err(LasError::OutOfRange {
+                file: file_name(&self.final_path),
+                easting_m: p.easting_m,
+                northing_m: p.northing_m,
+                h_m: p.h_m,
+            });
         }
         if let Some(w) = self.writer.as_mut() {
             w.write_points(&self.slab).map_err(|source| LasError::Las {
@@ -353,5 +408,24 @@ impl Drop for LasStripWriter {
             self.writer = None;
             let _ = std::fs::remove_file(&self.partial_path);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn coordinates_round_to_the_nearest_millimetre_half_away_from_zero() {
+        assert_eq!(RecordEncoder::to_int(1000.0016, 1000.0), Some(2));
+        assert_eq!(RecordEncoder::to_int(999.9984, 1000.0), Some(-2));
+        assert_eq!(RecordEncoder::to_int(1000.0, 0.0), Some(1_000_000));
+        assert_eq!(RecordEncoder::to_int(1000.0004, 1000.0), Some(0));
+        assert_eq!(
+            RecordEncoder::to_int(1000.0 + 2.2e6, 1000.0),
+            None,
+            "beyond the i32 range at 1 mm"
+        );
+        assert_eq!(RecordEncoder::to_int(f64::NAN, 0.0), None);
     }
 }
