@@ -17,8 +17,10 @@ use crate::georef::GeorefPoint;
 use las::{Builder, PointDataBuilder, Transform, Vector, Vlr};
 use rayon::prelude::*;
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::mpsc::{SyncSender, sync_channel};
+use std::thread::JoinHandle;
 
 /// LAS coordinate scale (m).
 pub const LAS_SCALE_M: f64 = 0.001;
@@ -208,7 +210,7 @@ pub struct LasSummary {
 
 /// Streams georeferenced points of one strip into a LAS or LAZ file.
 pub struct LasStripWriter {
-    writer: Option<las::Writer<BufWriter<File>>>,
+    writer: Option<las::Writer<BackgroundFile>>,
     final_path: PathBuf,
     partial_path: PathBuf,
     options: LasOptions,
@@ -304,8 +306,7 @@ impl LasStripWriter {
             file: file_name(&partial_path),
             source,
         })?;
-        let writer =
-            las::Writer::new(BufWriter::with_capacity(1 << 20, file), header).map_err(las_err)?;
+        let writer = las::Writer::new(BackgroundFile::new(file), header).map_err(las_err)?;
         Ok(LasStripWriter {
             writer: Some(writer),
             final_path: path.to_path_buf(),
@@ -381,14 +382,20 @@ impl LasStripWriter {
     pub fn finish(mut self) -> Result<LasSummary, LasError> {
         let mut bounds_m = None;
         if let Some(mut w) = self.writer.take() {
-            w.close().map_err(|source| LasError::Las {
+            let las_err = |source| LasError::Las {
                 file: file_name(&self.final_path),
                 source,
-            })?;
+            };
+            w.close().map_err(las_err)?;
             if self.points_written > 0 {
                 let b = w.header().bounds();
                 bounds_m = Some([[b.min.x, b.min.y, b.min.z], [b.max.x, b.max.y, b.max.z]]);
             }
+            let file = w.into_inner().map_err(las_err)?;
+            file.finish().map_err(|source| LasError::Io {
+                file: file_name(&self.final_path),
+                source,
+            })?;
         }
         std::fs::rename(&self.partial_path, &self.final_path).map_err(|source| LasError::Io {
             file: file_name(&self.final_path),
@@ -427,5 +434,149 @@ mod tests {
             "beyond the i32 range at 1 mm"
         );
         assert_eq!(RecordEncoder::to_int(f64::NAN, 0.0), None);
+    }
+}
+
+/// A file written by a thread of its own: `write` hands blocks of 4 MiB to it, so that copying
+/// them into the page cache (a third of a LAS writer's time on a small machine) overlaps with
+/// encoding and the header statistics. `seek` and `flush` wait for the thread; an I/O error
+/// comes back at the next of them, or at [`BackgroundFile::finish`].
+struct BackgroundFile {
+    tx: Option<SyncSender<IoMessage>>,
+    thread: Option<JoinHandle<()>>,
+    pending: Vec<u8>,
+    /// Where the next byte goes, counting the pending ones.
+    position: u64,
+}
+
+enum IoMessage {
+    Data(Vec<u8>),
+    Seek(u64, SyncSender<std::io::Result<u64>>),
+    Flush(SyncSender<std::io::Result<()>>),
+}
+
+const BACKGROUND_BLOCK_BYTES: usize = 4 << 20;
+
+impl BackgroundFile {
+    fn new(mut file: File) -> Self {
+        let (tx, rx) = sync_channel::<IoMessage>(2);
+        let thread = std::thread::spawn(move || {
+            let mut error: Option<std::io::Error> = None;
+            for msg in rx {
+                match msg {
+                    IoMessage::Data(bytes) => {
+                        if error.is_none()
+                            && let Err(e) = file.write_all(&bytes)
+                        {
+                            error = Some(e);
+                        }
+                    }
+                    IoMessage::Seek(to, reply) => {
+                        let r = match error.take() {
+                            Some(e) => Err(e),
+                            None => file.seek(SeekFrom::Start(to)),
+                        };
+                        let _ = reply.send(r);
+                    }
+                    IoMessage::Flush(reply) => {
+                        let r = match error.take() {
+                            Some(e) => Err(e),
+                            None => file.flush(),
+                        };
+                        let _ = reply.send(r);
+                    }
+                }
+            }
+        });
+        BackgroundFile {
+            tx: Some(tx),
+            thread: Some(thread),
+            pending: Vec::with_capacity(BACKGROUND_BLOCK_BYTES),
+            position: 0,
+        }
+    }
+
+    fn send(&mut self, msg: IoMessage) -> std::io::Result<()> {
+        let gone = || std::io::Error::other("the file's writing thread stopped");
+        self.tx
+            .as_ref()
+            .ok_or_else(gone)?
+            .send(msg)
+            .map_err(|_| gone())
+    }
+
+    fn send_pending(&mut self) -> std::io::Result<()> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let block = std::mem::replace(
+            &mut self.pending,
+            Vec::with_capacity(BACKGROUND_BLOCK_BYTES),
+        );
+        self.send(IoMessage::Data(block))
+    }
+
+    /// Writes what is pending, waits for the thread and returns the first error.
+    fn finish(mut self) -> std::io::Result<()> {
+        self.flush()?;
+        self.tx = None;
+        if let Some(t) = self.thread.take() {
+            t.join()
+                .map_err(|_| std::io::Error::other("the file's writing thread panicked"))?;
+        }
+        Ok(())
+    }
+}
+
+impl Write for BackgroundFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.pending.extend_from_slice(buf);
+        self.position += buf.len() as u64;
+        if self.pending.len() >= BACKGROUND_BLOCK_BYTES {
+            self.send_pending()?;
+        }
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.send_pending()?;
+        let (reply_tx, reply_rx) = sync_channel(1);
+        self.send(IoMessage::Flush(reply_tx))?;
+        reply_rx
+            .recv()
+            .map_err(|_| std::io::Error::other("the file's writing thread stopped"))?
+    }
+}
+
+impl Seek for BackgroundFile {
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        let to = match pos {
+            SeekFrom::Current(0) => return Ok(self.position),
+            SeekFrom::Start(n) => n,
+            SeekFrom::Current(d) => self
+                .position
+                .checked_add_signed(d)
+                .ok_or_else(|| std::io::Error::other("seek before the start"))?,
+            SeekFrom::End(_) => {
+                return Err(std::io::Error::other("seek from the end is not supported"));
+            }
+        };
+        self.send_pending()?;
+        let (reply_tx, reply_rx) = sync_channel(1);
+        self.send(IoMessage::Seek(to, reply_tx))?;
+        self.position = reply_rx
+            .recv()
+            .map_err(|_| std::io::Error::other("the file's writing thread stopped"))??;
+        Ok(self.position)
+    }
+}
+
+impl Drop for BackgroundFile {
+    fn drop(&mut self) {
+        // an abandoned file: stop the thread without writing what is pending
+        self.tx = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }
