@@ -418,25 +418,6 @@ impl Drop for LasStripWriter {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn coordinates_round_to_the_nearest_millimetre_half_away_from_zero() {
-        assert_eq!(RecordEncoder::to_int(1000.0016, 1000.0), Some(2));
-        assert_eq!(RecordEncoder::to_int(999.9984, 1000.0), Some(-2));
-        assert_eq!(RecordEncoder::to_int(1000.0, 0.0), Some(1_000_000));
-        assert_eq!(RecordEncoder::to_int(1000.0004, 1000.0), Some(0));
-        assert_eq!(
-            RecordEncoder::to_int(1000.0 + 2.2e6, 1000.0),
-            None,
-            "beyond the i32 range at 1 mm"
-        );
-        assert_eq!(RecordEncoder::to_int(f64::NAN, 0.0), None);
-    }
-}
-
 /// A file written by a thread of its own: `write` hands blocks of 4 MiB to it, so that copying
 /// them into the page cache (a third of a LAS writer's time on a small machine) overlaps with
 /// encoding and the header statistics. `seek` and `flush` wait for the thread; an I/O error
@@ -578,5 +559,24 @@ impl Drop for BackgroundFile {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn coordinates_round_to_the_nearest_millimetre_half_away_from_zero() {
+        assert_eq!(RecordEncoder::to_int(1000.0016, 1000.0), Some(2));
+        assert_eq!(RecordEncoder::to_int(999.9984, 1000.0), Some(-2));
+        assert_eq!(RecordEncoder::to_int(1000.0, 0.0), Some(1_000_000));
+        assert_eq!(RecordEncoder::to_int(1000.0004, 1000.0), Some(0));
+        assert_eq!(
+            RecordEncoder::to_int(1000.0 + 2.2e6, 1000.0),
+            None,
+            "beyond the i32 range at 1 mm"
+        );
+        assert_eq!(RecordEncoder::to_int(f64::NAN, 0.0), None);
     }
 }
