@@ -35,6 +35,7 @@ pub mod rinex;
 pub mod sbet;
 pub mod sensor;
 pub mod smrmsg;
+pub mod targets;
 
 /// Where in a file a problem is.
 #[derive(Clone, Debug, PartialEq, Eq)]

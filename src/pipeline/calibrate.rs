@@ -126,76 +126,29 @@ pub fn read_flight(
 
 /// Reads `targets.geojson` (FORMATS.md section 6) into polygons in the working frame.
 pub fn read_targets(path: &Path, frame: &LocalEnu) -> Result<Vec<TargetPolygon>, PipelineError> {
-    let text = std::fs::read_to_string(path).map_err(|source| PipelineError::Io {
-        file: path.display().to_string(),
-        source,
-    })?;
-    let v: Value = serde_json::from_str(&text)
-        .map_err(|e| input_error(path, format!("line {}: {e}", e.line())))?;
-    let features = v
-        .get("features")
-        .and_then(Value::as_array)
-        .ok_or_else(|| input_error(path, "not a FeatureCollection: no features array"))?;
     let mut out = Vec::new();
-    for (i, f) in features.iter().enumerate() {
-        let props = &f["properties"];
-        let id = props["id"]
-            .as_str()
-            .map(str::to_string)
-            .or_else(|| props["id"].as_i64().map(|n| n.to_string()))
-            .ok_or_else(|| input_error(path, format!("features[{i}].properties.id: missing")))?;
-        let kind_text = props["kind"].as_str().unwrap_or("");
-        let kind = TargetKind::parse(kind_text).ok_or_else(|| {
+    for f in crate::formats::targets::read_targets(path)? {
+        let kind = TargetKind::parse(&f.kind).ok_or_else(|| {
             input_error(
                 path,
                 format!(
-                    "features[{i}] ({id}).properties.kind: {kind_text:?} is not gable_roof, \
-                     flat_surface or pyramid"
+                    "{}: kind {:?} is not a calibration target kind",
+                    f.id, f.kind
                 ),
             )
         })?;
-        if f["geometry"]["type"].as_str() != Some("Polygon") {
-            return Err(input_error(
-                path,
-                format!("features[{i}] ({id}).geometry: not a Polygon"),
-            ));
-        }
-        let ring = f["geometry"]["coordinates"][0].as_array().ok_or_else(|| {
-            input_error(
-                path,
-                format!("features[{i}] ({id}).geometry.coordinates: no outer ring"),
-            )
-        })?;
-        let mut ring_enu_m = Vec::with_capacity(ring.len());
-        for (j, c) in ring.iter().enumerate() {
-            let (Some(lon_deg), Some(lat_deg)) = (c[0].as_f64(), c[1].as_f64()) else {
-                return Err(input_error(
-                    path,
-                    format!("features[{i}] ({id}).geometry.coordinates[0][{j}]: not [lon, lat]"),
-                ));
-            };
-            if !(lat_deg.abs() <= 90.0 && lon_deg.abs() <= 180.0) {
-                return Err(input_error(
-                    path,
-                    format!(
-                        "features[{i}] ({id}).geometry.coordinates[0][{j}]: [{lon_deg}, {lat_deg}] \
-                         is not a WGS84 longitude and latitude"
-                    ),
-                ));
-            }
-            let p = frame.from_ecef(WGS84.to_ecef(crate::geodesy::Geodetic::from_degrees(
-                lat_deg, lon_deg, 0.0,
-            )));
-            ring_enu_m.push([p.x, p.y]);
-        }
-        if ring_enu_m.len() < 3 {
-            return Err(input_error(
-                path,
-                format!("features[{i}] ({id}): a polygon needs 3 corners"),
-            ));
-        }
+        let ring_enu_m = f
+            .ring_lon_lat_deg
+            .iter()
+            .map(|&[lon_deg, lat_deg]| {
+                let p = frame.from_ecef(WGS84.to_ecef(crate::geodesy::Geodetic::from_degrees(
+                    lat_deg, lon_deg, 0.0,
+                )));
+                [p.x, p.y]
+            })
+            .collect();
         out.push(TargetPolygon {
-            id,
+            id: f.id,
             kind,
             ring_enu_m,
         });

@@ -39,9 +39,7 @@ use crate::report::render::canvas::{Canvas, WHITE};
 use crate::report::render::html::render_html;
 use crate::report::render::plot::{Chart, Series, Style, swath_separation_image};
 use crate::report::surface::CellGrid;
-use crate::report::targets::{
-    TargetPolygon, apex_of_points, parse_targets_geojson, ridge_of_profile,
-};
+use crate::report::targets::{TargetPolygon, apex_of_points, ridge_of_profile};
 use crate::report::tpu::{SmrmsgTable, TpuBins, TpuSigmas, point_sigma_m};
 use crate::report::{
     Accuracy, CalibrationEvidence, Comparison, FlightSummary, Inputs, Interswath, PairSummary,
@@ -357,8 +355,7 @@ fn project_ecef(crs: &Crs, p: Ecef) -> Option<[f64; 2]> {
 
 /// Reads the targets and projects their polygons.
 fn load_targets(path: &Path, crs: &Crs) -> Result<Vec<TargetPolygon>, PipelineError> {
-    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
-    let features = parse_targets_geojson(&path.display().to_string(), &text)?;
+    let features = crate::formats::targets::read_targets(path)?;
     let mut out = Vec::new();
     for f in features {
         let mut ring = Vec::with_capacity(f.ring_lon_lat_deg.len());

@@ -13,7 +13,6 @@
 //!   polygon (at least 3); the apex shift between two strips is the horizontal distance of their
 //!   estimates (the field method's `S`, `d_heading = S / D`).
 
-use super::ReportError;
 use serde::Serialize;
 
 /// A target polygon in the output CRS.
@@ -103,91 +102,6 @@ impl TargetPolygon {
         let (de, dn) = (e - c[0], n - c[1]);
         (de * co - dn * s, de * s + dn * co)
     }
-}
-
-/// A target as the GeoJSON gives it: the outer ring in (lon, lat) degrees (RFC 7946).
-#[derive(Clone, Debug, PartialEq)]
-pub struct TargetFeature {
-    pub id: String,
-    pub kind: String,
-    pub ring_lon_lat_deg: Vec<[f64; 2]>,
-    pub azimuth_deg: Option<f64>,
-    pub length_m: Option<f64>,
-}
-
-/// Parses a FeatureCollection of Polygon features with properties `id` and `kind`
-/// (FORMATS.md section 6); errors name the feature's JSON path.
-pub fn parse_targets_geojson(file: &str, text: &str) -> Result<Vec<TargetFeature>, ReportError> {
-    let field_err = |field: String, message: &str| ReportError::Field {
-        file: file.to_string(),
-        field,
-        message: message.to_string(),
-    };
-    let v: serde_json::Value = serde_json::from_str(text).map_err(|e| ReportError::Line {
-        file: file.to_string(),
-        line: e.line() as u64,
-        message: e.to_string(),
-    })?;
-    let features = v
-        .get("features")
-        .and_then(|f| f.as_array())
-        .ok_or_else(|| field_err("features".into(), "missing: not a FeatureCollection"))?;
-    let mut out = Vec::new();
-    for (i, f) in features.iter().enumerate() {
-        let path = format!("features[{i}]");
-        let props = f.get("properties");
-        let prop_str = |k: &str| -> Option<String> {
-            props.and_then(|p| p.get(k)).and_then(|v| match v {
-                serde_json::Value::String(s) => Some(s.clone()),
-                serde_json::Value::Number(n) => Some(n.to_string()),
-                _ => None,
-            })
-        };
-        let prop_num = |k: &str| props.and_then(|p| p.get(k)).and_then(|v| v.as_f64());
-        let geometry = f
-            .get("geometry")
-            .ok_or_else(|| field_err(format!("{path}.geometry"), "missing"))?;
-        if geometry.get("type").and_then(|t| t.as_str()) != Some("Polygon") {
-            return Err(field_err(format!("{path}.geometry.type"), "is not Polygon"));
-        }
-        let ring = geometry
-            .get("coordinates")
-            .and_then(|c| c.get(0))
-            .and_then(|r| r.as_array())
-            .ok_or_else(|| field_err(format!("{path}.geometry.coordinates"), "no outer ring"))?;
-        let mut pts = Vec::with_capacity(ring.len());
-        for (k, p) in ring.iter().enumerate() {
-            let lon = p.get(0).and_then(|v| v.as_f64());
-            let lat = p.get(1).and_then(|v| v.as_f64());
-            match (lon, lat) {
-                (Some(lon), Some(lat)) if lon.abs() <= 180.0 && lat.abs() <= 90.0 => {
-                    pts.push([lon, lat])
-                }
-                _ => {
-                    return Err(field_err(
-                        format!("{path}.geometry.coordinates[0][{k}]"),
-                        "is not a [lon, lat] pair in degrees",
-                    ));
-                }
-            }
-        }
-        if pts.len() < 4 {
-            return Err(field_err(
-                format!("{path}.geometry.coordinates[0]"),
-                "a ring needs at least 4 positions",
-            ));
-        }
-        out.push(TargetFeature {
-            id: prop_str("id")
-                .ok_or_else(|| field_err(format!("{path}.properties.id"), "missing"))?,
-            kind: prop_str("kind")
-                .ok_or_else(|| field_err(format!("{path}.properties.kind"), "missing"))?,
-            ring_lon_lat_deg: pts,
-            azimuth_deg: prop_num("azimuth_deg"),
-            length_m: prop_num("length_m"),
-        });
-    }
-    Ok(out)
 }
 
 /// A line fit `h = a + b d`.
