@@ -22,7 +22,7 @@ use crate::calib::{
     CalibInput, CalibResult, IterationRecord, Measurement, TargetKind, TargetPolygon, Unknown,
 };
 use crate::formats::calibration::{CalibrationFile, ResidualRmse};
-use crate::formats::lmr::{LMR_RECORD_BYTES, PulseReader};
+use crate::formats::lmr::PulseReader;
 use crate::formats::sensor::{BoresightDeg, SensorConfig};
 use crate::geodesy::crs::CrsSpec;
 use crate::geodesy::{LocalEnu, WGS84};
@@ -90,14 +90,7 @@ pub fn read_flight(
         });
     }
     let flight = prepare_flight(scans, trajectory_path, CrsSpec::Auto, calibration)?;
-    let total: u64 = scans
-        .iter()
-        .map(|p| {
-            std::fs::metadata(p)
-                .map(|m| m.len() / LMR_RECORD_BYTES as u64)
-                .unwrap_or(0)
-        })
-        .sum();
+    let total: u64 = super::georef::pulse_count_estimate(scans);
     let trajectory = flight.trajectory;
     let stride = (total as usize).div_ceil(max_measurements.max(1)).max(1);
     let mut names = Vec::with_capacity(scans.len());

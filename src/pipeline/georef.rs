@@ -405,6 +405,18 @@ pub fn strip_trajectory(
     }
 }
 
+/// The pulses of binary strips from their sizes (32-byte records), for progress totals.
+pub fn pulse_count_estimate(scans: &[PathBuf]) -> u64 {
+    scans
+        .iter()
+        .map(|p| {
+            std::fs::metadata(p)
+                .map(|m| m.len() / LMR_RECORD_BYTES as u64)
+                .unwrap_or(0)
+        })
+        .sum()
+}
+
 /// Runs the whole job; writes the LAS/LAZ files and `georef.json` into `out_dir`.
 pub fn run_georef(
     req: &GeorefRequest,
@@ -439,15 +451,7 @@ pub fn run_georef(
         gaps: flight.gaps.clone(),
     };
 
-    let total: u64 = req
-        .scans
-        .iter()
-        .map(|p| {
-            std::fs::metadata(p)
-                .map(|m| m.len() / LMR_RECORD_BYTES as u64)
-                .unwrap_or(0)
-        })
-        .sum();
+    let total: u64 = pulse_count_estimate(&req.scans);
     progress.set_total(total.max(1));
     let mut done = 0u64;
 
@@ -600,11 +604,17 @@ fn georef_strip(
     let mut pulses_read = 0u64;
     let mut time_span: Option<[f64; 2]> = None;
 
+    // emptied buffers go back to their producers, so that memory is reused rather than freshly
+    // faulted in for every chunk
+    let (pulse_back_tx, pulse_back_rx) = sync_channel::<Vec<Pulse>>(2);
+    let (point_back_tx, point_back_rx) = sync_channel::<Vec<GeorefPoint>>(2);
     let result: Result<LasSummary, PipelineError> = std::thread::scope(|scope| {
         // reader
         scope.spawn(move || {
             loop {
-                let mut buf = Vec::with_capacity(chunk_pulses);
+                let mut buf = pulse_back_rx
+                    .try_recv()
+                    .unwrap_or_else(|_| Vec::with_capacity(chunk_pulses));
                 match reader.read_chunk(&mut buf, chunk_pulses) {
                     Ok(0) => break,
                     Ok(_) => {
@@ -630,7 +640,11 @@ fn georef_strip(
             let mut writer = writer;
             for msg in point_rx {
                 match msg {
-                    Some(points) => writer.write(&points)?,
+                    Some(mut points) => {
+                        writer.write(&points)?;
+                        points.clear();
+                        let _ = point_back_tx.try_send(points);
+                    }
                     None => return Ok(writer.finish()?),
                 }
             }
@@ -657,10 +671,13 @@ fn georef_strip(
                     Some([x, _]) => [x, b],
                 });
             }
-            let mut points = Vec::with_capacity(pulses.len());
+            let mut points = point_back_rx
+                .try_recv()
+                .unwrap_or_else(|_| Vec::with_capacity(pulses.len()));
             skipped += georeferencer.run_chunk_parallel(&pulses, previous.as_ref(), &mut points);
             previous = pulses.last().copied();
             advance(pulses.len() as u64);
+            let _ = pulse_back_tx.try_send(pulses);
             if point_tx.send(Some(points)).is_err() {
                 break;
             }

@@ -22,7 +22,7 @@ use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{
     ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter,
 };
-use crate::formats::lmr::{FLAG_NO_RETURN, LMR_RECORD_BYTES, Pulse, PulseReader};
+use crate::formats::lmr::{FLAG_NO_RETURN, Pulse, PulseReader};
 use crate::formats::rinex::RinexScanner;
 use crate::formats::sensor::SensorConfig;
 use crate::formats::smrmsg::read_smrmsg;
@@ -624,15 +624,7 @@ pub fn run_report(
         phases.push(new_phase(sensor_cal, "the sensor's calibration values"));
     }
 
-    let total: u64 = req
-        .scans
-        .iter()
-        .map(|p| {
-            std::fs::metadata(p)
-                .map(|m| m.len() / LMR_RECORD_BYTES as u64)
-                .unwrap_or(0)
-        })
-        .sum();
+    let total: u64 = super::georef::pulse_count_estimate(&req.scans);
     progress.set_total(total.max(1));
     let mut done = 0u64;
 
