@@ -224,6 +224,21 @@ fn sloped_planes(pts: &[Vec3], count: usize, tolerance_m: f64, min_points: usize
     planes
 }
 
+/// The apex of a pyramid from its points: the least-squares intersection of its faces (at
+/// least 3 sloped planes found by RANSAC, 0.3 m tolerance), with the faces' RMS residual (m).
+/// The points may be in any Cartesian or projected frame with height as the third axis.
+pub fn pyramid_apex(points: &[Vec3]) -> Result<(Vec3, f64), String> {
+    let faces = sloped_planes(points, 4, 0.3, 8);
+    if faces.len() < 3 {
+        return Err(format!("{} faces found, 3 needed", faces.len()));
+    }
+    let apex =
+        intersect_planes(&faces).ok_or_else(|| "the faces do not meet in a point".to_string())?;
+    let rms_m =
+        (faces.iter().map(|f| f.rmse_m * f.rmse_m).sum::<f64>() / faces.len() as f64).sqrt();
+    Ok((apex, rms_m))
+}
+
 fn dot2(a: [f64; 2], b: [f64; 2]) -> f64 {
     a[0] * b[0] + a[1] * b[1]
 }
@@ -473,22 +488,16 @@ pub fn calibrate_targets(
                     TargetKind::Pyramid => {
                         let mut apexes = Vec::new();
                         for v in &views {
-                            let faces = sloped_planes(&v.points, 4, 0.3, 8);
-                            if faces.len() < 3 {
-                                reasons.push(format!(
-                                    "{}: strip {}: {} faces found, 3 needed",
-                                    t.id,
-                                    input.strips[v.strip],
-                                    faces.len()
-                                ));
-                                continue;
-                            }
-                            let Some(apex) = intersect_planes(&faces) else {
-                                continue;
+                            let (apex, rms) = match pyramid_apex(&v.points) {
+                                Ok(found) => found,
+                                Err(why) => {
+                                    reasons.push(format!(
+                                        "{}: strip {}: {why}",
+                                        t.id, input.strips[v.strip]
+                                    ));
+                                    continue;
+                                }
                             };
-                            let rms = (faces.iter().map(|f| f.rmse_m * f.rmse_m).sum::<f64>()
-                                / faces.len() as f64)
-                                .sqrt();
                             let d = apex - v.scanner_m;
                             let y = d.x * v.right[0] + d.y * v.right[1];
                             let h = -d.z;

@@ -148,10 +148,19 @@ pub fn ridge_of_profile(profile: &[(f64, f64)]) -> Option<(f64, f64)> {
     result
 }
 
-/// The apex estimate of a pyramid: centroid (E, N, h) of the highest 5 % of points.
+/// The apex of a pyramid (E, N, h): the intersection of its face planes
+/// ([`crate::calib::targets::pyramid_apex`]); where fewer than three faces can be found, the
+/// centroid of the highest 5 % of points.
 pub fn apex_of_points(points: &[[f64; 3]]) -> Option<[f64; 3]> {
     if points.len() < 3 {
         return None;
+    }
+    let v: Vec<crate::linalg::Vec3> = points
+        .iter()
+        .map(|p| crate::linalg::Vec3::from_array(*p))
+        .collect();
+    if let Ok((apex, _)) = crate::calib::targets::pyramid_apex(&v) {
+        return Some(apex.to_array());
     }
     let mut sorted: Vec<[f64; 3]> = points.to_vec();
     sorted.sort_by(|a, b| b[2].total_cmp(&a[2]));
@@ -168,6 +177,27 @@ pub fn apex_of_points(points: &[[f64; 3]]) -> Option<[f64; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_sparsely_sampled_pyramid_has_its_apex_where_its_faces_meet() {
+        // 100 m base, 30 m high, sampled every 3 m as from 3000 m: the highest returns sit
+        // metres below the apex, the faces' intersection does not
+        let (e0, n0, h0) = (241_000.0, 3_376_000.0, 20.0);
+        let mut points = Vec::new();
+        for i in -17..=17 {
+            for j in -17..=17 {
+                let (x, y) = (i as f64 * 3.0 + 0.7, j as f64 * 3.0 - 0.4);
+                let r = x.abs().max(y.abs());
+                if r < 50.0 {
+                    points.push([e0 + x, n0 + y, h0 + 30.0 * (1.0 - r / 50.0)]);
+                }
+            }
+        }
+        let apex = apex_of_points(&points).unwrap_or_else(|| panic!("no apex"));
+        let err = ((apex[0] - e0).powi(2) + (apex[1] - n0).powi(2) + (apex[2] - h0 - 30.0).powi(2))
+            .sqrt();
+        assert!(err < 0.05, "apex {apex:?} is {err} m off");
+    }
 
     #[test]
     fn a_symmetric_roof_has_its_ridge_where_the_faces_meet() {
