@@ -324,20 +324,7 @@ fn calibrate(cmd: Command) -> Result<()> {
     let terminal = std::io::stderr().is_terminal();
     let mut show = |r: &IterationRecord| {
         if terminal {
-            eprintln!(
-                "round {} iteration {:>2}  cells {:>7.1} m  {:>6} patches  {:>8} obs  rmse {:.4} m  \
-                 roll {:+.5} pitch {:+.5} heading {:+.5} deg  step {:.6} deg",
-                r.round,
-                r.iteration,
-                r.cell_m,
-                r.patches,
-                r.observations,
-                r.rmse_m,
-                r.boresight_deg[0],
-                r.boresight_deg[1],
-                r.boresight_deg[2],
-                r.step_deg
-            );
+            eprintln!("{r}");
         }
     };
     let outcome = run_calibrate(&req, &mut show)?;

@@ -313,6 +313,27 @@ pub struct IterationRecord {
     pub step_deg: f64,
 }
 
+impl std::fmt::Display for IterationRecord {
+    /// One progress line: round, iteration, patch size, counts, residual and the boresight.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "round {} iteration {:>2}  cells {:>7.1} m  {:>6} patches  {:>8} obs  rmse {:.4} m  \
+             roll {:+.5} pitch {:+.5} heading {:+.5} deg  step {:.6} deg",
+            self.round,
+            self.iteration,
+            self.cell_m,
+            self.patches,
+            self.observations,
+            self.rmse_m,
+            self.boresight_deg[0],
+            self.boresight_deg[1],
+            self.boresight_deg[2],
+            self.step_deg
+        )
+    }
+}
+
 /// One target's measurement in the field method, for the report.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct TargetMeasurement {

@@ -290,13 +290,9 @@ impl Crs {
         self.tmerc.as_ref()
     }
 
-    /// Projects one point: geodetic `(lat_rad, lon_rad)` to `(easting_m, northing_m)`.
+    /// Projects one point through proj4rs, whatever the CRS: geodetic `(lat_rad, lon_rad)` to
+    /// `(easting_m, northing_m)`.
     pub fn project(&self, lat_rad: f64, lon_rad: f64) -> Result<(f64, f64), CrsError> {
-        self.project_with_proj4rs(lat_rad, lon_rad)
-    }
-
-    /// [`Crs::project`] through proj4rs, whatever the CRS.
-    pub fn project_with_proj4rs(&self, lat_rad: f64, lon_rad: f64) -> Result<(f64, f64), CrsError> {
         let mut p = [(lon_rad, lat_rad, 0.0)];
         self.project_in_place(&mut p)?;
         Ok((p[0].0, p[0].1))
@@ -340,7 +336,7 @@ impl Crs {
         if self.project_in_place(points).is_err() {
             // proj4rs stops at the first failure: redo point by point to mark each one
             for p in points.iter_mut() {
-                match self.project_with_proj4rs(p.1, p.0) {
+                match self.project(p.1, p.0) {
                     Ok((e, n)) => *p = (e, n, p.2),
                     Err(_) => {
                         *p = (f64::NAN, f64::NAN, f64::NAN);
@@ -355,7 +351,7 @@ impl Crs {
     /// One ECEF point through geodetic coordinates and proj4rs.
     pub fn project_ecef_general(&self, p: Ecef) -> Option<(f64, f64, f64)> {
         let g = self.ellipsoid.to_geodetic(p);
-        self.project_with_proj4rs(g.lat_rad, g.lon_rad)
+        self.project(g.lat_rad, g.lon_rad)
             .ok()
             .map(|(e, n)| (e, n, g.h_m))
     }

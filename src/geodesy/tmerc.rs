@@ -424,7 +424,7 @@ mod tests {
                 .from_ecef(p.0)
                 .unwrap_or_else(|| panic!("no projection at {g:?}"));
             let (e_ref, n_ref) = crs
-                .project_with_proj4rs(g.lat_rad, g.lon_rad)
+                .project(g.lat_rad, g.lon_rad)
                 .unwrap_or_else(|e| panic!("{e}"));
             let err = ((e - e_ref).powi(2) + (n - n_ref).powi(2)).sqrt();
             worst_m = worst_m.max(err).max((h - g.h_m).abs());

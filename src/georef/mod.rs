@@ -212,12 +212,28 @@ impl<'a> Georeferencer<'a> {
         scan_angle_rad: f64,
         along_angle_rad: f64,
     ) -> (Ecef, Vec3) {
+        let (beam_body, imu_to_point_body) =
+            self.body_vectors(range_m, scan_angle_rad, along_angle_rad);
+        let point = pose.position_ecef_m + pose.body_to_ecef * imu_to_point_body;
+        (Ecef(point), pose.body_to_ecef * beam_body)
+    }
+
+    /// The measurement in the body frame (x forward, y right, z down): the beam's unit
+    /// direction `R_b_s u_s` and the vector from the IMU to the point,
+    /// `a_b + R_b_s (rho + rho0) u_s` (m).
+    #[inline]
+    fn body_vectors(
+        &self,
+        range_m: f64,
+        scan_angle_rad: f64,
+        along_angle_rad: f64,
+    ) -> (Vec3, Vec3) {
         let c = &self.calibration;
         let beam_body = self.scanner_to_body * self.beam_scanner(scan_angle_rad, along_angle_rad);
-        let range_m = range_m + c.range_offset_m;
-        let scanner_to_point_body = c.lever_arm_body_m + beam_body * range_m;
-        let point = pose.position_ecef_m + pose.body_to_ecef * scanner_to_point_body;
-        (Ecef(point), pose.body_to_ecef * beam_body)
+        (
+            beam_body,
+            c.lever_arm_body_m + beam_body * (range_m + c.range_offset_m),
+        )
     }
 
     /// Georeferences one pulse at its own time (no projection): the ECEF point, or why not.
@@ -280,10 +296,11 @@ impl<'a> Georeferencer<'a> {
             // the equation with the interpolated pose applied to vectors:
             // X = P(f) + R_i E(f) (a_b + R_b_s (rho + rho0) u_s), E the small step of slerp
             let step = self.trajectory.interval_step(index, fraction);
-            let c = &self.calibration;
-            let beam_body = self.scanner_to_body
-                * self.beam_scanner(pulse.scan_angle_rad as f64, pulse.along_angle_rad as f64);
-            let in_body = c.lever_arm_body_m + beam_body * (pulse.range_m + c.range_offset_m);
+            let (beam_body, in_body) = self.body_vectors(
+                pulse.range_m,
+                pulse.scan_angle_rad as f64,
+                pulse.along_angle_rad as f64,
+            );
             let point = self.trajectory.position_at(index, fraction)
                 + *self.trajectory.record_body_to_ecef(index) * step.apply(in_body);
             block[in_block] = (point.x, point.y, point.z);

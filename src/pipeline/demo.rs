@@ -48,6 +48,24 @@ pub fn load_scenario(name_or_file: &str) -> Result<Scenario, PipelineError> {
     })
 }
 
+/// The true calibration a simulation wrote into its `truth.json`, as a sensor configuration.
+pub fn read_true_sensor(truth_path: &Path) -> Result<SensorConfig, PipelineError> {
+    let file = truth_path.display().to_string();
+    let text = std::fs::read_to_string(truth_path).map_err(|source| PipelineError::Io {
+        file: file.clone(),
+        source,
+    })?;
+    let truth: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| PipelineError::Input {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
+    serde_json::from_value(truth["calibration"].clone()).map_err(|e| PipelineError::Input {
+        file: format!("{file}: calibration"),
+        message: e.to_string(),
+    })
+}
+
 /// `lidarmill simulate`: a named or file scenario, optionally with another range noise.
 pub fn simulate_named(
     name_or_file: &str,
@@ -165,21 +183,7 @@ pub fn run_demo(
         run_simulation(&scenario, seed, &input, p.as_mut())?
     };
     let operator = SensorConfig::load(&input.join("sensor.json"))?;
-    let truth_path = input.join("truth.json");
-    let truth_text = std::fs::read_to_string(&truth_path).map_err(|source| PipelineError::Io {
-        file: truth_path.display().to_string(),
-        source,
-    })?;
-    let truth_json: serde_json::Value =
-        serde_json::from_str(&truth_text).map_err(|e| PipelineError::Input {
-            file: truth_path.display().to_string(),
-            message: e.to_string(),
-        })?;
-    let true_sensor: SensorConfig = serde_json::from_value(truth_json["calibration"].clone())
-        .map_err(|e| PipelineError::Input {
-            file: format!("{}: calibration", truth_path.display()),
-            message: e.to_string(),
-        })?;
+    let true_sensor = read_true_sensor(&input.join("truth.json"))?;
     let n = summary.strips.len();
     let scans = strip_files(&input, n);
     let targets = input.join("targets.geojson");

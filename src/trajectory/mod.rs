@@ -116,14 +116,11 @@ pub struct Trajectory {
     samples: Vec<TrajectorySample>,
     position_ecef_m: Vec<Vec3>,
     body_to_ecef: Vec<Mat3>,
-    /// Local down (ellipsoid normal, inward) at each record, ECEF.
-    down_ecef: Vec<Vec3>,
-    /// The same in the record's body frame, `R_i^T down_i`.
+    /// Local down (the inward ellipsoid normal) at each record in that record's body frame
+    /// (x forward, y right, z down): `R_i^T down_i`.
     down_body: Vec<Vec3>,
-    /// The rotation vector `w_i` of each interval (body frame, rad).
-    interval_rotation: Vec<Vec3>,
-    /// `[w_i]x`, `[w_i]x^2` and `|w_i|^2` of each interval, for the exponential.
-    interval_skew: Vec<(Mat3, Mat3, f64)>,
+    /// The rotation vector `w_i` of each interval (body frame, rad) and `|w_i|^2` (rad^2).
+    interval_rotation: Vec<(Vec3, f64)>,
     gaps: Vec<Gap>,
 }
 
@@ -135,7 +132,6 @@ impl Trajectory {
         }
         let mut position_ecef_m = Vec::with_capacity(samples.len());
         let mut body_to_ecef = Vec::with_capacity(samples.len());
-        let mut down_ecef = Vec::with_capacity(samples.len());
         let mut down_body = Vec::with_capacity(samples.len());
         for (index, s) in samples.iter().enumerate() {
             let finite = [
@@ -167,19 +163,15 @@ impl Trajectory {
             position_ecef_m.push(p);
             let body_to_ned = Mat3::from_euler_zyx(s.roll_rad, s.pitch_rad, s.heading_rad);
             let ned = ned_to_ecef(s.lat_rad, s.lon_rad);
-            down_ecef.push(ned.col(2));
             down_body.push(body_to_ned.transpose() * Vec3::new(0.0, 0.0, 1.0));
             body_to_ecef.push(ned * body_to_ned);
         }
-        let mut interval_skew = Vec::with_capacity(samples.len() - 1);
         let mut interval_rotation = Vec::with_capacity(samples.len() - 1);
         let mut gaps = Vec::new();
         for i in 0..samples.len() - 1 {
             let relative = body_to_ecef[i].transpose() * body_to_ecef[i + 1];
             let w = relative.log_rotation();
-            let k = Mat3::skew(w);
-            interval_skew.push((k, k * k, w.dot(w)));
-            interval_rotation.push(w);
+            interval_rotation.push((w, w.dot(w)));
             if samples[i + 1].time_s - samples[i].time_s > MAX_GAP_S {
                 gaps.push(Gap {
                     start_s: samples[i].time_s,
@@ -191,10 +183,8 @@ impl Trajectory {
             samples,
             position_ecef_m,
             body_to_ecef,
-            down_ecef,
             down_body,
             interval_rotation,
-            interval_skew,
             gaps,
         })
     }
@@ -267,30 +257,23 @@ impl Trajectory {
         }
     }
 
-    /// The interpolated pose in interval `index` at `fraction` (see the module docs).
+    /// The interpolated pose in interval `index` at `fraction` (see the module docs):
+    /// `R_i E(f)` with `E` of [`Trajectory::interval_step`], as a matrix.
     #[inline]
     pub fn pose_at(&self, index: usize, fraction: f64) -> Pose {
-        let p0 = self.position_ecef_m[index];
-        let p1 = self.position_ecef_m[index + 1];
-        let (k, k2, angle2) = &self.interval_skew[index];
-        let f = fraction;
-        let f2 = f * f;
-        let a = f * (1.0 - f2 * angle2 / 6.0);
-        let b = f2 * (0.5 - f2 * angle2 / 24.0);
-        let e = Mat3::IDENTITY + k.scale(a) + k2.scale(b);
         Pose {
-            position_ecef_m: p0 + (p1 - p0) * f,
-            body_to_ecef: self.body_to_ecef[index] * e,
+            position_ecef_m: self.position_at(index, fraction),
+            body_to_ecef: self.body_to_ecef[index]
+                * self.interval_step(index, fraction).to_matrix(),
         }
     }
 
     /// The rotation from record `index`'s body frame to the interpolated one at `fraction`
-    /// (`exp(f [w_i]x)`, the same series as [`Trajectory::pose_at`]), to apply to vectors: the
-    /// interpolated pose is `R_i * E`.
+    /// (`exp(f [w_i]x)` by the series of the module docs), to apply to vectors: the interpolated
+    /// pose is `R_i * E`.
     #[inline]
     pub fn interval_step(&self, index: usize, fraction: f64) -> SmallRotation {
-        let w = self.interval_rotation[index];
-        let angle2 = self.interval_skew[index].2;
+        let (w, angle2) = self.interval_rotation[index];
         let f2 = fraction * fraction;
         SmallRotation {
             w,
@@ -316,12 +299,6 @@ impl Trajectory {
     #[inline]
     pub fn down_body(&self, index: usize) -> Vec3 {
         self.down_body[index]
-    }
-
-    /// The local down direction (ECEF unit vector) at record `index`.
-    #[inline]
-    pub fn down_ecef(&self, index: usize) -> Vec3 {
-        self.down_ecef[index]
     }
 
     /// The pose at `time_s`, or why there is none.
@@ -356,6 +333,11 @@ impl SmallRotation {
     pub fn apply(&self, v: Vec3) -> Vec3 {
         let wv = self.w.cross(v);
         v + wv * self.a + self.w.cross(wv) * self.b
+    }
+    /// `E` as a matrix, `I + a [w]x + b [w]x^2`.
+    pub fn to_matrix(&self) -> Mat3 {
+        let k = Mat3::skew(self.w);
+        Mat3::IDENTITY + k.scale(self.a) + (k * k).scale(self.b)
     }
     /// `E^T v` (the inverse rotation: `[w]x` is antisymmetric, `[w]x^2` symmetric).
     #[inline]
@@ -483,7 +465,7 @@ mod tests {
             assert!((back - v).norm() < 1e-6);
             assert!((t.position_at(0, f) - pose.position_ecef_m).norm() < 1e-9);
             // the body-frame down of the interpolated pose
-            let down_e = t.down_ecef(0);
+            let down_e = ned_to_ecef(a.lat_rad, a.lon_rad).col(2);
             let down_b = e.apply_transpose(t.down_body(0));
             assert!((down_b - pose.body_to_ecef.transpose() * down_e).norm() < 1e-12);
         }

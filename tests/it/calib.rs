@@ -72,21 +72,7 @@ impl Flight {
             scans: self.scans(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
         };
-        let mut show = |r: &IterationRecord| {
-            eprintln!(
-                "round {} it {} cell {:.1} m: {} patches, {} obs, rmse {:.4} m, boresight {:.5} {:.5} {:.5} step {:.6}",
-                r.round,
-                r.iteration,
-                r.cell_m,
-                r.patches,
-                r.observations,
-                r.rmse_m,
-                r.boresight_deg[0],
-                r.boresight_deg[1],
-                r.boresight_deg[2],
-                r.step_deg
-            )
-        };
+        let mut show = |r: &IterationRecord| eprintln!("{r}");
         run_calibrate(&req, &mut show).unwrap_or_else(|e| panic!("{e}"))
     }
 

@@ -218,12 +218,8 @@ fn a_calibration_file_replaces_a_wrong_boresight_and_the_points_come_back_to_the
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     // the operator believes a boresight 0.5 deg off in every angle ...
-    let truth: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(input.join("truth.json")).unwrap_or_default(),
-    )
-    .unwrap_or_default();
-    let true_sensor: lidarmill::formats::sensor::SensorConfig =
-        serde_json::from_value(truth["calibration"].clone()).unwrap_or_else(|e| panic!("{e}"));
+    let true_sensor = lidarmill::pipeline::demo::read_true_sensor(&input.join("truth.json"))
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut wrong = true_sensor.clone();
     wrong.boresight_deg.roll += 0.5;
     wrong.boresight_deg.pitch -= 0.5;

@@ -11,9 +11,8 @@ use lidarmill::pipeline::georef::{GeorefRequest, OutputFormat, run_georef};
 use std::path::Path;
 
 fn true_sensor(input: &Path) -> SensorConfig {
-    let text = std::fs::read_to_string(input.join("truth.json")).unwrap_or_else(|e| panic!("{e}"));
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"));
-    serde_json::from_value(v["calibration"].clone()).unwrap_or_else(|e| panic!("{e}"))
+    lidarmill::pipeline::demo::read_true_sensor(&input.join("truth.json"))
+        .unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// Zero range noise, the true calibration: every point within `tol_m` (3D) of its truth.
