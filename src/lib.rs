@@ -4,12 +4,17 @@
 //! `calib`, `sim`): slices and values in, values out. `formats` reads and writes files; `pipeline` streams
 //! strips from files through the core and is what the command line runs.
 
+pub mod api;
 pub mod calib;
+pub mod client;
 pub mod formats;
 pub mod geodesy;
+pub mod jobs;
 pub mod georef;
 pub mod linalg;
 pub mod pipeline;
 pub mod report;
+pub mod service;
 pub mod sim;
+pub mod store;
 pub mod trajectory;

@@ -163,16 +163,154 @@ enum Command {
         #[arg(required = true)]
         scans: Vec<PathBuf>,
     },
-    /// Simulate a flight and georeference it end to end: the operator's calibration against the
-    /// true one, each checked against the simulator's truth.
+    /// The whole Mars-LiDAR workflow through the service: start it on a loopback port (SQLite
+    /// and a local folder), simulate a flight, create the sensor with the operator's (wrong)
+    /// calibration, upload the files over HTTP, run a `process` job, and compare the estimate
+    /// and the points with the simulator's truth.
     Demo {
         #[arg(long, default_value = "mars-3000")]
         scenario: String,
-        #[arg(long, default_value = "lidarmill-data/demo")]
+        #[arg(long, default_value = "lidarmill-data")]
         data: PathBuf,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Run the workflow offline, without the service.
+        #[arg(long)]
+        offline: bool,
     },
+    /// The REST service with N worker threads.
+    Serve {
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        bind: String,
+        #[command(flatten)]
+        store: StoreArgs,
+        #[command(flatten)]
+        workers: WorkerArgs,
+    },
+    /// Workers only (more machines on one PostgreSQL and one shared data folder).
+    Worker {
+        #[command(flatten)]
+        store: StoreArgs,
+        #[command(flatten)]
+        workers: WorkerArgs,
+    },
+    /// API keys.
+    Token {
+        #[command(subcommand)]
+        command: TokenCommand,
+    },
+    /// Print the OpenAPI document.
+    Openapi,
+}
+
+#[derive(Subcommand)]
+enum TokenCommand {
+    /// Create the organisation if needed and print a new API key on one line.
+    Create {
+        #[arg(long)]
+        org: String,
+        #[command(flatten)]
+        store: StoreArgs,
+    },
+}
+
+#[derive(clap::Args)]
+struct StoreArgs {
+    /// The data folder: uploads, artifacts, and the SQLite database by default.
+    #[arg(long, default_value = "lidarmill-data")]
+    data: PathBuf,
+    /// postgres://... or sqlite://FILE; default SQLite at DATA/lidarmill.db.
+    #[arg(long, env = "LIDARMILL_DATABASE_URL")]
+    database: Option<String>,
+}
+
+impl StoreArgs {
+    fn options(&self) -> lidarmill::service::StoreOptions {
+        lidarmill::service::StoreOptions {
+            data: self.data.clone(),
+            database: self.database.clone(),
+        }
+    }
+}
+
+#[derive(clap::Args)]
+struct WorkerArgs {
+    /// Jobs run at once.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// A job's lease (s): a worker silent this long loses its job to another.
+    #[arg(long, default_value_t = 30.0)]
+    lease_secs: f64,
+}
+
+impl WorkerArgs {
+    fn config(&self) -> Result<lidarmill::jobs::worker::WorkerConfig> {
+        if !(self.lease_secs >= 1.0 && self.lease_secs <= 3600.0) {
+            bail!("--lease-secs must be between 1 and 3600");
+        }
+        let lease = std::time::Duration::from_secs_f64(self.lease_secs);
+        Ok(lidarmill::jobs::worker::WorkerConfig {
+            workers: self.workers,
+            lease,
+            heartbeat: (lease / 5).min(std::time::Duration::from_secs(1)),
+            ..Default::default()
+        })
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+fn serve(bind: String, store: StoreArgs, workers: WorkerArgs) -> Result<()> {
+    let cfg = workers.config()?;
+    let opts = store.options();
+    runtime()?.block_on(async move {
+        lidarmill::service::check_data_dir(&opts.data)
+            .with_context(|| format!("data folder {}", opts.data.display()))?;
+        let store = opts.open().await.context("opening the database")?;
+        let n = cfg.workers;
+        let running = lidarmill::service::start(store.clone(), &bind, cfg)
+            .await
+            .with_context(|| format!("listening on {bind}"))?;
+        eprintln!(
+            "lidarmill: serving http://{} ({} database, data {}, {n} worker(s))",
+            running.addr,
+            store.backend(),
+            opts.data.display()
+        );
+        lidarmill::service::termination().await;
+        eprintln!("lidarmill: stopping: finishing requests, handing running jobs back");
+        running.shutdown().await;
+        store.close().await;
+        Ok(())
+    })
+}
+
+fn worker(store: StoreArgs, workers: WorkerArgs) -> Result<()> {
+    let cfg = workers.config()?;
+    let opts = store.options();
+    runtime()?.block_on(async move {
+        let store = opts.open().await.context("opening the database")?;
+        eprintln!(
+            "lidarmill: worker {} with {} job slot(s) on the {} database",
+            cfg.name,
+            cfg.workers,
+            store.backend()
+        );
+        let (stop, handles) = lidarmill::service::start_workers(store.clone(), cfg);
+        lidarmill::service::termination().await;
+        eprintln!("lidarmill: stopping: handing running jobs back");
+        let _ = stop.send(true);
+        for h in handles {
+            let _ = h.await;
+        }
+        store.close().await;
+        Ok(())
+    })
 }
 
 /// A progress bar on a terminal; silent otherwise.
@@ -488,12 +626,51 @@ fn run(cli: Cli) -> Result<()> {
             scenario,
             data,
             seed,
+            offline: true,
         } => {
-            let summary =
-                lidarmill::pipeline::demo::run_demo(&scenario, seed, &data, &mut |label| {
-                    Box::new(Bar::new(label))
-                })?;
+            let summary = lidarmill::pipeline::demo::run_demo(
+                &scenario,
+                seed,
+                &data.join("demo-offline"),
+                &mut |label| Box::new(Bar::new(label)),
+            )?;
             println!("{summary}");
+            Ok(())
+        }
+        Command::Demo {
+            scenario,
+            data,
+            seed,
+            offline: false,
+        } => {
+            let summary = runtime()?.block_on(lidarmill::service::demo::run(
+                &scenario,
+                seed,
+                &data,
+                &mut |label| Box::new(Bar::new(label)),
+            ))?;
+            println!("{summary}");
+            Ok(())
+        }
+        Command::Serve {
+            bind,
+            store,
+            workers,
+        } => serve(bind, store, workers),
+        Command::Worker { store, workers } => worker(store, workers),
+        Command::Token {
+            command: TokenCommand::Create { org, store },
+        } => {
+            let org = org.trim();
+            if org.is_empty() {
+                bail!("--org must not be empty");
+            }
+            let key = runtime()?.block_on(lidarmill::service::create_token(&store.options(), org))?;
+            println!("{key}");
+            Ok(())
+        }
+        Command::Openapi => {
+            print!("{}", lidarmill::api::openapi_json());
             Ok(())
         }
     }

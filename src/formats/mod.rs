@@ -36,6 +36,7 @@ pub mod sbet;
 pub mod sensor;
 pub mod smrmsg;
 pub mod targets;
+pub mod validate;
 
 /// Where in a file a problem is.
 #[derive(Clone, Debug, PartialEq, Eq)]

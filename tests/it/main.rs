@@ -7,6 +7,7 @@ mod geodesy_reference;
 mod georef_vectors;
 mod las_output;
 mod report;
+mod service;
 
 use std::path::PathBuf;
 

@@ -1,0 +1,770 @@
+//! A flight's files: a whole upload in one `PUT`, or a resumable upload in chunks.
+//!
+//! A body is never held in memory: its chunks go through a bounded channel to a blocking
+//! thread that writes them to a temporary file, hashes them, and hands them to the validator
+//! of the file's kind as it reads, so a file is written, hashed and validated in one pass.
+//! Only a file that validates is moved into the flight's folder and recorded, replacing a file
+//! of the same name; an invalid one answers 422 and leaves nothing behind.
+
+use super::error::{ApiError, Json};
+use super::flights::{FileView, file_view, own_flight};
+use super::time::format_ms;
+use super::{AppState, Auth, St};
+use crate::formats::validate::{FileKind, validate_stream};
+use crate::store::{FileRecord, Upload, hex, new_id, now_ms};
+use axum::Router;
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, Query};
+use axum::http::{HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{patch, post, put};
+use futures_util::StreamExt;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::io::{Read, Write};
+use std::path::PathBuf;
+use tokio::sync::mpsc;
+use utoipa::ToSchema;
+
+pub fn routes() -> Router<AppState> {
+    Router::new()
+        .route("/v1/flights/{id}/files/{name}", put(put_file))
+        .route("/v1/flights/{id}/uploads", post(create_upload))
+        .route(
+            "/v1/uploads/{id}",
+            patch(patch_upload).head(head_upload).get(get_upload),
+        )
+}
+
+/// Chunks in flight between the connection and the writer.
+const CHANNEL_CHUNKS: usize = 16;
+/// Write buffer of the temporary file.
+const WRITE_BUFFER: usize = 1 << 20;
+
+#[derive(Deserialize, ToSchema, utoipa::IntoParams)]
+pub struct KindQuery {
+    /// scan, trajectory, trajectory_accuracy, gnss_base, checkpoints, targets
+    pub kind: String,
+}
+
+/// A file as stored.
+#[derive(Serialize, ToSchema)]
+pub struct StoredFile {
+    pub name: String,
+    pub kind: String,
+    pub bytes: i64,
+    pub sha256: String,
+    #[schema(value_type = Object)]
+    pub summary: serde_json::Value,
+}
+
+#[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewUpload {
+    pub name: String,
+    pub kind: String,
+    /// The whole file's size.
+    pub bytes: i64,
+    /// The whole file's SHA-256, hexadecimal; checked when the last chunk arrives.
+    pub sha256: String,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct UploadView {
+    pub id: String,
+    pub flight_id: String,
+    pub name: String,
+    pub kind: String,
+    pub bytes: i64,
+    pub sha256: String,
+    /// Bytes received: where the next chunk starts.
+    pub offset: i64,
+    /// open, complete or failed
+    pub state: String,
+    pub error: Option<String>,
+    pub created_at: String,
+    /// Present once complete.
+    pub file: Option<FileView>,
+}
+
+fn parse_kind(text: &str) -> Result<FileKind, ApiError> {
+    FileKind::parse(text).ok_or_else(|| {
+        let all: Vec<&str> = FileKind::ALL.iter().map(|k| k.as_str()).collect();
+        ApiError::Unprocessable(format!(
+            "kind: {text:?} is not one of {}",
+            all.join(", ")
+        ))
+    })
+}
+
+/// A file name: 1 to 200 of `A-Z a-z 0-9 . _ -`, not starting with a dot.
+pub fn check_name(name: &str) -> Result<(), ApiError> {
+    let ok = !name.is_empty()
+        && name.len() <= 200
+        && !name.starts_with('.')
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+    if ok {
+        Ok(())
+    } else {
+        Err(ApiError::Unprocessable(format!(
+            "name: {name:?} must be 1 to 200 characters of A-Z a-z 0-9 . _ - and not start with a dot"
+        )))
+    }
+}
+
+fn io_internal(what: &str, path: &std::path::Path, e: std::io::Error) -> ApiError {
+    ApiError::Internal(format!("{what} {}: {e}", path.display()))
+}
+
+/// Why the byte stream a validator read from stopped early.
+#[derive(Debug)]
+enum StreamFault {
+    /// The client's body broke off (dropped connection).
+    Body(String),
+    TooLarge(u64),
+    Disk(String),
+}
+
+/// A `Read` over body chunks that writes each chunk to `out` and hashes it as it arrives.
+struct Tee {
+    rx: mpsc::Receiver<Result<Bytes, String>>,
+    chunk: Bytes,
+    pos: usize,
+    out: Option<std::io::BufWriter<std::fs::File>>,
+    hasher: Sha256,
+    bytes: u64,
+    limit: Option<u64>,
+    fault: Option<StreamFault>,
+}
+
+impl Tee {
+    fn fail(&mut self, f: StreamFault) -> std::io::Error {
+        let e = std::io::Error::other(format!("{f:?}"));
+        self.fault = Some(f);
+        e
+    }
+
+    /// Reads whatever is left, still writing and hashing.
+    fn drain(&mut self) -> std::io::Result<()> {
+        let mut buf = vec![0u8; 256 * 1024];
+        while self.read(&mut buf)? > 0 {}
+        Ok(())
+    }
+}
+
+impl Read for Tee {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        if let Some(f) = &self.fault {
+            return Err(std::io::Error::other(format!("{f:?}")));
+        }
+        while self.pos >= self.chunk.len() {
+            match self.rx.blocking_recv() {
+                None => return Ok(0),
+                Some(Err(e)) => return Err(self.fail(StreamFault::Body(e))),
+                Some(Ok(c)) => {
+                    self.bytes += c.len() as u64;
+                    if let Some(limit) = self.limit
+                        && self.bytes > limit
+                    {
+                        return Err(self.fail(StreamFault::TooLarge(limit)));
+                    }
+                    self.hasher.update(&c);
+                    if let Some(out) = &mut self.out
+                        && let Err(e) = out.write_all(&c)
+                    {
+                        return Err(self.fail(StreamFault::Disk(e.to_string())));
+                    }
+                    self.chunk = c;
+                    self.pos = 0;
+                }
+            }
+        }
+        let n = (self.chunk.len() - self.pos).min(buf.len());
+        buf[..n].copy_from_slice(&self.chunk[self.pos..self.pos + n]);
+        self.pos += n;
+        Ok(n)
+    }
+}
+
+/// What one pass over a stream found.
+struct Ingested {
+    bytes: u64,
+    sha256: String,
+    /// The validator's summary, or its complaint.
+    validation: Result<serde_json::Value, String>,
+}
+
+/// Feeds the body's chunks to `tx`, counting bytes for the metrics; a broken body is passed on
+/// as an error.
+async fn pump(body: Body, tx: mpsc::Sender<Result<Bytes, String>>, state: &AppState) {
+    let mut stream = body.into_data_stream();
+    while let Some(item) = stream.next().await {
+        let msg = match item {
+            Ok(b) => {
+                state.metrics.add_upload_bytes(b.len() as u64);
+                Ok(b)
+            }
+            Err(e) => Err(format!("the request body broke off: {e}")),
+        };
+        let failed = msg.is_err();
+        if tx.send(msg).await.is_err() || failed {
+            return; // the reader stopped (fault) or the body did
+        }
+    }
+}
+
+/// Writes the stream to `out` (when given) while hashing and validating it as `kind`.
+fn ingest_blocking(
+    rx: mpsc::Receiver<Result<Bytes, String>>,
+    out: Option<std::fs::File>,
+    kind: FileKind,
+    name: &str,
+    validate: bool,
+) -> Result<Ingested, StreamFault> {
+    let mut tee = Tee {
+        rx,
+        chunk: Bytes::new(),
+        pos: 0,
+        out: out.map(|f| std::io::BufWriter::with_capacity(WRITE_BUFFER, f)),
+        hasher: Sha256::new(),
+        bytes: 0,
+        limit: kind.max_bytes(),
+        fault: None,
+    };
+    let validation = if validate {
+        validate_stream(kind, name, &mut tee).map_err(|e| e.to_string())
+    } else {
+        Ok(serde_json::Value::Null)
+    };
+    if let Some(f) = tee.fault.take() {
+        return Err(f);
+    }
+    // the validator may stop early (an error, or a format that ends before the data does)
+    if let Err(e) = tee.drain() {
+        return Err(tee.fault.take().unwrap_or(StreamFault::Body(e.to_string())));
+    }
+    if let Some(out) = tee.out.take() {
+        let file = out
+            .into_inner()
+            .map_err(|e| StreamFault::Disk(e.error().to_string()))?;
+        file.sync_data().map_err(|e| StreamFault::Disk(e.to_string()))?;
+    }
+    Ok(Ingested {
+        bytes: tee.bytes,
+        sha256: hex(&tee.hasher.finalize()),
+        validation,
+    })
+}
+
+fn fault_error(name: &str, f: StreamFault) -> ApiError {
+    match f {
+        StreamFault::Body(e) => ApiError::BadRequest(format!("{name}: {e}")),
+        StreamFault::TooLarge(limit) => ApiError::PayloadTooLarge(format!(
+            "{name}: larger than the {limit} bytes accepted for this kind"
+        )),
+        StreamFault::Disk(e) => ApiError::Internal(format!("{name}: writing the upload: {e}")),
+    }
+}
+
+/// Moves a validated file into the flight's folder and records it; deletes the file it replaced.
+async fn keep_file(
+    state: &AppState,
+    flight_id: &str,
+    name: &str,
+    kind: FileKind,
+    from: &std::path::Path,
+    bytes: u64,
+    sha256: String,
+    summary: serde_json::Value,
+) -> Result<FileRecord, ApiError> {
+    let rel = format!("files/{flight_id}/{}-{name}", new_id());
+    let dest = state.store.path(&rel);
+    if let Some(dir) = dest.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| io_internal("creating", dir, e))?;
+    }
+    std::fs::rename(from, &dest).map_err(|e| io_internal("moving the upload to", &dest, e))?;
+    let record = FileRecord {
+        flight_id: flight_id.to_string(),
+        name: name.to_string(),
+        kind: kind.as_str().to_string(),
+        bytes: bytes as i64,
+        sha256,
+        summary,
+        path: rel,
+        created_at: now_ms(),
+    };
+    match state.store.put_file(&record).await {
+        Ok(Some(old)) => {
+            let _ = std::fs::remove_file(state.store.path(&old));
+        }
+        Ok(None) => {}
+        Err(e) => {
+            let _ = std::fs::remove_file(&dest);
+            return Err(e.into());
+        }
+    }
+    state
+        .metrics
+        .uploads_accepted
+        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    Ok(record)
+}
+
+fn stored(r: &FileRecord) -> StoredFile {
+    StoredFile {
+        name: r.name.clone(),
+        kind: r.kind.clone(),
+        bytes: r.bytes,
+        sha256: r.sha256.clone(),
+        summary: r.summary.clone(),
+    }
+}
+
+fn reject(state: &AppState, name: &str, message: String) -> ApiError {
+    state
+        .metrics
+        .uploads_rejected
+        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let detail = if message.starts_with(name) {
+        message
+    } else {
+        format!("{name}: {message}")
+    };
+    ApiError::Unprocessable(format!("{detail} (the file was not kept)"))
+}
+
+#[utoipa::path(put, path = "/v1/flights/{id}/files/{name}", tag = "files",
+    params(("id" = String, Path), ("name" = String, Path), KindQuery),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "the file's bytes"),
+    responses((status = 201, description = "validated and stored", body = StoredFile),
+              (status = 404, body = super::error::Problem),
+              (status = 413, body = super::error::Problem),
+              (status = 422, description = "invalid; not kept, a file of the same name is unchanged", body = super::error::Problem)))]
+pub async fn put_file(
+    state: St,
+    Auth(org): Auth,
+    Path((id, name)): Path<(String, String)>,
+    Query(q): Query<KindQuery>,
+    body: Body,
+) -> Result<(StatusCode, Json<StoredFile>), ApiError> {
+    let flight = own_flight(&state, &org.id, &id).await?;
+    check_name(&name)?;
+    let kind = parse_kind(&q.kind)?;
+    let tmp_rel = format!("uploads/put-{}.tmp", new_id());
+    let tmp = state.store.path(&tmp_rel);
+    if let Some(dir) = tmp.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| io_internal("creating", dir, e))?;
+    }
+    let out = std::fs::File::create(&tmp).map_err(|e| io_internal("creating", &tmp, e))?;
+    let (tx, rx) = mpsc::channel(CHANNEL_CHUNKS);
+    let worker_name = name.clone();
+    let worker = tokio::task::spawn_blocking(move || ingest_blocking(rx, Some(out), kind, &worker_name, true));
+    pump(body, tx, &state).await;
+    let outcome = worker
+        .await
+        .map_err(|e| ApiError::Internal(format!("upload writer: {e}")));
+    let ingested = match outcome {
+        Ok(Ok(i)) => i,
+        Ok(Err(fault)) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(fault_error(&name, fault));
+        }
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+    };
+    let summary = match ingested.validation {
+        Ok(s) => s,
+        Err(message) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(reject(&state, &name, message));
+        }
+    };
+    let record = keep_file(
+        &state,
+        &flight.id,
+        &name,
+        kind,
+        &tmp,
+        ingested.bytes,
+        ingested.sha256,
+        summary,
+    )
+    .await?;
+    Ok((StatusCode::CREATED, Json(stored(&record))))
+}
+
+fn upload_view(u: &Upload, file: Option<FileView>) -> UploadView {
+    UploadView {
+        id: u.id.clone(),
+        flight_id: u.flight_id.clone(),
+        name: u.name.clone(),
+        kind: u.kind.clone(),
+        bytes: u.bytes,
+        sha256: u.sha256.clone(),
+        offset: u.received,
+        state: u.state.clone(),
+        error: u.error.clone(),
+        created_at: format_ms(u.created_at),
+        file,
+    }
+}
+
+fn offset_headers(resp: &mut Response, offset: i64, length: i64) {
+    let h = resp.headers_mut();
+    if let Ok(v) = HeaderValue::from_str(&offset.to_string()) {
+        h.insert("upload-offset", v);
+    }
+    if let Ok(v) = HeaderValue::from_str(&length.to_string()) {
+        h.insert("upload-length", v);
+    }
+    h.insert("cache-control", HeaderValue::from_static("no-store"));
+}
+
+#[utoipa::path(post, path = "/v1/flights/{id}/uploads", tag = "files",
+    params(("id" = String, Path)), request_body = NewUpload,
+    responses((status = 201, description = "send the bytes with PATCH /v1/uploads/{id}", body = UploadView),
+              (status = 404, body = super::error::Problem), (status = 422, body = super::error::Problem)))]
+pub async fn create_upload(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+    Json(body): Json<NewUpload>,
+) -> Result<Response, ApiError> {
+    let flight = own_flight(&state, &org.id, &id).await?;
+    check_name(&body.name)?;
+    let kind = parse_kind(&body.kind)?;
+    if body.bytes <= 0 {
+        return Err(ApiError::Unprocessable("bytes: must be positive".into()));
+    }
+    if let Some(limit) = kind.max_bytes()
+        && body.bytes as u64 > limit
+    {
+        return Err(ApiError::PayloadTooLarge(format!(
+            "bytes: {} is more than the {limit} accepted for {}",
+            body.bytes,
+            kind.as_str()
+        )));
+    }
+    let sha = body.sha256.to_ascii_lowercase();
+    if sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return Err(ApiError::Unprocessable(
+            "sha256: must be 64 hexadecimal digits".into(),
+        ));
+    }
+    let upload = state
+        .store
+        .create_upload(&org.id, &flight.id, &body.name, kind.as_str(), body.bytes, &sha)
+        .await?;
+    let part = state.store.path(&upload.part_path());
+    if let Some(dir) = part.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| io_internal("creating", dir, e))?;
+    }
+    std::fs::File::create(&part).map_err(|e| io_internal("creating", &part, e))?;
+    let mut resp = (StatusCode::CREATED, Json(upload_view(&upload, None))).into_response();
+    if let Ok(v) = HeaderValue::from_str(&format!("/v1/uploads/{}", upload.id)) {
+        resp.headers_mut().insert("location", v);
+    }
+    offset_headers(&mut resp, 0, upload.bytes);
+    Ok(resp)
+}
+
+async fn own_upload(state: &AppState, org_id: &str, id: &str) -> Result<Upload, ApiError> {
+    state
+        .store
+        .upload(org_id, id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("upload", id))
+}
+
+/// Bytes gathered so far: the part file's length, the one authority (a chunk cut off by a
+/// dropped connection keeps what arrived).
+fn received(state: &AppState, u: &Upload) -> Result<i64, ApiError> {
+    if u.state != "open" {
+        return Ok(u.received);
+    }
+    let p = state.store.path(&u.part_path());
+    let len = std::fs::metadata(&p)
+        .map_err(|e| io_internal("reading", &p, e))?
+        .len() as i64;
+    Ok(len.min(u.bytes))
+}
+
+#[utoipa::path(head, path = "/v1/uploads/{id}", tag = "files", params(("id" = String, Path)),
+    responses((status = 200, description = "`Upload-Offset`: where to resume; `Upload-Length`: the whole size"),
+              (status = 404, description = "no such upload")))]
+pub async fn head_upload(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let u = own_upload(&state, &org.id, &id).await?;
+    let offset = received(&state, &u)?;
+    let mut resp = StatusCode::OK.into_response();
+    offset_headers(&mut resp, offset, u.bytes);
+    if let Ok(v) = HeaderValue::from_str(&u.state) {
+        resp.headers_mut().insert("upload-state", v);
+    }
+    Ok(resp)
+}
+
+/// `GET /v1/uploads/{id}`: the upload as JSON (not in the contract's list; handy for dashboards).
+pub async fn get_upload(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let mut u = own_upload(&state, &org.id, &id).await?;
+    u.received = received(&state, &u)?;
+    let file = if u.state == "complete" {
+        state
+            .store
+            .files(&u.flight_id)
+            .await?
+            .iter()
+            .find(|f| f.name == u.name)
+            .map(file_view)
+    } else {
+        None
+    };
+    let mut resp = Json(upload_view(&u, file)).into_response();
+    offset_headers(&mut resp, u.received, u.bytes);
+    Ok(resp)
+}
+
+/// Frees the upload's writer slot when dropped.
+struct Busy<'a> {
+    state: &'a AppState,
+    id: String,
+}
+
+impl Drop for Busy<'_> {
+    fn drop(&mut self) {
+        if let Ok(mut set) = self.state.uploads_busy.lock() {
+            set.remove(&self.id);
+        }
+    }
+}
+
+#[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "files",
+    params(("id" = String, Path), ("Upload-Offset" = i64, Header, description = "where this chunk starts: the upload's current offset")),
+    request_body(content = Vec<u8>, content_type = "application/offset+octet-stream", description = "the next bytes"),
+    responses((status = 204, description = "appended; `Upload-Offset` is the new offset"),
+              (status = 200, description = "the last chunk: the file validated and is stored", body = UploadView),
+              (status = 404, body = super::error::Problem),
+              (status = 409, description = "Upload-Offset is not the current offset (which the answer's Upload-Offset gives), the upload has ended, or another chunk is being written", body = super::error::Problem),
+              (status = 422, description = "complete but invalid or with another SHA-256: not kept", body = super::error::Problem)))]
+pub async fn patch_upload(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response, ApiError> {
+    let u = own_upload(&state, &org.id, &id).await?;
+    let claimed: i64 = headers
+        .get("upload-offset")
+        .ok_or_else(|| ApiError::BadRequest("an Upload-Offset header is needed".into()))?
+        .to_str()
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .ok_or_else(|| ApiError::BadRequest("Upload-Offset: must be a byte count".into()))?;
+    if u.state != "open" {
+        return Err(ApiError::Conflict(format!(
+            "the upload is {}{}",
+            u.state,
+            u.error.as_deref().map(|e| format!(": {e}")).unwrap_or_default()
+        )));
+    }
+    {
+        let mut busy = state
+            .uploads_busy
+            .lock()
+            .map_err(|_| ApiError::Internal("upload lock poisoned".into()))?;
+        if !busy.insert(u.id.clone()) {
+            return Err(ApiError::Conflict(
+                "another chunk of this upload is being written".into(),
+            ));
+        }
+    }
+    let _busy = Busy {
+        state: &state,
+        id: u.id.clone(),
+    };
+    let offset = received(&state, &u)?;
+    if claimed != offset {
+        let mut resp = ApiError::Conflict(format!(
+            "Upload-Offset {claimed} is not the upload's offset {offset}; resume from {offset}"
+        ))
+        .into_response();
+        offset_headers(&mut resp, offset, u.bytes);
+        return Ok(resp);
+    }
+    let part = state.store.path(&u.part_path());
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(&part)
+        .map_err(|e| io_internal("opening", &part, e))?;
+    // a longer file (an over-long chunk cut short) is trimmed to what was accepted
+    file.set_len(offset as u64)
+        .and_then(|_| std::io::Seek::seek(&mut file, std::io::SeekFrom::Start(offset as u64)))
+        .map_err(|e| io_internal("positioning", &part, e))?;
+    let room = (u.bytes - offset) as u64;
+    let (tx, rx) = mpsc::channel(CHANNEL_CHUNKS);
+    let appender = tokio::task::spawn_blocking(move || append_blocking(rx, file, room));
+    pump(body, tx, &state).await;
+    let appended = appender
+        .await
+        .map_err(|e| ApiError::Internal(format!("upload writer: {e}")))?;
+    let now_at = offset + appended.written as i64;
+    state.store.update_upload(&u.id, now_at, "open", None).await?;
+    if let Some(fault) = appended.fault {
+        let mut resp = fault_error(&u.name, fault).into_response();
+        offset_headers(&mut resp, now_at, u.bytes);
+        return Ok(resp);
+    }
+    if now_at < u.bytes {
+        let mut resp = StatusCode::NO_CONTENT.into_response();
+        offset_headers(&mut resp, now_at, u.bytes);
+        return Ok(resp);
+    }
+    complete_upload(&state, u, part).await
+}
+
+struct Appended {
+    written: u64,
+    fault: Option<StreamFault>,
+}
+
+/// Appends the chunk's bytes, at most `room` of them; keeps what arrived when the body breaks.
+fn append_blocking(mut rx: mpsc::Receiver<Result<Bytes, String>>, file: std::fs::File, room: u64) -> Appended {
+    let mut out = std::io::BufWriter::with_capacity(WRITE_BUFFER, file);
+    let mut written = 0u64;
+    let mut fault = None;
+    while let Some(msg) = rx.blocking_recv() {
+        match msg {
+            Err(e) => {
+                fault = Some(StreamFault::Body(e));
+                break;
+            }
+            Ok(c) => {
+                let take = (c.len() as u64).min(room - written) as usize;
+                if let Err(e) = out.write_all(&c[..take]) {
+                    fault = Some(StreamFault::Disk(e.to_string()));
+                    break;
+                }
+                written += take as u64;
+                if take < c.len() {
+                    fault = Some(StreamFault::TooLarge(room));
+                    break;
+                }
+            }
+        }
+    }
+    let flushed = out
+        .into_inner()
+        .map_err(|e| e.error().to_string())
+        .and_then(|f| f.sync_data().map_err(|e| e.to_string()));
+    if let Err(e) = flushed {
+        fault.get_or_insert(StreamFault::Disk(e));
+    }
+    if let Some(StreamFault::TooLarge(_)) = fault {
+        fault = Some(StreamFault::Body(format!(
+            "the chunk runs past the upload's declared {room} remaining bytes; the bytes up to the declared size were kept"
+        )));
+    }
+    Appended { written, fault }
+}
+
+/// The last chunk is in: hash and validate the whole file in one pass, then keep or discard it.
+async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<Response, ApiError> {
+    let kind = parse_kind(&u.kind)?;
+    let name = u.name.clone();
+    let path = part.clone();
+    let (tx, rx) = mpsc::channel::<Result<Bytes, String>>(CHANNEL_CHUNKS);
+    let reader = tokio::task::spawn_blocking(move || {
+        let f = std::fs::File::open(&path);
+        let mut f = match f {
+            Ok(f) => f,
+            Err(e) => {
+                let _ = tx.blocking_send(Err(format!("reading {}: {e}", path.display())));
+                return;
+            }
+        };
+        loop {
+            let mut buf = vec![0u8; WRITE_BUFFER];
+            match f.read(&mut buf) {
+                Ok(0) => return,
+                Ok(n) => {
+                    buf.truncate(n);
+                    if tx.blocking_send(Ok(Bytes::from(buf))).is_err() {
+                        return;
+                    }
+                }
+                Err(e) => {
+                    let _ = tx.blocking_send(Err(format!("reading {}: {e}", path.display())));
+                    return;
+                }
+            }
+        }
+    });
+    let checker = tokio::task::spawn_blocking(move || ingest_blocking(rx, None, kind, &name, true));
+    let _ = reader.await;
+    let outcome = checker
+        .await
+        .map_err(|e| ApiError::Internal(format!("upload checker: {e}")))?;
+    let ingested = match outcome {
+        Ok(i) => i,
+        Err(StreamFault::Body(e)) | Err(StreamFault::Disk(e)) => {
+            return Err(ApiError::Internal(format!("{}: {e}", u.name)));
+        }
+        Err(StreamFault::TooLarge(limit)) => {
+            return fail_upload(state, &u, &part, format!("larger than the {limit} bytes accepted for this kind")).await;
+        }
+    };
+    if ingested.sha256 != u.sha256 {
+        let message = format!(
+            "the received bytes have SHA-256 {}, not the declared {}",
+            ingested.sha256, u.sha256
+        );
+        return fail_upload(state, &u, &part, message).await;
+    }
+    let summary = match ingested.validation {
+        Ok(s) => s,
+        Err(message) => return fail_upload(state, &u, &part, message).await,
+    };
+    let record = keep_file(
+        state,
+        &u.flight_id,
+        &u.name,
+        kind,
+        &part,
+        ingested.bytes,
+        ingested.sha256,
+        summary,
+    )
+    .await?;
+    state
+        .store
+        .update_upload(&u.id, u.bytes, "complete", None)
+        .await?;
+    let mut done = u.clone();
+    done.state = "complete".into();
+    done.received = u.bytes;
+    let mut resp = (StatusCode::OK, Json(upload_view(&done, Some(file_view(&record))))).into_response();
+    offset_headers(&mut resp, u.bytes, u.bytes);
+    Ok(resp)
+}
+
+/// A complete upload that did not validate: its bytes are deleted, the row says why.
+async fn fail_upload(state: &AppState, u: &Upload, part: &std::path::Path, message: String) -> Result<Response, ApiError> {
+    let _ = std::fs::remove_file(part);
+    state
+        .store
+        .update_upload(&u.id, u.bytes, "failed", Some(&message))
+        .await?;
+    Err(reject(state, &u.name, message))
+}

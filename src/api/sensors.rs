@@ -1,0 +1,393 @@
+//! Sensors and their calibration sets; reprocessing a sensor's flights.
+
+use super::error::{ApiError, Json};
+use super::jobs::{JobView, enqueue};
+use super::time::{format_ms, parse_ms};
+use super::{AppState, Auth, St};
+use crate::formats::calibration::CalibrationFile;
+use crate::formats::sensor::SensorConfig;
+use crate::store::{CalibrationSet, NewCalibration, NewJob, Sensor};
+use axum::Router;
+use axum::extract::Path;
+use axum::http::StatusCode;
+use axum::routing::{get, post};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use utoipa::ToSchema;
+
+pub fn routes() -> Router<AppState> {
+    Router::new()
+        .route("/v1/sensors", post(create_sensor).get(list_sensors))
+        .route("/v1/sensors/{id}", get(get_sensor))
+        .route(
+            "/v1/sensors/{id}/calibrations",
+            post(create_calibration).get(list_calibrations),
+        )
+        .route("/v1/sensors/{id}/calibrations/{version}", get(get_calibration))
+        .route("/v1/sensors/{id}/reprocess", post(reprocess))
+}
+
+/// Roll, pitch, heading (degrees).
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Angles {
+    pub roll: f64,
+    pub pitch: f64,
+    pub heading: f64,
+}
+
+#[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewSensor {
+    /// Unique within the organisation.
+    pub name: String,
+    /// A sensor.json object (FORMATS.md section 4); its calibration values become set 1.
+    #[schema(value_type = Object)]
+    pub config: Value,
+    /// From when set 1 applies (RFC 3339); default 1970-01-01T00:00:00Z.
+    pub valid_from: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct SensorView {
+    pub id: String,
+    pub name: String,
+    #[schema(value_type = Object)]
+    pub config: Value,
+    pub created_at: String,
+    /// The newest calibration set.
+    pub calibration: Option<CalibrationView>,
+}
+
+/// One immutable version of a sensor's calibration.
+#[derive(Serialize, ToSchema)]
+pub struct CalibrationView {
+    pub version: i64,
+    pub valid_from: String,
+    pub boresight_deg: Angles,
+    pub sigma_deg: Option<Angles>,
+    pub lever_arm_m: Option<[f64; 3]>,
+    pub range_offset_m: Option<f64>,
+    pub scan_angle_scale: Option<f64>,
+    pub scan_angle_offset_deg: Option<f64>,
+    pub time_offset_s: Option<f64>,
+    /// How the values came about: `sensor configuration`, `manual`, `planes`, `targets`.
+    pub method: String,
+    /// `sensor` (the sensor's configuration), `manual` or `job`.
+    pub source: String,
+    /// The job that estimated it.
+    pub source_job_id: Option<String>,
+    pub note: Option<String>,
+    pub created_at: String,
+    /// The whole calibration.json (sigmas, correlations, residuals).
+    #[schema(value_type = Object)]
+    pub calibration: Value,
+}
+
+#[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewCalibrationSet {
+    pub boresight_deg: Angles,
+    /// Values left out are the sensor configuration's.
+    pub lever_arm_m: Option<[f64; 3]>,
+    pub range_offset_m: Option<f64>,
+    pub scan_angle_scale: Option<f64>,
+    pub scan_angle_offset_deg: Option<f64>,
+    pub time_offset_s: Option<f64>,
+    pub sigma_deg: Option<Angles>,
+    /// From when it applies (RFC 3339).
+    pub valid_from: String,
+    pub note: Option<String>,
+}
+
+#[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReprocessRequest {
+    /// Flights flown at or after this time (RFC 3339)...
+    pub from: String,
+    /// ...and before this one.
+    pub to: String,
+    /// The set to use; default: for each flight the set valid at its flight time.
+    pub calibration_version: Option<i64>,
+    pub callback_url: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ReprocessView {
+    pub jobs: Vec<JobView>,
+}
+
+fn f64_field(v: &Value, key: &str) -> Option<f64> {
+    v.get(key).and_then(Value::as_f64)
+}
+
+fn angles(v: Option<&Value>) -> Option<Angles> {
+    let v = v?;
+    Some(Angles {
+        roll: f64_field(v, "roll")?,
+        pitch: f64_field(v, "pitch")?,
+        heading: f64_field(v, "heading")?,
+    })
+}
+
+pub fn calibration_view(c: &CalibrationSet) -> CalibrationView {
+    let cal = &c.calibration;
+    CalibrationView {
+        version: c.version,
+        valid_from: format_ms(c.valid_from),
+        boresight_deg: angles(cal.get("boresight_deg")).unwrap_or(Angles {
+            roll: f64::NAN,
+            pitch: f64::NAN,
+            heading: f64::NAN,
+        }),
+        sigma_deg: angles(cal.get("sigma_deg")),
+        lever_arm_m: cal
+            .get("lever_arm_m")
+            .and_then(|v| serde_json::from_value(v.clone()).ok()),
+        range_offset_m: f64_field(cal, "range_offset_m"),
+        scan_angle_scale: f64_field(cal, "scan_angle_scale"),
+        scan_angle_offset_deg: f64_field(cal, "scan_angle_offset_deg"),
+        time_offset_s: f64_field(cal, "time_offset_s"),
+        method: cal
+            .get("method")
+            .and_then(Value::as_str)
+            .unwrap_or("")
+            .to_string(),
+        source: c.source.clone(),
+        source_job_id: c.source_job_id.clone(),
+        note: c.note.clone(),
+        created_at: format_ms(c.created_at),
+        calibration: cal.clone(),
+    }
+}
+
+async fn sensor_view(state: &AppState, s: &Sensor) -> Result<SensorView, ApiError> {
+    let latest = state.store.calibrations(&s.id).await?.pop();
+    Ok(SensorView {
+        id: s.id.clone(),
+        name: s.name.clone(),
+        config: s.config.clone(),
+        created_at: format_ms(s.created_at),
+        calibration: latest.as_ref().map(calibration_view),
+    })
+}
+
+/// The sensor of the caller's organisation, or 404.
+pub async fn own_sensor(state: &AppState, org_id: &str, id: &str) -> Result<Sensor, ApiError> {
+    state
+        .store
+        .sensor(org_id, id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("sensor", id))
+}
+
+/// The calibration set of a sensor's configuration.
+pub fn calibration_of_config(config: &SensorConfig) -> Value {
+    json!({
+        "method": "sensor configuration",
+        "boresight_deg": config.boresight_deg,
+        "lever_arm_m": config.lever_arm_m,
+        "range_offset_m": config.range_offset_m,
+        "scan_angle_scale": config.scan_angle_scale,
+        "scan_angle_offset_deg": config.scan_angle_offset_deg,
+        "time_offset_s": config.time_offset_s,
+    })
+}
+
+#[utoipa::path(post, path = "/v1/sensors", request_body = NewSensor, tag = "sensors",
+    responses((status = 201, body = SensorView), (status = 409, body = super::error::Problem),
+              (status = 422, description = "the configuration is invalid", body = super::error::Problem)))]
+pub async fn create_sensor(
+    state: St,
+    Auth(org): Auth,
+    Json(body): Json<NewSensor>,
+) -> Result<(StatusCode, Json<SensorView>), ApiError> {
+    let name = body.name.trim();
+    if name.is_empty() || name.len() > 200 {
+        return Err(ApiError::Unprocessable(
+            "name: must be 1 to 200 characters".into(),
+        ));
+    }
+    if !body.config.is_object() {
+        return Err(ApiError::Unprocessable(
+            "config: must be a sensor.json object".into(),
+        ));
+    }
+    let config = SensorConfig::from_json_str("config", &body.config.to_string())
+        .map_err(|e| ApiError::Unprocessable(e.to_string()))?;
+    let valid_from = match &body.valid_from {
+        Some(t) => parse_ms(t).map_err(|e| ApiError::Unprocessable(format!("valid_from: {e}")))?,
+        None => 0,
+    };
+    let first = NewCalibration {
+        valid_from,
+        calibration: calibration_of_config(&config),
+        source: "sensor".into(),
+        source_job_id: None,
+        note: Some("the sensor configuration's values".into()),
+    };
+    let Some(sensor) = state
+        .store
+        .create_sensor(&org.id, name, &body.config, &first)
+        .await?
+    else {
+        return Err(ApiError::Conflict(format!(
+            "the organisation already has a sensor named {name:?}"
+        )));
+    };
+    Ok((StatusCode::CREATED, Json(sensor_view(&state, &sensor).await?)))
+}
+
+#[utoipa::path(get, path = "/v1/sensors", tag = "sensors",
+    responses((status = 200, body = Vec<SensorView>)))]
+pub async fn list_sensors(state: St, Auth(org): Auth) -> Result<Json<Vec<SensorView>>, ApiError> {
+    let mut out = Vec::new();
+    for s in state.store.sensors(&org.id).await? {
+        out.push(sensor_view(&state, &s).await?);
+    }
+    Ok(Json(out))
+}
+
+#[utoipa::path(get, path = "/v1/sensors/{id}", tag = "sensors",
+    params(("id" = String, Path)),
+    responses((status = 200, body = SensorView), (status = 404, body = super::error::Problem)))]
+pub async fn get_sensor(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+) -> Result<Json<SensorView>, ApiError> {
+    let s = own_sensor(&state, &org.id, &id).await?;
+    Ok(Json(sensor_view(&state, &s).await?))
+}
+
+#[utoipa::path(post, path = "/v1/sensors/{id}/calibrations", tag = "sensors",
+    params(("id" = String, Path)), request_body = NewCalibrationSet,
+    responses((status = 201, body = CalibrationView), (status = 404, body = super::error::Problem),
+              (status = 422, body = super::error::Problem)))]
+pub async fn create_calibration(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+    Json(body): Json<NewCalibrationSet>,
+) -> Result<(StatusCode, Json<CalibrationView>), ApiError> {
+    let sensor = own_sensor(&state, &org.id, &id).await?;
+    let valid_from =
+        parse_ms(&body.valid_from).map_err(|e| ApiError::Unprocessable(format!("valid_from: {e}")))?;
+    let mut cal = json!({ "method": "manual", "boresight_deg": body.boresight_deg });
+    let put = |cal: &mut Value, key: &str, v: Value| {
+        if let Some(m) = cal.as_object_mut() {
+            m.insert(key.into(), v);
+        }
+    };
+    if let Some(v) = body.lever_arm_m {
+        put(&mut cal, "lever_arm_m", json!(v));
+    }
+    if let Some(v) = body.range_offset_m {
+        put(&mut cal, "range_offset_m", json!(v));
+    }
+    if let Some(v) = body.scan_angle_scale {
+        put(&mut cal, "scan_angle_scale", json!(v));
+    }
+    if let Some(v) = body.scan_angle_offset_deg {
+        put(&mut cal, "scan_angle_offset_deg", json!(v));
+    }
+    if let Some(v) = body.time_offset_s {
+        put(&mut cal, "time_offset_s", json!(v));
+    }
+    if let Some(v) = &body.sigma_deg {
+        put(&mut cal, "sigma_deg", json!(v));
+    }
+    CalibrationFile::from_json_str("body", &cal.to_string())
+        .map_err(|e| ApiError::Unprocessable(e.to_string()))?;
+    let set = state
+        .store
+        .add_calibration(
+            &sensor.id,
+            &NewCalibration {
+                valid_from,
+                calibration: cal,
+                source: "manual".into(),
+                source_job_id: None,
+                note: body.note.clone(),
+            },
+        )
+        .await?;
+    Ok((StatusCode::CREATED, Json(calibration_view(&set))))
+}
+
+#[utoipa::path(get, path = "/v1/sensors/{id}/calibrations", tag = "sensors",
+    params(("id" = String, Path)),
+    responses((status = 200, description = "the history, oldest first", body = Vec<CalibrationView>),
+              (status = 404, body = super::error::Problem)))]
+pub async fn list_calibrations(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+) -> Result<Json<Vec<CalibrationView>>, ApiError> {
+    let sensor = own_sensor(&state, &org.id, &id).await?;
+    let sets = state.store.calibrations(&sensor.id).await?;
+    Ok(Json(sets.iter().map(calibration_view).collect()))
+}
+
+#[utoipa::path(get, path = "/v1/sensors/{id}/calibrations/{version}", tag = "sensors",
+    params(("id" = String, Path), ("version" = i64, Path)),
+    responses((status = 200, body = CalibrationView), (status = 404, body = super::error::Problem)))]
+pub async fn get_calibration(
+    state: St,
+    Auth(org): Auth,
+    Path((id, version)): Path<(String, String)>,
+) -> Result<Json<CalibrationView>, ApiError> {
+    let sensor = own_sensor(&state, &org.id, &id).await?;
+    let v: i64 = version
+        .parse()
+        .map_err(|_| ApiError::not_found("calibration set", &version))?;
+    let set = state
+        .store
+        .calibration(&sensor.id, v)
+        .await?
+        .ok_or_else(|| ApiError::not_found("calibration set", &version))?;
+    Ok(Json(calibration_view(&set)))
+}
+
+#[utoipa::path(post, path = "/v1/sensors/{id}/reprocess", tag = "sensors",
+    params(("id" = String, Path)), request_body = ReprocessRequest,
+    responses((status = 202, description = "a georeference job queued per flight", body = ReprocessView),
+              (status = 404, body = super::error::Problem), (status = 422, body = super::error::Problem)))]
+pub async fn reprocess(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+    Json(body): Json<ReprocessRequest>,
+) -> Result<(StatusCode, Json<ReprocessView>), ApiError> {
+    let sensor = own_sensor(&state, &org.id, &id).await?;
+    let from = parse_ms(&body.from).map_err(|e| ApiError::Unprocessable(format!("from: {e}")))?;
+    let to = parse_ms(&body.to).map_err(|e| ApiError::Unprocessable(format!("to: {e}")))?;
+    if to <= from {
+        return Err(ApiError::Unprocessable("to: must be after from".into()));
+    }
+    if let Some(v) = body.calibration_version
+        && state.store.calibration(&sensor.id, v).await?.is_none()
+    {
+        return Err(ApiError::Unprocessable(format!(
+            "calibration_version: the sensor has no version {v}"
+        )));
+    }
+    let mut jobs = Vec::new();
+    for flight in state.store.flights_of_sensor(&sensor.id, from, to).await? {
+        let mut params = json!({});
+        if let Some(v) = body.calibration_version {
+            params["calibration_version"] = json!(v);
+        }
+        let new = NewJob {
+            flight_id: flight.id.clone(),
+            job_type: "georeference".into(),
+            params,
+            callback_url: body.callback_url.clone(),
+            idempotency_key: None,
+            max_attempts: super::jobs::DEFAULT_MAX_ATTEMPTS,
+        };
+        let (job, _) = enqueue(&state, &org, &flight, new).await?;
+        jobs.push(job);
+    }
+    Ok((StatusCode::ACCEPTED, Json(ReprocessView { jobs })))
+}

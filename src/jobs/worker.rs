@@ -1,0 +1,461 @@
+//! The worker loop: claim a job, resolve its flight's files, run its kind off the async
+//! runtime while a heartbeat extends the lease and records progress, then move the artifacts
+//! into place and end the job, all under the fence of the claim.
+//!
+//! [`run_next_job`] is one step (claim, run, finish), for tests that enqueue and drain with
+//! no sleeps; [`run_workers`] loops N of them until shutdown, when running jobs stop at their
+//! next chunk and are handed back to the queue.
+
+use super::kinds::{JobControl, JobError, JobInputs, JobOutput, JobSpec, run_job};
+use crate::formats::calibration::CalibrationFile;
+use crate::formats::sensor::SensorConfig;
+use crate::store::{
+    Artifact, ClaimedJob, JobFinish, NewCalibration, Store, StoreError, hex, now_ms,
+};
+use sha2::{Digest, Sha256};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+
+/// How workers behave.
+#[derive(Clone, Debug)]
+pub struct WorkerConfig {
+    /// Jobs run at once by this process.
+    pub workers: usize,
+    /// A claim holds for this long without a heartbeat.
+    pub lease: Duration,
+    /// Heartbeat period: lease extension, progress and cancel checks.
+    pub heartbeat: Duration,
+    /// Wait between looks at an empty queue.
+    pub idle_poll: Duration,
+    /// This process's name in the job's attempts (`host:pid`).
+    pub name: String,
+}
+
+impl Default for WorkerConfig {
+    fn default() -> Self {
+        WorkerConfig {
+            workers: 1,
+            lease: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(1),
+            idle_poll: Duration::from_millis(500),
+            name: default_worker_name(),
+        }
+    }
+}
+
+/// `host:pid`.
+pub fn default_worker_name() -> String {
+    let host = std::fs::read_to_string("/etc/hostname")
+        .ok()
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "localhost".into());
+    format!("{host}:{}", std::process::id())
+}
+
+/// What one step did.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Outcome {
+    /// Nothing was due.
+    Idle,
+    /// The job ended its attempt in this state (`queued` again after a retryable failure or
+    /// a hand-back).
+    Ran { job_id: String, state: String },
+    /// The lease was lost while it ran; another worker has it now.
+    Lost { job_id: String },
+}
+
+const STOP_NONE: u8 = 0;
+const STOP_USER: u8 = 1;
+const STOP_SHUTDOWN: u8 = 2;
+const STOP_LEASE_LOST: u8 = 3;
+
+/// Shared between the blocking job and the heartbeat.
+struct Control {
+    progress_bits: AtomicU64,
+    stage: Mutex<String>,
+    stop: AtomicU8,
+    stopping: AtomicBool,
+}
+
+impl Control {
+    fn new() -> Control {
+        Control {
+            progress_bits: AtomicU64::new(0f64.to_bits()),
+            stage: Mutex::new("starting".into()),
+            stop: AtomicU8::new(STOP_NONE),
+            stopping: AtomicBool::new(false),
+        }
+    }
+    fn request_stop(&self, why: u8) {
+        // the first reason stands
+        let _ = self
+            .stop
+            .compare_exchange(STOP_NONE, why, Ordering::SeqCst, Ordering::SeqCst);
+        self.stopping.store(true, Ordering::SeqCst);
+    }
+    fn snapshot(&self) -> (String, f64) {
+        let stage = self.stage.lock().map(|s| s.clone()).unwrap_or_default();
+        (stage, f64::from_bits(self.progress_bits.load(Ordering::Relaxed)))
+    }
+}
+
+impl JobControl for Control {
+    fn progress(&self, stage: &str, fraction: f64) {
+        if let Ok(mut s) = self.stage.lock()
+            && *s != stage
+        {
+            *s = stage.to_string();
+        }
+        self.progress_bits
+            .store(fraction.clamp(0.0, 1.0).to_bits(), Ordering::Relaxed);
+    }
+    fn cancelled(&self) -> bool {
+        self.stopping.load(Ordering::Relaxed)
+    }
+}
+
+/// Back-off before retry `attempts + 1`: 10 s doubling, at most 10 minutes.
+pub fn retry_backoff_ms(attempts: i64) -> i64 {
+    let exp = (attempts - 1).clamp(0, 16) as u32;
+    (10_000i64.saturating_mul(1i64 << exp)).min(600_000)
+}
+
+/// Why a job could not start: permanent (bad input) or not.
+struct Unresolved {
+    message: String,
+    retryable: bool,
+}
+
+fn permanent(message: impl Into<String>) -> Unresolved {
+    Unresolved {
+        message: message.into(),
+        retryable: false,
+    }
+}
+
+impl From<StoreError> for Unresolved {
+    fn from(e: StoreError) -> Self {
+        Unresolved {
+            message: e.to_string(),
+            retryable: true,
+        }
+    }
+}
+
+/// The job's spec and inputs from its flight, sensor and calibration set.
+async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<(JobSpec, JobInputs, String), Unresolved> {
+    let job = &claim.job;
+    let spec = JobSpec::from_type_and_params(&job.job_type, &job.params).map_err(|e| permanent(e.to_string()))?;
+    let flight = store
+        .flight(&job.org_id, &job.flight_id)
+        .await?
+        .ok_or_else(|| permanent(format!("flight {} no longer exists", job.flight_id)))?;
+    let sensor = store
+        .sensor(&job.org_id, &flight.sensor_id)
+        .await?
+        .ok_or_else(|| permanent(format!("sensor {} no longer exists", flight.sensor_id)))?;
+    let config = SensorConfig::from_json_str(&format!("sensor {}", sensor.name), &sensor.config.to_string())
+        .map_err(|e| permanent(e.to_string()))?;
+    let set = match job.params.get("calibration_version").and_then(|v| v.as_i64()) {
+        Some(v) => store
+            .calibration(&sensor.id, v)
+            .await?
+            .ok_or_else(|| permanent(format!("sensor {} has no calibration version {v}", sensor.name)))?,
+        None => store
+            .calibration_valid_at(&sensor.id, flight.flown_at)
+            .await?
+            .ok_or_else(|| permanent(format!("sensor {} has no calibration set", sensor.name)))?,
+    };
+    let calibration = CalibrationFile::from_json_str(
+        &format!("calibration set {} of sensor {}", set.version, sensor.name),
+        &set.calibration.to_string(),
+    )
+    .map_err(|e| permanent(e.to_string()))?;
+    let files = store.files(&flight.id).await?;
+    let one = |kind: &str| -> Result<Option<PathBuf>, Unresolved> {
+        let of: Vec<_> = files.iter().filter(|f| f.kind == kind).collect();
+        match of.as_slice() {
+            [] => Ok(None),
+            [f] => Ok(Some(store.path(&f.path))),
+            many => Err(permanent(format!(
+                "the flight has {} {kind} files ({}); keep one",
+                many.len(),
+                many.iter().map(|f| f.name.as_str()).collect::<Vec<_>>().join(", ")
+            ))),
+        }
+    };
+    let scans: Vec<_> = files.iter().filter(|f| f.kind == "scan").collect();
+    let inputs = JobInputs {
+        scans: scans.iter().map(|f| store.path(&f.path)).collect(),
+        scan_names: scans.iter().map(|f| f.name.clone()).collect(),
+        trajectory: one("trajectory")?,
+        trajectory_accuracy: one("trajectory_accuracy")?,
+        gnss_base: one("gnss_base")?,
+        checkpoints: one("checkpoints")?,
+        targets: one("targets")?,
+        sensor: config,
+        calibration,
+        calibration_version: set.version,
+        flight_crs: flight.crs.clone(),
+    };
+    Ok((spec, inputs, sensor.id))
+}
+
+/// Size and SHA-256 of a file.
+fn hash_file(path: &Path) -> std::io::Result<(u64, String)> {
+    let mut f = std::fs::File::open(path)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut n = 0u64;
+    loop {
+        let k = f.read(&mut buf)?;
+        if k == 0 {
+            break;
+        }
+        h.update(&buf[..k]);
+        n += k as u64;
+    }
+    Ok((n, hex(&h.finalize())))
+}
+
+/// Moves the outputs into `artifacts/<job>/<fence>/` and describes them.
+fn place_artifacts(store: &Store, claim: &ClaimedJob, out: &JobOutput) -> std::io::Result<(String, Vec<Artifact>)> {
+    let rel_dir = format!("artifacts/{}/{}", claim.job.id, claim.fence);
+    let dir = store.path(&rel_dir);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir)?;
+    }
+    std::fs::create_dir_all(&dir)?;
+    let mut list = Vec::with_capacity(out.artifacts.len());
+    for a in &out.artifacts {
+        let (bytes, sha256) = hash_file(&a.path)?;
+        let dest = dir.join(&a.name);
+        std::fs::rename(&a.path, &dest)?;
+        list.push(Artifact {
+            job_id: claim.job.id.clone(),
+            name: a.name.clone(),
+            kind: a.kind.clone(),
+            bytes: bytes as i64,
+            sha256,
+            content_type: a.content_type.clone(),
+            path: format!("{rel_dir}/{}", a.name),
+            created_at: now_ms(),
+        });
+    }
+    Ok((rel_dir, list))
+}
+
+/// Claims and runs one job. `stop` turning true stops it at its next chunk and hands it back.
+pub async fn run_next_job(
+    store: &Store,
+    cfg: &WorkerConfig,
+    stop: &watch::Receiver<bool>,
+) -> Result<Outcome, StoreError> {
+    for job in store.fail_exhausted().await? {
+        eprintln!("lidarmill: job {} failed: its lease expired on its last attempt", job.id);
+    }
+    let lease_ms = cfg.lease.as_millis() as i64;
+    let Some(claim) = store.claim_job(&cfg.name, lease_ms).await? else {
+        return Ok(Outcome::Idle);
+    };
+    let job_id = claim.job.id.clone();
+    let (spec, inputs, sensor_id) = match resolve(store, &claim).await {
+        Ok(r) => r,
+        Err(u) => {
+            let retry_at = (u.retryable && claim.job.attempts < claim.job.max_attempts)
+                .then(|| now_ms() + retry_backoff_ms(claim.job.attempts));
+            let f = store
+                .finish_job(&claim, &JobFinish::Failed { error: u.message, retry_at })
+                .await?;
+            return Ok(match f {
+                Some(f) => Outcome::Ran { job_id, state: f.job.state },
+                None => Outcome::Lost { job_id },
+            });
+        }
+    };
+    let work_dir = store.path(&format!("work/{}-{}", claim.job.id, claim.fence));
+    let _ = std::fs::remove_dir_all(&work_dir);
+    if let Err(e) = std::fs::create_dir_all(&work_dir) {
+        return Err(StoreError::Io {
+            path: work_dir.display().to_string(),
+            source: e,
+        });
+    }
+
+    let control = Arc::new(Control::new());
+    let task = {
+        let control = control.clone();
+        let work_dir = work_dir.clone();
+        tokio::task::spawn_blocking(move || run_job(&spec, &inputs, &work_dir, control.as_ref()))
+    };
+    tokio::pin!(task);
+    let mut stop = stop.clone();
+    let mut beat = tokio::time::interval(cfg.heartbeat);
+    beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let joined = loop {
+        tokio::select! {
+            r = &mut task => break r,
+            _ = beat.tick() => {
+                let (stage, progress) = control.snapshot();
+                match store.heartbeat(&claim, lease_ms, &stage, progress).await {
+                    Ok(None) => control.request_stop(STOP_LEASE_LOST),
+                    Ok(Some(true)) => control.request_stop(STOP_USER),
+                    Ok(Some(false)) => {}
+                    Err(e) => eprintln!("lidarmill: job {job_id}: heartbeat: {e}"),
+                }
+            }
+            changed = stop.changed() => {
+                if changed.is_err() || *stop.borrow() {
+                    control.request_stop(STOP_SHUTDOWN);
+                }
+            }
+        }
+    };
+
+    let why = control.stop.load(Ordering::SeqCst);
+    let finish = match joined {
+        Err(panic) => {
+            let retry_at = (claim.job.attempts < claim.job.max_attempts)
+                .then(|| now_ms() + retry_backoff_ms(claim.job.attempts));
+            JobFinish::Failed {
+                error: format!("internal error: the job stopped abnormally ({panic})"),
+                retry_at,
+            }
+        }
+        Ok(Ok(output)) if why == STOP_LEASE_LOST => {
+            drop(output);
+            let _ = std::fs::remove_dir_all(&work_dir);
+            return Ok(Outcome::Lost { job_id });
+        }
+        Ok(Ok(output)) => match place_artifacts(store, &claim, &output) {
+            Ok((_dir, artifacts)) => JobFinish::Succeeded {
+                result: output.result.clone(),
+                artifacts,
+                calibration: output.new_calibration.as_ref().map(|c| {
+                    (
+                        sensor_id.clone(),
+                        NewCalibration {
+                            valid_from: 0,
+                            calibration: serde_json::to_value(c).unwrap_or_default(),
+                            source: "job".into(),
+                            source_job_id: Some(claim.job.id.clone()),
+                            note: Some(format!("estimated by {} job {}", claim.job.job_type, claim.job.id)),
+                        },
+                    )
+                }),
+            },
+            Err(e) => JobFinish::Failed {
+                error: format!("storing the artifacts: {e}"),
+                retry_at: (claim.job.attempts < claim.job.max_attempts)
+                    .then(|| now_ms() + retry_backoff_ms(claim.job.attempts)),
+            },
+        },
+        Ok(Err(JobError::Cancelled)) => match why {
+            STOP_SHUTDOWN => JobFinish::HandedBack,
+            STOP_LEASE_LOST => {
+                let _ = std::fs::remove_dir_all(&work_dir);
+                return Ok(Outcome::Lost { job_id });
+            }
+            _ => JobFinish::Canceled,
+        },
+        Ok(Err(e)) => {
+            let retry_at = (e.retryable() && claim.job.attempts < claim.job.max_attempts)
+                .then(|| now_ms() + retry_backoff_ms(claim.job.attempts));
+            JobFinish::Failed {
+                error: e.to_string(),
+                retry_at,
+            }
+        }
+    };
+    // the set estimated from a flight applies from that flight on
+    let finish = match finish {
+        JobFinish::Succeeded {
+            result,
+            artifacts,
+            calibration: Some((sid, mut c)),
+        } => {
+            if let Some(f) = store.flight(&claim.job.org_id, &claim.job.flight_id).await? {
+                c.valid_from = f.flown_at;
+            }
+            JobFinish::Succeeded {
+                result,
+                artifacts,
+                calibration: Some((sid, c)),
+            }
+        }
+        other => other,
+    };
+    let finished = store.finish_job(&claim, &finish).await;
+    let _ = std::fs::remove_dir_all(&work_dir);
+    let art_dir = store.path(&format!("artifacts/{}/{}", claim.job.id, claim.fence));
+    match finished {
+        Ok(Some(f)) => Ok(Outcome::Ran {
+            job_id,
+            state: f.job.state,
+        }),
+        Ok(None) => {
+            let _ = std::fs::remove_dir_all(&art_dir);
+            Ok(Outcome::Lost { job_id })
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&art_dir);
+            Err(e)
+        }
+    }
+}
+
+/// Runs `cfg.workers` loops until `stop` turns true; each hands its running job back first.
+pub async fn run_workers(store: Store, cfg: WorkerConfig, stop: watch::Receiver<bool>) {
+    let mut handles = Vec::new();
+    for i in 0..cfg.workers.max(1) {
+        let store = store.clone();
+        let mut cfg = cfg.clone();
+        cfg.name = format!("{}#{i}", cfg.name);
+        let stop = stop.clone();
+        handles.push(tokio::spawn(async move { worker_loop(store, cfg, stop).await }));
+    }
+    for h in handles {
+        let _ = h.await;
+    }
+}
+
+async fn worker_loop(store: Store, cfg: WorkerConfig, mut stop: watch::Receiver<bool>) {
+    loop {
+        if *stop.borrow() {
+            return;
+        }
+        let idle = match run_next_job(&store, &cfg, &stop).await {
+            Ok(Outcome::Idle) => true,
+            Ok(_) => false,
+            Err(e) => {
+                eprintln!("lidarmill: worker {}: {e}", cfg.name);
+                true
+            }
+        };
+        if idle {
+            tokio::select! {
+                _ = tokio::time::sleep(cfg.idle_poll) => {}
+                _ = stop.changed() => {}
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::retry_backoff_ms;
+
+    #[test]
+    fn retries_back_off_from_ten_seconds_to_ten_minutes() {
+        assert_eq!(retry_backoff_ms(1), 10_000);
+        assert_eq!(retry_backoff_ms(2), 20_000);
+        assert_eq!(retry_backoff_ms(3), 40_000);
+        assert_eq!(retry_backoff_ms(12), 600_000);
+    }
+}

@@ -1,0 +1,144 @@
+//! The processes: `serve` (API + workers + callback dispatcher), `worker` (workers and the
+//! dispatcher only), `token create`, and a service started in-process on a loopback port
+//! (for `demo`, the tests and the benchmarks).
+
+pub mod demo;
+
+use crate::api::{self, AppState};
+use crate::jobs::callbacks::run_dispatcher;
+use crate::jobs::worker::{WorkerConfig, run_workers};
+use crate::store::{Store, StoreError, default_database_url};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+/// Where state lives.
+#[derive(Clone, Debug)]
+pub struct StoreOptions {
+    pub data: PathBuf,
+    /// `None`: SQLite at `DATA/lidarmill.db`.
+    pub database: Option<String>,
+}
+
+impl StoreOptions {
+    pub fn url(&self) -> String {
+        self.database
+            .clone()
+            .unwrap_or_else(|| default_database_url(&self.data))
+    }
+
+    pub async fn open(&self) -> Result<Store, StoreError> {
+        Store::open(&self.url(), &self.data).await
+    }
+}
+
+/// A running service: its address, and how to stop it.
+pub struct Running {
+    pub addr: SocketAddr,
+    pub store: Store,
+    stop: watch::Sender<bool>,
+    http: JoinHandle<std::io::Result<()>>,
+    background: Vec<JoinHandle<()>>,
+}
+
+impl Running {
+    /// `http://127.0.0.1:PORT`.
+    pub fn base_url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Stops taking requests, lets those in flight finish, hands running jobs back.
+    pub async fn shutdown(self) {
+        let _ = self.stop.send(true);
+        let _ = self.http.await;
+        for h in self.background {
+            let _ = h.await;
+        }
+    }
+
+    /// Resolves when the service is told to stop.
+    pub fn stopped(&self) -> watch::Receiver<bool> {
+        self.stop.subscribe()
+    }
+
+    /// Stops from outside (a signal).
+    pub fn stop_handle(&self) -> watch::Sender<bool> {
+        self.stop.clone()
+    }
+}
+
+/// Starts the API on `bind` with `workers` worker loops (0: API only) and the callback
+/// dispatcher.
+pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::Result<Running> {
+    let listener = tokio::net::TcpListener::bind(bind).await?;
+    let addr = listener.local_addr()?;
+    let (stop, rx) = watch::channel(false);
+    let state = AppState::new(store.clone());
+    let mut http_stop = rx.clone();
+    let http = tokio::spawn(api::serve(listener, state, async move {
+        let _ = http_stop.wait_for(|s| *s).await;
+    }));
+    let mut background = Vec::new();
+    if workers.workers > 0 {
+        background.push(tokio::spawn(run_workers(store.clone(), workers, rx.clone())));
+    }
+    background.push(tokio::spawn(run_dispatcher(store.clone(), rx)));
+    Ok(Running {
+        addr,
+        store,
+        stop,
+        http,
+        background,
+    })
+}
+
+/// Starts workers (and the dispatcher) only.
+pub fn start_workers(store: Store, workers: WorkerConfig) -> (watch::Sender<bool>, Vec<JoinHandle<()>>) {
+    let (stop, rx) = watch::channel(false);
+    let handles = vec![
+        tokio::spawn(run_workers(store.clone(), workers, rx.clone())),
+        tokio::spawn(run_dispatcher(store, rx)),
+    ];
+    (stop, handles)
+}
+
+/// Resolves at SIGTERM or Ctrl-C.
+pub async fn termination() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = tokio::signal::ctrl_c() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// `lidarmill token create`: the organisation (created when missing) and a new key.
+pub async fn create_token(opts: &StoreOptions, org: &str) -> Result<String, StoreError> {
+    let store = opts.open().await?;
+    let org = store.ensure_org(org).await?;
+    let key = store.create_api_key(&org.id).await?;
+    store.close().await;
+    Ok(key)
+}
+
+/// The data folder exists and is writable.
+pub fn check_data_dir(dir: &Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let probe = dir.join(".write-check");
+    std::fs::write(&probe, b"")?;
+    std::fs::remove_file(&probe)
+}

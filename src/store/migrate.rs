@@ -1,0 +1,78 @@
+//! Schema migrations, embedded in the binary: `migrations/sqlite/NNNN_*.sql` and
+//! `migrations/postgres/NNNN_*.sql`, same numbering. Each runs once, in a transaction that
+//! also records it in `schema_migrations`; concurrent starters (several workers at once) are
+//! serialised by an advisory lock on PostgreSQL and by `BEGIN IMMEDIATE` on SQLite.
+
+use super::{Db, Result, Store, StoreError, now_ms};
+use sqlx::{AssertSqlSafe, Row};
+
+/// (version, name, SQLite text, PostgreSQL text)
+const MIGRATIONS: &[(i64, &str, &str, &str)] = &[(
+    1,
+    "init",
+    include_str!("../../migrations/sqlite/0001_init.sql"),
+    include_str!("../../migrations/postgres/0001_init.sql"),
+)];
+
+const CREATE_TABLE: &str = "CREATE TABLE IF NOT EXISTS schema_migrations (\
+    version BIGINT PRIMARY KEY, name TEXT NOT NULL, applied_at BIGINT NOT NULL)";
+
+/// Applies the migrations the database has not seen.
+pub async fn run(store: &Store) -> Result<()> {
+    match &store.db {
+        Db::Sqlite(pool) => {
+            let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+            sqlx::query(CREATE_TABLE).execute(&mut *tx).await?;
+            let applied: i64 = sqlx::query("SELECT COALESCE(MAX(version), 0) AS v FROM schema_migrations")
+                .fetch_one(&mut *tx)
+                .await?
+                .try_get("v")?;
+            check_known(applied)?;
+            for (version, name, sql, _) in MIGRATIONS.iter().filter(|m| m.0 > applied) {
+                sqlx::raw_sql(AssertSqlSafe(*sql)).execute(&mut *tx).await?;
+                sqlx::query("INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)")
+                    .bind(version)
+                    .bind(name)
+                    .bind(now_ms())
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            tx.commit().await?;
+        }
+        Db::Postgres(pool) => {
+            let mut tx = pool.begin().await?;
+            // any constant shared by every lidarmill process: "lidarmill" in ASCII
+            sqlx::query("SELECT pg_advisory_xact_lock(7596733938223165805)")
+                .execute(&mut *tx)
+                .await?;
+            sqlx::query(CREATE_TABLE).execute(&mut *tx).await?;
+            let applied: i64 = sqlx::query("SELECT COALESCE(MAX(version), 0)::BIGINT AS v FROM schema_migrations")
+                .fetch_one(&mut *tx)
+                .await?
+                .try_get("v")?;
+            check_known(applied)?;
+            for (version, name, _, sql) in MIGRATIONS.iter().filter(|m| m.0 > applied) {
+                sqlx::raw_sql(AssertSqlSafe(*sql)).execute(&mut *tx).await?;
+                sqlx::query("INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)")
+                    .bind(version)
+                    .bind(name)
+                    .bind(now_ms())
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            tx.commit().await?;
+        }
+    }
+    Ok(())
+}
+
+/// A database migrated by a newer lidarmill is not touched.
+fn check_known(applied: i64) -> Result<()> {
+    let newest = MIGRATIONS.last().map(|m| m.0).unwrap_or(0);
+    if applied > newest {
+        return Err(StoreError::Conflict(format!(
+            "the database is at schema version {applied}, newer than this lidarmill knows ({newest}); upgrade lidarmill"
+        )));
+    }
+    Ok(())
+}

@@ -1,0 +1,251 @@
+//! The service's state: rows in SQLite or PostgreSQL, files under the data folder.
+//!
+//! One [`Store`] serves both databases. Every query is written once, with `$1`-style
+//! parameters that both drivers bind by number, and runs on whichever pool the store holds
+//! (the [`on_db!`] dispatch compiles each body once per backend). Only the job claim differs:
+//! `FOR UPDATE SKIP LOCKED` on PostgreSQL, an `UPDATE ... RETURNING` in a `BEGIN IMMEDIATE`
+//! transaction on SQLite. Column types are the portable subset: TEXT, BIGINT (INTEGER on
+//! SQLite), REAL/DOUBLE PRECISION; times are milliseconds since 1970 UTC; JSON is TEXT.
+//!
+//! Files live under the data folder at paths stored relative to it:
+//! `files/<flight>/<upload>-<name>` (validated uploads), `uploads/<id>.part` (resumable uploads
+//! in progress), `work/<job>-<fence>/` (a job attempt's scratch), `artifacts/<job>/<fence>/`
+//! (a succeeded attempt's outputs, moved there whole before the row that names them commits).
+
+mod jobs;
+mod migrate;
+mod records;
+mod resources;
+
+pub use jobs::{ClaimedJob, FinishedJob, JobFinish};
+pub use records::*;
+
+use sqlx::postgres::{PgConnectOptions, PgPoolOptions};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{PgPool, SqlitePool};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+/// Why a store operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Db(#[from] sqlx::Error),
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("bad database URL {url:?}: {message}")]
+    Url { url: String, message: String },
+    #[error("{0}")]
+    Conflict(String),
+    #[error("stored row is corrupt: {0}")]
+    Corrupt(String),
+}
+
+pub type Result<T, E = StoreError> = std::result::Result<T, E>;
+
+/// The pool of one of the two backends.
+#[derive(Clone, Debug)]
+pub enum Db {
+    Sqlite(SqlitePool),
+    Postgres(PgPool),
+}
+
+/// Runs `$body` with `$pool` bound to the store's pool, whichever backend it is.
+macro_rules! on_db {
+    ($self:expr, $pool:ident => $body:expr) => {
+        match &$self.db {
+            $crate::store::Db::Sqlite($pool) => $body,
+            $crate::store::Db::Postgres($pool) => $body,
+        }
+    };
+}
+pub(crate) use on_db;
+
+/// The database and the data folder.
+#[derive(Clone, Debug)]
+pub struct Store {
+    pub db: Db,
+    data_dir: PathBuf,
+}
+
+/// `DIR/lidarmill.db` as a SQLite URL.
+pub fn default_database_url(data_dir: &Path) -> String {
+    format!("sqlite://{}", data_dir.join("lidarmill.db").display())
+}
+
+impl Store {
+    /// Connects (creating the SQLite file and the data folder when missing) and migrates.
+    pub async fn open(database_url: &str, data_dir: &Path) -> Result<Store> {
+        std::fs::create_dir_all(data_dir).map_err(|source| StoreError::Io {
+            path: data_dir.display().to_string(),
+            source,
+        })?;
+        let db = if database_url.starts_with("postgres://") || database_url.starts_with("postgresql://") {
+            let opts = PgConnectOptions::from_str(database_url).map_err(|e| StoreError::Url {
+                url: redact(database_url),
+                message: e.to_string(),
+            })?;
+            let pool = PgPoolOptions::new()
+                .max_connections(16)
+                .acquire_timeout(Duration::from_secs(10))
+                .connect_with(opts)
+                .await?;
+            Db::Postgres(pool)
+        } else if database_url.starts_with("sqlite:") {
+            let opts = SqliteConnectOptions::from_str(database_url)
+                .map_err(|e| StoreError::Url {
+                    url: redact(database_url),
+                    message: e.to_string(),
+                })?
+                .create_if_missing(true)
+                .journal_mode(SqliteJournalMode::Wal)
+                .synchronous(SqliteSynchronous::Normal)
+                .foreign_keys(true)
+                .busy_timeout(Duration::from_secs(10));
+            let pool = SqlitePoolOptions::new()
+                .max_connections(8)
+                .acquire_timeout(Duration::from_secs(10))
+                .connect_with(opts)
+                .await?;
+            Db::Sqlite(pool)
+        } else {
+            return Err(StoreError::Url {
+                url: redact(database_url),
+                message: "expected sqlite://FILE or postgres://...".into(),
+            });
+        };
+        let store = Store {
+            db,
+            data_dir: data_dir.to_path_buf(),
+        };
+        migrate::run(&store).await?;
+        Ok(store)
+    }
+
+    pub fn backend(&self) -> &'static str {
+        match self.db {
+            Db::Sqlite(_) => "sqlite",
+            Db::Postgres(_) => "postgres",
+        }
+    }
+
+    pub fn data_dir(&self) -> &Path {
+        &self.data_dir
+    }
+
+    /// An absolute path for a path stored relative to the data folder.
+    pub fn path(&self, relative: &str) -> PathBuf {
+        self.data_dir.join(relative)
+    }
+
+    /// The database answers.
+    pub async fn ping(&self) -> Result<()> {
+        on_db!(self, pool => {
+            sqlx::query("SELECT 1").execute(pool).await?;
+        });
+        Ok(())
+    }
+
+    pub async fn close(&self) {
+        on_db!(self, pool => pool.close().await)
+    }
+}
+
+/// The URL without its password, for messages.
+fn redact(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(s), Some(at)) if at > s => {
+            let creds = &url[s + 3..at];
+            match creds.find(':') {
+                Some(c) => format!("{}{}:***{}", &url[..s + 3], &creds[..c], &url[at..]),
+                None => url.to_string(),
+            }
+        }
+        _ => url.to_string(),
+    }
+}
+
+/// Milliseconds since 1970 UTC.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// A random identifier in the UUID v4 text form.
+pub fn new_id() -> String {
+    let mut b = [0u8; 16];
+    fill_random(&mut b);
+    b[6] = (b[6] & 0x0f) | 0x40;
+    b[8] = (b[8] & 0x3f) | 0x80;
+    let h = hex(&b);
+    format!(
+        "{}-{}-{}-{}-{}",
+        &h[0..8],
+        &h[8..12],
+        &h[12..16],
+        &h[16..20],
+        &h[20..32]
+    )
+}
+
+/// Fills `buf` from the operating system's random source.
+pub fn fill_random(buf: &mut [u8]) {
+    if getrandom::fill(buf).is_err() {
+        // no OS randomness: a fatal misconfiguration of the host, not of the input
+        panic!("the operating system's random source failed");
+    }
+}
+
+/// Lower-case hexadecimal.
+pub fn hex(bytes: &[u8]) -> String {
+    const DIGITS: &[u8; 16] = b"0123456789abcdef";
+    let mut s = String::with_capacity(bytes.len() * 2);
+    for b in bytes {
+        s.push(DIGITS[(b >> 4) as usize] as char);
+        s.push(DIGITS[(b & 15) as usize] as char);
+    }
+    s
+}
+
+/// SHA-256 of `bytes`, hexadecimal.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    hex(&sha2::Sha256::digest(bytes))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_are_uuid_v4_text_and_differ() {
+        let a = new_id();
+        let b = new_id();
+        assert_eq!(a.len(), 36);
+        assert_eq!(&a[14..15], "4");
+        assert_ne!(a, b);
+    }
+
+    #[test]
+    fn a_database_password_is_not_repeated_in_messages() {
+        assert_eq!(
+            redact("postgres://u:secret@h:5432/db"),
+            "postgres://u:***@h:5432/db"
+        );
+        assert_eq!(redact("sqlite://x.db"), "sqlite://x.db");
+    }
+
+    #[test]
+    fn sha256_of_abc_is_the_fips_vector() {
+        assert_eq!(
+            sha256_hex(b"abc"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+    }
+}

@@ -1,0 +1,1075 @@
+//! The REST service over real HTTP on loopback, on SQLite always and on PostgreSQL when
+//! `TEST_DATABASE_URL` is set (each test makes its own database).
+
+use lidarmill::client::{Client, Conn, Reply, read_events};
+use lidarmill::jobs::worker::{Outcome, WorkerConfig, run_next_job};
+use lidarmill::service::{Running, start};
+use lidarmill::store::Store;
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use axum::body::Body;
+use axum::http::Method;
+
+/// A database of one test: a SQLite file in its folder, or a PostgreSQL database made for it
+/// (dropped at the end).
+pub struct TestDb {
+    pub url: String,
+    pub data: PathBuf,
+    admin_url: Option<String>,
+    pg_name: Option<String>,
+}
+
+impl TestDb {
+    pub async fn sqlite(name: &str) -> TestDb {
+        let data = crate::temp_dir(&format!("svc-{name}-sqlite"));
+        TestDb {
+            url: lidarmill::store::default_database_url(&data),
+            data,
+            admin_url: None,
+            pg_name: None,
+        }
+    }
+
+    /// `None` (and a note) when no PostgreSQL is configured.
+    pub async fn postgres(name: &str) -> Option<TestDb> {
+        let Ok(admin) = std::env::var("TEST_DATABASE_URL") else {
+            eprintln!("TEST_DATABASE_URL not set: the PostgreSQL variant of {name} is skipped");
+            return None;
+        };
+        let db = format!(
+            "lidarmill_{}_{}",
+            name.replace('-', "_"),
+            &lidarmill::store::new_id()[..8]
+        );
+        let pool = sqlx::PgPool::connect(&admin)
+            .await
+            .unwrap_or_else(|e| panic!("TEST_DATABASE_URL {admin}: {e}"));
+        sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {db}")))
+            .execute(&pool)
+            .await
+            .unwrap_or_else(|e| panic!("creating {db}: {e}"));
+        pool.close().await;
+        let base = match admin.rfind('/') {
+            Some(i) if admin[..i].ends_with(|c: char| c != '/') => admin[..i].to_string(),
+            _ => admin.clone(),
+        };
+        let data = crate::temp_dir(&format!("svc-{name}-pg"));
+        Some(TestDb {
+            url: format!("{base}/{db}"),
+            data,
+            admin_url: Some(admin),
+            pg_name: Some(db),
+        })
+    }
+
+    pub async fn store(&self) -> Store {
+        Store::open(&self.url, &self.data)
+            .await
+            .unwrap_or_else(|e| panic!("{}: {e}", self.url))
+    }
+
+    pub async fn drop_db(self) {
+        if let (Some(admin), Some(db)) = (&self.admin_url, &self.pg_name)
+            && let Ok(pool) = sqlx::PgPool::connect(admin).await
+        {
+            let _ = sqlx::query(sqlx::AssertSqlSafe(format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)")))
+                .execute(&pool)
+                .await;
+            pool.close().await;
+        }
+        let _ = std::fs::remove_dir_all(&self.data);
+    }
+}
+
+/// Runs an async test body on SQLite and, when configured, on PostgreSQL.
+macro_rules! on_both_databases {
+    ($sqlite:ident, $postgres:ident, $body:path) => {
+        #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+        async fn $sqlite() {
+            let db = TestDb::sqlite(stringify!($sqlite)).await;
+            $body(&db).await;
+            db.drop_db().await;
+        }
+
+        #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+        async fn $postgres() {
+            if let Some(db) = TestDb::postgres(stringify!($postgres)).await {
+                $body(&db).await;
+                db.drop_db().await;
+            }
+        }
+    };
+}
+
+/// Quick workers for tests.
+pub fn test_workers(workers: usize) -> WorkerConfig {
+    WorkerConfig {
+        workers,
+        lease: Duration::from_secs(5),
+        heartbeat: Duration::from_millis(100),
+        idle_poll: Duration::from_millis(50),
+        ..Default::default()
+    }
+}
+
+/// A service on a loopback port with a key for one organisation.
+pub struct Svc {
+    pub running: Running,
+    pub client: Client,
+    pub store: Store,
+}
+
+pub async fn service(db: &TestDb, workers: usize) -> Svc {
+    let store = db.store().await;
+    let running = start(store.clone(), "127.0.0.1:0", test_workers(workers))
+        .await
+        .unwrap_or_else(|e| panic!("starting the service: {e}"));
+    let client = client_for(&store, &running, "survey-co").await;
+    Svc {
+        running,
+        client,
+        store,
+    }
+}
+
+/// A client with a new key of organisation `org`.
+pub async fn client_for(store: &Store, running: &Running, org: &str) -> Client {
+    let o = store.ensure_org(org).await.unwrap_or_else(|e| panic!("{e}"));
+    let key = store.create_api_key(&o.id).await.unwrap_or_else(|e| panic!("{e}"));
+    Client::new(&running.base_url(), Some(key)).unwrap_or_else(|e| panic!("{e}"))
+}
+
+pub fn ok(reply: Result<Reply, lidarmill::client::ClientError>, status: u16, what: &str) -> Value {
+    let r = reply.unwrap_or_else(|e| panic!("{what}: {e}"));
+    assert_eq!(r.status, status, "{what}: {}", r.text());
+    r.json()
+}
+
+/// A simulated flight on disk: the sparse uav-120 (its boresight wrong by a known amount).
+pub struct SimFlight {
+    pub dir: PathBuf,
+    pub truth: lidarmill::formats::sensor::SensorConfig,
+}
+
+pub fn simulate_uav(dir: &Path) -> SimFlight {
+    let mut s = lidarmill::sim::Scenario::builtin("uav-120").unwrap_or_else(|e| panic!("{e}"));
+    s.name = "uav-120-sparse".into();
+    s.scanner.pulse_rate_hz = 6000.0;
+    let s = s.with_range_noise(0.02);
+    lidarmill::pipeline::simulate::simulate(&s, 3, dir, &mut |_, _| {}).unwrap_or_else(|e| panic!("{e}"));
+    let truth = lidarmill::pipeline::demo::read_true_sensor(&dir.join("truth.json"))
+        .unwrap_or_else(|e| panic!("{e}"));
+    SimFlight {
+        dir: dir.to_path_buf(),
+        truth,
+    }
+}
+
+/// The flight's files with their kinds: strips, SBET, SMRMSG, targets, check points.
+pub fn flight_files(dir: &Path) -> Vec<(PathBuf, &'static str)> {
+    let mut strips: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "lmr"))
+        .collect();
+    strips.sort();
+    let mut files: Vec<(PathBuf, &str)> = strips.into_iter().map(|p| (p, "scan")).collect();
+    for (name, kind) in [
+        ("trajectory.sbet", "trajectory"),
+        ("trajectory.smrmsg", "trajectory_accuracy"),
+        ("targets.geojson", "targets"),
+        ("checkpoints.csv", "checkpoints"),
+    ] {
+        if dir.join(name).exists() {
+            files.push((dir.join(name), kind));
+        }
+    }
+    files
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// Creates the sensor (with the operator's sensor.json), a flight, and uploads the files.
+pub async fn sensor_and_flight(client: &Client, sim: &SimFlight, name: &str) -> (String, String) {
+    let config: Value = serde_json::from_str(
+        &std::fs::read_to_string(sim.dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}")),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let sensor = ok(
+        client.post("/v1/sensors", &json!({ "name": name, "config": config })).await,
+        201,
+        "create sensor",
+    );
+    let sensor_id = sensor["id"].as_str().unwrap_or_default().to_string();
+    let flight = ok(
+        client
+            .post(
+                "/v1/flights",
+                &json!({ "name": format!("{name} flight"), "sensor_id": sensor_id,
+                         "flown_at": "2026-05-01T10:00:00Z", "crs": "auto" }),
+            )
+            .await,
+        201,
+        "create flight",
+    );
+    let flight_id = flight["id"].as_str().unwrap_or_default().to_string();
+    for (path, kind) in flight_files(&sim.dir) {
+        let name = file_name(&path);
+        let v = ok(
+            client
+                .put_file(&format!("/v1/flights/{flight_id}/files/{name}?kind={kind}"), &path)
+                .await,
+            201,
+            &format!("upload {name}"),
+        );
+        assert_eq!(
+            v["sha256"].as_str(),
+            Some(sha256_file(&path).as_str()),
+            "{name}: the stored SHA-256 is the file's"
+        );
+    }
+    (sensor_id, flight_id)
+}
+
+pub fn sha256_file(p: &Path) -> String {
+    lidarmill::store::sha256_hex(&std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+}
+
+/// Polls a job until it ends (or panics after `limit`).
+pub async fn wait_job(client: &Client, job_id: &str, limit: Duration) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let j = ok(client.get(&format!("/v1/jobs/{job_id}")).await, 200, "get job");
+        if matches!(j["state"].as_str(), Some("succeeded" | "failed" | "canceled")) {
+            return j;
+        }
+        assert!(t0.elapsed() < limit, "job {job_id} still {} after {limit:?}: {j}", j["state"]);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+pub async fn queue(client: &Client, flight_id: &str, body: Value) -> Value {
+    ok(
+        client.post(&format!("/v1/flights/{flight_id}/jobs"), &body).await,
+        201,
+        "queue job",
+    )
+}
+
+// ---------------------------------------------------------------- the whole flow
+
+async fn whole_flow(db: &TestDb) {
+    let svc = service(db, 1).await;
+    let c = &svc.client;
+    let sim = simulate_uav(&db.data.join("sim"));
+    let (sensor_id, flight_id) = sensor_and_flight(c, &sim, "uav scanner").await;
+
+    let flight = ok(c.get(&format!("/v1/flights/{flight_id}")).await, 200, "get flight");
+    let kinds: Vec<&str> = flight["files"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{flight}"))
+        .iter()
+        .filter_map(|f| f["kind"].as_str())
+        .collect();
+    assert!(kinds.contains(&"scan") && kinds.contains(&"trajectory"), "{kinds:?}");
+
+    // follow the process job through its event stream while it runs
+    let job = queue(c, &flight_id, json!({ "type": "process", "params": { "method": "planes" } })).await;
+    let job_id = job["id"].as_str().unwrap_or_default().to_string();
+    let resp = c
+        .send(Method::GET, &format!("/v1/jobs/{job_id}/events"), &[], Body::empty())
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(resp.status(), 200);
+    assert_eq!(
+        resp.headers().get("content-type").and_then(|v| v.to_str().ok()),
+        Some("text/event-stream")
+    );
+    let mut states = Vec::new();
+    let mut progress = Vec::new();
+    tokio::time::timeout(
+        Duration::from_secs(300),
+        read_events(resp, |event, data| {
+            assert_eq!(event, "job");
+            let v: Value = serde_json::from_str(data).unwrap_or_else(|e| panic!("{e}: {data}"));
+            states.push(v["state"].as_str().unwrap_or_default().to_string());
+            progress.push(v["progress"].as_f64().unwrap_or(-1.0));
+            !matches!(v["state"].as_str(), Some("succeeded" | "failed" | "canceled"))
+        }),
+    )
+    .await
+    .unwrap_or_else(|_| panic!("the event stream did not end"))
+    .unwrap_or_else(|e| panic!("{e}"));
+    let job = ok(c.get(&format!("/v1/jobs/{job_id}")).await, 200, "get job");
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(states.last().map(String::as_str), Some("succeeded"), "{states:?}");
+    assert!(states.iter().any(|s| s == "running"), "{states:?}");
+    assert!(
+        progress.windows(2).all(|w| w[1] >= w[0] - 1e-12),
+        "progress only grows: {progress:?}"
+    );
+    assert_eq!(job["attempts"], 1);
+
+    // a new calibration set from the job, close to the truth
+    let sets = ok(
+        c.get(&format!("/v1/sensors/{sensor_id}/calibrations")).await,
+        200,
+        "calibrations",
+    );
+    let sets = sets.as_array().cloned().unwrap_or_default();
+    assert_eq!(sets.len(), 2, "{sets:?}");
+    assert_eq!(sets[0]["source"], "sensor");
+    assert_eq!(sets[1]["source"], "job");
+    assert_eq!(sets[1]["source_job_id"], job_id.as_str());
+    assert_eq!(sets[1]["valid_from"], "2026-05-01T10:00:00.000Z");
+    let t = &sim.truth.boresight_deg;
+    for (axis, truth) in [("roll", t.roll), ("pitch", t.pitch), ("heading", t.heading)] {
+        let est = sets[1]["boresight_deg"][axis].as_f64().unwrap_or(f64::NAN);
+        let before = sets[0]["boresight_deg"][axis].as_f64().unwrap_or(f64::NAN);
+        assert!((est - truth).abs() < 0.01, "{axis}: {est} against the true {truth}");
+        if (before - truth).abs() > 0.02 {
+            assert!((est - truth).abs() < (before - truth).abs() / 3.0, "{axis} improved");
+        }
+    }
+    let one = ok(
+        c.get(&format!("/v1/sensors/{sensor_id}/calibrations/2")).await,
+        200,
+        "calibration 2",
+    );
+    assert_eq!(one["version"], 2);
+
+    // artifacts: point clouds, the report; Range and ETag
+    let arts = ok(c.get(&format!("/v1/jobs/{job_id}/artifacts")).await, 200, "artifacts");
+    let arts = arts.as_array().cloned().unwrap_or_default();
+    let names: Vec<&str> = arts.iter().filter_map(|a| a["name"].as_str()).collect();
+    assert!(names.contains(&"report.html"), "{names:?}");
+    assert!(names.contains(&"calibration.json"), "{names:?}");
+    let las = arts
+        .iter()
+        .find(|a| a["name"].as_str().is_some_and(|n| n.ends_with(".las")))
+        .unwrap_or_else(|| panic!("no LAS in {names:?}"));
+    let las_name = las["name"].as_str().unwrap_or_default();
+    let whole = c
+        .get(&format!("/v1/jobs/{job_id}/artifacts/{las_name}"))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(whole.status, 200);
+    assert_eq!(whole.body.len() as u64, las["bytes"].as_u64().unwrap_or(0));
+    assert_eq!(lidarmill::store::sha256_hex(&whole.body), las["sha256"].as_str().unwrap_or(""));
+    assert_eq!(&whole.body[..4], b"LASF");
+    let etag = whole.header("etag").unwrap_or_default().to_string();
+    assert_eq!(etag, format!("\"{}\"", las["sha256"].as_str().unwrap_or("")));
+    let part = c
+        .request(
+            Method::GET,
+            &format!("/v1/jobs/{job_id}/artifacts/{las_name}"),
+            &[("range", "bytes=100-227".into())],
+            Body::empty(),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(part.status, 206);
+    assert_eq!(part.body, whole.body[100..228]);
+    assert_eq!(
+        part.header("content-range"),
+        Some(format!("bytes 100-227/{}", whole.body.len()).as_str())
+    );
+    let tail = c
+        .request(
+            Method::GET,
+            &format!("/v1/jobs/{job_id}/artifacts/{las_name}"),
+            &[("range", "bytes=-10".into())],
+            Body::empty(),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(tail.status, 206);
+    assert_eq!(tail.body, whole.body[whole.body.len() - 10..]);
+    let outside = c
+        .request(
+            Method::GET,
+            &format!("/v1/jobs/{job_id}/artifacts/{las_name}"),
+            &[("range", format!("bytes={}-", whole.body.len()))],
+            Body::empty(),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(outside.status, 416);
+    let cached = c
+        .request(
+            Method::GET,
+            &format!("/v1/jobs/{job_id}/artifacts/{las_name}"),
+            &[("if-none-match", etag.clone())],
+            Body::empty(),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(cached.status, 304);
+    assert!(cached.body.is_empty());
+
+    // the result carries the numbers a dashboard shows
+    assert!(job["result"]["calibration"].is_object(), "{}", job["result"]);
+    assert!(job["result"]["report"].is_object(), "{}", job["result"]);
+    assert_eq!(job["result"]["calibration_version"], 2);
+
+    // metrics count it
+    let m = c.get("/metrics").await.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(m.status, 200);
+    let text = m.text();
+    assert!(
+        text.contains("lidarmill_jobs{type=\"process\",state=\"succeeded\"} 1"),
+        "{text}"
+    );
+    assert!(text.contains("lidarmill_job_duration_seconds_count{type=\"process\"} 1"), "{text}");
+    let uploaded: u64 = flight_files(&sim.dir)
+        .iter()
+        .map(|(p, _)| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
+        .sum();
+    assert!(
+        text.contains(&format!("lidarmill_upload_bytes_total {uploaded}")),
+        "{uploaded} bytes uploaded: {text}"
+    );
+
+    // reprocessing queues a georeference job per flight in the window, with the set named
+    let rep = ok(
+        c.post(
+            &format!("/v1/sensors/{sensor_id}/reprocess"),
+            &json!({ "from": "2026-05-01T00:00:00Z", "to": "2026-05-02T00:00:00Z", "calibration_version": 2 }),
+        )
+        .await,
+        202,
+        "reprocess",
+    );
+    let jobs = rep["jobs"].as_array().cloned().unwrap_or_default();
+    assert_eq!(jobs.len(), 1, "{rep}");
+    assert_eq!(jobs[0]["type"], "georeference");
+    assert_eq!(jobs[0]["params"]["calibration_version"], 2);
+    let none = ok(
+        c.post(
+            &format!("/v1/sensors/{sensor_id}/reprocess"),
+            &json!({ "from": "2026-06-01T00:00:00Z", "to": "2026-07-01T00:00:00Z" }),
+        )
+        .await,
+        202,
+        "reprocess elsewhen",
+    );
+    assert_eq!(none["jobs"].as_array().map(Vec::len), Some(0));
+    let rj = wait_job(c, jobs[0]["id"].as_str().unwrap_or_default(), Duration::from_secs(120)).await;
+    assert_eq!(rj["state"], "succeeded", "{rj}");
+
+    svc.running.shutdown().await;
+    svc.store.close().await;
+}
+
+on_both_databases!(
+    the_whole_flow_runs_over_http_on_sqlite,
+    the_whole_flow_runs_over_http_on_postgres,
+    whole_flow
+);
+
+// ---------------------------------------------------------------- operations and errors
+
+async fn health_and_errors(db: &TestDb) {
+    let svc = service(db, 0).await;
+    let anon = Client::new(&svc.running.base_url(), None).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(ok(anon.get("/healthz").await, 200, "healthz")["status"], "ok");
+    assert_eq!(ok(anon.get("/readyz").await, 200, "readyz")["status"], "ready");
+    let r = anon.get("/v1/sensors").await.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 401);
+    assert_eq!(r.header("content-type"), Some("application/problem+json"));
+    assert!(r.json()["detail"].as_str().unwrap_or("").contains("Authorization"), "{}", r.text());
+    let bad = Client::new(&svc.running.base_url(), Some("lm_nope".into())).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(bad.get("/v1/sensors").await.map(|r| r.status).ok(), Some(401));
+
+    let c = &svc.client;
+    // a malformed body and an invalid configuration say what is wrong
+    let r = c
+        .request(
+            Method::POST,
+            "/v1/sensors",
+            &[("content-type", "application/json".into())],
+            Body::from("{\"name\": "),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 400, "{}", r.text());
+    assert_eq!(r.header("content-type"), Some("application/problem+json"));
+    let r = c
+        .post("/v1/sensors", &json!({ "name": "x", "config": { "name": "x" } }))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert!(r.json()["detail"].as_str().unwrap_or("").contains("config"), "{}", r.text());
+    let r = c
+        .post(
+            "/v1/flights",
+            &json!({ "name": "f", "sensor_id": "nope", "flown_at": "2026-05-01T10:00:00Z" }),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422);
+    assert!(r.json()["detail"].as_str().unwrap_or("").contains("sensor_id"), "{}", r.text());
+
+    // the served OpenAPI document is the committed one
+    let doc = anon.get("/openapi.json").await.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(doc.status, 200);
+    let v = doc.json();
+    assert_eq!(v["openapi"], "3.1.0");
+    assert!(v["paths"]["/v1/flights/{id}/jobs"]["post"].is_object());
+    svc.running.shutdown().await;
+    svc.store.close().await;
+}
+
+on_both_databases!(
+    health_auth_and_errors_answer_as_documented_on_sqlite,
+    health_auth_and_errors_answer_as_documented_on_postgres,
+    health_and_errors
+);
+
+/// The committed document is what the code generates (regenerate with
+/// `cargo run -- openapi > openapi/openapi.json`).
+#[test]
+fn the_committed_openapi_document_is_the_generated_one() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("openapi/openapi.json");
+    let committed = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let generated = lidarmill::api::openapi_json();
+    assert!(
+        committed == generated,
+        "openapi/openapi.json differs from the code; regenerate it with `cargo run -- openapi > openapi/openapi.json`"
+    );
+}
+
+// ---------------------------------------------------------------- uploads
+
+async fn uploads(db: &TestDb) {
+    let svc = service(db, 0).await;
+    let c = &svc.client;
+    let sim = simulate_uav(&db.data.join("sim"));
+    let config: Value = serde_json::from_str(
+        &std::fs::read_to_string(sim.dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}")),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let sensor = ok(c.post("/v1/sensors", &json!({ "name": "s", "config": config })).await, 201, "sensor");
+    let flight = ok(
+        c.post(
+            "/v1/flights",
+            &json!({ "name": "f", "sensor_id": sensor["id"], "flown_at": "2026-05-01T10:00:00Z" }),
+        )
+        .await,
+        201,
+        "flight",
+    );
+    let fid = flight["id"].as_str().unwrap_or_default().to_string();
+
+    // a good SBET, then a corrupt one of the same name: 422, the good one stays
+    let sbet = crate::test_data("sbet/2-points.sbet");
+    ok(
+        c.put_file(&format!("/v1/flights/{fid}/files/traj.sbet?kind=trajectory"), &sbet).await,
+        201,
+        "good sbet",
+    );
+    let bad = crate::test_data("sbet/badfile.sbet");
+    let r = c
+        .put_file(&format!("/v1/flights/{fid}/files/traj.sbet?kind=trajectory"), &bad)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert_eq!(r.header("content-type"), Some("application/problem+json"));
+    let detail = r.json()["detail"].as_str().unwrap_or("").to_string();
+    assert!(detail.contains("traj.sbet") && detail.contains("271"), "{detail}");
+    let r = c
+        .put_file(&format!("/v1/flights/{fid}/files/other.sbet?kind=trajectory"), &bad)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422);
+    let f = ok(c.get(&format!("/v1/flights/{fid}")).await, 200, "flight");
+    let files = f["files"].as_array().cloned().unwrap_or_default();
+    assert_eq!(files.len(), 1, "only the good file is kept: {files:?}");
+    assert_eq!(files[0]["sha256"].as_str(), Some(sha256_file(&sbet).as_str()));
+    // nothing of the rejected uploads is left on disk
+    let left: Vec<_> = walk(&db.data.join("uploads"));
+    assert!(left.is_empty(), "{left:?}");
+    let kept = walk(&db.data.join("files"));
+    assert_eq!(kept.len(), 1, "{kept:?}");
+    // kinds and names are checked
+    let r = c
+        .put_file(&format!("/v1/flights/{fid}/files/x.bin?kind=photo"), &sbet)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422);
+    assert!(r.json()["detail"].as_str().unwrap_or("").contains("kind"), "{}", r.text());
+
+    // resumable: a strip in three chunks, with a wrong offset and a dropped connection
+    let strip = flight_files(&sim.dir)
+        .into_iter()
+        .find(|(_, k)| *k == "scan")
+        .map(|(p, _)| p)
+        .unwrap_or_else(|| panic!("no strip"));
+    let bytes = std::fs::read(&strip).unwrap_or_else(|e| panic!("{e}"));
+    let n = bytes.len();
+    let up = ok(
+        c.post(
+            &format!("/v1/flights/{fid}/uploads"),
+            &json!({ "name": "strip-a.lmr", "kind": "scan", "bytes": n, "sha256": sha256_file(&strip) }),
+        )
+        .await,
+        201,
+        "create upload",
+    );
+    let uid = up["id"].as_str().unwrap_or_default().to_string();
+    let patch = |offset: usize, chunk: Vec<u8>| {
+        let c = c.clone();
+        let uid = uid.clone();
+        async move {
+            c.request(
+                Method::PATCH,
+                &format!("/v1/uploads/{uid}"),
+                &[
+                    ("upload-offset", offset.to_string()),
+                    ("content-type", "application/offset+octet-stream".into()),
+                ],
+                Body::from(chunk),
+            )
+            .await
+            .unwrap_or_else(|e| panic!("{e}"))
+        }
+    };
+    let first = n / 3;
+    let r = patch(0, bytes[..first].to_vec()).await;
+    assert_eq!(r.status, 204, "{}", r.text());
+    assert_eq!(r.header("upload-offset"), Some(first.to_string().as_str()));
+    // a chunk at the wrong offset: 409, and the offset to resume from
+    let r = patch(first + 10, bytes[first + 10..].to_vec()).await;
+    assert_eq!(r.status, 409, "{}", r.text());
+    assert_eq!(r.header("upload-offset"), Some(first.to_string().as_str()));
+    // a connection that drops half way through its chunk keeps what arrived
+    let sent = {
+        let second = &bytes[first..2 * first];
+        let half = second.len() / 2;
+        let key = c.token.clone().unwrap_or_default();
+        let mut s = tokio::net::TcpStream::connect(&c.authority).await.unwrap_or_else(|e| panic!("{e}"));
+        use tokio::io::AsyncWriteExt;
+        let head = format!(
+            "PATCH /v1/uploads/{uid} HTTP/1.1\r\nhost: {}\r\nauthorization: Bearer {key}\r\nupload-offset: {first}\r\ncontent-length: {}\r\n\r\n",
+            c.authority,
+            second.len()
+        );
+        s.write_all(head.as_bytes()).await.unwrap_or_else(|e| panic!("{e}"));
+        s.write_all(&second[..half]).await.unwrap_or_else(|e| panic!("{e}"));
+        s.flush().await.unwrap_or_else(|e| panic!("{e}"));
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        drop(s);
+        half
+    };
+    // the server notices the broken body and records the bytes it got
+    let mut resume = 0usize;
+    for _ in 0..100 {
+        let h = c
+            .request(Method::HEAD, &format!("/v1/uploads/{uid}"), &[], Body::empty())
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(h.status, 200);
+        resume = h.header("upload-offset").and_then(|v| v.parse().ok()).unwrap_or(0);
+        if resume == first + sent {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(resume, first + sent, "HEAD gives the offset after the dropped chunk");
+    let r = patch(resume, bytes[resume..].to_vec()).await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    let done = r.json();
+    assert_eq!(done["state"], "complete");
+    assert_eq!(done["file"]["sha256"].as_str(), Some(sha256_file(&strip).as_str()));
+    assert!(done["file"]["summary"].is_object());
+    let again = patch(n, vec![1, 2, 3]).await;
+    assert_eq!(again.status, 409, "a complete upload takes no more bytes");
+
+    // a resumable upload whose bytes do not match the declared SHA-256 is not kept
+    let up = ok(
+        c.post(
+            &format!("/v1/flights/{fid}/uploads"),
+            &json!({ "name": "strip-b.lmr", "kind": "scan", "bytes": n, "sha256": "0".repeat(64) }),
+        )
+        .await,
+        201,
+        "create upload",
+    );
+    let uid2 = up["id"].as_str().unwrap_or_default().to_string();
+    let r = c
+        .request(
+            Method::PATCH,
+            &format!("/v1/uploads/{uid2}"),
+            &[("upload-offset", "0".into())],
+            Body::from(bytes.clone()),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert!(r.json()["detail"].as_str().unwrap_or("").contains("SHA-256"), "{}", r.text());
+    let f = ok(c.get(&format!("/v1/flights/{fid}")).await, 200, "flight");
+    let names: Vec<&str> = f["files"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x["name"].as_str()).collect())
+        .unwrap_or_default();
+    assert_eq!(names, vec!["strip-a.lmr", "traj.sbet"]);
+    svc.running.shutdown().await;
+    svc.store.close().await;
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let Ok(rd) = std::fs::read_dir(dir) else { return out };
+    for e in rd.flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+on_both_databases!(
+    uploads_resume_after_a_wrong_offset_and_a_dropped_connection_and_bad_files_are_not_kept_on_sqlite,
+    uploads_resume_after_a_wrong_offset_and_a_dropped_connection_and_bad_files_are_not_kept_on_postgres,
+    uploads
+);
+
+// ---------------------------------------------------------------- organisations
+
+async fn cross_org(db: &TestDb) {
+    let svc = service(db, 0).await;
+    let a = &svc.client;
+    let b = client_for(&svc.store, &svc.running, "other-co").await;
+    let sim = simulate_uav(&db.data.join("sim"));
+    let (sensor_id, flight_id) = sensor_and_flight(a, &sim, "a's scanner").await;
+    let job = queue(a, &flight_id, json!({ "type": "georeference" })).await;
+    let job_id = job["id"].as_str().unwrap_or_default().to_string();
+    let up = ok(
+        a.post(
+            &format!("/v1/flights/{flight_id}/uploads"),
+            &json!({ "name": "x.csv", "kind": "checkpoints", "bytes": 10, "sha256": "0".repeat(64) }),
+        )
+        .await,
+        201,
+        "upload",
+    );
+    let uid = up["id"].as_str().unwrap_or_default().to_string();
+    let sbet = crate::test_data("sbet/2-points.sbet");
+
+    let calls: Vec<(Method, String, Option<Value>)> = vec![
+        (Method::GET, format!("/v1/sensors/{sensor_id}"), None),
+        (Method::GET, format!("/v1/sensors/{sensor_id}/calibrations"), None),
+        (Method::GET, format!("/v1/sensors/{sensor_id}/calibrations/1"), None),
+        (
+            Method::POST,
+            format!("/v1/sensors/{sensor_id}/calibrations"),
+            Some(json!({ "boresight_deg": { "roll": 0, "pitch": 0, "heading": 0 }, "valid_from": "2026-01-01T00:00:00Z" })),
+        ),
+        (
+            Method::POST,
+            format!("/v1/sensors/{sensor_id}/reprocess"),
+            Some(json!({ "from": "2026-01-01T00:00:00Z", "to": "2027-01-01T00:00:00Z" })),
+        ),
+        (Method::GET, format!("/v1/flights/{flight_id}"), None),
+        (Method::DELETE, format!("/v1/flights/{flight_id}"), None),
+        (Method::POST, format!("/v1/flights/{flight_id}/jobs"), Some(json!({ "type": "georeference" }))),
+        (
+            Method::POST,
+            format!("/v1/flights/{flight_id}/uploads"),
+            Some(json!({ "name": "y.csv", "kind": "checkpoints", "bytes": 1, "sha256": "0".repeat(64) })),
+        ),
+        (Method::GET, format!("/v1/jobs/{job_id}"), None),
+        (Method::GET, format!("/v1/jobs/{job_id}/events"), None),
+        (Method::POST, format!("/v1/jobs/{job_id}/cancel"), None),
+        (Method::POST, format!("/v1/jobs/{job_id}/retry"), None),
+        (Method::GET, format!("/v1/jobs/{job_id}/artifacts"), None),
+        (Method::GET, format!("/v1/jobs/{job_id}/artifacts/georef.json"), None),
+        (Method::GET, format!("/v1/uploads/{uid}"), None),
+        (Method::HEAD, format!("/v1/uploads/{uid}"), None),
+    ];
+    for (method, path, body) in calls {
+        let r = match &body {
+            Some(v) => b.json(method.clone(), &path, v).await,
+            None => b.request(method.clone(), &path, &[], Body::empty()).await,
+        }
+        .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(r.status, 404, "{method} {path} by another organisation: {}", r.text());
+    }
+    let r = b
+        .request(
+            Method::PATCH,
+            &format!("/v1/uploads/{uid}"),
+            &[("upload-offset", "0".into())],
+            Body::from(vec![0u8; 10]),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 404);
+    let r = b
+        .put_file(&format!("/v1/flights/{flight_id}/files/t.sbet?kind=trajectory"), &sbet)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 404);
+    // lists show only one's own
+    assert_eq!(ok(b.get("/v1/sensors").await, 200, "b sensors").as_array().map(Vec::len), Some(0));
+    assert_eq!(ok(b.get("/v1/flights").await, 200, "b flights").as_array().map(Vec::len), Some(0));
+    assert_eq!(ok(a.get("/v1/sensors").await, 200, "a sensors").as_array().map(Vec::len), Some(1));
+    // b cannot attach a flight to a's sensor
+    let r = b
+        .post(
+            "/v1/flights",
+            &json!({ "name": "f", "sensor_id": sensor_id, "flown_at": "2026-05-01T10:00:00Z" }),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422);
+    // and a's things are untouched
+    let j = ok(a.get(&format!("/v1/jobs/{job_id}")).await, 200, "a's job");
+    assert_eq!(j["state"], "queued");
+    svc.running.shutdown().await;
+    svc.store.close().await;
+}
+
+on_both_databases!(
+    another_organisation_gets_404_on_every_resource_on_sqlite,
+    another_organisation_gets_404_on_every_resource_on_postgres,
+    cross_org
+);
+
+// ---------------------------------------------------------------- idempotency and cancel
+
+async fn idempotency_and_cancel(db: &TestDb) {
+    let svc = service(db, 0).await;
+    let c = &svc.client;
+    let sim = simulate_uav(&db.data.join("sim"));
+    let (_sensor, fid) = sensor_and_flight(c, &sim, "s").await;
+    let send = |key: &str, body: Value| {
+        let c = c.clone();
+        let key = key.to_string();
+        let fid = fid.clone();
+        async move {
+            c.request(
+                Method::POST,
+                &format!("/v1/flights/{fid}/jobs"),
+                &[("content-type", "application/json".into()), ("idempotency-key", key)],
+                Body::from(body.to_string()),
+            )
+            .await
+            .unwrap_or_else(|e| panic!("{e}"))
+        }
+    };
+    let body = json!({ "type": "georeference", "params": { "format": "laz" } });
+    let first = send("nightly-2026-05-01", body.clone()).await;
+    assert_eq!(first.status, 201, "{}", first.text());
+    let second = send("nightly-2026-05-01", body.clone()).await;
+    assert_eq!(second.status, 200, "{}", second.text());
+    assert_eq!(first.json()["id"], second.json()["id"]);
+    let other = send("nightly-2026-05-02", body.clone()).await;
+    assert_eq!(other.status, 201);
+    assert_ne!(other.json()["id"], first.json()["id"]);
+    let clash = send("nightly-2026-05-01", json!({ "type": "report" })).await;
+    assert_eq!(clash.status, 422, "{}", clash.text());
+    // bad parameters are refused before queueing, naming the field
+    let r = c
+        .post(&format!("/v1/flights/{fid}/jobs"), &json!({ "type": "georeference", "params": { "format": "tiff" } }))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422);
+    assert!(r.json()["detail"].as_str().unwrap_or("").contains("format"), "{}", r.text());
+    let r = c
+        .post(&format!("/v1/flights/{fid}/jobs"), &json!({ "type": "georeference", "params": { "calibration_version": 9 } }))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422);
+
+    // a queued job is canceled at once; canceling again is a conflict; retry queues it again
+    let id = first.json()["id"].as_str().unwrap_or_default().to_string();
+    let r = ok(c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await, 202, "cancel");
+    assert_eq!(r["state"], "canceled");
+    let r = c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 409);
+    let r = ok(c.post(&format!("/v1/jobs/{id}/retry"), &json!({})).await, 202, "retry");
+    assert_eq!(r["state"], "queued");
+
+    // a running job stops at its next chunk: run it on a worker step in the background
+    let other_id = other.json()["id"].as_str().unwrap_or_default().to_string();
+    let _ = ok(c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await, 202, "cancel again");
+    let store = svc.store.clone();
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let step = tokio::spawn(async move { run_next_job(&store, &test_workers(1), &stop_rx).await });
+    let t0 = Instant::now();
+    loop {
+        let j = ok(c.get(&format!("/v1/jobs/{other_id}")).await, 200, "job");
+        if j["state"] == "running" {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "never ran: {j}");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let r = ok(c.post(&format!("/v1/jobs/{other_id}/cancel"), &json!({})).await, 202, "cancel running");
+    assert!(r["cancel_requested"] == true || r["state"] == "canceled", "{r}");
+    let outcome = step.await.unwrap_or_else(|e| panic!("{e}")).unwrap_or_else(|e| panic!("{e}"));
+    let _ = stop_tx;
+    let j = ok(c.get(&format!("/v1/jobs/{other_id}")).await, 200, "job");
+    match outcome {
+        Outcome::Ran { state, .. } => {
+            // a job quicker than the heartbeat may finish first; then it must have succeeded
+            assert!(state == "canceled" || state == "succeeded", "{state}");
+            assert_eq!(j["state"], state.as_str());
+        }
+        other => panic!("{other:?}"),
+    }
+    if j["state"] == "canceled" {
+        let arts = ok(c.get(&format!("/v1/jobs/{other_id}/artifacts")).await, 200, "artifacts");
+        assert_eq!(arts.as_array().map(Vec::len), Some(0), "a canceled job leaves no artifacts");
+    }
+    svc.running.shutdown().await;
+    svc.store.close().await;
+}
+
+on_both_databases!(
+    idempotency_keys_return_the_same_job_and_jobs_cancel_on_sqlite,
+    idempotency_keys_return_the_same_job_and_jobs_cancel_on_postgres,
+    idempotency_and_cancel
+);
+
+// ---------------------------------------------------------------- worker processes
+
+fn lidarmill_worker(db: &TestDb, lease_secs: f64) -> std::process::Child {
+    std::process::Command::new(env!("CARGO_BIN_EXE_lidarmill"))
+        .args(["worker", "--database", &db.url, "--data"])
+        .arg(&db.data)
+        .args(["--workers", "1", "--lease-secs", &lease_secs.to_string()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .unwrap_or_else(|e| panic!("starting the worker: {e}"))
+}
+
+fn artifact_sha(store_arts: &Value, suffix: &str) -> Vec<(String, String)> {
+    let mut v: Vec<(String, String)> = store_arts
+        .as_array()
+        .map(Vec::as_slice)
+        .unwrap_or(&[])
+        .iter()
+        .filter(|a| a["name"].as_str().is_some_and(|n| n.ends_with(suffix)))
+        .map(|a| {
+            (
+                a["name"].as_str().unwrap_or("").to_string(),
+                a["sha256"].as_str().unwrap_or("").to_string(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+async fn killed_worker(db: &TestDb) {
+    // the API alone; the work is done by separate processes
+    let svc = service(db, 0).await;
+    let c = &svc.client;
+    let sim = simulate_uav(&db.data.join("sim"));
+    let (_sensor, fid) = sensor_and_flight(c, &sim, "s").await;
+    let clean = queue(c, &fid, json!({ "type": "georeference" })).await;
+    let clean_id = clean["id"].as_str().unwrap_or_default().to_string();
+    let mut w = lidarmill_worker(db, 2.0);
+    let done = wait_job(c, &clean_id, Duration::from_secs(120)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let clean_arts = artifact_sha(&ok(c.get(&format!("/v1/jobs/{clean_id}/artifacts")).await, 200, "a"), ".las");
+    assert!(!clean_arts.is_empty());
+
+    // the same job again: kill the worker with SIGKILL while it runs
+    let job = queue(c, &fid, json!({ "type": "georeference" })).await;
+    let job_id = job["id"].as_str().unwrap_or_default().to_string();
+    let t0 = Instant::now();
+    loop {
+        let j = ok(c.get(&format!("/v1/jobs/{job_id}")).await, 200, "job");
+        if j["state"] == "running" {
+            break;
+        }
+        assert!(j["state"] == "queued", "{j}");
+        assert!(t0.elapsed() < Duration::from_secs(60), "never started: {j}");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    w.kill().unwrap_or_else(|e| panic!("{e}"));
+    let _ = w.wait();
+    let j = ok(c.get(&format!("/v1/jobs/{job_id}")).await, 200, "job");
+    if j["state"] == "running" {
+        // a new worker claims it when the dead one's lease expires
+        let mut w2 = lidarmill_worker(db, 2.0);
+        let done = wait_job(c, &job_id, Duration::from_secs(120)).await;
+        let _ = w2.kill();
+        let _ = w2.wait();
+        assert_eq!(done["state"], "succeeded", "{done}");
+        assert_eq!(done["attempts"], 2, "{done}");
+        let attempts = svc.store.job_attempts(&job_id).await.unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(attempts.len(), 2);
+        assert_eq!(attempts[0].outcome, None, "the killed attempt never ended");
+        assert_eq!(attempts[1].outcome.as_deref(), Some("succeeded"));
+        let arts = artifact_sha(&ok(c.get(&format!("/v1/jobs/{job_id}/artifacts")).await, 200, "a"), ".las");
+        assert_eq!(arts, clean_arts, "the rerun's point clouds are the clean run's, byte for byte");
+        // nothing of the killed attempt is left behind but its scratch folder, removed on retry
+        let leftovers: Vec<_> = walk(&db.data.join("artifacts").join(&job_id))
+            .into_iter()
+            .filter(|p| !p.starts_with(db.data.join("artifacts").join(&job_id).join("2")))
+            .collect();
+        assert!(leftovers.is_empty(), "{leftovers:?}");
+    } else {
+        panic!("the job finished before the kill ({}): make the flight larger", j["state"]);
+    }
+    svc.running.shutdown().await;
+    svc.store.close().await;
+}
+
+on_both_databases!(
+    a_worker_killed_mid_job_loses_nothing_and_the_rerun_matches_a_clean_run_on_sqlite,
+    a_worker_killed_mid_job_loses_nothing_and_the_rerun_matches_a_clean_run_on_postgres,
+    killed_worker
+);
+
+/// Two worker processes on one PostgreSQL never run the same job twice.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_worker_processes_on_postgres_never_run_the_same_job_twice() {
+    let Some(db) = TestDb::postgres("two_workers").await else {
+        return;
+    };
+    let svc = service(&db, 0).await;
+    let c = &svc.client;
+    let sim = simulate_uav(&db.data.join("sim"));
+    let (_sensor, fid) = sensor_and_flight(c, &sim, "s").await;
+    let mut ids = Vec::new();
+    for _ in 0..12 {
+        let j = queue(c, &fid, json!({ "type": "georeference", "params": { "format": "laz" } })).await;
+        ids.push(j["id"].as_str().unwrap_or_default().to_string());
+    }
+    let mut w1 = lidarmill_worker(&db, 10.0);
+    let mut w2 = lidarmill_worker(&db, 10.0);
+    for id in &ids {
+        let j = wait_job(c, id, Duration::from_secs(300)).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+    }
+    let _ = (w1.kill(), w2.kill());
+    let _ = (w1.wait(), w2.wait());
+    let mut workers = std::collections::HashSet::new();
+    for id in &ids {
+        let attempts = svc.store.job_attempts(id).await.unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(attempts.len(), 1, "job {id} ran {} times: {attempts:?}", attempts.len());
+        workers.insert(attempts[0].worker.split('#').next().unwrap_or("").to_string());
+    }
+    assert_eq!(workers.len(), 2, "both processes took jobs: {workers:?}");
+    svc.running.shutdown().await;
+    svc.store.close().await;
+    db.drop_db().await;
+}
+
+#[allow(dead_code)]
+async fn raw_conn(c: &Client) -> Conn {
+    Conn::open(&c.authority).await.unwrap_or_else(|e| panic!("{e}"))
+}
