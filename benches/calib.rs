@@ -14,6 +14,7 @@
 use criterion::{Criterion, criterion_group, criterion_main};
 use lidarmill::calib::Unknown;
 use lidarmill::formats::sensor::SensorConfig;
+use lidarmill::pipeline::NoProgress;
 use lidarmill::pipeline::calibrate::{
     CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate,
 };
@@ -41,7 +42,11 @@ fn planes(c: &mut Criterion) {
     let mut group = c.benchmark_group("calibrate");
     group.sample_size(10);
     group.bench_function("planes_uav_120_450k_pulses", |b| {
-        b.iter(|| black_box(run_calibrate(&req, &mut |_| {}).map(|o| o.result.iterations)))
+        b.iter(|| {
+            black_box(
+                run_calibrate(&req, &mut NoProgress, &mut |_| {}).map(|o| o.result.iterations),
+            )
+        })
     });
     group.finish();
     let _ = std::fs::remove_dir_all(&dir);

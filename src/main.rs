@@ -7,12 +7,12 @@ use lidarmill::formats::calibration::CalibrationFile;
 use lidarmill::formats::las::LasFlavor;
 use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::geodesy::crs::CrsSpec;
-use lidarmill::pipeline::Progress;
 use lidarmill::pipeline::calibrate::{
     CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate, write_calibration,
 };
 use lidarmill::pipeline::georef::{DEFAULT_CHUNK_PULSES, GeorefRequest, OutputFormat, run_georef};
 use lidarmill::pipeline::report::{ReportOptions, ReportRequest, run_report};
+use lidarmill::pipeline::{NoProgress, Progress};
 use lidarmill::report::base_qc::BaseQcLimits;
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
@@ -327,7 +327,7 @@ fn calibrate(cmd: Command) -> Result<()> {
             eprintln!("{r}");
         }
     };
-    let outcome = run_calibrate(&req, &mut show)?;
+    let outcome = run_calibrate(&req, &mut NoProgress, &mut show)?;
     write_calibration(&out, &outcome.file)?;
     let b = &outcome.file.boresight_deg;
     let s = outcome.file.sigma_deg.clone().unwrap_or(b.clone());

@@ -9,7 +9,9 @@
 //! Both take the same [`CalibInput`]: the trajectory, the strips' measurements (pulses with a
 //! return, thinned where there are many: [`Measurement`]) and the starting calibration, and
 //! return a [`CalibResult`] with the full calibration (not an increment), sigmas, correlations,
-//! residuals, warnings and the iteration history. They are pure: values in, values out.
+//! residuals, warnings and the iteration history. They are pure: values in, values out. Each
+//! iteration goes to a callback, which may stop the estimator between iterations by returning
+//! [`std::ops::ControlFlow::Break`] ([`CalibError::Stopped`]).
 //!
 //! # Working frame
 //!
@@ -411,6 +413,9 @@ pub enum CalibError {
     BadOption { option: String, message: String },
     #[error("did not converge: {0}")]
     NoConvergence(String),
+    /// The progress callback returned [`std::ops::ControlFlow::Break`].
+    #[error("stopped by the caller after {iterations} iteration(s)")]
+    Stopped { iterations: u32 },
 }
 
 /// A pose in the working frame, with the interval's rates for the time offset's Jacobian.

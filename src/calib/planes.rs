@@ -52,6 +52,7 @@ use crate::georef::Calibration;
 use crate::linalg::Vec3;
 use crate::trajectory::Lookup;
 use rayon::prelude::*;
+use std::ops::ControlFlow;
 use std::time::Instant;
 
 /// Settings of the planes method.
@@ -478,14 +479,16 @@ fn boresight_deg(c: &Calibration) -> [f64; 3] {
     ]
 }
 
-/// Estimates the calibration from planar patches; `progress` sees every iteration.
+/// Estimates the calibration from planar patches; `progress` sees every iteration and stops
+/// the estimation by returning [`ControlFlow::Break`].
 ///
 /// Errors: no measurements, fewer patches than needed (`3 x unknowns`, at least 10) in a round,
-/// or normal equations that stay singular (the geometry cannot determine the unknowns).
+/// normal equations that stay singular (the geometry cannot determine the unknowns), or
+/// [`CalibError::Stopped`].
 pub fn calibrate_planes(
     input: &CalibInput<'_>,
     options: &PlanesOptions,
-    progress: &mut dyn FnMut(&IterationRecord),
+    progress: &mut dyn FnMut(&IterationRecord) -> ControlFlow<()>,
 ) -> Result<CalibResult, CalibError> {
     let unknowns = &options.unknowns;
     let u = unknowns.len();
@@ -639,7 +642,11 @@ pub fn calibrate_planes(
                 boresight_deg: boresight_deg(&cal),
                 step_deg,
             };
-            progress(&record);
+            if progress(&record).is_break() {
+                return Err(CalibError::Stopped {
+                    iterations: total_iterations,
+                });
+            }
             history.push(record);
             if converged {
                 break;

@@ -42,6 +42,7 @@ use super::{
     TargetMeasurement, TargetPolygon, Timings, Unknown, georeference_all,
 };
 use crate::linalg::Vec3;
+use std::ops::ControlFlow;
 use std::time::Instant;
 
 /// Settings of the field method.
@@ -243,15 +244,16 @@ fn dot2(a: [f64; 2], b: [f64; 2]) -> f64 {
     a[0] * b[0] + a[1] * b[1]
 }
 
-/// Estimates the boresight from targets; `progress` sees every sweep.
+/// Estimates the boresight from targets; `progress` sees every sweep and stops the estimation
+/// by returning [`ControlFlow::Break`].
 ///
 /// Errors: a kind of target of which none is usable, with why each failed (seen in one strip
-/// only, no opposite pair, no nadir and side view, too few points).
+/// only, no opposite pair, no nadir and side view, too few points), or [`CalibError::Stopped`].
 pub fn calibrate_targets(
     input: &CalibInput<'_>,
     targets: &[TargetPolygon],
     options: &TargetsOptions,
-    progress: &mut dyn FnMut(&IterationRecord),
+    progress: &mut dyn FnMut(&IterationRecord) -> ControlFlow<()>,
 ) -> Result<CalibResult, CalibError> {
     let ms = input.measurements;
     if ms.is_empty() {
@@ -611,7 +613,9 @@ pub fn calibrate_targets(
             ],
             step_deg,
         };
-        progress(&record);
+        if progress(&record).is_break() {
+            return Err(CalibError::Stopped { iterations: sweep });
+        }
         history.push(record);
         last_step_rad = step_deg.to_radians();
         if step_deg < options.tolerance_deg && sweep > 1 {

@@ -14,12 +14,13 @@
 //! `history` (one entry per iteration), `timings_s`, and for the field method
 //! `target_measurements`.
 
-use super::PipelineError;
 use super::georef::{prepare_flight, write_atomically};
+use super::{PipelineError, Progress};
 use crate::calib::planes::{PlanesOptions, calibrate_planes};
 use crate::calib::targets::{TargetsOptions, calibrate_targets};
 use crate::calib::{
-    CalibInput, CalibResult, IterationRecord, Measurement, TargetKind, TargetPolygon, Unknown,
+    CalibError, CalibInput, CalibResult, IterationRecord, Measurement, TargetKind, TargetPolygon,
+    Unknown,
 };
 use crate::formats::calibration::{CalibrationFile, ResidualRmse};
 use crate::formats::lmr::PulseReader;
@@ -29,6 +30,7 @@ use crate::geodesy::{LocalEnu, WGS84};
 use crate::georef::Calibration;
 use crate::trajectory::Trajectory;
 use serde_json::{Value, json};
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -76,12 +78,15 @@ fn input_error(file: &Path, message: impl Into<String>) -> PipelineError {
 }
 
 /// Reads the strips and the trajectory: the trajectory, the strip names and the kept
-/// measurements (times in seconds of week), and the stride.
+/// measurements (times in seconds of week), and the stride. `progress` counts the pulses read;
+/// when it says it is cancelled, reading stops after the chunk with
+/// [`PipelineError::Cancelled`].
 pub fn read_flight(
     trajectory_path: &Path,
     scans: &[PathBuf],
     max_measurements: usize,
     calibration: &Calibration,
+    progress: &mut dyn Progress,
 ) -> Result<(Trajectory, Vec<String>, Vec<Measurement>, usize), PipelineError> {
     if scans.is_empty() {
         return Err(PipelineError::Input {
@@ -91,12 +96,17 @@ pub fn read_flight(
     }
     let flight = prepare_flight(scans, trajectory_path, CrsSpec::Auto, calibration)?;
     let total: u64 = super::georef::pulse_count_estimate(scans);
+    progress.set_total(total.max(1));
+    let mut done = 0u64;
     let trajectory = flight.trajectory;
     let stride = (total as usize).div_ceil(max_measurements.max(1)).max(1);
     let mut names = Vec::with_capacity(scans.len());
     let mut measurements = Vec::with_capacity((total as usize / stride).min(max_measurements));
     let mut buf = Vec::new();
     for (k, path) in scans.iter().enumerate() {
+        if progress.cancelled() {
+            return Err(PipelineError::Cancelled);
+        }
         let strip = u16::try_from(k)
             .map_err(|_| input_error(path, "more than 65535 strips in one calibration"))?;
         let mut reader = PulseReader::open(path)?;
@@ -111,6 +121,11 @@ pub fn read_flight(
                     measurements.push(m);
                 }
                 index += 1;
+            }
+            done += buf.len() as u64;
+            progress.advance(done);
+            if progress.cancelled() {
+                return Err(PipelineError::Cancelled);
             }
         }
     }
@@ -149,10 +164,15 @@ pub fn read_targets(path: &Path, frame: &LocalEnu) -> Result<Vec<TargetPolygon>,
     Ok(out)
 }
 
-/// Runs the calibration; `progress` sees every iteration.
+/// Runs the calibration: `progress` counts the pulses read, `on_iteration` sees every
+/// iteration of the estimators.
+///
+/// Stops with [`PipelineError::Cancelled`] after the chunk of pulses or the iteration after
+/// which `progress` says it is cancelled.
 pub fn run_calibrate(
     req: &CalibrateRequest,
-    progress: &mut dyn FnMut(&IterationRecord),
+    progress: &mut dyn Progress,
+    on_iteration: &mut dyn FnMut(&IterationRecord),
 ) -> Result<CalibrateOutcome, PipelineError> {
     let started = Instant::now();
     let initial = Calibration::from(&req.sensor);
@@ -161,7 +181,17 @@ pub fn run_calibrate(
         &req.scans,
         req.max_measurements,
         &initial,
+        progress,
     )?;
+    let mut each_iteration = |record: &IterationRecord| {
+        on_iteration(record);
+        if progress.cancelled() {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    };
+    let each_iteration = &mut each_iteration;
     let read_s = started.elapsed().as_secs_f64();
     let frame = CalibInput::frame_for(&trajectory);
     let input = CalibInput {
@@ -184,23 +214,26 @@ pub fn run_calibrate(
                     message: "--method targets needs --targets targets.geojson".into(),
                 });
             };
-            calibrate_targets(&input, targets, &TargetsOptions::default(), progress)?
+            calibrate_targets(&input, targets, &TargetsOptions::default(), each_iteration)
+                .map_err(stopped_is_cancelled)?
         }
         Method::Planes => {
             // with targets, start from the field method's answer; targets too few or too
             // sparse for it leave the start at the sensor's values, said in a warning
             let mut start_warning = None;
             let start = match &targets {
-                Some(t) => match calibrate_targets(&input, t, &TargetsOptions::default(), progress)
-                {
-                    Ok(r) => Some(r.calibration),
-                    Err(e) => {
-                        start_warning = Some(format!(
-                            "the field method could not give a starting value ({e}); started from the sensor's values"
-                        ));
-                        None
+                Some(t) => {
+                    match calibrate_targets(&input, t, &TargetsOptions::default(), each_iteration) {
+                        Ok(r) => Some(r.calibration),
+                        Err(CalibError::Stopped { .. }) => return Err(PipelineError::Cancelled),
+                        Err(e) => {
+                            start_warning = Some(format!(
+                                "the field method could not give a starting value ({e}); started from the sensor's values"
+                            ));
+                            None
+                        }
                     }
-                },
+                }
                 None => None,
             };
             let input = CalibInput {
@@ -211,7 +244,8 @@ pub fn run_calibrate(
                 unknowns: req.unknowns.clone(),
                 ..PlanesOptions::default()
             };
-            let mut r = calibrate_planes(&input, &options, progress)?;
+            let mut r =
+                calibrate_planes(&input, &options, each_iteration).map_err(stopped_is_cancelled)?;
             r.warnings.extend(start_warning);
             r
         }
@@ -225,6 +259,14 @@ pub fn run_calibrate(
         read_s,
         total_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// An estimator stopped by the progress callback is a cancelled job.
+fn stopped_is_cancelled(e: CalibError) -> PipelineError {
+    match e {
+        CalibError::Stopped { .. } => PipelineError::Cancelled,
+        e => PipelineError::Calib(e),
+    }
 }
 
 /// Writes `calibration.json` atomically.

@@ -17,7 +17,7 @@ use super::compare::{ErrorAccumulator, ErrorStats, compare_las_with_truth};
 use super::georef::{DEFAULT_CHUNK_PULSES, GeorefReport, GeorefRequest, OutputFormat, run_georef};
 use super::report::{ReportOptions, ReportRequest, run_report};
 use super::simulate::{SimSummary, simulate};
-use super::{PipelineError, Progress};
+use super::{NoProgress, PipelineError, Progress};
 use crate::calib::Unknown;
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::LasFlavor;
@@ -210,7 +210,7 @@ pub fn run_demo(
             scans: scans.clone(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
         };
-        let outcome = run_calibrate(&req, &mut |_| {})?;
+        let outcome = run_calibrate(&req, &mut NoProgress, &mut |_| {})?;
         p.advance(1);
         outcome
     };

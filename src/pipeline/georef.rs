@@ -26,6 +26,7 @@ use crate::georef::{Calibration, GeorefPoint, Georeferencer, SkipCounts};
 use crate::trajectory::{Gap, MAX_GAP_S, Trajectory, TrajectorySample};
 use serde::Serialize;
 use std::io::{Read, Seek, SeekFrom};
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::sync_channel;
 use std::time::Instant;
@@ -418,6 +419,9 @@ pub fn pulse_count_estimate(scans: &[PathBuf]) -> u64 {
 }
 
 /// Runs the whole job; writes the LAS/LAZ files and `georef.json` into `out_dir`.
+///
+/// Stops with [`PipelineError::Cancelled`] after the chunk during which `progress` says it is
+/// cancelled; the strip being written is removed, strips already complete stay.
 pub fn run_georef(
     req: &GeorefRequest,
     progress: &mut dyn Progress,
@@ -459,6 +463,9 @@ pub fn run_georef(
     let mut strips = Vec::with_capacity(req.scans.len());
     let mut taken_names = std::collections::HashSet::new();
     for (i, path) in req.scans.iter().enumerate() {
+        if progress.cancelled() {
+            return Err(PipelineError::Cancelled);
+        }
         let StripSpan {
             span_s: span,
             shift_s,
@@ -478,6 +485,11 @@ pub fn run_georef(
             &mut |n| {
                 done += n;
                 progress.advance(done);
+                if progress.cancelled() {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
             },
         )?;
         strips.push(report);
@@ -545,7 +557,7 @@ fn georef_strip(
     shift_s: f64,
     week: Option<u32>,
     taken_names: &mut std::collections::HashSet<String>,
-    advance: &mut dyn FnMut(u64),
+    advance: &mut dyn FnMut(u64) -> ControlFlow<()>,
 ) -> Result<StripReport, PipelineError> {
     let started = Instant::now();
     let mut reader = PulseReader::open(path)?;
@@ -676,8 +688,13 @@ fn georef_strip(
                 .unwrap_or_else(|_| Vec::with_capacity(pulses.len()));
             skipped += georeferencer.run_chunk_parallel(&pulses, previous.as_ref(), &mut points);
             previous = pulses.last().copied();
-            advance(pulses.len() as u64);
+            let flow = advance(pulses.len() as u64);
             let _ = pulse_back_tx.try_send(pulses);
+            if flow.is_break() {
+                // the writer sees the channel close without the end mark and removes its file
+                failure = Some(PipelineError::Cancelled);
+                break;
+            }
             if point_tx.send(Some(points)).is_err() {
                 break;
             }

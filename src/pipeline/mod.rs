@@ -41,13 +41,23 @@ pub enum PipelineError {
         file: String,
         source: std::io::Error,
     },
+    /// [`Progress::cancelled`] said to stop; what was written so far is incomplete.
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Progress of a job, for a progress bar: work done out of a total, in the job's own unit.
+///
+/// The pipelines ask [`Progress::cancelled`] after every chunk of pulses (and the calibration
+/// after every iteration) and return [`PipelineError::Cancelled`] when it says so.
 pub trait Progress {
     fn set_total(&mut self, total: u64);
     fn advance(&mut self, done: u64);
     fn message(&mut self, _text: &str) {}
+    /// Whether the job should stop as soon as it can; never, unless overridden.
+    fn cancelled(&self) -> bool {
+        false
+    }
 }
 
 /// No progress shown.

@@ -522,6 +522,10 @@ fn heading_difference_deg(a: f64, b: f64) -> f64 {
 
 /// Runs the report; writes `report.json`, `report.html`, the PNG plots (and with `--tpu` the
 /// TPU LAS files) into `out_dir`.
+///
+/// Stops with [`PipelineError::Cancelled`] after the chunk during which `progress` says it is
+/// cancelled: `report.json`, `report.html` and the plots are not written (the TPU LAS files of
+/// strips already complete stay).
 pub fn run_report(
     req: &ReportRequest,
     progress: &mut dyn Progress,
@@ -637,6 +641,9 @@ pub fn run_report(
     let mut points_all = 0u64;
 
     for (i, path) in req.scans.iter().enumerate() {
+        if progress.cancelled() {
+            return Err(PipelineError::Cancelled);
+        }
         let StripSpan {
             span_s,
             shift_s,
@@ -767,6 +774,9 @@ pub fn run_report(
                 previous = pulses.last().copied();
                 done += pulses.len() as u64;
                 progress.advance(done);
+                if progress.cancelled() {
+                    return Err(PipelineError::Cancelled);
+                }
             }
             Ok(())
         });
@@ -835,6 +845,9 @@ pub fn run_report(
         points_all += points_written;
     }
 
+    if progress.cancelled() {
+        return Err(PipelineError::Cancelled);
+    }
     // accuracy of each phase
     let mut plots: Vec<(PlotRef, Vec<u8>)> = Vec::new();
     let accuracy = accuracy_of(&phases[0], &ids, &settings, "", &mut plots);

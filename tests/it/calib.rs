@@ -73,7 +73,7 @@ impl Flight {
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
         };
         let mut show = |r: &IterationRecord| eprintln!("{r}");
-        run_calibrate(&req, &mut show).unwrap_or_else(|e| panic!("{e}"))
+        run_calibrate(&req, &mut NoProgress, &mut show).unwrap_or_else(|e| panic!("{e}"))
     }
 
     /// Georeferences with a calibration and compares every point with its truth.
@@ -278,7 +278,7 @@ fn a_single_strip_or_a_target_seen_once_is_an_error_that_says_what_is_missing() 
         scans: vec![flight.dir.join("strip_1.lmr")],
         max_measurements: DEFAULT_MAX_MEASUREMENTS,
     };
-    let e = run_calibrate(&one, &mut |_| {})
+    let e = run_calibrate(&one, &mut NoProgress, &mut |_| {})
         .err()
         .map(|e| e.to_string())
         .unwrap_or_default();
@@ -293,7 +293,7 @@ fn a_single_strip_or_a_target_seen_once_is_an_error_that_says_what_is_missing() 
         scans: flight.scans(),
         ..one
     };
-    let e = run_calibrate(&targets, &mut |_| {})
+    let e = run_calibrate(&targets, &mut NoProgress, &mut |_| {})
         .err()
         .map(|e| e.to_string())
         .unwrap_or_default();
@@ -348,7 +348,8 @@ fn planes_with_targets_too_sparse_for_the_field_method_starts_from_the_sensor_an
         scans: vec![input.join("strip_1.lmr"), input.join("strip_2.lmr")],
         max_measurements: DEFAULT_MAX_MEASUREMENTS,
     };
-    let outcome = run_calibrate(&req, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
+    let outcome =
+        run_calibrate(&req, &mut NoProgress, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
     assert!(
         outcome
             .result
@@ -359,4 +360,43 @@ fn planes_with_targets_too_sparse_for_the_field_method_starts_from_the_sensor_an
         outcome.result.warnings
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_callback_returning_break_stops_the_planes_method_after_that_iteration() {
+    use lidarmill::calib::planes::{PlanesOptions, calibrate_planes};
+    use lidarmill::calib::{CalibError, CalibInput};
+    use lidarmill::georef::Calibration;
+    use std::ops::ControlFlow;
+    let mut scenario = Scenario::builtin("tiny").unwrap_or_else(|e| panic!("{e}"));
+    scenario.believed.boresight_deg.roll = 0.0;
+    let flight = fly("tiny-stopped", &scenario, 4);
+    let initial = Calibration::from(&flight.sensor);
+    let (trajectory, names, measurements, _) = lidarmill::pipeline::calibrate::read_flight(
+        &flight.dir.join("trajectory.sbet"),
+        &flight.scans(),
+        DEFAULT_MAX_MEASUREMENTS,
+        &initial,
+        &mut NoProgress,
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let input = CalibInput {
+        trajectory: &trajectory,
+        strips: &names,
+        measurements: &measurements,
+        initial,
+        frame: CalibInput::frame_for(&trajectory),
+        range_sigma_m: flight.sensor.error_budget.range_m,
+    };
+    let mut seen = 0;
+    let e = calibrate_planes(&input, &PlanesOptions::default(), &mut |_| {
+        seen += 1;
+        if seen == 2 {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    });
+    assert_eq!(e.err(), Some(CalibError::Stopped { iterations: 2 }));
+    assert_eq!(seen, 2);
 }
