@@ -2,12 +2,14 @@
 //!
 //! The numeric core is pure and synchronous (`linalg`, `geodesy`, `trajectory`, `georef`,
 //! `calib`, `sim`): slices and values in, values out. `formats` reads and writes files; `pipeline` streams
-//! strips from files through the core and is what the command line runs.
+//! strips from files through the core and is what the command line runs; `jobs` runs the same
+//! pipelines as the service's job kinds.
 
 pub mod calib;
 pub mod formats;
 pub mod geodesy;
 pub mod georef;
+pub mod jobs;
 pub mod linalg;
 pub mod pipeline;
 pub mod report;

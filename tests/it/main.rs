@@ -5,6 +5,7 @@ mod cli;
 mod end_to_end;
 mod geodesy_reference;
 mod georef_vectors;
+mod jobs;
 mod las_output;
 mod report;
 

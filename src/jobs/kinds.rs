@@ -1,0 +1,1593 @@
+//! The job kinds as synchronous functions: what a worker thread calls once it has claimed a job
+//! and resolved the flight's files to paths. [`run_job`] runs one job in a fresh folder and
+//! returns its artifacts, a compact result for the dashboard and, for the calibrating kinds,
+//! the new calibration set. No async runtime and no database here: the worker calls it from a
+//! thread of its own and records what comes back.
+//!
+//! | type | params (all optional) | artifacts |
+//! |---|---|---|
+//! | `georeference` | `crs` (`"auto"`, `"EPSG:n"` or `n`; the flight's CRS), `format` (`las`, `laz`) | one LAS/LAZ per strip, `georef.json` |
+//! | `calibrate` | `method` (`planes`, `targets`), `estimate` (terms of [`Unknown::parse_list`], a list or comma-separated; the boresight) | `calibration.json` |
+//! | `report` | `tpu` (bool: also `<strip>_tpu.las` with per-point sigmas) | `report.json`, `report.html`, the PNG plots |
+//! | `process` | `method`, `estimate`, `format`, `tpu` | all of them |
+//!
+//! The calibrations: the job's calibration set applied to the sensor's configuration is "the
+//! operator's calibration". `georeference` uses it. `calibrate` starts from it, and its result
+//! is a complete set (every scan and time term written, so that applying it to the sensor gives
+//! exactly the estimated values). `report` compares the sensor's own values (before) with the
+//! set (after), or reports the set alone when it changes nothing. `process` calibrates,
+//! georeferences with the new set and reports the new set against the operator's.
+//!
+//! Files are written only under `work_dir`, a folder per stage (`calibrate/`, `georeference/`,
+//! `report/`); artifact names are flat and unique within the job. The JSON files name the
+//! inputs by their upload names and the outputs by their artifact names, never by the paths
+//! the worker read or wrote, and so do error messages.
+//!
+//! Progress is the fraction of the whole job, monotonic, reported at least once per chunk of
+//! pulses and per calibration iteration, with the stage's name: `calibrating` (reading the
+//! strips is its first 30 %, the iterations the rest, each taking a share of what is left),
+//! `georeferencing`, `reporting`. `process` gives them 0-0.35, 0.35-0.7 and 0.7-1. Cancellation
+//! is asked after every chunk and every iteration, and stops the job with
+//! [`JobError::Cancelled`]; the folder may then hold partial files.
+//!
+//! # `result`
+//!
+//! - `georeference`: `{crs, crs_name, format, calibration_source, pulses_read, points_written,
+//!   seconds, strips: [{name, strip, output, pulses_read, points_written, skipped: {no_return,
+//!   outside_trajectory, in_trajectory_gap, projection_failed}, skipped_total}]}`.
+//! - `calibrate`: `{method, boresight_deg: {roll, pitch, heading}, sigma_deg, lever_arm_m,
+//!   lever_arm_sigma_m, range_offset_m, range_offset_sigma_m, scan_angle_scale,
+//!   scan_angle_offset_deg, time_offset_s, estimated: [names], sigmas: {name: value},
+//!   residual_rmse_m: {before, after}, observations, iterations, patches, measurements,
+//!   warnings, seconds}` (the `_sigma` keys only for what was estimated).
+//! - `report`: the headline numbers of `report.json`: `{crs, strips, pulses, points,
+//!   calibration_source, interswath_rmsdz_m: {before, after}, interswath_cells,
+//!   usgs_lbs_interswath: [{quality_level, limit_m, passes}], checkpoints: {check_points, used,
+//!   rmse_z_m, rmse_z_before_m, nva_95_m, usgs_lbs_nva: [...], asprs_2023_accuracy_class_cm,
+//!   enough_check_points} | null, tpu: {points, rms_horizontal_m, rms_vertical_m,
+//!   max_horizontal_m, max_vertical_m}, base: {marker, epochs, epochs_expected, epochs_missing,
+//!   satellites_min, covered, baseline_max_m, baseline_within_limit, warnings} | null,
+//!   comparison: [{metric, before, after, unit}], warnings}`; `before` values are null without
+//!   a calibration to compare.
+//! - `process`: `{calibration, georeference, report}`, each as above.
+
+use crate::calib::{CalibError, Unknown};
+use crate::formats::FormatError;
+use crate::formats::calibration::CalibrationFile;
+use crate::formats::las::{LasError, LasFlavor};
+use crate::formats::sensor::SensorConfig;
+use crate::geodesy::crs::{Crs, CrsError, CrsSpec, EpsgCode};
+use crate::pipeline::calibrate::{
+    CalibrateOutcome, CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate,
+    write_calibration,
+};
+use crate::pipeline::georef::{
+    DEFAULT_CHUNK_PULSES, GeorefReport, GeorefRequest, OutputFormat, run_georef, write_atomically,
+};
+use crate::pipeline::report::{ReportOptions, ReportRequest, run_report};
+use crate::pipeline::{PipelineError, Progress};
+use crate::report::Report;
+use crate::report::interswath::LimitVerdict;
+use crate::report::render::html::render_html;
+use serde::Serialize;
+use serde_json::{Map, Value, json};
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+
+/// The job types, as the queue names them.
+pub const JOB_TYPES: [&str; 4] = ["georeference", "calibrate", "report", "process"];
+
+/// Share of the calibrating stage given to reading the strips.
+const CALIBRATE_READ_SHARE: f64 = 0.3;
+/// Iterations after which half of the calibrating stage's remaining share is reported done.
+const ITERATION_HALF_LIFE: f64 = 10.0;
+/// The process job's stages, as fractions of the whole job.
+const PROCESS_CALIBRATE: [f64; 2] = [0.0, 0.35];
+const PROCESS_GEOREFERENCE: [f64; 2] = [0.35, 0.7];
+const PROCESS_REPORT: [f64; 2] = [0.7, 1.0];
+const WHOLE_JOB: [f64; 2] = [0.0, 1.0];
+
+/// What a job does, from its type and its JSON params.
+#[derive(Clone, Debug, PartialEq)]
+pub enum JobSpec {
+    /// LAS/LAZ per strip with the job's calibration set; `crs: None` is the flight's CRS.
+    Georeference {
+        crs: Option<CrsSpec>,
+        format: OutputFormat,
+    },
+    /// A new calibration set, started from the job's set.
+    Calibrate {
+        method: Method,
+        estimate: Vec<Unknown>,
+    },
+    /// The accuracy report of the job's calibration set.
+    Report { tpu: bool },
+    /// Calibrate, georeference with the new set, and report the new set against the old.
+    Process {
+        method: Method,
+        estimate: Vec<Unknown>,
+        format: OutputFormat,
+        tpu: bool,
+    },
+}
+
+impl JobSpec {
+    /// Parses a job's params (a JSON object, or null for the defaults; module docs). Unknown
+    /// keys are refused, so that a misspelt parameter never silently takes its default.
+    ///
+    /// Errors: [`JobError::Params`] naming the field (`type` for an unknown job type) and why.
+    ///
+    /// ```
+    /// # use lidarmill::jobs::kinds::{JobError, JobSpec};
+    /// # use lidarmill::pipeline::georef::OutputFormat;
+    /// let spec = JobSpec::from_type_and_params("georeference", &serde_json::json!({"format": "laz"}));
+    /// assert_eq!(spec, Ok(JobSpec::Georeference { crs: None, format: OutputFormat::Laz }));
+    /// let e = JobSpec::from_type_and_params("georeference", &serde_json::json!({"format": "tiff"}));
+    /// assert!(matches!(e, Err(JobError::Params(m)) if m.starts_with("format: ")));
+    /// ```
+    pub fn from_type_and_params(job_type: &str, params: &Value) -> Result<JobSpec, JobError> {
+        let empty = Map::new();
+        let fields = match params {
+            Value::Object(m) => m,
+            Value::Null => &empty,
+            other => {
+                return Err(params_error(
+                    "params",
+                    format!("expected a JSON object, found {}", json_kind(other)),
+                ));
+            }
+        };
+        let p = Params { fields };
+        match job_type {
+            "georeference" => {
+                p.only("georeference", &["crs", "format"])?;
+                Ok(JobSpec::Georeference {
+                    crs: p.crs()?,
+                    format: p.format()?,
+                })
+            }
+            "calibrate" => {
+                p.only("calibrate", &["method", "estimate"])?;
+                let method = p.method()?;
+                Ok(JobSpec::Calibrate {
+                    method,
+                    estimate: p.estimate(method)?,
+                })
+            }
+            "report" => {
+                p.only("report", &["tpu"])?;
+                Ok(JobSpec::Report {
+                    tpu: p.flag("tpu")?,
+                })
+            }
+            "process" => {
+                p.only("process", &["method", "estimate", "format", "tpu"])?;
+                let method = p.method()?;
+                Ok(JobSpec::Process {
+                    method,
+                    estimate: p.estimate(method)?,
+                    format: p.format()?,
+                    tpu: p.flag("tpu")?,
+                })
+            }
+            other => Err(params_error(
+                "type",
+                format!(
+                    "unknown job type {other:?}; known: {}",
+                    JOB_TYPES.join(", ")
+                ),
+            )),
+        }
+    }
+
+    /// The job type, one of [`JOB_TYPES`].
+    pub fn type_name(&self) -> &'static str {
+        match self {
+            JobSpec::Georeference { .. } => "georeference",
+            JobSpec::Calibrate { .. } => "calibrate",
+            JobSpec::Report { .. } => "report",
+            JobSpec::Process { .. } => "process",
+        }
+    }
+}
+
+/// A flight's files, resolved to paths, and the sensor and calibration a job uses.
+#[derive(Clone, Debug)]
+pub struct JobInputs {
+    /// The flight's scan files (one per strip), in name order.
+    pub scans: Vec<PathBuf>,
+    /// Their upload names, same order: used in messages and in the JSON files for the paths.
+    pub scan_names: Vec<String>,
+    /// SBET.
+    pub trajectory: Option<PathBuf>,
+    /// SMRMSG.
+    pub trajectory_accuracy: Option<PathBuf>,
+    /// RINEX observations of the GNSS base.
+    pub gnss_base: Option<PathBuf>,
+    pub checkpoints: Option<PathBuf>,
+    pub targets: Option<PathBuf>,
+    /// The sensor's configuration (`sensor.json`).
+    pub sensor: SensorConfig,
+    /// The calibration set the job uses; `calibration.apply_to(&sensor)` gives the values.
+    pub calibration: CalibrationFile,
+    pub calibration_version: i64,
+    /// The flight's CRS: `"auto"`, `"EPSG:n"` or `n`.
+    pub flight_crs: String,
+}
+
+/// The worker's side of a running job.
+pub trait JobControl: Sync {
+    /// `fraction` of the whole job done, in [0, 1] and never decreasing, during `stage`.
+    fn progress(&self, stage: &str, fraction: f64);
+    /// Whether the job should stop; asked after every chunk and calibration iteration.
+    fn cancelled(&self) -> bool;
+}
+
+/// A file a job made.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct ArtifactFile {
+    /// Flat file name, no `/`, unique within the job.
+    pub name: String,
+    /// `point_cloud`, `calibration`, `report`, `plot` or `summary`.
+    pub kind: String,
+    /// `application/vnd.las`, `application/vnd.laszip`, `application/json`, `text/html` or
+    /// `image/png`.
+    pub content_type: String,
+    /// Where the file is, inside the job's `work_dir`.
+    pub path: PathBuf,
+}
+
+/// What a job made.
+#[derive(Clone, Debug)]
+pub struct JobOutput {
+    pub artifacts: Vec<ArtifactFile>,
+    /// The compact summary of the module docs.
+    pub result: Value,
+    /// The estimated calibration set (`calibrate`, `process`).
+    pub new_calibration: Option<CalibrationFile>,
+}
+
+/// Why a job did not complete.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum JobError {
+    /// [`JobControl::cancelled`] said so.
+    #[error("cancelled")]
+    Cancelled,
+    /// The params are wrong: the field and why.
+    #[error("invalid params: {0}")]
+    Params(String),
+    /// An input is missing or bad (permanent: running again gives the same).
+    #[error("{0}")]
+    Input(String),
+    /// I/O and other failures that running again may not meet.
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl JobError {
+    /// Whether running the job again may succeed: only for [`JobError::Failed`].
+    pub fn retryable(&self) -> bool {
+        matches!(self, JobError::Failed(_))
+    }
+
+    fn map_message(self, f: impl Fn(&str) -> String) -> JobError {
+        match self {
+            JobError::Cancelled => JobError::Cancelled,
+            JobError::Params(m) => JobError::Params(f(&m)),
+            JobError::Input(m) => JobError::Input(f(&m)),
+            JobError::Failed(m) => JobError::Failed(f(&m)),
+        }
+    }
+}
+
+impl From<PipelineError> for JobError {
+    /// Bad data is permanent ([`JobError::Input`]); the operating system failing to read or
+    /// write a file, wherever it surfaces, may pass ([`JobError::Failed`]).
+    fn from(e: PipelineError) -> JobError {
+        let io = match &e {
+            PipelineError::Cancelled | PipelineError::Calib(CalibError::Stopped { .. }) => {
+                return JobError::Cancelled;
+            }
+            PipelineError::Io { .. } => true,
+            PipelineError::Format(FormatError::Io { .. }) => true,
+            PipelineError::Las(LasError::Io { .. }) => true,
+            PipelineError::Las(LasError::Las { source, .. }) => {
+                matches!(source, las::Error::Io(_))
+            }
+            PipelineError::Format(_)
+            | PipelineError::Las(_)
+            | PipelineError::Report(_)
+            | PipelineError::Calib(_)
+            | PipelineError::Crs { .. }
+            | PipelineError::Input { .. } => false,
+        };
+        if io {
+            JobError::Failed(e.to_string())
+        } else {
+            JobError::Input(e.to_string())
+        }
+    }
+}
+
+/// Runs one job: files only under `work_dir` (which should be empty), progress and
+/// cancellation through `control`.
+///
+/// Errors: [`JobError::Input`] for missing inputs (no scans, no trajectory, the targets method
+/// without targets) and bad ones, [`JobError::Failed`] for I/O, [`JobError::Cancelled`].
+/// Messages name inputs by their upload names or roles (`trajectory (SBET)`), outputs relative
+/// to `work_dir`.
+pub fn run_job(
+    spec: &JobSpec,
+    inputs: &JobInputs,
+    work_dir: &Path,
+    control: &dyn JobControl,
+) -> Result<JobOutput, JobError> {
+    let labels = Labels::new(inputs, work_dir);
+    let job = Job {
+        inputs,
+        work_dir,
+        control,
+        labels: &labels,
+    };
+    job.run(spec).map_err(|e| e.map_message(|m| labels.text(m)))
+}
+
+/// One running job.
+struct Job<'a> {
+    inputs: &'a JobInputs,
+    work_dir: &'a Path,
+    control: &'a dyn JobControl,
+    labels: &'a Labels,
+}
+
+impl Job<'_> {
+    fn run(&self, spec: &JobSpec) -> Result<JobOutput, JobError> {
+        self.check_cancelled()?;
+        let inputs = self.inputs;
+        let operator = inputs.calibration.apply_to(&inputs.sensor);
+        let version_label = format!("calibration version {}", inputs.calibration_version);
+        let mut artifacts = Artifacts::default();
+        let (result, new_calibration) = match spec {
+            JobSpec::Georeference { crs, format } => {
+                self.check_flight("georeference")?;
+                let crs = match crs {
+                    Some(c) => *c,
+                    None => self.flight_crs()?,
+                };
+                let result = self.georeference(
+                    &inputs.sensor,
+                    &inputs.calibration,
+                    &version_label,
+                    crs,
+                    *format,
+                    WHOLE_JOB,
+                    &mut artifacts,
+                )?;
+                (result, None)
+            }
+            JobSpec::Calibrate { method, estimate } => {
+                self.check_flight("calibrate")?;
+                let (set, result) =
+                    self.calibrate(*method, estimate, &operator, WHOLE_JOB, &mut artifacts)?;
+                (result, Some(set))
+            }
+            JobSpec::Report { tpu } => {
+                self.check_flight("report")?;
+                let crs = self.flight_crs()?;
+                // the sensor's own values are the "before" unless the set changes nothing
+                let after = (operator != inputs.sensor)
+                    .then_some((&inputs.calibration, version_label.as_str()));
+                let result =
+                    self.report(&inputs.sensor, after, *tpu, crs, WHOLE_JOB, &mut artifacts)?;
+                (result, None)
+            }
+            JobSpec::Process {
+                method,
+                estimate,
+                format,
+                tpu,
+            } => {
+                self.check_flight("process")?;
+                let crs = self.flight_crs()?;
+                let (set, calibration) = self.calibrate(
+                    *method,
+                    estimate,
+                    &operator,
+                    PROCESS_CALIBRATE,
+                    &mut artifacts,
+                )?;
+                self.check_cancelled()?;
+                let new_label = "the new calibration (calibration.json)";
+                let georeference = self.georeference(
+                    &operator,
+                    &set,
+                    new_label,
+                    crs,
+                    *format,
+                    PROCESS_GEOREFERENCE,
+                    &mut artifacts,
+                )?;
+                self.check_cancelled()?;
+                let report = self.report(
+                    &operator,
+                    Some((&set, new_label)),
+                    *tpu,
+                    crs,
+                    PROCESS_REPORT,
+                    &mut artifacts,
+                )?;
+                let result = json!({
+                    "calibration": calibration,
+                    "georeference": georeference,
+                    "report": report,
+                });
+                (result, Some(set))
+            }
+        };
+        Ok(JobOutput {
+            artifacts: artifacts.files,
+            result,
+            new_calibration,
+        })
+    }
+
+    fn check_cancelled(&self) -> Result<(), JobError> {
+        if self.control.cancelled() {
+            Err(JobError::Cancelled)
+        } else {
+            Ok(())
+        }
+    }
+
+    /// The scans and the trajectory every job needs.
+    fn check_flight(&self, job_type: &str) -> Result<(), JobError> {
+        let inputs = self.inputs;
+        if inputs.scans.is_empty() {
+            return Err(JobError::Input(format!(
+                "no scan files: a {job_type} job needs the flight's strips"
+            )));
+        }
+        if inputs.scan_names.len() != inputs.scans.len() {
+            return Err(JobError::Input(format!(
+                "{} scan names for {} scan files",
+                inputs.scan_names.len(),
+                inputs.scans.len()
+            )));
+        }
+        if inputs.trajectory.is_none() {
+            return Err(JobError::Input(format!(
+                "no trajectory (SBET): a {job_type} job needs the flight's trajectory"
+            )));
+        }
+        Ok(())
+    }
+
+    fn trajectory(&self) -> Result<PathBuf, JobError> {
+        self.inputs
+            .trajectory
+            .clone()
+            .ok_or_else(|| JobError::Input("no trajectory (SBET)".into()))
+    }
+
+    fn flight_crs(&self) -> Result<CrsSpec, JobError> {
+        parse_crs(&self.inputs.flight_crs)
+            .map_err(|e| JobError::Input(format!("the flight's crs: {e}")))
+    }
+
+    fn stage_dir(&self, name: &str) -> Result<PathBuf, JobError> {
+        let dir = self.work_dir.join(name);
+        std::fs::create_dir_all(&dir).map_err(|source| {
+            JobError::from(PipelineError::Io {
+                file: dir.display().to_string(),
+                source,
+            })
+        })?;
+        Ok(dir)
+    }
+
+    /// Estimates a new set from `operator`; writes `calibrate/calibration.json`.
+    fn calibrate(
+        &self,
+        method: Method,
+        estimate: &[Unknown],
+        operator: &SensorConfig,
+        [from, to]: [f64; 2],
+        artifacts: &mut Artifacts,
+    ) -> Result<(CalibrationFile, Value), JobError> {
+        if method == Method::Targets && self.inputs.targets.is_none() {
+            return Err(JobError::Input(
+                "no calibration targets (targets.geojson): the targets method needs them".into(),
+            ));
+        }
+        let req = CalibrateRequest {
+            sensor: operator.clone(),
+            trajectory_path: self.trajectory()?,
+            targets_path: self.inputs.targets.clone(),
+            method,
+            unknowns: estimate.to_vec(),
+            scans: self.inputs.scans.clone(),
+            max_measurements: DEFAULT_MAX_MEASUREMENTS,
+        };
+        let middle = from + CALIBRATE_READ_SHARE * (to - from);
+        let mut reading = Meter::new(self.control, "calibrating", [from, middle]);
+        let mut iterating = Meter::new(self.control, "calibrating", [middle, to]);
+        reading.at(0.0);
+        let mut iterations = 0u32;
+        let outcome = run_calibrate(&req, &mut reading, &mut |_| {
+            iterations += 1;
+            iterating.at(1.0 - 0.5f64.powf(f64::from(iterations) / ITERATION_HALF_LIFE));
+        })?;
+        let set = complete_set(outcome.file.clone(), operator);
+        let path = self.stage_dir("calibrate")?.join("calibration.json");
+        write_calibration(&path, &set)?;
+        artifacts.add(&path, "calibration");
+        iterating.at(1.0);
+        let summary = calibration_summary(&set, &outcome);
+        Ok((set, summary))
+    }
+
+    /// Georeferences every strip with `calibration` on `sensor`; writes `georeference/`.
+    #[allow(clippy::too_many_arguments)]
+    fn georeference(
+        &self,
+        sensor: &SensorConfig,
+        calibration: &CalibrationFile,
+        calibration_label: &str,
+        crs: CrsSpec,
+        format: OutputFormat,
+        range: [f64; 2],
+        artifacts: &mut Artifacts,
+    ) -> Result<Value, JobError> {
+        let dir = self.stage_dir("georeference")?;
+        let req = GeorefRequest {
+            sensor: sensor.clone(),
+            calibration: Some(calibration.clone()),
+            trajectory_path: self.trajectory()?,
+            crs,
+            format,
+            flavor: LasFlavor::Las14Format6,
+            out_dir: dir.clone(),
+            scans: self.inputs.scans.clone(),
+            chunk_pulses: DEFAULT_CHUNK_PULSES,
+        };
+        let mut meter = Meter::new(self.control, "georeferencing", range);
+        meter.at(0.0);
+        let mut report = run_georef(&req, &mut meter)?;
+        for (strip, name) in report.strips.iter_mut().zip(&self.inputs.scan_names) {
+            strip.output = artifacts.add(Path::new(&strip.output), "point_cloud");
+            strip.input = name.clone();
+        }
+        report.trajectory.file = self.labels.text(&report.trajectory.file);
+        report.calibration_source = calibration_label.to_string();
+        let json_path = dir.join("georef.json");
+        write_json(&json_path, &report)?;
+        artifacts.add(&json_path, "summary");
+        meter.at(1.0);
+        Ok(georeference_summary(&report, &self.inputs.scan_names))
+    }
+
+    /// The report of `after` (or of `before` alone) on `before`; writes `report/`.
+    fn report(
+        &self,
+        before: &SensorConfig,
+        after: Option<(&CalibrationFile, &str)>,
+        tpu: bool,
+        crs: CrsSpec,
+        range: [f64; 2],
+        artifacts: &mut Artifacts,
+    ) -> Result<Value, JobError> {
+        let dir = self.stage_dir("report")?;
+        let inputs = self.inputs;
+        let req = ReportRequest {
+            sensor: before.clone(),
+            // names only: the report shows them, nothing reads them
+            sensor_path: PathBuf::from("sensor.json"),
+            calibration: after.map(|(c, label)| (c.clone(), PathBuf::from(label))),
+            trajectory_path: self.trajectory()?,
+            smrmsg_path: inputs.trajectory_accuracy.clone(),
+            checkpoints_path: inputs.checkpoints.clone(),
+            targets_path: inputs.targets.clone(),
+            base_path: inputs.gnss_base.clone(),
+            tpu_las: tpu,
+            crs,
+            out_dir: dir.clone(),
+            scans: inputs.scans.clone(),
+            chunk_pulses: DEFAULT_CHUNK_PULSES,
+            options: ReportOptions::default(),
+        };
+        let mut meter = Meter::new(self.control, "reporting", range);
+        meter.at(0.0);
+        let mut report = run_report(&req, &mut meter)?;
+
+        let json_path = dir.join("report.json");
+        let html_path = dir.join("report.html");
+        artifacts.add(&json_path, "report");
+        artifacts.add(&html_path, "report");
+        let mut pngs = HashMap::new();
+        for plot in &report.plots {
+            let path = dir.join(&plot.file);
+            let bytes = std::fs::read(&path).map_err(|source| PipelineError::Io {
+                file: path.display().to_string(),
+                source,
+            })?;
+            pngs.insert(plot.file.clone(), bytes);
+            artifacts.add(&path, "plot");
+        }
+        let tpu_names: Vec<String> = report
+            .tpu
+            .las_files
+            .iter()
+            .map(|f| artifacts.add(Path::new(f), "point_cloud"))
+            .collect();
+        self.relabel_report(&mut report, tpu_names);
+        write_json(&json_path, &report)?;
+        write_atomically(&html_path, render_html(&report, &pngs).as_bytes())?;
+        meter.at(1.0);
+        Ok(report_summary(&report))
+    }
+
+    /// The report's file paths as upload names, roles and artifact names.
+    fn relabel_report(&self, r: &mut Report, tpu_names: Vec<String>) {
+        let text = |s: &str| self.labels.text(s);
+        let inputs = &mut r.inputs;
+        inputs.trajectory = text(&inputs.trajectory);
+        for file in [
+            &mut inputs.smrmsg,
+            &mut inputs.checkpoints,
+            &mut inputs.targets,
+            &mut inputs.base,
+        ]
+        .into_iter()
+        .flatten()
+        {
+            *file = text(file);
+        }
+        inputs.scans = self.inputs.scan_names.clone();
+        for (row, name) in r.flight.strips.iter_mut().zip(&self.inputs.scan_names) {
+            row.file = name.clone();
+        }
+        r.flight.trajectory.file = text(&r.flight.trajectory.file);
+        r.tpu.las_files = tpu_names;
+        if let Some(b) = r.base.as_mut() {
+            b.file = text(&b.file);
+        }
+        for w in r.warnings.iter_mut() {
+            *w = text(w);
+        }
+    }
+}
+
+/// The params object of one job.
+struct Params<'a> {
+    fields: &'a Map<String, Value>,
+}
+
+impl Params<'_> {
+    /// Refuses keys a job type does not know.
+    fn only(&self, job_type: &str, known: &[&str]) -> Result<(), JobError> {
+        match self.fields.keys().find(|k| !known.contains(&k.as_str())) {
+            Some(k) => Err(params_error(
+                k,
+                format!(
+                    "is not a parameter of a {job_type} job (known: {})",
+                    known.join(", ")
+                ),
+            )),
+            None => Ok(()),
+        }
+    }
+
+    /// The value of `field`, `None` when absent or null.
+    fn get(&self, field: &str) -> Option<&Value> {
+        self.fields.get(field).filter(|v| !v.is_null())
+    }
+
+    /// One of `choices` (exact, lower case).
+    fn choice<'c>(&self, field: &str, choices: &[&'c str]) -> Result<Option<&'c str>, JobError> {
+        let Some(v) = self.get(field) else {
+            return Ok(None);
+        };
+        let Some(s) = v.as_str() else {
+            return Err(params_error(
+                field,
+                format!(
+                    "expected a string ({}), found {}",
+                    choices.join(" or "),
+                    json_kind(v)
+                ),
+            ));
+        };
+        match choices.iter().find(|c| **c == s) {
+            Some(c) => Ok(Some(c)),
+            None => Err(params_error(
+                field,
+                format!("{s:?} is not one of {}", choices.join(", ")),
+            )),
+        }
+    }
+
+    fn format(&self) -> Result<OutputFormat, JobError> {
+        Ok(match self.choice("format", &["las", "laz"])? {
+            Some("laz") => OutputFormat::Laz,
+            _ => OutputFormat::Las,
+        })
+    }
+
+    fn method(&self) -> Result<Method, JobError> {
+        Ok(match self.choice("method", &["planes", "targets"])? {
+            Some("targets") => Method::Targets,
+            _ => Method::Planes,
+        })
+    }
+
+    fn flag(&self, field: &str) -> Result<bool, JobError> {
+        match self.get(field) {
+            None => Ok(false),
+            Some(Value::Bool(b)) => Ok(*b),
+            Some(v) => Err(params_error(
+                field,
+                format!("expected true or false, found {}", json_kind(v)),
+            )),
+        }
+    }
+
+    /// A list of terms or a comma-separated string; the boresight always, first.
+    fn estimate(&self, method: Method) -> Result<Vec<Unknown>, JobError> {
+        let list = match self.get("estimate") {
+            None => return Ok(Unknown::BORESIGHT.to_vec()),
+            Some(Value::String(s)) => s.clone(),
+            Some(Value::Array(items)) => {
+                let mut terms = Vec::with_capacity(items.len());
+                for (k, item) in items.iter().enumerate() {
+                    match item.as_str() {
+                        Some(s) => terms.push(s),
+                        None => {
+                            return Err(params_error(
+                                &format!("estimate[{k}]"),
+                                format!("expected a string, found {}", json_kind(item)),
+                            ));
+                        }
+                    }
+                }
+                terms.join(",")
+            }
+            Some(v) => {
+                return Err(params_error(
+                    "estimate",
+                    format!("expected a list of terms, found {}", json_kind(v)),
+                ));
+            }
+        };
+        let unknowns = Unknown::parse_list(&list).map_err(|e| match e {
+            CalibError::BadOption { message, .. } => params_error("estimate", message),
+            other => params_error("estimate", other.to_string()),
+        })?;
+        if method == Method::Targets && unknowns.len() > Unknown::BORESIGHT.len() {
+            return Err(params_error(
+                "estimate",
+                "the targets method estimates the boresight only; the planes method estimates \
+                 more terms",
+            ));
+        }
+        Ok(unknowns)
+    }
+
+    /// `"auto"`, `"EPSG:n"`, `"n"` or `n`, of a CRS lidarmill can project to.
+    fn crs(&self) -> Result<Option<CrsSpec>, JobError> {
+        let spec = match self.get("crs") {
+            None => return Ok(None),
+            Some(Value::String(s)) => parse_crs(s),
+            Some(Value::Number(n)) => match n.as_u64().and_then(|c| u16::try_from(c).ok()) {
+                Some(code) => Ok(CrsSpec::Epsg(EpsgCode(code))),
+                None => Err(CrsError::Syntax(n.to_string())),
+            },
+            Some(v) => {
+                return Err(params_error(
+                    "crs",
+                    format!("expected \"auto\" or an EPSG code, found {}", json_kind(v)),
+                ));
+            }
+        };
+        let spec = spec.map_err(|e| params_error("crs", e.to_string()))?;
+        if let CrsSpec::Epsg(code) = spec {
+            Crs::from_epsg(code).map_err(|e| params_error("crs", e.to_string()))?;
+        }
+        Ok(Some(spec))
+    }
+}
+
+fn params_error(field: &str, why: impl std::fmt::Display) -> JobError {
+    JobError::Params(format!("{field}: {why}"))
+}
+
+fn json_kind(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "a list",
+        Value::Object(_) => "an object",
+    }
+}
+
+/// A CRS as the flight or the params give it: `auto`, `EPSG:n` or a bare code.
+fn parse_crs(text: &str) -> Result<CrsSpec, CrsError> {
+    let t = text.trim();
+    if !t.is_empty() && t.bytes().all(|b| b.is_ascii_digit()) {
+        return format!("EPSG:{t}").parse();
+    }
+    t.parse()
+}
+
+/// Progress of one stage, as a part of the whole job.
+struct Meter<'a> {
+    control: &'a dyn JobControl,
+    stage: &'static str,
+    range: [f64; 2],
+    total: u64,
+    reached: f64,
+}
+
+impl<'a> Meter<'a> {
+    fn new(control: &'a dyn JobControl, stage: &'static str, range: [f64; 2]) -> Self {
+        Meter {
+            control,
+            stage,
+            range,
+            total: 1,
+            reached: range[0],
+        }
+    }
+
+    /// Reports `fraction` of this stage done (clamped, never going back).
+    fn at(&mut self, fraction: f64) {
+        let [from, to] = self.range;
+        let fraction = if fraction.is_finite() {
+            fraction.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        self.reached = self.reached.max(from + (to - from) * fraction);
+        self.control.progress(self.stage, self.reached);
+    }
+}
+
+impl Progress for Meter<'_> {
+    fn set_total(&mut self, total: u64) {
+        self.total = total.max(1);
+    }
+    fn advance(&mut self, done: u64) {
+        // totals estimated from file sizes may be exceeded: `at` clamps
+        self.at(done as f64 / self.total as f64);
+    }
+    fn cancelled(&self) -> bool {
+        self.control.cancelled()
+    }
+}
+
+/// The artifacts of a job, with unique names.
+#[derive(Default)]
+struct Artifacts {
+    files: Vec<ArtifactFile>,
+    taken: HashSet<String>,
+}
+
+impl Artifacts {
+    /// Adds the file at `path`; returns its name: the file's name, or `<stem>_<k>.<ext>` when
+    /// an earlier artifact has it.
+    fn add(&mut self, path: &Path, kind: &str) -> String {
+        let file_name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| kind.to_string());
+        let (stem, ext) = match file_name.rsplit_once('.') {
+            Some((s, e)) if !s.is_empty() => (s.to_string(), format!(".{e}")),
+            _ => (file_name.clone(), String::new()),
+        };
+        let mut name = file_name;
+        let mut k = 2;
+        while !self.taken.insert(name.clone()) {
+            name = format!("{stem}_{k}{ext}");
+            k += 1;
+        }
+        self.files.push(ArtifactFile {
+            name: name.clone(),
+            kind: kind.to_string(),
+            content_type: content_type(&name).to_string(),
+            path: path.to_path_buf(),
+        });
+        name
+    }
+}
+
+/// The media type of an artifact, from its extension.
+fn content_type(name: &str) -> &'static str {
+    let ext = name
+        .rsplit_once('.')
+        .map(|(_, e)| e.to_ascii_lowercase())
+        .unwrap_or_default();
+    match ext.as_str() {
+        "las" => "application/vnd.las",
+        "laz" => "application/vnd.laszip",
+        "json" => "application/json",
+        "html" => "text/html",
+        "png" => "image/png",
+        _ => "application/octet-stream",
+    }
+}
+
+/// Paths of the inputs and of the work folder, and what messages and files call them instead.
+struct Labels {
+    /// (path as displayed, label), longest path first.
+    pairs: Vec<(String, String)>,
+}
+
+impl Labels {
+    fn new(inputs: &JobInputs, work_dir: &Path) -> Labels {
+        let mut pairs: Vec<(String, String)> = inputs
+            .scans
+            .iter()
+            .zip(&inputs.scan_names)
+            .map(|(p, n)| (p.display().to_string(), n.clone()))
+            .collect();
+        for (path, label) in [
+            (&inputs.trajectory, "trajectory (SBET)"),
+            (&inputs.trajectory_accuracy, "trajectory accuracy (SMRMSG)"),
+            (&inputs.gnss_base, "GNSS base (RINEX)"),
+            (&inputs.checkpoints, "check points"),
+            (&inputs.targets, "targets"),
+        ] {
+            if let Some(p) = path {
+                pairs.push((p.display().to_string(), label.to_string()));
+            }
+        }
+        // outputs relative to the work folder
+        pairs.push((
+            format!("{}{}", work_dir.display(), std::path::MAIN_SEPARATOR),
+            String::new(),
+        ));
+        pairs.retain(|(path, _)| !path.is_empty() && path != std::path::MAIN_SEPARATOR_STR);
+        pairs.sort_by_key(|(path, _)| std::cmp::Reverse(path.len()));
+        Labels { pairs }
+    }
+
+    fn text(&self, s: &str) -> String {
+        let mut out = s.to_string();
+        for (path, label) in &self.pairs {
+            if out.contains(path.as_str()) {
+                out = out.replace(path.as_str(), label);
+            }
+        }
+        out
+    }
+}
+
+/// `set` with every scan and time term written, so that applying it to the sensor's
+/// configuration gives exactly the values it was estimated with, whatever the configuration
+/// holds.
+fn complete_set(mut set: CalibrationFile, operator: &SensorConfig) -> CalibrationFile {
+    set.lever_arm_m.get_or_insert(operator.lever_arm_m);
+    set.range_offset_m.get_or_insert(operator.range_offset_m);
+    set.scan_angle_scale
+        .get_or_insert(operator.scan_angle_scale);
+    set.scan_angle_offset_deg
+        .get_or_insert(operator.scan_angle_offset_deg);
+    set.time_offset_s.get_or_insert(operator.time_offset_s);
+    set
+}
+
+fn write_json(path: &Path, value: &impl Serialize) -> Result<(), JobError> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| JobError::Failed(format!("{}: {e}", path.display())))?;
+    Ok(write_atomically(path, text.as_bytes())?)
+}
+
+fn georeference_summary(r: &GeorefReport, scan_names: &[String]) -> Value {
+    let strips: Vec<Value> = r
+        .strips
+        .iter()
+        .zip(scan_names)
+        .map(|(s, name)| {
+            json!({
+                "name": name,
+                "strip": s.strip,
+                "output": s.output,
+                "pulses_read": s.pulses_read,
+                "points_written": s.points_written,
+                "skipped": s.pulses_skipped,
+                "skipped_total": s.pulses_skipped.total(),
+            })
+        })
+        .collect();
+    json!({
+        "crs": r.crs,
+        "crs_name": r.crs_name,
+        "format": r.format,
+        "calibration_source": r.calibration_source,
+        "pulses_read": r.pulses_read,
+        "points_written": r.points_written,
+        "seconds": r.seconds,
+        "strips": strips,
+    })
+}
+
+fn calibration_summary(set: &CalibrationFile, outcome: &CalibrateOutcome) -> Value {
+    let compact = CalibrationFile {
+        correlation: None,
+        extra: Map::new(),
+        ..set.clone()
+    };
+    let mut out = match serde_json::to_value(&compact) {
+        Ok(Value::Object(m)) => m,
+        _ => Map::new(),
+    };
+    let r = &outcome.result;
+    out.insert(
+        "estimated".into(),
+        json!(r.unknowns.iter().map(|u| u.name()).collect::<Vec<_>>()),
+    );
+    let sigmas: Map<String, Value> = r
+        .unknowns
+        .iter()
+        .zip(&r.sigmas)
+        .map(|(u, s)| (u.name().to_string(), json!(s * u.report_factor())))
+        .collect();
+    out.insert("sigmas".into(), Value::Object(sigmas));
+    out.insert("patches".into(), json!(r.patches));
+    out.insert("measurements".into(), json!(outcome.measurements));
+    out.insert("warnings".into(), json!(r.warnings));
+    out.insert("seconds".into(), json!(outcome.total_s));
+    Value::Object(out)
+}
+
+fn verdicts(v: &[LimitVerdict]) -> Value {
+    json!(
+        v.iter()
+            .map(|v| json!({
+                "quality_level": v.quality_level,
+                "limit_m": v.limit_m,
+                "passes": v.passes,
+            }))
+            .collect::<Vec<_>>()
+    )
+}
+
+fn report_summary(r: &Report) -> Value {
+    let a = &r.accuracy;
+    let checkpoints = a.checkpoints.as_ref().map(|c| {
+        json!({
+            "check_points": c.check_points,
+            "used": c.used,
+            "rmse_z_m": c.rmse_z_m,
+            "rmse_z_before_m": r
+                .before
+                .as_ref()
+                .and_then(|b| b.checkpoints.as_ref())
+                .map(|b| b.rmse_z_m),
+            "nva_95_m": c.nva_95_m,
+            "usgs_lbs_nva": verdicts(&c.usgs_lbs_nva),
+            "asprs_2023_accuracy_class_cm": c.asprs_2023.accuracy_class_cm,
+            "enough_check_points": c.asprs_2023.enough_check_points,
+        })
+    });
+    let base = r.base.as_ref().map(|b| {
+        json!({
+            "marker": b.header.marker_name,
+            "epochs": b.epochs,
+            "epochs_expected": b.epochs_expected,
+            "epochs_missing": b.epochs_missing,
+            "satellites_min": b.satellites_min,
+            "covered": b.coverage.as_ref().map(|c| c.covered),
+            "baseline_max_m": b.baseline.as_ref().map(|x| x.max_m),
+            "baseline_within_limit": b.baseline.as_ref().map(|x| x.within_limit),
+            "warnings": b.warnings,
+        })
+    });
+    let t = &r.tpu;
+    json!({
+        "crs": r.crs,
+        "strips": r.flight.strips.len(),
+        "pulses": r.flight.pulses,
+        "points": r.flight.points,
+        "calibration_source": a.source,
+        "interswath_rmsdz_m": {
+            "before": r.before.as_ref().map(|b| b.interswath.overall.rms_m),
+            "after": a.interswath.overall.rms_m,
+        },
+        "interswath_cells": a.interswath.overall.count,
+        "usgs_lbs_interswath": verdicts(&a.interswath.usgs_lbs),
+        "checkpoints": checkpoints,
+        "tpu": {
+            "points": t.points,
+            "rms_horizontal_m": t.rms_horizontal_m,
+            "rms_vertical_m": t.rms_vertical_m,
+            "max_horizontal_m": t.max_horizontal_m,
+            "max_vertical_m": t.max_vertical_m,
+        },
+        "base": base,
+        "comparison": r.calibration.as_ref().map_or(&[][..], |c| c.comparison.as_slice()),
+        "warnings": r.warnings,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formats::sensor::{BoresightDeg, ErrorBudget, ScanPattern, ScannerConfig};
+    use std::sync::Mutex;
+
+    fn spec(job_type: &str, params: Value) -> Result<JobSpec, JobError> {
+        JobSpec::from_type_and_params(job_type, &params)
+    }
+
+    /// The message of a params error, or a panic.
+    fn params_message(r: Result<JobSpec, JobError>) -> String {
+        match r {
+            Err(JobError::Params(m)) => m,
+            other => panic!("not a params error: {other:?}"),
+        }
+    }
+
+    fn sensor() -> SensorConfig {
+        SensorConfig {
+            name: "test sensor".into(),
+            lever_arm_m: [0.1, -0.05, 0.2],
+            boresight_deg: BoresightDeg {
+                roll: 0.5,
+                pitch: -0.3,
+                heading: 0.8,
+            },
+            range_offset_m: 0.05,
+            scan_angle_scale: 1.002,
+            scan_angle_offset_deg: 0.01,
+            time_offset_s: 1e-4,
+            scanner: ScannerConfig {
+                pattern: ScanPattern::Line,
+                fov_deg: 60.0,
+                pulse_rate_hz: 5000.0,
+                scan_rate_hz: 24.0,
+            },
+            error_budget: ErrorBudget::default(),
+        }
+    }
+
+    fn calibration_set() -> CalibrationFile {
+        CalibrationFile::from_json_str(
+            "set",
+            r#"{"method": "planes", "boresight_deg": {"roll": 0.4, "pitch": -0.2, "heading": 0.7}}"#,
+        )
+        .unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// Inputs whose files do not exist: enough for everything checked before reading.
+    fn inputs() -> JobInputs {
+        JobInputs {
+            scans: vec![
+                PathBuf::from("/store/f1/a81c"),
+                PathBuf::from("/store/f1/a81c7"),
+            ],
+            scan_names: vec!["north.lmr".into(), "south.lmr".into()],
+            trajectory: Some(PathBuf::from("/store/f1/0e2d")),
+            trajectory_accuracy: None,
+            gnss_base: None,
+            checkpoints: None,
+            targets: None,
+            sensor: sensor(),
+            calibration: calibration_set(),
+            calibration_version: 4,
+            flight_crs: "auto".into(),
+        }
+    }
+
+    /// Never cancels; records the progress calls.
+    #[derive(Default)]
+    struct Recorder {
+        calls: Mutex<Vec<(String, f64)>>,
+        cancel: bool,
+    }
+
+    impl JobControl for Recorder {
+        fn progress(&self, stage: &str, fraction: f64) {
+            if let Ok(mut c) = self.calls.lock() {
+                c.push((stage.to_string(), fraction));
+            }
+        }
+        fn cancelled(&self) -> bool {
+            self.cancel
+        }
+    }
+
+    fn temp_work(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("lidarmill-kinds-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn empty_params_give_the_defaults_of_every_kind() {
+        assert_eq!(
+            spec("georeference", Value::Null),
+            Ok(JobSpec::Georeference {
+                crs: None,
+                format: OutputFormat::Las
+            })
+        );
+        assert_eq!(
+            spec("calibrate", json!({})),
+            Ok(JobSpec::Calibrate {
+                method: Method::Planes,
+                estimate: Unknown::BORESIGHT.to_vec()
+            })
+        );
+        assert_eq!(
+            spec("report", json!({})),
+            Ok(JobSpec::Report { tpu: false })
+        );
+        assert_eq!(
+            spec("process", json!({"format": null})),
+            Ok(JobSpec::Process {
+                method: Method::Planes,
+                estimate: Unknown::BORESIGHT.to_vec(),
+                format: OutputFormat::Las,
+                tpu: false
+            })
+        );
+    }
+
+    #[test]
+    fn every_type_name_parses_back_to_its_kind() {
+        for t in JOB_TYPES {
+            let s = spec(t, Value::Null).unwrap_or_else(|e| panic!("{t}: {e}"));
+            assert_eq!(s.type_name(), t);
+        }
+    }
+
+    #[test]
+    fn a_tiff_format_is_a_params_error_naming_format() {
+        let m = params_message(spec("georeference", json!({"format": "tiff"})));
+        assert_eq!(m, "format: \"tiff\" is not one of las, laz");
+        let m = params_message(spec("process", json!({"format": 3})));
+        assert_eq!(m, "format: expected a string (las or laz), found a number");
+    }
+
+    #[test]
+    fn an_unknown_estimate_term_is_a_params_error_naming_estimate() {
+        let m = params_message(spec("calibrate", json!({"estimate": ["lever_arm", "rol"]})));
+        assert!(
+            m.starts_with("estimate: unknown term \"rol\"; known: boresight"),
+            "{m}"
+        );
+        let m = params_message(spec("calibrate", json!({"estimate": ["lever_arm", 2]})));
+        assert_eq!(m, "estimate[1]: expected a string, found a number");
+    }
+
+    #[test]
+    fn an_unknown_job_type_is_a_params_error_naming_type() {
+        let m = params_message(spec("classify", json!({})));
+        assert_eq!(
+            m,
+            "type: unknown job type \"classify\"; known: georeference, calibrate, report, process"
+        );
+    }
+
+    #[test]
+    fn a_misspelt_parameter_is_refused_by_its_name() {
+        let m = params_message(spec("report", json!({"tpus": true})));
+        assert_eq!(m, "tpus: is not a parameter of a report job (known: tpu)");
+        let m = params_message(spec("georeference", json!({"method": "planes"})));
+        assert!(
+            m.starts_with("method: is not a parameter of a georeference job"),
+            "{m}"
+        );
+        let m = params_message(spec("report", json!([true])));
+        assert_eq!(m, "params: expected a JSON object, found a list");
+    }
+
+    #[test]
+    fn estimate_takes_a_list_or_a_comma_separated_string_with_the_boresight_first() {
+        let expected = vec![
+            Unknown::BoresightRoll,
+            Unknown::BoresightPitch,
+            Unknown::BoresightHeading,
+            Unknown::LeverArmX,
+            Unknown::LeverArmY,
+            Unknown::RangeOffset,
+        ];
+        for estimate in [
+            json!(["lever_arm_xy", "range_offset"]),
+            json!("lever_arm_xy, range_offset"),
+            json!(["range_offset", "boresight", "lever_arm_xy"]),
+        ] {
+            let Ok(JobSpec::Calibrate { estimate: got, .. }) =
+                spec("calibrate", json!({ "estimate": estimate }))
+            else {
+                panic!("{estimate}");
+            };
+            let mut sorted = got.clone();
+            sorted[3..].sort_by_key(|u| u.name());
+            assert_eq!(&got[..3], &Unknown::BORESIGHT);
+            assert_eq!(sorted, expected, "{estimate}");
+        }
+    }
+
+    #[test]
+    fn the_targets_method_estimates_the_boresight_only() {
+        let m = params_message(spec(
+            "process",
+            json!({"method": "targets", "estimate": ["lever_arm"]}),
+        ));
+        assert!(m.starts_with("estimate: the targets method"), "{m}");
+        assert!(
+            spec(
+                "calibrate",
+                json!({"method": "targets", "estimate": ["boresight"]})
+            )
+            .is_ok()
+        );
+        let m = params_message(spec("calibrate", json!({"method": "rigorous"})));
+        assert_eq!(m, "method: \"rigorous\" is not one of planes, targets");
+    }
+
+    #[test]
+    fn crs_takes_auto_an_epsg_string_or_a_bare_code_of_a_known_crs() {
+        let crs_of = |v: Value| match spec("georeference", json!({ "crs": v })) {
+            Ok(JobSpec::Georeference { crs, .. }) => Ok(crs),
+            Err(e) => Err(e),
+            Ok(other) => panic!("{other:?}"),
+        };
+        let utm_50n = Some(CrsSpec::Epsg(EpsgCode(32650)));
+        assert_eq!(crs_of(json!("auto")), Ok(Some(CrsSpec::Auto)));
+        assert_eq!(crs_of(json!("EPSG:32650")), Ok(utm_50n));
+        assert_eq!(crs_of(json!("32650")), Ok(utm_50n));
+        assert_eq!(crs_of(json!(32650)), Ok(utm_50n));
+        assert_eq!(crs_of(Value::Null), Ok(None));
+        let m = params_message(crs_of(json!("EPSG:4326")).map(|_| JobSpec::Report { tpu: false }));
+        assert!(m.starts_with("crs: EPSG:4326"), "{m}");
+        let m = params_message(crs_of(json!("utm")).map(|_| JobSpec::Report { tpu: false }));
+        assert!(m.starts_with("crs: CRS \"utm\""), "{m}");
+        let m = params_message(crs_of(json!(-5)).map(|_| JobSpec::Report { tpu: false }));
+        assert!(m.starts_with("crs: "), "{m}");
+    }
+
+    #[test]
+    fn a_tpu_flag_must_be_a_boolean() {
+        assert_eq!(
+            spec("report", json!({"tpu": true})),
+            Ok(JobSpec::Report { tpu: true })
+        );
+        let m = params_message(spec("report", json!({"tpu": "yes"})));
+        assert_eq!(m, "tpu: expected true or false, found a string");
+    }
+
+    #[test]
+    fn io_errors_are_retryable_and_bad_data_is_not() {
+        let io = || std::io::Error::other("disk gone");
+        let failed = [
+            PipelineError::Io {
+                file: "a".into(),
+                source: io(),
+            },
+            PipelineError::Format(FormatError::Io {
+                file: "a".into(),
+                source: io(),
+            }),
+            PipelineError::Las(LasError::Io {
+                file: "a".into(),
+                source: io(),
+            }),
+            PipelineError::Las(LasError::Las {
+                file: "a".into(),
+                source: las::Error::Io(io()),
+            }),
+        ];
+        for e in failed {
+            let j = JobError::from(e);
+            assert!(matches!(j, JobError::Failed(_)) && j.retryable(), "{j:?}");
+            assert_eq!(j.to_string(), "a: disk gone");
+        }
+        let input = [
+            PipelineError::Input {
+                file: "a".into(),
+                message: "no records".into(),
+            },
+            PipelineError::Calib(CalibError::NoData("none".into())),
+            PipelineError::Crs {
+                file: "a".into(),
+                source: CrsError::Unknown(1),
+            },
+            PipelineError::Las(LasError::OutOfRange {
+                file: "a".into(),
+                easting_m: 0.0,
+                northing_m: 0.0,
+                h_m: 0.0,
+            }),
+        ];
+        for e in input {
+            let j = JobError::from(e);
+            assert!(matches!(j, JobError::Input(_)) && !j.retryable(), "{j:?}");
+        }
+        assert_eq!(
+            JobError::from(PipelineError::Cancelled),
+            JobError::Cancelled
+        );
+        assert_eq!(
+            JobError::from(PipelineError::Calib(CalibError::Stopped { iterations: 3 })),
+            JobError::Cancelled
+        );
+        assert!(!JobError::Params("x: y".into()).retryable());
+    }
+
+    #[test]
+    fn no_scans_is_an_input_error_that_says_so() {
+        let mut i = inputs();
+        i.scans.clear();
+        i.scan_names.clear();
+        let e = run_job(
+            &JobSpec::Report { tpu: false },
+            &i,
+            &temp_work("no-scans"),
+            &Recorder::default(),
+        );
+        assert_eq!(
+            e.err(),
+            Some(JobError::Input(
+                "no scan files: a report job needs the flight's strips".into()
+            ))
+        );
+    }
+
+    #[test]
+    fn a_missing_trajectory_is_an_input_error_naming_it() {
+        let mut i = inputs();
+        i.trajectory = None;
+        for spec in [
+            JobSpec::Georeference {
+                crs: None,
+                format: OutputFormat::Laz,
+            },
+            JobSpec::Process {
+                method: Method::Planes,
+                estimate: Unknown::BORESIGHT.to_vec(),
+                format: OutputFormat::Las,
+                tpu: false,
+            },
+        ] {
+            let work = temp_work("no-trajectory");
+            let e = run_job(&spec, &i, &work, &Recorder::default());
+            let message = format!(
+                "no trajectory (SBET): a {} job needs the flight's trajectory",
+                spec.type_name()
+            );
+            assert_eq!(e.err(), Some(JobError::Input(message)));
+            assert!(
+                !work.exists(),
+                "nothing is written before the inputs are checked"
+            );
+        }
+    }
+
+    #[test]
+    fn the_targets_method_without_targets_is_an_input_error_naming_them() {
+        let spec = JobSpec::Calibrate {
+            method: Method::Targets,
+            estimate: Unknown::BORESIGHT.to_vec(),
+        };
+        let e = run_job(
+            &spec,
+            &inputs(),
+            &temp_work("no-targets"),
+            &Recorder::default(),
+        );
+        let Some(JobError::Input(m)) = e.err() else {
+            panic!("not an input error");
+        };
+        assert!(
+            m.starts_with("no calibration targets (targets.geojson)"),
+            "{m}"
+        );
+    }
+
+    #[test]
+    fn a_job_cancelled_before_it_starts_does_nothing() {
+        let work = temp_work("cancelled-first");
+        let control = Recorder {
+            cancel: true,
+            ..Recorder::default()
+        };
+        let e = run_job(&JobSpec::Report { tpu: true }, &inputs(), &work, &control);
+        assert_eq!(e.err(), Some(JobError::Cancelled));
+        assert!(!work.exists());
+        assert!(control.calls.lock().map(|c| c.is_empty()).unwrap_or(false));
+    }
+
+    #[test]
+    fn messages_name_inputs_by_upload_name_and_outputs_relative_to_the_work_folder() {
+        let i = inputs();
+        let labels = Labels::new(&i, Path::new("/work/job-7"));
+        // the longer of two paths sharing a prefix is replaced whole
+        assert_eq!(
+            labels.text("/store/f1/a81c7: record 3: time goes back; /store/f1/a81c: fine"),
+            "south.lmr: record 3: time goes back; north.lmr: fine"
+        );
+        assert_eq!(
+            labels.text("/store/f1/0e2d: no records; /work/job-7/georeference/1.las: full"),
+            "trajectory (SBET): no records; georeference/1.las: full"
+        );
+        let e = JobError::Input("/store/f1/a81c: bad magic".into()).map_message(|m| labels.text(m));
+        assert_eq!(e, JobError::Input("north.lmr: bad magic".into()));
+    }
+
+    #[test]
+    fn progress_is_mapped_into_the_stage_and_never_goes_back() {
+        let control = Recorder::default();
+        let mut meter = Meter::new(&control, "georeferencing", [0.35, 0.7]);
+        meter.set_total(200);
+        for done in [0, 100, 50, 200, 260] {
+            meter.advance(done);
+        }
+        meter.at(f64::NAN);
+        let calls = control.calls.lock().map(|c| c.clone()).unwrap_or_default();
+        let fractions: Vec<f64> = calls.iter().map(|c| c.1).collect();
+        let expected = [0.35, 0.525, 0.525, 0.7, 0.7, 0.7];
+        assert_eq!(fractions.len(), expected.len());
+        for (f, e) in fractions.iter().zip(expected) {
+            assert!((f - e).abs() < 1e-12, "{fractions:?}");
+        }
+        assert!(calls.iter().all(|c| c.0 == "georeferencing"));
+        assert!(!meter.cancelled());
+    }
+
+    #[test]
+    fn artifact_names_stay_unique_and_carry_their_content_type() {
+        let mut a = Artifacts::default();
+        assert_eq!(
+            a.add(Path::new("/w/georeference/1.las"), "point_cloud"),
+            "1.las"
+        );
+        assert_eq!(
+            a.add(Path::new("/w/report/1.las"), "point_cloud"),
+            "1_2.las"
+        );
+        assert_eq!(
+            a.add(Path::new("/w/report/1.las"), "point_cloud"),
+            "1_3.las"
+        );
+        assert_eq!(a.add(Path::new("/w/x/2.LAZ"), "point_cloud"), "2.LAZ");
+        assert_eq!(
+            a.add(Path::new("/w/report/report.html"), "report"),
+            "report.html"
+        );
+        let types: Vec<&str> = a.files.iter().map(|f| f.content_type.as_str()).collect();
+        assert_eq!(
+            types,
+            [
+                "application/vnd.las",
+                "application/vnd.las",
+                "application/vnd.las",
+                "application/vnd.laszip",
+                "text/html"
+            ]
+        );
+        assert_eq!(a.files[1].path, Path::new("/w/report/1.las"));
+        assert_eq!(content_type("separation_1_2.png"), "image/png");
+        assert_eq!(content_type("georef.json"), "application/json");
+    }
+
+    #[test]
+    fn a_completed_set_applied_to_the_sensor_gives_the_values_it_was_estimated_with() {
+        let raw = sensor();
+        // the operator's set overrides the scan terms; the estimate leaves them out
+        let mut operator = raw.clone();
+        operator.scan_angle_scale = 1.0;
+        operator.scan_angle_offset_deg = 0.0;
+        operator.time_offset_s = 0.0;
+        let estimate = calibration_set();
+        assert_ne!(estimate.apply_to(&raw).scan_angle_scale, 1.0);
+        let complete = complete_set(estimate.clone(), &operator);
+        let mut expected = operator.clone();
+        expected.boresight_deg = estimate.boresight_deg.clone();
+        assert_eq!(complete.apply_to(&raw), expected);
+        assert_eq!(complete.boresight_deg, estimate.boresight_deg);
+    }
+}
