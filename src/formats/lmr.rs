@@ -437,21 +437,21 @@ pub enum LmrForm {
     Csv,
 }
 
-enum Source {
-    Binary(BlockReader),
-    Csv(CsvLines),
+enum Source<'a> {
+    Binary(BlockReader<'a>),
+    Csv(CsvLines<'a>),
 }
 
 /// The lines of a CSV raw pulse file, one at a time into a reused buffer.
-struct CsvLines {
-    reader: Box<dyn BufRead + Send>,
+struct CsvLines<'a> {
+    reader: Box<dyn BufRead + Send + 'a>,
     /// Number of the line in `text` (1-based), 0 before the first.
     line: u64,
     text: String,
     has_flags: bool,
 }
 
-impl CsvLines {
+impl CsvLines<'_> {
     /// Reads the next line into `self.text`; false at the end.
     fn next(&mut self, file: &str) -> Result<bool, FormatError> {
         self.text.clear();
@@ -552,15 +552,15 @@ fn parse_csv_row(text: &str, has_flags: bool) -> Result<Pulse, (Option<&'static 
 /// }
 /// # Ok::<(), lidarmill::formats::FormatError>(())
 /// ```
-pub struct PulseReader {
+pub struct PulseReader<'a> {
     name: String,
     header: LmrHeader,
-    source: Source,
+    source: Source<'a>,
     checker: PulseChecker,
     pulses_read: u64,
 }
 
-impl PulseReader {
+impl<'a> PulseReader<'a> {
     /// Opens a file: binary when it starts with [`LMR_MAGIC`], CSV when it starts with text.
     pub fn open(path: &Path) -> Result<Self, FormatError> {
         let name = display_name(path);
@@ -570,11 +570,12 @@ impl PulseReader {
         Self::from_reader(&name, Box::new(reader), Some(size_bytes))
     }
 
-    /// Reads from any stream; `total_bytes` is its whole size when known (then a partial record
-    /// at the end is rejected before any pulse is read). `name` is used in messages.
+    /// Reads from any stream, owned or borrowed (`'a`, e.g. an upload read once); `total_bytes`
+    /// is its whole size when known (then a partial record at the end is rejected before any
+    /// pulse is read). `name` is used in messages.
     pub fn from_reader(
         name: &str,
-        mut r: Box<dyn BufRead + Send>,
+        mut r: Box<dyn BufRead + Send + 'a>,
         total_bytes: Option<u64>,
     ) -> Result<Self, FormatError> {
         let mut first = [0u8; 8];
@@ -610,13 +611,13 @@ impl PulseReader {
                 ),
             ));
         }
-        let r: Box<dyn BufRead + Send> = Box::new(Cursor::new(first.to_vec()).chain(r));
+        let r: Box<dyn BufRead + Send + 'a> = Box::new(Cursor::new(first.to_vec()).chain(r));
         Self::open_csv(name, r)
     }
 
     fn open_binary(
         name: &str,
-        mut r: Box<dyn BufRead + Send>,
+        mut r: Box<dyn BufRead + Send + 'a>,
         total_bytes: Option<u64>,
     ) -> Result<Self, FormatError> {
         let mut length = [0u8; 4];
@@ -706,7 +707,7 @@ impl PulseReader {
         })
     }
 
-    fn open_csv(name: &str, reader: Box<dyn BufRead + Send>) -> Result<Self, FormatError> {
+    fn open_csv(name: &str, reader: Box<dyn BufRead + Send + 'a>) -> Result<Self, FormatError> {
         let mut lines = CsvLines {
             reader,
             line: 0,
@@ -715,6 +716,7 @@ impl PulseReader {
         };
         let mut map = Map::new();
         let mut key_lines: Vec<(String, u64)> = Vec::new();
+        let mut header_bytes = 0u64;
         loop {
             if !lines.next(name)? {
                 return Err(invalid(
@@ -734,6 +736,18 @@ impl PulseReader {
                 lines.has_flags = check_csv_columns(name, lines.line, text)?;
                 break;
             };
+            // the binary header's bound, so that memory stays bounded whatever the input
+            header_bytes += text.len() as u64;
+            if header_bytes > u64::from(LMR_MAX_HEADER_BYTES) {
+                return Err(invalid(
+                    name,
+                    Place::line(lines.line),
+                    format!(
+                        "the #key=value lines pass the {LMR_MAX_HEADER_BYTES}-byte limit of a \
+                         header before the column line"
+                    ),
+                ));
+            }
             let Some((key, value)) = key_value.split_once('=') else {
                 return Err(invalid(
                     name,
@@ -1546,6 +1560,22 @@ time,range_m,scan_angle_rad,along_angle_rad,intensity,return_number,number_of_re
         let bad = HAND_MADE_CSV.replace("#gps_week=2200", "#strip=L2");
         assert!(csv_error_of(&bad).contains("line 3: #strip is given twice (first on line 1)"));
         assert!(csv_error_of("").starts_with("strip_1.lmr: line 1: the file ends before"));
+    }
+
+    #[test]
+    fn csv_key_lines_past_the_header_limit_are_refused_naming_the_line() {
+        let value = "x".repeat(60_000);
+        let mut text = String::new();
+        for i in 0..300 {
+            text.push_str(&format!("#note_{i}={value}\n"));
+        }
+        let e = csv_error_of(&text);
+        // 280 lines of 60,008 or 60,009 characters pass 16 MiB
+        assert_eq!(
+            e,
+            "strip_1.lmr: line 280: the #key=value lines pass the 16777216-byte limit of a header \
+             before the column line"
+        );
     }
 
     #[test]

@@ -8,6 +8,11 @@
 //! | [`sensor`] | sensor configuration (`sensor.json`) | JSON |
 //! | [`calibration`] | calibration result (`calibration.json`) | JSON |
 //! | [`rinex`] | GNSS observations of the base station (RINEX 2-4, CRINEX 1/3, gzip) | text, scanned as a stream |
+//! | [`targets`] | calibration targets (`targets.geojson`) | GeoJSON |
+//!
+//! [`validate`] checks an uploaded flight file by its kind (scan, SBET, SMRMSG, RINEX, check
+//! points, targets) in one pass over a stream, with the readers here, and summarises what it
+//! holds.
 //!
 //! Conventions shared by every format here:
 //!
@@ -36,6 +41,7 @@ pub mod sbet;
 pub mod sensor;
 pub mod smrmsg;
 pub mod targets;
+pub mod validate;
 
 /// Where in a file a problem is.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -142,7 +148,7 @@ pub enum FormatError {
     },
 
     /// A number outside its allowed interval, written as e.g. `(0, 180)` or `[-pi/2, pi/2]`.
-    #[error("{file}: {place}: {value} is outside {allowed}")]
+    #[error("{file}: {place}: {} is outside {allowed}", readable_number(*value))]
     OutOfRange {
         file: String,
         place: Place,
@@ -152,8 +158,10 @@ pub enum FormatError {
 
     /// A pulse time earlier than the latest time before it by more than the tolerance.
     #[error(
-        "{file}: {place}: time {time_s} s goes back {} s from the latest earlier time {latest_time_s} s (more than {} ms)",
+        "{file}: {place}: time {} s goes back {} s from the latest earlier time {} s (more than {} ms)",
+        readable_number(*time_s),
         short_number(latest_time_s - time_s),
+        readable_number(*latest_time_s),
         short_number(tolerance_s * 1e3)
     )]
     TimeBackwards {
@@ -166,7 +174,9 @@ pub enum FormatError {
 
     /// A trajectory record whose time is not after the previous record's.
     #[error(
-        "{file}: {place}: time {time_s} s is not after the previous record's time {previous_time_s} s"
+        "{file}: {place}: time {} s is not after the previous record's time {} s",
+        readable_number(*time_s),
+        readable_number(*previous_time_s)
     )]
     TimeNotIncreasing {
         file: String,
@@ -199,9 +209,23 @@ impl FormatError {
     }
 }
 
+/// `x` as Rust writes it (the shortest form that reads back), in exponent form when that would
+/// take more than 15 digits before or 6 zeros after the point: a garbage value reads
+/// `-4.161495263808408e160`, not 161 digits.
+fn readable_number(x: f64) -> String {
+    if x.is_finite() && x != 0.0 && !(1e-6..1e15).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        x.to_string()
+    }
+}
+
 /// `x` with at most 6 decimals and no trailing zeros, for differences in messages (`0.2`, not
-/// `0.19999999999999929`).
+/// `0.19999999999999929`); in exponent form from 1e15.
 fn short_number(x: f64) -> String {
+    if x.is_finite() && x.abs() >= 1e15 {
+        return format!("{x:e}");
+    }
     let s = format!("{x:.6}");
     let s = s.trim_end_matches('0').trim_end_matches('.');
     if s == "-0" {
@@ -266,9 +290,9 @@ const BLOCK_TARGET_BYTES: usize = 4 << 20;
 
 /// Fixed-size records from a stream, read in large blocks, tracking byte offsets and detecting
 /// a trailing partial record. Shared by the LMR, SBET and SMRMSG readers.
-struct BlockReader {
+struct BlockReader<'a> {
     name: String,
-    reader: Box<dyn Read + Send>,
+    reader: Box<dyn Read + Send + 'a>,
     record_bytes: usize,
     area_start_bytes: u64,
     next_offset_bytes: u64,
@@ -279,12 +303,12 @@ struct BlockReader {
     pending: Option<FormatError>,
 }
 
-impl BlockReader {
+impl<'a> BlockReader<'a> {
     /// `total_bytes` is the size of the whole stream (header included) when known: then a record
     /// area that is not a multiple of the record is rejected here, before any record is read.
     fn new(
         name: &str,
-        reader: Box<dyn Read + Send>,
+        reader: Box<dyn Read + Send + 'a>,
         record_bytes: usize,
         area_start_bytes: u64,
         total_bytes: Option<u64>,
@@ -526,6 +550,30 @@ mod tests {
         assert_eq!(short_number(1.0), "1");
         assert_eq!(short_number(0.0012346), "0.001235");
         assert_eq!(short_number(-0.0000001), "0");
+    }
+
+    #[test]
+    fn garbage_numbers_in_messages_take_the_exponent_form() {
+        assert_eq!(
+            readable_number(-4.161495263808408e160),
+            "-4.161495263808408e160"
+        );
+        assert_eq!(readable_number(5e-324), "5e-324");
+        assert_eq!(readable_number(151631.002836071), "151631.002836071");
+        assert_eq!(readable_number(-0.01), "-0.01");
+        assert_eq!(readable_number(0.0), "0");
+        assert_eq!(readable_number(f64::NAN), "NaN");
+        assert_eq!(short_number(3e200), "3e200");
+        let e = FormatError::OutOfRange {
+            file: "f.sbet".into(),
+            place: Place::byte_field(136, "lat_rad"),
+            value: -4.161495263808408e160,
+            allowed: "[-pi/2, pi/2] rad".into(),
+        };
+        assert_eq!(
+            e.to_string(),
+            "f.sbet: byte 136, lat_rad: -4.161495263808408e160 is outside [-pi/2, pi/2] rad"
+        );
     }
 
     #[test]

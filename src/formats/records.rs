@@ -78,14 +78,14 @@ impl RecordChecker {
 }
 
 /// Streams a record file in checked chunks.
-pub struct RecordReader<R: F64Record> {
+pub struct RecordReader<'a, R: F64Record> {
     name: String,
-    blocks: BlockReader,
+    blocks: BlockReader<'a>,
     checker: RecordChecker,
     record: PhantomData<R>,
 }
 
-impl<R: F64Record> RecordReader<R> {
+impl<'a, R: F64Record> RecordReader<'a, R> {
     /// Opens a file; rejects a size that is not a multiple of the record before reading.
     pub fn open(path: &Path) -> Result<Self, FormatError> {
         let name = display_name(path);
@@ -94,11 +94,12 @@ impl<R: F64Record> RecordReader<R> {
         Self::from_reader(&name, Box::new(file), Some(size_bytes))
     }
 
-    /// Reads from any stream; `total_bytes` is its size when known (else a partial record is
-    /// found when it is met). `name` is used in messages.
+    /// Reads from any stream, owned or borrowed (`'a`, e.g. an upload read once); `total_bytes`
+    /// is its size when known (else a partial record is found when it is met). `name` is used in
+    /// messages.
     pub fn from_reader(
         name: &str,
-        r: Box<dyn Read + Send>,
+        r: Box<dyn Read + Send + 'a>,
         total_bytes: Option<u64>,
     ) -> Result<Self, FormatError> {
         Ok(RecordReader {

@@ -6,8 +6,8 @@
 //! record's time, event flag and satellite count, and the event records (antenna moved, new site
 //! occupation, header information, external event) with the header lines they carry. It does not
 //! decode observations: it counts their lines and skips them, so memory stays constant whatever
-//! the file's length, and a malformed line is an error naming its 1-based line number (of the
-//! decompressed text), never a panic.
+//! the file's length (a line is refused past 64 KiB, a header past 10,000 lines), and a malformed
+//! line is an error naming its 1-based line number (of the decompressed text), never a panic.
 //!
 //! Epoch records, by version:
 //!
@@ -25,16 +25,33 @@
 //! (header lines for flags 3 and 4), and no observations follow.
 
 use std::fs::File;
-use std::io::{BufRead, BufReader};
+use std::io::{self, BufRead, BufReader, Cursor, Read};
 use std::path::Path;
 
 use serde::Serialize;
 
-use super::{FormatError, Place, display_name, invalid, io_error};
+use super::{FormatError, Place, display_name, invalid, io_error, read_full};
 
 /// Seconds from 1970-01-01 to the GPS epoch 1980-01-06 (days 3657).
 const GPS_EPOCH_UNIX_DAYS: i64 = 3657;
 const DAY_S: f64 = 86_400.0;
+
+/// Longest line accepted, in bytes: far above RINEX's longest (a RINEX 3 observation line of 999
+/// observation types is 16 kB), and the bound on memory whatever the input.
+const MAX_LINE_BYTES: u64 = 1 << 16;
+
+/// Longest header accepted, in lines: far above what writers produce (tens of lines, a few
+/// hundred with comments), and with [`MAX_LINE_BYTES`] the bound on the header's memory.
+const MAX_HEADER_LINES: u64 = 10_000;
+
+/// Buffer of the file reader and of the gzip decoder.
+const STREAM_BUFFER_BYTES: usize = 1 << 16;
+
+/// The first bytes of a gzip member (RFC 1952).
+const GZIP_MAGIC: [u8; 2] = [0x1f, 0x8b];
+
+/// The first bytes of a Unix `compress` (`.Z`) file, as old RINEX archives are.
+const UNIX_COMPRESS_MAGIC: [u8; 2] = [0x1f, 0x9d];
 
 /// A calendar time as written in the file, in the file's time system.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -179,9 +196,9 @@ pub struct EpochRecord {
 
 /// The streaming scanner: [`RinexScanner::open`] reads the header, then
 /// [`RinexScanner::next_epoch`] returns the epoch records one by one.
-pub struct RinexScanner {
+pub struct RinexScanner<'a> {
     name: String,
-    reader: Box<dyn BufRead + Send>,
+    reader: Box<dyn BufRead + Send + 'a>,
     line_no: u64,
     buf: Vec<u8>,
     header: RinexHeader,
@@ -200,38 +217,55 @@ fn label(line: &str) -> &str {
     field(line, 60, 80).trim()
 }
 
-impl RinexScanner {
+impl<'a> RinexScanner<'a> {
     /// Opens a file (plain or gzip, recognised by its magic bytes) and reads its header.
-    pub fn open(path: &Path) -> Result<RinexScanner, FormatError> {
+    pub fn open(path: &Path) -> Result<Self, FormatError> {
         let name = display_name(path);
-        let mut file =
-            BufReader::with_capacity(1 << 16, File::open(path).map_err(io_error(&name))?);
-        let magic = file.fill_buf().map_err(io_error(&name))?;
-        let gzip = magic.len() >= 2 && magic[0] == 0x1f && magic[1] == 0x8b;
-        let reader: Box<dyn BufRead + Send> = if gzip {
-            Box::new(BufReader::with_capacity(
-                1 << 16,
-                flate2::read::MultiGzDecoder::new(file),
-            ))
-        } else {
-            Box::new(file)
-        };
-        let mut scanner = Self::from_reader(&name, reader)?;
-        scanner.header.gzip = gzip;
-        Ok(scanner)
+        let file = BufReader::with_capacity(
+            STREAM_BUFFER_BYTES,
+            File::open(path).map_err(io_error(&name))?,
+        );
+        Self::from_reader(&name, Box::new(file))
     }
 
-    /// Reads the header from any buffered text stream; `name` names it in messages.
+    /// Reads the header from any buffered stream, plain text or gzip (recognised by its magic
+    /// bytes, as [`RinexScanner::open`] does); `name` names it in messages. The stream may be
+    /// borrowed (`'a`), e.g. an upload being read once.
     pub fn from_reader(
         name: &str,
-        reader: Box<dyn BufRead + Send>,
-    ) -> Result<RinexScanner, FormatError> {
+        mut reader: Box<dyn BufRead + Send + 'a>,
+    ) -> Result<Self, FormatError> {
+        // read, not peeked: a stream may return fewer bytes than asked from any one read
+        let mut magic = [0u8; 2];
+        let n = read_full(&mut reader, &mut magic).map_err(io_error(name))?;
+        let magic = &magic[..n];
+        let gzip = magic == GZIP_MAGIC;
+        if magic == UNIX_COMPRESS_MAGIC {
+            return Err(invalid(
+                name,
+                Place::byte(0),
+                "compressed with Unix compress (.Z), which is not read: decompress it, or \
+                 gzip it",
+            ));
+        }
+        let reader = Cursor::new(magic.to_vec()).chain(reader);
+        let reader: Box<dyn BufRead + Send + 'a> = if gzip {
+            Box::new(BufReader::with_capacity(
+                STREAM_BUFFER_BYTES,
+                flate2::read::MultiGzDecoder::new(reader),
+            ))
+        } else {
+            Box::new(reader)
+        };
         let mut s = RinexScanner {
             name: name.to_string(),
             reader,
             line_no: 0,
             buf: Vec::new(),
-            header: RinexHeader::default(),
+            header: RinexHeader {
+                gzip,
+                ..RinexHeader::default()
+            },
             lines_per_satellite: 1,
             crinex_previous: String::new(),
         };
@@ -255,14 +289,21 @@ impl RinexScanner {
     /// The next line without its end-of-line, non-ASCII bytes as `?`; `None` at the end.
     fn next_line(&mut self) -> Result<Option<String>, FormatError> {
         self.buf.clear();
-        let n = self
+        let read = self
             .reader
-            .read_until(b'\n', &mut self.buf)
-            .map_err(io_error(&self.name))?;
+            .by_ref()
+            .take(MAX_LINE_BYTES + 1)
+            .read_until(b'\n', &mut self.buf);
+        let n = read.map_err(|e| self.read_error(e))?;
         if n == 0 {
             return Ok(None);
         }
         self.line_no += 1;
+        if n as u64 > MAX_LINE_BYTES && self.buf.last() != Some(&b'\n') {
+            return Err(self.err(format!(
+                "longer than {MAX_LINE_BYTES} bytes: not a RINEX line (is this a text file?)"
+            )));
+        }
         while matches!(self.buf.last(), Some(b'\n' | b'\r')) {
             self.buf.pop();
         }
@@ -272,6 +313,24 @@ impl RinexScanner {
                 .map(|&b| if b.is_ascii() { b as char } else { '?' })
                 .collect(),
         ))
+    }
+
+    /// A read error; the gzip decoder's (a corrupt or cut-short stream) is placed at the line of
+    /// the decompressed text it stopped before.
+    fn read_error(&self, e: io::Error) -> FormatError {
+        let from_decoder = matches!(
+            e.kind(),
+            io::ErrorKind::InvalidInput | io::ErrorKind::InvalidData | io::ErrorKind::UnexpectedEof
+        );
+        if self.header.gzip && from_decoder {
+            invalid(
+                &self.name,
+                Place::line(self.line_no + 1),
+                format!("the gzip data is corrupt or cut short: {e}"),
+            )
+        } else {
+            io_error(&self.name)(e)
+        }
     }
 
     fn require_line(&mut self, what: &str) -> Result<String, FormatError> {
@@ -339,6 +398,11 @@ impl RinexScanner {
         };
         let mut rinex2_types_left = 0usize;
         loop {
+            if self.line_no >= MAX_HEADER_LINES {
+                return Err(self.err(format!(
+                    "no END OF HEADER in the first {MAX_HEADER_LINES} lines"
+                )));
+            }
             let line = self.require_line("END OF HEADER")?;
             let lab = label(&line).to_string();
             let h = &mut self.header;
@@ -789,6 +853,128 @@ mod tests {
         assert!(h.gzip);
         assert_eq!(epochs.len(), 123);
         let _ = std::fs::remove_file(path);
+    }
+
+    /// Gives at most `n` bytes per read.
+    struct ShortReads<R> {
+        inner: R,
+        n: usize,
+    }
+
+    impl<R: std::io::Read> std::io::Read for ShortReads<R> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = buf.len().min(self.n);
+            self.inner.read(&mut buf[..n])
+        }
+    }
+
+    #[test]
+    fn a_gzipped_stream_is_recognised_even_when_read_one_byte_at_a_time() {
+        use std::io::Write;
+        let plain = std::fs::read(test_data("rinex/sample.rnx")).unwrap_or_default();
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        gz.write_all(&plain).unwrap_or_else(|e| panic!("{e}"));
+        let bytes = gz.finish().unwrap_or_default();
+        let trickle = ShortReads {
+            inner: std::io::Cursor::new(bytes),
+            n: 1,
+        };
+        let reader: Box<dyn BufRead + Send> = Box::new(BufReader::with_capacity(1, trickle));
+        let mut s = RinexScanner::from_reader("b.rnx.gz", reader).unwrap_or_else(|e| panic!("{e}"));
+        assert!(s.header().gzip);
+        assert_eq!(s.header().version, 3.01);
+        let mut epochs = 0;
+        while s.next_epoch().unwrap_or_else(|e| panic!("{e}")).is_some() {
+            epochs += 1;
+        }
+        assert_eq!(epochs, 1);
+    }
+
+    #[test]
+    fn a_stream_borrowed_from_the_caller_can_be_scanned() {
+        let text = std::fs::read(test_data("rinex/demo3.10o")).unwrap_or_default();
+        let mut slice = text.as_slice();
+        let mut s = RinexScanner::from_reader("demo3.10o", Box::new(&mut slice))
+            .unwrap_or_else(|e| panic!("{e}"));
+        while s.next_epoch().unwrap_or_else(|e| panic!("{e}")).is_some() {}
+        drop(s);
+        assert!(slice.is_empty());
+    }
+
+    #[test]
+    fn a_line_longer_than_64_kib_is_an_error_naming_its_line_not_a_memory_hog() {
+        let mut text = HEADER2.as_bytes().to_vec();
+        text.extend(std::iter::repeat_n(b'x', (MAX_LINE_BYTES + 10) as usize));
+        let e = scan_text(&String::from_utf8(text).unwrap_or_default())
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert_eq!(
+            e,
+            "t.obs: line 6: longer than 65536 bytes: not a RINEX line (is this a text file?)"
+        );
+    }
+
+    #[test]
+    fn a_header_without_its_end_is_refused_after_10000_lines() {
+        let mut text = HEADER2.lines().take(3).collect::<Vec<_>>().join("\n");
+        for _ in 0..MAX_HEADER_LINES {
+            text.push_str(
+                "\nG    3 C1C L1C D1C                                          SYS / # / OBS TYPES",
+            );
+        }
+        let e = scan_text(&text)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert_eq!(
+            e,
+            "t.obs: line 10000: no END OF HEADER in the first 10000 lines"
+        );
+    }
+
+    #[test]
+    fn a_unix_compressed_file_is_refused_at_byte_0_with_what_to_do() {
+        let reader: Box<dyn BufRead + Send> =
+            Box::new(std::io::Cursor::new(vec![0x1f, 0x9d, 0x90, 0x20, 0x20]));
+        let e = RinexScanner::from_reader("base.05o.Z", reader)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            e.starts_with("base.05o.Z: byte 0: compressed with Unix compress (.Z)"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_cut_or_corrupt_gzip_stream_is_an_error_naming_the_line_it_stopped_before() {
+        use std::io::Write;
+        let plain = std::fs::read(test_data("rinex/07590920.05o")).unwrap_or_default();
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        gz.write_all(&plain).unwrap_or_else(|e| panic!("{e}"));
+        let bytes = gz.finish().unwrap_or_default();
+        let scan = |bytes: Vec<u8>| -> String {
+            let reader: Box<dyn BufRead + Send> = Box::new(std::io::Cursor::new(bytes));
+            let result = RinexScanner::from_reader("base.05o.gz", reader).and_then(|mut s| {
+                while s.next_epoch()?.is_some() {}
+                Ok(())
+            });
+            result.err().map(|e| e.to_string()).unwrap_or_default()
+        };
+        let mut trailing = bytes.clone();
+        trailing.extend_from_slice(b"trailing garbage");
+        let e = scan(trailing);
+        assert!(
+            e.starts_with("base.05o.gz: line 1092: the gzip data is corrupt or cut short: "),
+            "{e}"
+        );
+        let e = scan(bytes[..bytes.len() / 2].to_vec());
+        assert!(
+            e.starts_with("base.05o.gz: line ")
+                && e.contains("the gzip data is corrupt or cut short"),
+            "{e}"
+        );
     }
 
     #[test]

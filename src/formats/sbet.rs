@@ -215,7 +215,7 @@ impl F64Record for SbetRecord {
 /// }
 /// # Ok::<(), lidarmill::formats::FormatError>(())
 /// ```
-pub type SbetReader = RecordReader<SbetRecord>;
+pub type SbetReader<'a> = RecordReader<'a, SbetRecord>;
 
 /// Writes an SBET file as `<path>.partial`, renamed by `finish`; records are checked with the
 /// reader's rules.

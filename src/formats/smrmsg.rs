@@ -145,7 +145,7 @@ impl F64Record for SmrmsgRecord {
 }
 
 /// Streams an SMRMSG file in checked chunks, like [`super::sbet::SbetReader`].
-pub type SmrmsgReader = RecordReader<SmrmsgRecord>;
+pub type SmrmsgReader<'a> = RecordReader<'a, SmrmsgRecord>;
 
 /// Writes an SMRMSG file as `<path>.partial`, renamed by `finish`; records are checked with the
 /// reader's rules.

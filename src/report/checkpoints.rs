@@ -238,8 +238,10 @@ pub fn summarize(rows: Vec<CheckpointRow>, checkpoint_sigma_m: f64) -> Checkpoin
 }
 
 /// Parses a check point CSV (`id,x,y,z` header, FORMATS.md section 6); `#` lines and blank
-/// lines are skipped. Errors name the file, the 1-based line and the column.
+/// lines are skipped, and so is a byte-order mark at the start (spreadsheets' "CSV UTF-8" writes
+/// one). Errors name the file, the 1-based line and the column.
 pub fn parse_checkpoints_csv(file: &str, text: &str) -> Result<Vec<CheckPoint>, ReportError> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let err = |line: usize, message: String| ReportError::Line {
         file: file.to_string(),
         line: line as u64,
@@ -305,6 +307,14 @@ mod tests {
             .map(|e| e.to_string())
             .unwrap_or_default();
         assert_eq!(e, "cp.csv: line 3: column y: \"x\" is not a finite number");
+    }
+
+    #[test]
+    fn a_byte_order_mark_before_the_column_line_is_skipped() {
+        let cps = parse_checkpoints_csv("cp.csv", "\u{feff}id,x,y,z\r\na,1,2,3\r\n")
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(cps.len(), 1);
+        assert_eq!((cps[0].id.as_str(), cps[0].z_m), ("a", 3.0));
     }
 
     #[test]
