@@ -20,7 +20,10 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn env_f64(key: &str, default: f64) -> f64 {
-    std::env::var(key).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+    std::env::var(key)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
 }
 
 struct Server {
@@ -55,7 +58,10 @@ fn start_server(data: &Path, workers: usize) -> Server {
     let base = format!("http://127.0.0.1:{port}");
     let t0 = Instant::now();
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(t0.elapsed() < Duration::from_secs(30), "the server did not start");
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the server did not start"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     Server { child, base }
@@ -88,7 +94,10 @@ fn write_scan(path: &Path, bytes: u64) {
         sensor: None,
         extra: Default::default(),
     };
-    let mut f = std::io::BufWriter::with_capacity(8 << 20, std::fs::File::create(path).unwrap_or_else(|e| panic!("{e}")));
+    let mut f = std::io::BufWriter::with_capacity(
+        8 << 20,
+        std::fs::File::create(path).unwrap_or_else(|e| panic!("{e}")),
+    );
     write_lmr_to(&mut f, &header, &[]).unwrap_or_else(|e| panic!("{e}"));
     let per_block = 1 << 16;
     let blocks = bytes / (per_block as u64 * 32);
@@ -148,12 +157,19 @@ async fn upload(data: &Path) {
     let t0 = Instant::now();
     write_scan(&file, bytes);
     let size = std::fs::metadata(&file).map(|m| m.len()).unwrap_or(0);
-    println!("upload: wrote a {:.2} GB scan in {:.1} s", size as f64 / 1e9, t0.elapsed().as_secs_f64());
+    println!(
+        "upload: wrote a {:.2} GB scan in {:.1} s",
+        size as f64 / 1e9,
+        t0.elapsed().as_secs_f64()
+    );
     let server = start_server(&data.join("server"), 1);
-    let client = Client::new(&server.base, Some(token(&data.join("server")))).unwrap_or_else(|e| panic!("{e}"));
+    let client = Client::new(&server.base, Some(token(&data.join("server"))))
+        .unwrap_or_else(|e| panic!("{e}"));
     let fid = setup_flight(&client).await;
     let before = peak_rss_kb(server.child.id()).unwrap_or(0);
-    let body = file_body(&file, 0, u64::MAX).await.unwrap_or_else(|e| panic!("{e}"));
+    let body = file_body(&file, 0, u64::MAX)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
     let t0 = Instant::now();
     let r = client
         .request(
@@ -187,7 +203,10 @@ async fn poll(data: &Path) {
     let client = Client::new(&server.base, Some(key.clone())).unwrap_or_else(|e| panic!("{e}"));
     let fid = setup_flight(&client).await;
     let j = client
-        .post(&format!("/v1/flights/{fid}/jobs"), &serde_json::json!({ "type": "georeference" }))
+        .post(
+            &format!("/v1/flights/{fid}/jobs"),
+            &serde_json::json!({ "type": "georeference" }),
+        )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(j.status, 201, "{}", j.text());
@@ -199,12 +218,19 @@ async fn poll(data: &Path) {
         let path = path.clone();
         let auth = format!("Bearer {key}");
         tasks.push(tokio::spawn(async move {
-            let mut conn = Conn::open(&authority).await.unwrap_or_else(|e| panic!("{e}"));
+            let mut conn = Conn::open(&authority)
+                .await
+                .unwrap_or_else(|e| panic!("{e}"));
             let mut lat = Vec::new();
             while Instant::now() < deadline {
                 let t = Instant::now();
                 let r = conn
-                    .request(Method::GET, &path, &[("authorization", auth.clone())], Body::empty())
+                    .request(
+                        Method::GET,
+                        &path,
+                        &[("authorization", auth.clone())],
+                        Body::empty(),
+                    )
                     .await
                     .unwrap_or_else(|e| panic!("{e}"));
                 assert_eq!(r.status, 200);
@@ -232,9 +258,13 @@ async fn poll(data: &Path) {
 }
 
 fn main() {
-    let which: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
+    let which: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with("--"))
+        .collect();
     let run = |name: &str| which.is_empty() || which.iter().any(|w| w == name);
-    let data: PathBuf = std::env::temp_dir().join(format!("lidarmill-bench-service-{}", std::process::id()));
+    let data: PathBuf =
+        std::env::temp_dir().join(format!("lidarmill-bench-service-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);
     std::fs::create_dir_all(&data).unwrap_or_else(|e| panic!("{e}"));
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -32,10 +32,12 @@ pub struct Target {
 }
 
 pub fn parse_url(url: &str) -> Result<Target, ClientError> {
-    let rest = url.strip_prefix("http://").ok_or_else(|| ClientError::Url {
-        url: url.into(),
-        message: "only http:// URLs are supported".into(),
-    })?;
+    let rest = url
+        .strip_prefix("http://")
+        .ok_or_else(|| ClientError::Url {
+            url: url.into(),
+            message: "only http:// URLs are supported".into(),
+        })?;
     let (auth, path) = match rest.find(['/', '?']) {
         Some(i) => (&rest[..i], &rest[i..]),
         None => (rest, "/"),
@@ -124,7 +126,8 @@ impl Conn {
             h.insert(axum::http::header::HOST, v);
         }
         for (k, v) in headers {
-            let name = HeaderName::from_bytes(k.as_bytes()).map_err(|e| ClientError::Http(e.to_string()))?;
+            let name = HeaderName::from_bytes(k.as_bytes())
+                .map_err(|e| ClientError::Http(e.to_string()))?;
             let value = HeaderValue::from_str(v).map_err(|e| ClientError::Http(e.to_string()))?;
             h.insert(name, value);
         }
@@ -186,8 +189,16 @@ impl Client {
         })
     }
 
+    /// `http://host:port`.
+    pub fn base_url(&self) -> String {
+        format!("http://{}", self.authority)
+    }
+
     fn headers(&self, extra: &[(&str, String)]) -> Vec<(String, String)> {
-        let mut h: Vec<(String, String)> = extra.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+        let mut h: Vec<(String, String)> = extra
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect();
         if let Some(t) = &self.token {
             h.push(("authorization".into(), format!("Bearer {t}")));
         }
@@ -226,7 +237,12 @@ impl Client {
     }
 
     /// A JSON body.
-    pub async fn json(&self, method: Method, path: &str, body: &serde_json::Value) -> Result<Reply, ClientError> {
+    pub async fn json(
+        &self,
+        method: Method,
+        path: &str,
+        body: &serde_json::Value,
+    ) -> Result<Reply, ClientError> {
         self.request(
             method,
             path,
@@ -256,10 +272,12 @@ impl Client {
 /// `len` bytes of a file from `offset`, streamed in 1 MiB chunks.
 pub async fn file_body(file: &std::path::Path, offset: u64, len: u64) -> Result<Body, ClientError> {
     use tokio::io::{AsyncReadExt, AsyncSeekExt};
-    let mut f = tokio::fs::File::open(file).await.map_err(|e| ClientError::Url {
-        url: file.display().to_string(),
-        message: e.to_string(),
-    })?;
+    let mut f = tokio::fs::File::open(file)
+        .await
+        .map_err(|e| ClientError::Url {
+            url: file.display().to_string(),
+            message: e.to_string(),
+        })?;
     if offset > 0 {
         f.seek(std::io::SeekFrom::Start(offset))
             .await
@@ -274,7 +292,10 @@ pub async fn file_body(file: &std::path::Path, offset: u64, len: u64) -> Result<
             Ok(0) => None,
             Ok(n) => {
                 buf.truncate(n);
-                Some((Ok::<Bytes, std::io::Error>(Bytes::from(buf)), (f, left - n as u64)))
+                Some((
+                    Ok::<Bytes, std::io::Error>(Bytes::from(buf)),
+                    (f, left - n as u64),
+                ))
             }
             Err(e) => Some((Err(e), (f, 0))),
         }
@@ -293,14 +314,20 @@ pub async fn read_events(
     let (mut event, mut data) = (String::new(), String::new());
     while let Some(frame) = body.frame().await {
         let frame = frame.map_err(|e| ClientError::Http(e.to_string()))?;
-        let Ok(chunk) = frame.into_data() else { continue };
+        let Ok(chunk) = frame.into_data() else {
+            continue;
+        };
         buf.push_str(&String::from_utf8_lossy(&chunk));
         while let Some(i) = buf.find('\n') {
             let line = buf[..i].trim_end_matches('\r').to_string();
             buf.drain(..=i);
             if line.is_empty() {
                 if !data.is_empty() || !event.is_empty() {
-                    let name = if event.is_empty() { "message" } else { event.as_str() };
+                    let name = if event.is_empty() {
+                        "message"
+                    } else {
+                        event.as_str()
+                    };
                     if !on_event(name, &data) {
                         return Ok(());
                     }

@@ -665,7 +665,8 @@ fn run(cli: Cli) -> Result<()> {
             if org.is_empty() {
                 bail!("--org must not be empty");
             }
-            let key = runtime()?.block_on(lidarmill::service::create_token(&store.options(), org))?;
+            let key =
+                runtime()?.block_on(lidarmill::service::create_token(&store.options(), org))?;
             println!("{key}");
             Ok(())
         }

@@ -59,32 +59,38 @@ pub async fn list_artifacts(
     Ok(Json(list.iter().map(artifact_view).collect()))
 }
 
+/// A `Range` that lies outside the file, or does not parse.
+#[derive(Debug, PartialEq, Eq)]
+pub struct Unsatisfiable;
+
 /// A single `bytes=` range of a file of `len` bytes, inclusive. `Ok(None)`: serve it whole
 /// (no header, several ranges, or a unit we do not speak).
-pub fn parse_range(text: &str, len: u64) -> Result<Option<(u64, u64)>, ()> {
+pub fn parse_range(text: &str, len: u64) -> Result<Option<(u64, u64)>, Unsatisfiable> {
     let Some(spec) = text.trim().strip_prefix("bytes=") else {
         return Ok(None);
     };
     if spec.contains(',') {
         return Ok(None);
     }
-    let (a, b) = spec.split_once('-').ok_or(())?;
+    let (a, b) = spec.split_once('-').ok_or(Unsatisfiable)?;
     let (a, b) = (a.trim(), b.trim());
     let range = if a.is_empty() {
-        let n: u64 = b.parse().map_err(|_| ())?;
+        let n: u64 = b.parse().map_err(|_| Unsatisfiable)?;
         if n == 0 || len == 0 {
-            return Err(());
+            return Err(Unsatisfiable);
         }
         (len.saturating_sub(n), len - 1)
     } else {
-        let start: u64 = a.parse().map_err(|_| ())?;
+        let start: u64 = a.parse().map_err(|_| Unsatisfiable)?;
         let end: u64 = if b.is_empty() {
             len.saturating_sub(1)
         } else {
-            b.parse::<u64>().map_err(|_| ())?.min(len.saturating_sub(1))
+            b.parse::<u64>()
+                .map_err(|_| Unsatisfiable)?
+                .min(len.saturating_sub(1))
         };
         if start >= len || end < start {
-            return Err(());
+            return Err(Unsatisfiable);
         }
         (start, end)
     };
@@ -119,8 +125,13 @@ pub async fn get_artifact(
         base.insert(header::ETAG, v);
     }
     base.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
-    base.insert(header::CACHE_CONTROL, HeaderValue::from_static("private, max-age=0, must-revalidate"));
-    if let Some(inm) = headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok())
+    base.insert(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static("private, max-age=0, must-revalidate"),
+    );
+    if let Some(inm) = headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
         && inm.split(',').any(|t| {
             let t = t.trim();
             t == "*" || t == etag || t.strip_prefix("W/") == Some(etag.as_str())
@@ -137,7 +148,10 @@ pub async fn get_artifact(
     };
     let range = match headers.get(header::RANGE).and_then(|v| v.to_str().ok()) {
         Some(r) if range_allowed => parse_range(r, len).map_err(|_| {
-            ApiError::RangeNotSatisfiable(format!("Range {r:?} is outside the {len} bytes of {name}"), len)
+            ApiError::RangeNotSatisfiable(
+                format!("Range {r:?} is outside the {len} bytes of {name}"),
+                len,
+            )
         })?,
         _ => None,
     };
@@ -161,7 +175,10 @@ pub async fn get_artifact(
         let mut buf = vec![0u8; READ_CHUNK.min(left as usize)];
         match file.read(&mut buf).await {
             Ok(0) => Some((
-                Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "artifact shorter than recorded")),
+                Err(std::io::Error::new(
+                    std::io::ErrorKind::UnexpectedEof,
+                    "artifact shorter than recorded",
+                )),
                 (file, 0),
             )),
             Ok(n) => {
@@ -185,7 +202,8 @@ pub async fn get_artifact(
         h.insert(header::CONTENT_DISPOSITION, v);
     }
     if status == StatusCode::PARTIAL_CONTENT
-        && let Ok(v) = HeaderValue::from_str(&format!("bytes {}-{}/{len}", start, start + count - 1))
+        && let Ok(v) =
+            HeaderValue::from_str(&format!("bytes {}-{}/{len}", start, start + count - 1))
     {
         h.insert(header::CONTENT_RANGE, v);
     }
@@ -194,7 +212,7 @@ pub async fn get_artifact(
 
 #[cfg(test)]
 mod tests {
-    use super::parse_range;
+    use super::{Unsatisfiable, parse_range};
 
     #[test]
     fn byte_ranges_parse_as_http_defines_them() {
@@ -204,8 +222,8 @@ mod tests {
         assert_eq!(parse_range("bytes=990-2000", 1000), Ok(Some((990, 999))));
         assert_eq!(parse_range("bytes=0-1,5-6", 1000), Ok(None));
         assert_eq!(parse_range("items=0-1", 1000), Ok(None));
-        assert_eq!(parse_range("bytes=1000-", 1000), Err(()));
-        assert_eq!(parse_range("bytes=5-2", 1000), Err(()));
-        assert_eq!(parse_range("bytes=x-", 1000), Err(()));
+        assert_eq!(parse_range("bytes=1000-", 1000), Err(Unsatisfiable));
+        assert_eq!(parse_range("bytes=5-2", 1000), Err(Unsatisfiable));
+        assert_eq!(parse_range("bytes=x-", 1000), Err(Unsatisfiable));
     }
 }

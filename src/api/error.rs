@@ -124,11 +124,15 @@ where
             Ok(axum::Json(v)) => Ok(Json(v)),
             Err(JsonRejection::JsonDataError(e)) => Err(ApiError::Unprocessable(format!(
                 "the JSON body does not fit: {}",
-                std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_else(|| e.body_text())
+                std::error::Error::source(&e)
+                    .map(|s| s.to_string())
+                    .unwrap_or_else(|| e.body_text())
             ))),
             Err(JsonRejection::JsonSyntaxError(e)) => Err(ApiError::BadRequest(format!(
                 "the body is not JSON: {}",
-                std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_else(|| e.body_text())
+                std::error::Error::source(&e)
+                    .map(|s| s.to_string())
+                    .unwrap_or_else(|| e.body_text())
             ))),
             Err(JsonRejection::MissingJsonContentType(_)) => Err(ApiError::BadRequest(
                 "the body must be sent with Content-Type: application/json".into(),

@@ -90,10 +90,7 @@ pub struct UploadView {
 fn parse_kind(text: &str) -> Result<FileKind, ApiError> {
     FileKind::parse(text).ok_or_else(|| {
         let all: Vec<&str> = FileKind::ALL.iter().map(|k| k.as_str()).collect();
-        ApiError::Unprocessable(format!(
-            "kind: {text:?} is not one of {}",
-            all.join(", ")
-        ))
+        ApiError::Unprocessable(format!("kind: {text:?} is not one of {}", all.join(", ")))
     })
 }
 
@@ -249,7 +246,8 @@ fn ingest_blocking(
         let file = out
             .into_inner()
             .map_err(|e| StreamFault::Disk(e.error().to_string()))?;
-        file.sync_data().map_err(|e| StreamFault::Disk(e.to_string()))?;
+        file.sync_data()
+            .map_err(|e| StreamFault::Disk(e.to_string()))?;
     }
     Ok(Ingested {
         bytes: tee.bytes,
@@ -268,6 +266,13 @@ fn fault_error(name: &str, f: StreamFault) -> ApiError {
     }
 }
 
+/// A file that validated: its size, hash and summary.
+struct Checked {
+    bytes: u64,
+    sha256: String,
+    summary: serde_json::Value,
+}
+
 /// Moves a validated file into the flight's folder and records it; deletes the file it replaced.
 async fn keep_file(
     state: &AppState,
@@ -275,10 +280,13 @@ async fn keep_file(
     name: &str,
     kind: FileKind,
     from: &std::path::Path,
-    bytes: u64,
-    sha256: String,
-    summary: serde_json::Value,
+    checked: Checked,
 ) -> Result<FileRecord, ApiError> {
+    let Checked {
+        bytes,
+        sha256,
+        summary,
+    } = checked;
     let rel = format!("files/{flight_id}/{}-{name}", new_id());
     let dest = state.store.path(&rel);
     if let Some(dir) = dest.parent() {
@@ -360,7 +368,9 @@ pub async fn put_file(
     let out = std::fs::File::create(&tmp).map_err(|e| io_internal("creating", &tmp, e))?;
     let (tx, rx) = mpsc::channel(CHANNEL_CHUNKS);
     let worker_name = name.clone();
-    let worker = tokio::task::spawn_blocking(move || ingest_blocking(rx, Some(out), kind, &worker_name, true));
+    let worker = tokio::task::spawn_blocking(move || {
+        ingest_blocking(rx, Some(out), kind, &worker_name, true)
+    });
     pump(body, tx, &state).await;
     let outcome = worker
         .await
@@ -389,9 +399,11 @@ pub async fn put_file(
         &name,
         kind,
         &tmp,
-        ingested.bytes,
-        ingested.sha256,
-        summary,
+        Checked {
+            bytes: ingested.bytes,
+            sha256: ingested.sha256,
+            summary,
+        },
     )
     .await?;
     Ok((StatusCode::CREATED, Json(stored(&record))))
@@ -457,7 +469,14 @@ pub async fn create_upload(
     }
     let upload = state
         .store
-        .create_upload(&org.id, &flight.id, &body.name, kind.as_str(), body.bytes, &sha)
+        .create_upload(
+            &org.id,
+            &flight.id,
+            &body.name,
+            kind.as_str(),
+            body.bytes,
+            &sha,
+        )
         .await?;
     let part = state.store.path(&upload.part_path());
     if let Some(dir) = part.parent() {
@@ -576,7 +595,10 @@ pub async fn patch_upload(
         return Err(ApiError::Conflict(format!(
             "the upload is {}{}",
             u.state,
-            u.error.as_deref().map(|e| format!(": {e}")).unwrap_or_default()
+            u.error
+                .as_deref()
+                .map(|e| format!(": {e}"))
+                .unwrap_or_default()
         )));
     }
     {
@@ -620,7 +642,10 @@ pub async fn patch_upload(
         .await
         .map_err(|e| ApiError::Internal(format!("upload writer: {e}")))?;
     let now_at = offset + appended.written as i64;
-    state.store.update_upload(&u.id, now_at, "open", None).await?;
+    state
+        .store
+        .update_upload(&u.id, now_at, "open", None)
+        .await?;
     if let Some(fault) = appended.fault {
         let mut resp = fault_error(&u.name, fault).into_response();
         offset_headers(&mut resp, now_at, u.bytes);
@@ -640,7 +665,11 @@ struct Appended {
 }
 
 /// Appends the chunk's bytes, at most `room` of them; keeps what arrived when the body breaks.
-fn append_blocking(mut rx: mpsc::Receiver<Result<Bytes, String>>, file: std::fs::File, room: u64) -> Appended {
+fn append_blocking(
+    mut rx: mpsc::Receiver<Result<Bytes, String>>,
+    file: std::fs::File,
+    room: u64,
+) -> Appended {
     let mut out = std::io::BufWriter::with_capacity(WRITE_BUFFER, file);
     let mut written = 0u64;
     let mut fault = None;
@@ -722,7 +751,13 @@ async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<R
             return Err(ApiError::Internal(format!("{}: {e}", u.name)));
         }
         Err(StreamFault::TooLarge(limit)) => {
-            return fail_upload(state, &u, &part, format!("larger than the {limit} bytes accepted for this kind")).await;
+            return fail_upload(
+                state,
+                &u,
+                &part,
+                format!("larger than the {limit} bytes accepted for this kind"),
+            )
+            .await;
         }
     };
     if ingested.sha256 != u.sha256 {
@@ -742,9 +777,11 @@ async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<R
         &u.name,
         kind,
         &part,
-        ingested.bytes,
-        ingested.sha256,
-        summary,
+        Checked {
+            bytes: ingested.bytes,
+            sha256: ingested.sha256,
+            summary,
+        },
     )
     .await?;
     state
@@ -754,13 +791,22 @@ async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<R
     let mut done = u.clone();
     done.state = "complete".into();
     done.received = u.bytes;
-    let mut resp = (StatusCode::OK, Json(upload_view(&done, Some(file_view(&record))))).into_response();
+    let mut resp = (
+        StatusCode::OK,
+        Json(upload_view(&done, Some(file_view(&record)))),
+    )
+        .into_response();
     offset_headers(&mut resp, u.bytes, u.bytes);
     Ok(resp)
 }
 
 /// A complete upload that did not validate: its bytes are deleted, the row says why.
-async fn fail_upload(state: &AppState, u: &Upload, part: &std::path::Path, message: String) -> Result<Response, ApiError> {
+async fn fail_upload(
+    state: &AppState,
+    u: &Upload,
+    part: &std::path::Path,
+    message: String,
+) -> Result<Response, ApiError> {
     let _ = std::fs::remove_file(part);
     state
         .store

@@ -114,11 +114,15 @@ pub async fn create_flight(
 ) -> Result<(StatusCode, Json<FlightView>), ApiError> {
     let name = body.name.trim();
     if name.is_empty() || name.len() > 200 {
-        return Err(ApiError::Unprocessable("name: must be 1 to 200 characters".into()));
+        return Err(ApiError::Unprocessable(
+            "name: must be 1 to 200 characters".into(),
+        ));
     }
     let sensor = match own_sensor(&state, &org.id, &body.sensor_id).await {
         Ok(s) => s,
-        Err(ApiError::NotFound(m)) => return Err(ApiError::Unprocessable(format!("sensor_id: {m}"))),
+        Err(ApiError::NotFound(m)) => {
+            return Err(ApiError::Unprocessable(format!("sensor_id: {m}")));
+        }
         Err(e) => return Err(e),
     };
     let flown_at =

@@ -130,7 +130,12 @@ fn check_callback_url(url: &str) -> Result<(), ApiError> {
 
 /// Checks a job's type and parameters against its flight (the calibration version must exist
 /// on the flight's sensor); queues it.
-pub async fn enqueue(state: &AppState, org: &Org, flight: &Flight, new: NewJob) -> Result<(JobView, bool), ApiError> {
+pub async fn enqueue(
+    state: &AppState,
+    org: &Org,
+    flight: &Flight,
+    new: NewJob,
+) -> Result<(JobView, bool), ApiError> {
     crate::jobs::check_params(&new.job_type, &new.params).map_err(ApiError::Unprocessable)?;
     if let Some(v) = new.params.get("calibration_version") {
         let Some(v) = v.as_i64() else {
@@ -138,7 +143,12 @@ pub async fn enqueue(state: &AppState, org: &Org, flight: &Flight, new: NewJob) 
                 "params.calibration_version: must be an integer".into(),
             ));
         };
-        if state.store.calibration(&flight.sensor_id, v).await?.is_none() {
+        if state
+            .store
+            .calibration(&flight.sensor_id, v)
+            .await?
+            .is_none()
+        {
             return Err(ApiError::Unprocessable(format!(
                 "params.calibration_version: the flight's sensor has no calibration version {v}"
             )));
@@ -148,7 +158,11 @@ pub async fn enqueue(state: &AppState, org: &Org, flight: &Flight, new: NewJob) 
         check_callback_url(url)?;
     }
     let (job, created) = state.store.create_job(&org.id, &new).await?;
-    if !created && (job.flight_id != new.flight_id || job.job_type != new.job_type || job.params != new.params) {
+    if !created
+        && (job.flight_id != new.flight_id
+            || job.job_type != new.job_type
+            || job.params != new.params)
+    {
         return Err(ApiError::Unprocessable(
             "Idempotency-Key: already used for a different job request".into(),
         ));

@@ -27,7 +27,9 @@ pub struct Health {
 #[utoipa::path(get, path = "/healthz", tag = "operations", security(()),
     responses((status = 200, description = "the process answers", body = Health)))]
 pub async fn healthz() -> Json<Health> {
-    Json(Health { status: "ok".into() })
+    Json(Health {
+        status: "ok".into(),
+    })
 }
 
 #[utoipa::path(get, path = "/readyz", tag = "operations", security(()),
@@ -39,7 +41,9 @@ pub async fn readyz(state: St) -> Result<Json<Health>, ApiError> {
         .ping()
         .await
         .map_err(|e| ApiError::Unavailable(format!("the database does not answer: {e}")))?;
-    Ok(Json(Health { status: "ready".into() }))
+    Ok(Json(Health {
+        status: "ready".into(),
+    }))
 }
 
 #[utoipa::path(get, path = "/metrics", tag = "operations", security(()),
@@ -58,8 +62,10 @@ pub async fn metrics(state: St) -> Result<Response, ApiError> {
     responses((status = 200, description = "this document", content_type = "application/json")))]
 pub async fn openapi_json() -> Response {
     let mut r = (StatusCode::OK, super::openapi_json()).into_response();
-    r.headers_mut()
-        .insert(header::CONTENT_TYPE, HeaderValue::from_static("application/json"));
+    r.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
     r
 }
 

@@ -23,7 +23,10 @@ pub fn routes() -> Router<AppState> {
             "/v1/sensors/{id}/calibrations",
             post(create_calibration).get(list_calibrations),
         )
-        .route("/v1/sensors/{id}/calibrations/{version}", get(get_calibration))
+        .route(
+            "/v1/sensors/{id}/calibrations/{version}",
+            get(get_calibration),
+        )
         .route("/v1/sensors/{id}/reprocess", post(reprocess))
 }
 
@@ -235,7 +238,10 @@ pub async fn create_sensor(
             "the organisation already has a sensor named {name:?}"
         )));
     };
-    Ok((StatusCode::CREATED, Json(sensor_view(&state, &sensor).await?)))
+    Ok((
+        StatusCode::CREATED,
+        Json(sensor_view(&state, &sensor).await?),
+    ))
 }
 
 #[utoipa::path(get, path = "/v1/sensors", tag = "sensors",
@@ -271,8 +277,8 @@ pub async fn create_calibration(
     Json(body): Json<NewCalibrationSet>,
 ) -> Result<(StatusCode, Json<CalibrationView>), ApiError> {
     let sensor = own_sensor(&state, &org.id, &id).await?;
-    let valid_from =
-        parse_ms(&body.valid_from).map_err(|e| ApiError::Unprocessable(format!("valid_from: {e}")))?;
+    let valid_from = parse_ms(&body.valid_from)
+        .map_err(|e| ApiError::Unprocessable(format!("valid_from: {e}")))?;
     let mut cal = json!({ "method": "manual", "boresight_deg": body.boresight_deg });
     let put = |cal: &mut Value, key: &str, v: Value| {
         if let Some(m) = cal.as_object_mut() {

@@ -6,8 +6,9 @@ use time::format_description::well_known::Rfc3339;
 /// `2026-05-01T10:00:00Z` (or with an offset, or fractional seconds) as milliseconds since
 /// 1970 UTC.
 pub fn parse_ms(text: &str) -> Result<i64, String> {
-    let t = OffsetDateTime::parse(text.trim(), &Rfc3339)
-        .map_err(|e| format!("{text:?} is not an RFC 3339 time such as 2026-05-01T10:00:00Z ({e})"))?;
+    let t = OffsetDateTime::parse(text.trim(), &Rfc3339).map_err(|e| {
+        format!("{text:?} is not an RFC 3339 time such as 2026-05-01T10:00:00Z ({e})")
+    })?;
     Ok((t.unix_timestamp_nanos() / 1_000_000) as i64)
 }
 

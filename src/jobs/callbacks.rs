@@ -40,15 +40,28 @@ async fn deliver(item: &OutboxItem, secret: &str) -> Result<u16, String> {
     let target = parse_url(&item.url).map_err(|e| e.to_string())?;
     let headers = [
         ("content-type", "application/json".to_string()),
-        ("user-agent", format!("lidarmill/{}", env!("CARGO_PKG_VERSION"))),
+        (
+            "user-agent",
+            format!("lidarmill/{}", env!("CARGO_PKG_VERSION")),
+        ),
         ("x-lidarmill-event", "job.finished".to_string()),
         ("x-lidarmill-delivery", item.id.clone()),
-        ("x-lidarmill-signature", signature(secret, item.body.as_bytes())),
+        (
+            "x-lidarmill-signature",
+            signature(secret, item.body.as_bytes()),
+        ),
     ];
     let send = async {
-        let mut conn = Conn::open(&target.authority).await.map_err(|e| e.to_string())?;
+        let mut conn = Conn::open(&target.authority)
+            .await
+            .map_err(|e| e.to_string())?;
         let reply = conn
-            .request(Method::POST, &target.path, &headers, Body::from(item.body.clone()))
+            .request(
+                Method::POST,
+                &target.path,
+                &headers,
+                Body::from(item.body.clone()),
+            )
             .await
             .map_err(|e| e.to_string())?;
         Ok::<u16, String>(reply.status)
@@ -68,7 +81,12 @@ pub async fn deliver_next(store: &Store) -> Result<bool, crate::store::StoreErro
         Some(o) => o.callback_secret,
         None => {
             store
-                .outbox_attempted(&item.id, false, None, Some("the organisation no longer exists"))
+                .outbox_attempted(
+                    &item.id,
+                    false,
+                    None,
+                    Some("the organisation no longer exists"),
+                )
                 .await?;
             return Ok(true);
         }
@@ -82,8 +100,11 @@ pub async fn deliver_next(store: &Store) -> Result<bool, crate::store::StoreErro
     match error {
         None => store.outbox_attempted(&item.id, true, None, None).await?,
         Some(e) => {
-            let next = (item.attempts + 1 < MAX_ATTEMPTS).then(|| now_ms() + backoff_ms(item.attempts));
-            store.outbox_attempted(&item.id, false, next, Some(&e)).await?
+            let next =
+                (item.attempts + 1 < MAX_ATTEMPTS).then(|| now_ms() + backoff_ms(item.attempts));
+            store
+                .outbox_attempted(&item.id, false, next, Some(&e))
+                .await?
         }
     }
     Ok(true)

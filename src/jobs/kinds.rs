@@ -4,6 +4,9 @@
 //! the new calibration set. No async runtime and no database here: the worker calls it from a
 //! thread of its own and records what comes back.
 //!
+//! Every type also takes `calibration_version`: the sensor's calibration set to use (the worker
+//! resolves it; by default the set valid at the flight's time).
+//!
 //! | type | params (all optional) | artifacts |
 //! |---|---|---|
 //! | `georeference` | `crs` (`"auto"`, `"EPSG:n"` or `n`; the flight's CRS), `format` (`las`, `laz`) | one LAS/LAZ per strip, `georef.json` |
@@ -140,14 +143,16 @@ impl JobSpec {
         let p = Params { fields };
         match job_type {
             "georeference" => {
-                p.only("georeference", &["crs", "format"])?;
+                p.only("georeference", &["calibration_version", "crs", "format"])?;
+                p.calibration_version()?;
                 Ok(JobSpec::Georeference {
                     crs: p.crs()?,
                     format: p.format()?,
                 })
             }
             "calibrate" => {
-                p.only("calibrate", &["method", "estimate"])?;
+                p.only("calibrate", &["calibration_version", "method", "estimate"])?;
+                p.calibration_version()?;
                 let method = p.method()?;
                 Ok(JobSpec::Calibrate {
                     method,
@@ -155,13 +160,18 @@ impl JobSpec {
                 })
             }
             "report" => {
-                p.only("report", &["tpu"])?;
+                p.only("report", &["calibration_version", "tpu"])?;
+                p.calibration_version()?;
                 Ok(JobSpec::Report {
                     tpu: p.flag("tpu")?,
                 })
             }
             "process" => {
-                p.only("process", &["method", "estimate", "format", "tpu"])?;
+                p.only(
+                    "process",
+                    &["calibration_version", "method", "estimate", "format", "tpu"],
+                )?;
+                p.calibration_version()?;
                 let method = p.method()?;
                 Ok(JobSpec::Process {
                     method,
@@ -664,6 +674,21 @@ struct Params<'a> {
 
 impl Params<'_> {
     /// Refuses keys a job type does not know.
+    /// `calibration_version`, when given, is a positive integer: the sensor's calibration set
+    /// the job starts from (the worker resolves it; default the set valid at the flight time).
+    fn calibration_version(&self) -> Result<Option<i64>, JobError> {
+        match self.fields.get("calibration_version") {
+            None | Some(Value::Null) => Ok(None),
+            Some(v) => match v.as_i64() {
+                Some(n) if n >= 1 => Ok(Some(n)),
+                _ => Err(params_error(
+                    "calibration_version",
+                    format!("expected a positive integer, found {v}"),
+                )),
+            },
+        }
+    }
+
     fn only(&self, job_type: &str, known: &[&str]) -> Result<(), JobError> {
         match self.fields.keys().find(|k| !known.contains(&k.as_str())) {
             Some(k) => Err(params_error(

@@ -15,9 +15,9 @@ use crate::store::{
 use sha2::{Digest, Sha256};
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
-use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
 
@@ -101,7 +101,10 @@ impl Control {
     }
     fn snapshot(&self) -> (String, f64) {
         let stage = self.stage.lock().map(|s| s.clone()).unwrap_or_default();
-        (stage, f64::from_bits(self.progress_bits.load(Ordering::Relaxed)))
+        (
+            stage,
+            f64::from_bits(self.progress_bits.load(Ordering::Relaxed)),
+        )
     }
 }
 
@@ -149,9 +152,13 @@ impl From<StoreError> for Unresolved {
 }
 
 /// The job's spec and inputs from its flight, sensor and calibration set.
-async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<(JobSpec, JobInputs, String), Unresolved> {
+async fn resolve(
+    store: &Store,
+    claim: &ClaimedJob,
+) -> Result<(JobSpec, JobInputs, String), Unresolved> {
     let job = &claim.job;
-    let spec = JobSpec::from_type_and_params(&job.job_type, &job.params).map_err(|e| permanent(e.to_string()))?;
+    let spec = JobSpec::from_type_and_params(&job.job_type, &job.params)
+        .map_err(|e| permanent(e.to_string()))?;
     let flight = store
         .flight(&job.org_id, &job.flight_id)
         .await?
@@ -160,13 +167,22 @@ async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<(JobSpec, JobInput
         .sensor(&job.org_id, &flight.sensor_id)
         .await?
         .ok_or_else(|| permanent(format!("sensor {} no longer exists", flight.sensor_id)))?;
-    let config = SensorConfig::from_json_str(&format!("sensor {}", sensor.name), &sensor.config.to_string())
-        .map_err(|e| permanent(e.to_string()))?;
-    let set = match job.params.get("calibration_version").and_then(|v| v.as_i64()) {
-        Some(v) => store
-            .calibration(&sensor.id, v)
-            .await?
-            .ok_or_else(|| permanent(format!("sensor {} has no calibration version {v}", sensor.name)))?,
+    let config = SensorConfig::from_json_str(
+        &format!("sensor {}", sensor.name),
+        &sensor.config.to_string(),
+    )
+    .map_err(|e| permanent(e.to_string()))?;
+    let set = match job
+        .params
+        .get("calibration_version")
+        .and_then(|v| v.as_i64())
+    {
+        Some(v) => store.calibration(&sensor.id, v).await?.ok_or_else(|| {
+            permanent(format!(
+                "sensor {} has no calibration version {v}",
+                sensor.name
+            ))
+        })?,
         None => store
             .calibration_valid_at(&sensor.id, flight.flown_at)
             .await?
@@ -186,7 +202,10 @@ async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<(JobSpec, JobInput
             many => Err(permanent(format!(
                 "the flight has {} {kind} files ({}); keep one",
                 many.len(),
-                many.iter().map(|f| f.name.as_str()).collect::<Vec<_>>().join(", ")
+                many.iter()
+                    .map(|f| f.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ))),
         }
     };
@@ -225,7 +244,11 @@ fn hash_file(path: &Path) -> std::io::Result<(u64, String)> {
 }
 
 /// Moves the outputs into `artifacts/<job>/<fence>/` and describes them.
-fn place_artifacts(store: &Store, claim: &ClaimedJob, out: &JobOutput) -> std::io::Result<(String, Vec<Artifact>)> {
+fn place_artifacts(
+    store: &Store,
+    claim: &ClaimedJob,
+    out: &JobOutput,
+) -> std::io::Result<(String, Vec<Artifact>)> {
     let rel_dir = format!("artifacts/{}/{}", claim.job.id, claim.fence);
     let dir = store.path(&rel_dir);
     if dir.exists() {
@@ -258,7 +281,10 @@ pub async fn run_next_job(
     stop: &watch::Receiver<bool>,
 ) -> Result<Outcome, StoreError> {
     for job in store.fail_exhausted().await? {
-        eprintln!("lidarmill: job {} failed: its lease expired on its last attempt", job.id);
+        eprintln!(
+            "lidarmill: job {} failed: its lease expired on its last attempt",
+            job.id
+        );
     }
     let lease_ms = cfg.lease.as_millis() as i64;
     let Some(claim) = store.claim_job(&cfg.name, lease_ms).await? else {
@@ -271,10 +297,19 @@ pub async fn run_next_job(
             let retry_at = (u.retryable && claim.job.attempts < claim.job.max_attempts)
                 .then(|| now_ms() + retry_backoff_ms(claim.job.attempts));
             let f = store
-                .finish_job(&claim, &JobFinish::Failed { error: u.message, retry_at })
+                .finish_job(
+                    &claim,
+                    &JobFinish::Failed {
+                        error: u.message,
+                        retry_at,
+                    },
+                )
                 .await?;
             return Ok(match f {
-                Some(f) => Outcome::Ran { job_id, state: f.job.state },
+                Some(f) => Outcome::Ran {
+                    job_id,
+                    state: f.job.state,
+                },
                 None => Outcome::Lost { job_id },
             });
         }
@@ -345,7 +380,10 @@ pub async fn run_next_job(
                             calibration: serde_json::to_value(c).unwrap_or_default(),
                             source: "job".into(),
                             source_job_id: Some(claim.job.id.clone()),
-                            note: Some(format!("estimated by {} job {}", claim.job.job_type, claim.job.id)),
+                            note: Some(format!(
+                                "estimated by {} job {}",
+                                claim.job.job_type, claim.job.id
+                            )),
                         },
                     )
                 }),
@@ -380,7 +418,10 @@ pub async fn run_next_job(
             artifacts,
             calibration: Some((sid, mut c)),
         } => {
-            if let Some(f) = store.flight(&claim.job.org_id, &claim.job.flight_id).await? {
+            if let Some(f) = store
+                .flight(&claim.job.org_id, &claim.job.flight_id)
+                .await?
+            {
                 c.valid_from = f.flown_at;
             }
             JobFinish::Succeeded {
@@ -418,7 +459,9 @@ pub async fn run_workers(store: Store, cfg: WorkerConfig, stop: watch::Receiver<
         let mut cfg = cfg.clone();
         cfg.name = format!("{}#{i}", cfg.name);
         let stop = stop.clone();
-        handles.push(tokio::spawn(async move { worker_loop(store, cfg, stop).await }));
+        handles.push(tokio::spawn(
+            async move { worker_loop(store, cfg, stop).await },
+        ));
     }
     for h in handles {
         let _ = h.await;

@@ -61,12 +61,16 @@ fn expect(reply: &crate::client::Reply, status: u16, what: &str) -> Result<Value
 async fn follow(client: &Client, job_id: &str, progress: &mut dyn Progress) -> Result<Value> {
     progress.set_total(1000);
     let resp = client
-        .send(Method::GET, &format!("/v1/jobs/{job_id}/events"), &[], Body::empty())
+        .send(
+            Method::GET,
+            &format!("/v1/jobs/{job_id}/events"),
+            &[],
+            Body::empty(),
+        )
         .await?;
     if resp.status() != 200 {
         bail!("events of job {job_id}: HTTP {}", resp.status());
     }
-    let mut last = Value::Null;
     read_events(resp, |event, data| {
         if event != "job" {
             return true;
@@ -77,12 +81,17 @@ async fn follow(client: &Client, job_id: &str, progress: &mut dyn Progress) -> R
             progress.message(stage);
         }
         progress.advance((p * 1000.0) as u64);
-        let end = matches!(v["state"].as_str(), Some("succeeded" | "failed" | "canceled"));
-        last = v;
-        !end
+        !matches!(
+            v["state"].as_str(),
+            Some("succeeded" | "failed" | "canceled")
+        )
     })
     .await?;
-    let job = expect(&client.get(&format!("/v1/jobs/{job_id}")).await?, 200, "job")?;
+    let job = expect(
+        &client.get(&format!("/v1/jobs/{job_id}")).await?,
+        200,
+        "job",
+    )?;
     if job["state"] != "succeeded" {
         bail!(
             "job {job_id} ended {}: {}",
@@ -90,7 +99,6 @@ async fn follow(client: &Client, job_id: &str, progress: &mut dyn Progress) -> R
             job["error"].as_str().unwrap_or("no error recorded")
         );
     }
-    let _ = last;
     Ok(job)
 }
 
@@ -112,7 +120,11 @@ async fn compare_job_points(
         "georef.json",
     )?;
     let mut acc = ErrorAccumulator::default();
-    for s in georef["strips"].as_array().map(Vec::as_slice).unwrap_or(&[]) {
+    for s in georef["strips"]
+        .as_array()
+        .map(Vec::as_slice)
+        .unwrap_or(&[])
+    {
         let input_name = s["input"].as_str().unwrap_or("");
         let output = s["output"].as_str().unwrap_or("");
         let out_name = Path::new(output)
@@ -182,19 +194,16 @@ pub async fn run(
     let input = demo_dir.join("input");
     {
         let mut p = bar("simulate");
-        let s = scenario.clone();
-        let dir = input.clone();
-        let _ = std::fs::remove_dir_all(&dir);
-        // the simulation is CPU work: off the runtime
-        let mut quiet = crate::pipeline::NoProgress;
+        let _ = std::fs::remove_dir_all(&input);
+        // the simulation is CPU work: off the async threads
         tokio::task::block_in_place(|| {
-            crate::pipeline::demo::simulate_named(scenario_name, seed, None, &dir, p.as_mut())
+            crate::pipeline::demo::simulate_named(scenario_name, seed, None, &input, p.as_mut())
         })?;
-        let _ = (&s, &mut quiet);
     }
     let true_sensor = read_true_sensor(&input.join("truth.json"))?;
     let operator: Value = serde_json::from_str(
-        &std::fs::read_to_string(input.join("sensor.json")).context("reading the simulated sensor.json")?,
+        &std::fs::read_to_string(input.join("sensor.json"))
+            .context("reading the simulated sensor.json")?,
     )?;
 
     // the service, embedded defaults
@@ -202,7 +211,10 @@ pub async fn run(
         data: data.to_path_buf(),
         database: None,
     };
-    let store = opts.open().await.context("opening the service's database")?;
+    let store = opts
+        .open()
+        .await
+        .context("opening the service's database")?;
     let running = super::start(
         store.clone(),
         "127.0.0.1:0",
@@ -214,7 +226,16 @@ pub async fn run(
     let key = store.create_api_key(&org.id).await?;
     let client = Client::new(&running.base_url(), Some(key))?;
 
-    let outcome = drive(&client, &scenario.name, &input, &demo_dir, &operator, &true_sensor, bar).await;
+    let outcome = drive(
+        &client,
+        &scenario.name,
+        &input,
+        &demo_dir,
+        &operator,
+        &true_sensor,
+        bar,
+    )
+    .await;
     running.shutdown().await;
     store.close().await;
     let mut out = outcome?;
@@ -272,20 +293,21 @@ async fn drive(
         let mut p = bar("upload");
         p.set_total(total.max(1));
         let mut done = 0u64;
-        let t0 = Instant::now();
         for (path, kind) in &files {
             let name = path
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default();
             let reply = client
-                .put_file(&format!("/v1/flights/{flight_id}/files/{name}?kind={kind}"), path)
+                .put_file(
+                    &format!("/v1/flights/{flight_id}/files/{name}?kind={kind}"),
+                    path,
+                )
                 .await?;
             let v = expect(&reply, 201, &format!("uploading {name}"))?;
             done += v["bytes"].as_u64().unwrap_or(0);
             p.advance(done);
         }
-        let _ = t0;
     }
 
     let before_job = expect(
@@ -377,8 +399,10 @@ async fn drive(
             v["heading"].as_f64().unwrap_or(f64::NAN),
         )
     };
-    let fmt = |(r, p, h): (f64, f64, f64)| format!("roll {r:+.5} pitch {p:+.5} heading {h:+.5} deg");
-    let small = |(r, p, h): (f64, f64, f64)| format!("roll {r:+.1e} pitch {p:+.1e} heading {h:+.1e} deg");
+    let fmt =
+        |(r, p, h): (f64, f64, f64)| format!("roll {r:+.5} pitch {p:+.5} heading {h:+.5} deg");
+    let small =
+        |(r, p, h): (f64, f64, f64)| format!("roll {r:+.1e} pitch {p:+.1e} heading {h:+.1e} deg");
     let op = angles(&sets[0]["boresight_deg"]);
     let est = angles(&estimated["boresight_deg"]);
     let t = &true_sensor.boresight_deg;
@@ -404,17 +428,29 @@ async fn drive(
         );
     }
     let _ = writeln!(out, "points against the truth (point minus truth):");
-    let _ = writeln!(out, "{}", stats_line("operator's calibration", &before_stats));
+    let _ = writeln!(
+        out,
+        "{}",
+        stats_line("operator's calibration", &before_stats)
+    );
     let _ = writeln!(out, "{}", stats_line("estimated calibration", &after_stats));
     let r = &job["result"]["report"];
-    let num = |v: &Value| v.as_f64().map(|x| format!("{x:.3} m")).unwrap_or_else(|| "n/a".into());
+    let num = |v: &Value| {
+        v.as_f64()
+            .map(|x| format!("{x:.3} m"))
+            .unwrap_or_else(|| "n/a".into())
+    };
     let _ = writeln!(
         out,
         "strip to strip (interswath RMSDz): {} before, {} after the calibration",
-        num(&r["interswath_rmsdz_before_m"]),
-        num(&r["interswath_rmsdz_m"])
+        num(&r["interswath_rmsdz_m"]["before"]),
+        num(&r["interswath_rmsdz_m"]["after"])
     );
-    let _ = writeln!(out, "jobs: {}/v1/jobs/{process_id}", "");
+    let _ = writeln!(
+        out,
+        "process job: {}/v1/jobs/{process_id} (its artifacts under .../artifacts)",
+        client.base_url()
+    );
     let _ = writeln!(out, "report:      {}", report_path.display());
     Ok(out)
 }

@@ -81,7 +81,11 @@ pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::
     }));
     let mut background = Vec::new();
     if workers.workers > 0 {
-        background.push(tokio::spawn(run_workers(store.clone(), workers, rx.clone())));
+        background.push(tokio::spawn(run_workers(
+            store.clone(),
+            workers,
+            rx.clone(),
+        )));
     }
     background.push(tokio::spawn(run_dispatcher(store.clone(), rx)));
     Ok(Running {
@@ -94,7 +98,10 @@ pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::
 }
 
 /// Starts workers (and the dispatcher) only.
-pub fn start_workers(store: Store, workers: WorkerConfig) -> (watch::Sender<bool>, Vec<JoinHandle<()>>) {
+pub fn start_workers(
+    store: Store,
+    workers: WorkerConfig,
+) -> (watch::Sender<bool>, Vec<JoinHandle<()>>) {
     let (stop, rx) = watch::channel(false);
     let handles = vec![
         tokio::spawn(run_workers(store.clone(), workers, rx.clone())),

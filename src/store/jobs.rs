@@ -46,7 +46,8 @@ pub struct FinishedJob {
     pub calibration_version: Option<i64>,
 }
 
-const CLAIMABLE: &str = "(state = 'queued' AND run_after <= $1) OR (state = 'running' AND lease_expires_at < $1)";
+const CLAIMABLE: &str =
+    "(state = 'queued' AND run_after <= $1) OR (state = 'running' AND lease_expires_at < $1)";
 
 /// Records the start of an attempt (inside the claim's transaction).
 macro_rules! record_attempt_start {
@@ -272,13 +273,21 @@ impl Store {
     }
 
     /// Ends an attempt. `Ok(None)` when the fence is stale: nothing was written.
-    pub async fn finish_job(&self, claim: &ClaimedJob, finish: &JobFinish) -> Result<Option<FinishedJob>> {
+    pub async fn finish_job(
+        &self,
+        claim: &ClaimedJob,
+        finish: &JobFinish,
+    ) -> Result<Option<FinishedJob>> {
         let now = now_ms();
         let id = &claim.job.id;
         let (outcome, error_text): (&str, Option<String>) = match finish {
             JobFinish::Succeeded { .. } => ("succeeded", None),
             JobFinish::Failed { error, retry_at } => (
-                if retry_at.is_some() { "failed, retried" } else { "failed" },
+                if retry_at.is_some() {
+                    "failed, retried"
+                } else {
+                    "failed"
+                },
                 Some(error.clone()),
             ),
             JobFinish::Canceled => ("canceled", None),
@@ -456,7 +465,10 @@ impl Store {
             return Ok(None);
         };
         if job.is_terminal() {
-            return Err(StoreError::Conflict(format!("the job has already {}", job.state)));
+            return Err(StoreError::Conflict(format!(
+                "the job has already {}",
+                job.state
+            )));
         }
         let res: std::result::Result<(), sqlx::Error> = on_db!(self, pool => {
             async {
@@ -495,7 +507,12 @@ impl Store {
     }
 
     /// Queues a failed or canceled job again, with `extra_attempts` more attempts.
-    pub async fn retry_job(&self, org_id: &str, id: &str, extra_attempts: i64) -> Result<Option<Job>> {
+    pub async fn retry_job(
+        &self,
+        org_id: &str,
+        id: &str,
+        extra_attempts: i64,
+    ) -> Result<Option<Job>> {
         let now = now_ms();
         let Some(job) = self.job(org_id, id).await? else {
             return Ok(None);
@@ -537,7 +554,10 @@ impl Store {
     }
 
     /// Run time (s) of succeeded jobs, per type: counts at or below each bound, sum, count.
-    pub async fn job_duration_histogram(&self, bounds_s: &[f64]) -> Result<Vec<(String, Vec<i64>, f64, i64)>> {
+    pub async fn job_duration_histogram(
+        &self,
+        bounds_s: &[f64],
+    ) -> Result<Vec<(String, Vec<i64>, f64, i64)>> {
         let mut cols = String::new();
         for (i, b) in bounds_s.iter().enumerate() {
             let ms = (b * 1000.0).round() as i64;

@@ -23,19 +23,22 @@ pub async fn run(store: &Store) -> Result<()> {
         Db::Sqlite(pool) => {
             let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
             sqlx::query(CREATE_TABLE).execute(&mut *tx).await?;
-            let applied: i64 = sqlx::query("SELECT COALESCE(MAX(version), 0) AS v FROM schema_migrations")
-                .fetch_one(&mut *tx)
-                .await?
-                .try_get("v")?;
+            let applied: i64 =
+                sqlx::query("SELECT COALESCE(MAX(version), 0) AS v FROM schema_migrations")
+                    .fetch_one(&mut *tx)
+                    .await?
+                    .try_get("v")?;
             check_known(applied)?;
             for (version, name, sql, _) in MIGRATIONS.iter().filter(|m| m.0 > applied) {
                 sqlx::raw_sql(AssertSqlSafe(*sql)).execute(&mut *tx).await?;
-                sqlx::query("INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)")
-                    .bind(version)
-                    .bind(name)
-                    .bind(now_ms())
-                    .execute(&mut *tx)
-                    .await?;
+                sqlx::query(
+                    "INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)",
+                )
+                .bind(version)
+                .bind(name)
+                .bind(now_ms())
+                .execute(&mut *tx)
+                .await?;
             }
             tx.commit().await?;
         }
@@ -46,19 +49,22 @@ pub async fn run(store: &Store) -> Result<()> {
                 .execute(&mut *tx)
                 .await?;
             sqlx::query(CREATE_TABLE).execute(&mut *tx).await?;
-            let applied: i64 = sqlx::query("SELECT COALESCE(MAX(version), 0)::BIGINT AS v FROM schema_migrations")
-                .fetch_one(&mut *tx)
-                .await?
-                .try_get("v")?;
+            let applied: i64 =
+                sqlx::query("SELECT COALESCE(MAX(version), 0)::BIGINT AS v FROM schema_migrations")
+                    .fetch_one(&mut *tx)
+                    .await?
+                    .try_get("v")?;
             check_known(applied)?;
             for (version, name, _, sql) in MIGRATIONS.iter().filter(|m| m.0 > applied) {
                 sqlx::raw_sql(AssertSqlSafe(*sql)).execute(&mut *tx).await?;
-                sqlx::query("INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)")
-                    .bind(version)
-                    .bind(name)
-                    .bind(now_ms())
-                    .execute(&mut *tx)
-                    .await?;
+                sqlx::query(
+                    "INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)",
+                )
+                .bind(version)
+                .bind(name)
+                .bind(now_ms())
+                .execute(&mut *tx)
+                .await?;
             }
             tx.commit().await?;
         }

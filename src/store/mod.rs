@@ -84,7 +84,9 @@ impl Store {
             path: data_dir.display().to_string(),
             source,
         })?;
-        let db = if database_url.starts_with("postgres://") || database_url.starts_with("postgresql://") {
+        let db = if database_url.starts_with("postgres://")
+            || database_url.starts_with("postgresql://")
+        {
             let opts = PgConnectOptions::from_str(database_url).map_err(|e| StoreError::Url {
                 url: redact(database_url),
                 message: e.to_string(),

@@ -165,7 +165,11 @@ impl Store {
     }
 
     /// Appends a version; the number is one more than the newest, retried on a race.
-    pub async fn add_calibration(&self, sensor_id: &str, new: &NewCalibration) -> Result<CalibrationSet> {
+    pub async fn add_calibration(
+        &self,
+        sensor_id: &str,
+        new: &NewCalibration,
+    ) -> Result<CalibrationSet> {
         for _ in 0..5 {
             let res = on_db!(self, pool => {
                 sqlx::query(
@@ -200,7 +204,11 @@ impl Store {
         ))
     }
 
-    pub async fn calibration(&self, sensor_id: &str, version: i64) -> Result<Option<CalibrationSet>> {
+    pub async fn calibration(
+        &self,
+        sensor_id: &str,
+        version: i64,
+    ) -> Result<Option<CalibrationSet>> {
         on_db!(self, pool => {
             let row = sqlx::query("SELECT * FROM calibration_sets WHERE sensor_id = $1 AND version = $2")
                 .bind(sensor_id)
@@ -224,7 +232,11 @@ impl Store {
 
     /// The set valid at `at`: the newest `valid_from` not after it (the newest version among
     /// equals); the first version when every set starts later.
-    pub async fn calibration_valid_at(&self, sensor_id: &str, at: i64) -> Result<Option<CalibrationSet>> {
+    pub async fn calibration_valid_at(
+        &self,
+        sensor_id: &str,
+        at: i64,
+    ) -> Result<Option<CalibrationSet>> {
         let found = on_db!(self, pool => {
             let row = sqlx::query(
                 "SELECT * FROM calibration_sets WHERE sensor_id = $1 AND valid_from <= $2 \
@@ -294,7 +306,12 @@ impl Store {
     }
 
     /// The sensor's flights flown in `[from, to)`.
-    pub async fn flights_of_sensor(&self, sensor_id: &str, from: i64, to: i64) -> Result<Vec<Flight>> {
+    pub async fn flights_of_sensor(
+        &self,
+        sensor_id: &str,
+        from: i64,
+        to: i64,
+    ) -> Result<Vec<Flight>> {
         on_db!(self, pool => {
             let rows = sqlx::query(
                 "SELECT * FROM flights WHERE sensor_id = $1 AND flown_at >= $2 AND flown_at < $3 ORDER BY flown_at, id",
@@ -462,7 +479,13 @@ impl Store {
     }
 
     /// Records the bytes received and the state.
-    pub async fn update_upload(&self, id: &str, received: i64, state: &str, error: Option<&str>) -> Result<()> {
+    pub async fn update_upload(
+        &self,
+        id: &str,
+        received: i64,
+        state: &str,
+        error: Option<&str>,
+    ) -> Result<()> {
         on_db!(self, pool => {
             sqlx::query("UPDATE uploads SET received = $1, state = $2, error = $3, updated_at = $4 WHERE id = $5")
                 .bind(received)

@@ -1,7 +1,7 @@
 //! The REST service over real HTTP on loopback, on SQLite always and on PostgreSQL when
 //! `TEST_DATABASE_URL` is set (each test makes its own database).
 
-use lidarmill::client::{Client, Conn, Reply, read_events};
+use lidarmill::client::{Client, Reply, read_events};
 use lidarmill::jobs::worker::{Outcome, WorkerConfig, run_next_job};
 use lidarmill::service::{Running, start};
 use lidarmill::store::Store;
@@ -74,9 +74,11 @@ impl TestDb {
         if let (Some(admin), Some(db)) = (&self.admin_url, &self.pg_name)
             && let Ok(pool) = sqlx::PgPool::connect(admin).await
         {
-            let _ = sqlx::query(sqlx::AssertSqlSafe(format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)")))
-                .execute(&pool)
-                .await;
+            let _ = sqlx::query(sqlx::AssertSqlSafe(format!(
+                "DROP DATABASE IF EXISTS {db} WITH (FORCE)"
+            )))
+            .execute(&pool)
+            .await;
             pool.close().await;
         }
         let _ = std::fs::remove_dir_all(&self.data);
@@ -136,8 +138,14 @@ pub async fn service(db: &TestDb, workers: usize) -> Svc {
 
 /// A client with a new key of organisation `org`.
 pub async fn client_for(store: &Store, running: &Running, org: &str) -> Client {
-    let o = store.ensure_org(org).await.unwrap_or_else(|e| panic!("{e}"));
-    let key = store.create_api_key(&o.id).await.unwrap_or_else(|e| panic!("{e}"));
+    let o = store
+        .ensure_org(org)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    let key = store
+        .create_api_key(&o.id)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
     Client::new(&running.base_url(), Some(key)).unwrap_or_else(|e| panic!("{e}"))
 }
 
@@ -158,7 +166,8 @@ pub fn simulate_uav(dir: &Path) -> SimFlight {
     s.name = "uav-120-sparse".into();
     s.scanner.pulse_rate_hz = 6000.0;
     let s = s.with_range_noise(0.02);
-    lidarmill::pipeline::simulate::simulate(&s, 3, dir, &mut |_, _| {}).unwrap_or_else(|e| panic!("{e}"));
+    lidarmill::pipeline::simulate::simulate(&s, 3, dir, &mut |_, _| {})
+        .unwrap_or_else(|e| panic!("{e}"));
     let truth = lidarmill::pipeline::demo::read_true_sensor(&dir.join("truth.json"))
         .unwrap_or_else(|e| panic!("{e}"));
     SimFlight {
@@ -190,7 +199,9 @@ pub fn flight_files(dir: &Path) -> Vec<(PathBuf, &'static str)> {
 }
 
 fn file_name(p: &Path) -> String {
-    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 /// Creates the sensor (with the operator's sensor.json), a flight, and uploads the files.
@@ -200,7 +211,9 @@ pub async fn sensor_and_flight(client: &Client, sim: &SimFlight, name: &str) -> 
     )
     .unwrap_or_else(|e| panic!("{e}"));
     let sensor = ok(
-        client.post("/v1/sensors", &json!({ "name": name, "config": config })).await,
+        client
+            .post("/v1/sensors", &json!({ "name": name, "config": config }))
+            .await,
         201,
         "create sensor",
     );
@@ -221,7 +234,10 @@ pub async fn sensor_and_flight(client: &Client, sim: &SimFlight, name: &str) -> 
         let name = file_name(&path);
         let v = ok(
             client
-                .put_file(&format!("/v1/flights/{flight_id}/files/{name}?kind={kind}"), &path)
+                .put_file(
+                    &format!("/v1/flights/{flight_id}/files/{name}?kind={kind}"),
+                    &path,
+                )
                 .await,
             201,
             &format!("upload {name}"),
@@ -236,25 +252,40 @@ pub async fn sensor_and_flight(client: &Client, sim: &SimFlight, name: &str) -> 
 }
 
 pub fn sha256_file(p: &Path) -> String {
-    lidarmill::store::sha256_hex(&std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+    lidarmill::store::sha256_hex(
+        &std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())),
+    )
 }
 
 /// Polls a job until it ends (or panics after `limit`).
 pub async fn wait_job(client: &Client, job_id: &str, limit: Duration) -> Value {
     let t0 = Instant::now();
     loop {
-        let j = ok(client.get(&format!("/v1/jobs/{job_id}")).await, 200, "get job");
-        if matches!(j["state"].as_str(), Some("succeeded" | "failed" | "canceled")) {
+        let j = ok(
+            client.get(&format!("/v1/jobs/{job_id}")).await,
+            200,
+            "get job",
+        );
+        if matches!(
+            j["state"].as_str(),
+            Some("succeeded" | "failed" | "canceled")
+        ) {
             return j;
         }
-        assert!(t0.elapsed() < limit, "job {job_id} still {} after {limit:?}: {j}", j["state"]);
+        assert!(
+            t0.elapsed() < limit,
+            "job {job_id} still {} after {limit:?}: {j}",
+            j["state"]
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 
 pub async fn queue(client: &Client, flight_id: &str, body: Value) -> Value {
     ok(
-        client.post(&format!("/v1/flights/{flight_id}/jobs"), &body).await,
+        client
+            .post(&format!("/v1/flights/{flight_id}/jobs"), &body)
+            .await,
         201,
         "queue job",
     )
@@ -268,25 +299,44 @@ async fn whole_flow(db: &TestDb) {
     let sim = simulate_uav(&db.data.join("sim"));
     let (sensor_id, flight_id) = sensor_and_flight(c, &sim, "uav scanner").await;
 
-    let flight = ok(c.get(&format!("/v1/flights/{flight_id}")).await, 200, "get flight");
+    let flight = ok(
+        c.get(&format!("/v1/flights/{flight_id}")).await,
+        200,
+        "get flight",
+    );
     let kinds: Vec<&str> = flight["files"]
         .as_array()
         .unwrap_or_else(|| panic!("{flight}"))
         .iter()
         .filter_map(|f| f["kind"].as_str())
         .collect();
-    assert!(kinds.contains(&"scan") && kinds.contains(&"trajectory"), "{kinds:?}");
+    assert!(
+        kinds.contains(&"scan") && kinds.contains(&"trajectory"),
+        "{kinds:?}"
+    );
 
     // follow the process job through its event stream while it runs
-    let job = queue(c, &flight_id, json!({ "type": "process", "params": { "method": "planes" } })).await;
+    let job = queue(
+        c,
+        &flight_id,
+        json!({ "type": "process", "params": { "method": "planes" } }),
+    )
+    .await;
     let job_id = job["id"].as_str().unwrap_or_default().to_string();
     let resp = c
-        .send(Method::GET, &format!("/v1/jobs/{job_id}/events"), &[], Body::empty())
+        .send(
+            Method::GET,
+            &format!("/v1/jobs/{job_id}/events"),
+            &[],
+            Body::empty(),
+        )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(resp.status(), 200);
     assert_eq!(
-        resp.headers().get("content-type").and_then(|v| v.to_str().ok()),
+        resp.headers()
+            .get("content-type")
+            .and_then(|v| v.to_str().ok()),
         Some("text/event-stream")
     );
     let mut states = Vec::new();
@@ -298,7 +348,10 @@ async fn whole_flow(db: &TestDb) {
             let v: Value = serde_json::from_str(data).unwrap_or_else(|e| panic!("{e}: {data}"));
             states.push(v["state"].as_str().unwrap_or_default().to_string());
             progress.push(v["progress"].as_f64().unwrap_or(-1.0));
-            !matches!(v["state"].as_str(), Some("succeeded" | "failed" | "canceled"))
+            !matches!(
+                v["state"].as_str(),
+                Some("succeeded" | "failed" | "canceled")
+            )
         }),
     )
     .await
@@ -306,7 +359,11 @@ async fn whole_flow(db: &TestDb) {
     .unwrap_or_else(|e| panic!("{e}"));
     let job = ok(c.get(&format!("/v1/jobs/{job_id}")).await, 200, "get job");
     assert_eq!(job["state"], "succeeded", "{job}");
-    assert_eq!(states.last().map(String::as_str), Some("succeeded"), "{states:?}");
+    assert_eq!(
+        states.last().map(String::as_str),
+        Some("succeeded"),
+        "{states:?}"
+    );
     assert!(states.iter().any(|s| s == "running"), "{states:?}");
     assert!(
         progress.windows(2).all(|w| w[1] >= w[0] - 1e-12),
@@ -316,7 +373,8 @@ async fn whole_flow(db: &TestDb) {
 
     // a new calibration set from the job, close to the truth
     let sets = ok(
-        c.get(&format!("/v1/sensors/{sensor_id}/calibrations")).await,
+        c.get(&format!("/v1/sensors/{sensor_id}/calibrations"))
+            .await,
         200,
         "calibrations",
     );
@@ -330,20 +388,31 @@ async fn whole_flow(db: &TestDb) {
     for (axis, truth) in [("roll", t.roll), ("pitch", t.pitch), ("heading", t.heading)] {
         let est = sets[1]["boresight_deg"][axis].as_f64().unwrap_or(f64::NAN);
         let before = sets[0]["boresight_deg"][axis].as_f64().unwrap_or(f64::NAN);
-        assert!((est - truth).abs() < 0.01, "{axis}: {est} against the true {truth}");
+        assert!(
+            (est - truth).abs() < 0.01,
+            "{axis}: {est} against the true {truth}"
+        );
         if (before - truth).abs() > 0.02 {
-            assert!((est - truth).abs() < (before - truth).abs() / 3.0, "{axis} improved");
+            assert!(
+                (est - truth).abs() < (before - truth).abs() / 3.0,
+                "{axis} improved"
+            );
         }
     }
     let one = ok(
-        c.get(&format!("/v1/sensors/{sensor_id}/calibrations/2")).await,
+        c.get(&format!("/v1/sensors/{sensor_id}/calibrations/2"))
+            .await,
         200,
         "calibration 2",
     );
     assert_eq!(one["version"], 2);
 
     // artifacts: point clouds, the report; Range and ETag
-    let arts = ok(c.get(&format!("/v1/jobs/{job_id}/artifacts")).await, 200, "artifacts");
+    let arts = ok(
+        c.get(&format!("/v1/jobs/{job_id}/artifacts")).await,
+        200,
+        "artifacts",
+    );
     let arts = arts.as_array().cloned().unwrap_or_default();
     let names: Vec<&str> = arts.iter().filter_map(|a| a["name"].as_str()).collect();
     assert!(names.contains(&"report.html"), "{names:?}");
@@ -359,10 +428,16 @@ async fn whole_flow(db: &TestDb) {
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(whole.status, 200);
     assert_eq!(whole.body.len() as u64, las["bytes"].as_u64().unwrap_or(0));
-    assert_eq!(lidarmill::store::sha256_hex(&whole.body), las["sha256"].as_str().unwrap_or(""));
+    assert_eq!(
+        lidarmill::store::sha256_hex(&whole.body),
+        las["sha256"].as_str().unwrap_or("")
+    );
     assert_eq!(&whole.body[..4], b"LASF");
     let etag = whole.header("etag").unwrap_or_default().to_string();
-    assert_eq!(etag, format!("\"{}\"", las["sha256"].as_str().unwrap_or("")));
+    assert_eq!(
+        etag,
+        format!("\"{}\"", las["sha256"].as_str().unwrap_or(""))
+    );
     let part = c
         .request(
             Method::GET,
@@ -412,7 +487,11 @@ async fn whole_flow(db: &TestDb) {
     assert!(cached.body.is_empty());
 
     // the result carries the numbers a dashboard shows
-    assert!(job["result"]["calibration"].is_object(), "{}", job["result"]);
+    assert!(
+        job["result"]["calibration"].is_object(),
+        "{}",
+        job["result"]
+    );
     assert!(job["result"]["report"].is_object(), "{}", job["result"]);
     assert_eq!(job["result"]["calibration_version"], 2);
 
@@ -424,7 +503,10 @@ async fn whole_flow(db: &TestDb) {
         text.contains("lidarmill_jobs{type=\"process\",state=\"succeeded\"} 1"),
         "{text}"
     );
-    assert!(text.contains("lidarmill_job_duration_seconds_count{type=\"process\"} 1"), "{text}");
+    assert!(
+        text.contains("lidarmill_job_duration_seconds_count{type=\"process\"} 1"),
+        "{text}"
+    );
     let uploaded: u64 = flight_files(&sim.dir)
         .iter()
         .map(|(p, _)| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
@@ -458,7 +540,12 @@ async fn whole_flow(db: &TestDb) {
         "reprocess elsewhen",
     );
     assert_eq!(none["jobs"].as_array().map(Vec::len), Some(0));
-    let rj = wait_job(c, jobs[0]["id"].as_str().unwrap_or_default(), Duration::from_secs(120)).await;
+    let rj = wait_job(
+        c,
+        jobs[0]["id"].as_str().unwrap_or_default(),
+        Duration::from_secs(120),
+    )
+    .await;
     assert_eq!(rj["state"], "succeeded", "{rj}");
 
     svc.running.shutdown().await;
@@ -476,14 +563,34 @@ on_both_databases!(
 async fn health_and_errors(db: &TestDb) {
     let svc = service(db, 0).await;
     let anon = Client::new(&svc.running.base_url(), None).unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(ok(anon.get("/healthz").await, 200, "healthz")["status"], "ok");
-    assert_eq!(ok(anon.get("/readyz").await, 200, "readyz")["status"], "ready");
-    let r = anon.get("/v1/sensors").await.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        ok(anon.get("/healthz").await, 200, "healthz")["status"],
+        "ok"
+    );
+    assert_eq!(
+        ok(anon.get("/readyz").await, 200, "readyz")["status"],
+        "ready"
+    );
+    let r = anon
+        .get("/v1/sensors")
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 401);
     assert_eq!(r.header("content-type"), Some("application/problem+json"));
-    assert!(r.json()["detail"].as_str().unwrap_or("").contains("Authorization"), "{}", r.text());
-    let bad = Client::new(&svc.running.base_url(), Some("lm_nope".into())).unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(bad.get("/v1/sensors").await.map(|r| r.status).ok(), Some(401));
+    assert!(
+        r.json()["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("Authorization"),
+        "{}",
+        r.text()
+    );
+    let bad = Client::new(&svc.running.base_url(), Some("lm_nope".into()))
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        bad.get("/v1/sensors").await.map(|r| r.status).ok(),
+        Some(401)
+    );
 
     let c = &svc.client;
     // a malformed body and an invalid configuration say what is wrong
@@ -499,11 +606,18 @@ async fn health_and_errors(db: &TestDb) {
     assert_eq!(r.status, 400, "{}", r.text());
     assert_eq!(r.header("content-type"), Some("application/problem+json"));
     let r = c
-        .post("/v1/sensors", &json!({ "name": "x", "config": { "name": "x" } }))
+        .post(
+            "/v1/sensors",
+            &json!({ "name": "x", "config": { "name": "x" } }),
+        )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 422, "{}", r.text());
-    assert!(r.json()["detail"].as_str().unwrap_or("").contains("config"), "{}", r.text());
+    assert!(
+        r.json()["detail"].as_str().unwrap_or("").contains("config"),
+        "{}",
+        r.text()
+    );
     let r = c
         .post(
             "/v1/flights",
@@ -512,10 +626,20 @@ async fn health_and_errors(db: &TestDb) {
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 422);
-    assert!(r.json()["detail"].as_str().unwrap_or("").contains("sensor_id"), "{}", r.text());
+    assert!(
+        r.json()["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("sensor_id"),
+        "{}",
+        r.text()
+    );
 
     // the served OpenAPI document is the committed one
-    let doc = anon.get("/openapi.json").await.unwrap_or_else(|e| panic!("{e}"));
+    let doc = anon
+        .get("/openapi.json")
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(doc.status, 200);
     let v = doc.json();
     assert_eq!(v["openapi"], "3.1.0");
@@ -535,7 +659,8 @@ on_both_databases!(
 #[test]
 fn the_committed_openapi_document_is_the_generated_one() {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("openapi/openapi.json");
-    let committed = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let committed =
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let generated = lidarmill::api::openapi_json();
     assert!(
         committed == generated,
@@ -553,7 +678,12 @@ async fn uploads(db: &TestDb) {
         &std::fs::read_to_string(sim.dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}")),
     )
     .unwrap_or_else(|e| panic!("{e}"));
-    let sensor = ok(c.post("/v1/sensors", &json!({ "name": "s", "config": config })).await, 201, "sensor");
+    let sensor = ok(
+        c.post("/v1/sensors", &json!({ "name": "s", "config": config }))
+            .await,
+        201,
+        "sensor",
+    );
     let flight = ok(
         c.post(
             "/v1/flights",
@@ -568,28 +698,44 @@ async fn uploads(db: &TestDb) {
     // a good SBET, then a corrupt one of the same name: 422, the good one stays
     let sbet = crate::test_data("sbet/2-points.sbet");
     ok(
-        c.put_file(&format!("/v1/flights/{fid}/files/traj.sbet?kind=trajectory"), &sbet).await,
+        c.put_file(
+            &format!("/v1/flights/{fid}/files/traj.sbet?kind=trajectory"),
+            &sbet,
+        )
+        .await,
         201,
         "good sbet",
     );
     let bad = crate::test_data("sbet/badfile.sbet");
     let r = c
-        .put_file(&format!("/v1/flights/{fid}/files/traj.sbet?kind=trajectory"), &bad)
+        .put_file(
+            &format!("/v1/flights/{fid}/files/traj.sbet?kind=trajectory"),
+            &bad,
+        )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 422, "{}", r.text());
     assert_eq!(r.header("content-type"), Some("application/problem+json"));
     let detail = r.json()["detail"].as_str().unwrap_or("").to_string();
-    assert!(detail.contains("traj.sbet") && detail.contains("271"), "{detail}");
+    assert!(
+        detail.contains("traj.sbet") && detail.contains("271"),
+        "{detail}"
+    );
     let r = c
-        .put_file(&format!("/v1/flights/{fid}/files/other.sbet?kind=trajectory"), &bad)
+        .put_file(
+            &format!("/v1/flights/{fid}/files/other.sbet?kind=trajectory"),
+            &bad,
+        )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 422);
     let f = ok(c.get(&format!("/v1/flights/{fid}")).await, 200, "flight");
     let files = f["files"].as_array().cloned().unwrap_or_default();
     assert_eq!(files.len(), 1, "only the good file is kept: {files:?}");
-    assert_eq!(files[0]["sha256"].as_str(), Some(sha256_file(&sbet).as_str()));
+    assert_eq!(
+        files[0]["sha256"].as_str(),
+        Some(sha256_file(&sbet).as_str())
+    );
     // nothing of the rejected uploads is left on disk
     let left: Vec<_> = walk(&db.data.join("uploads"));
     assert!(left.is_empty(), "{left:?}");
@@ -601,7 +747,11 @@ async fn uploads(db: &TestDb) {
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 422);
-    assert!(r.json()["detail"].as_str().unwrap_or("").contains("kind"), "{}", r.text());
+    assert!(
+        r.json()["detail"].as_str().unwrap_or("").contains("kind"),
+        "{}",
+        r.text()
+    );
 
     // resumable: a strip in three chunks, with a wrong offset and a dropped connection
     let strip = flight_files(&sim.dir)
@@ -651,15 +801,21 @@ async fn uploads(db: &TestDb) {
         let second = &bytes[first..2 * first];
         let half = second.len() / 2;
         let key = c.token.clone().unwrap_or_default();
-        let mut s = tokio::net::TcpStream::connect(&c.authority).await.unwrap_or_else(|e| panic!("{e}"));
+        let mut s = tokio::net::TcpStream::connect(&c.authority)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
         use tokio::io::AsyncWriteExt;
         let head = format!(
             "PATCH /v1/uploads/{uid} HTTP/1.1\r\nhost: {}\r\nauthorization: Bearer {key}\r\nupload-offset: {first}\r\ncontent-length: {}\r\n\r\n",
             c.authority,
             second.len()
         );
-        s.write_all(head.as_bytes()).await.unwrap_or_else(|e| panic!("{e}"));
-        s.write_all(&second[..half]).await.unwrap_or_else(|e| panic!("{e}"));
+        s.write_all(head.as_bytes())
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        s.write_all(&second[..half])
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
         s.flush().await.unwrap_or_else(|e| panic!("{e}"));
         tokio::time::sleep(Duration::from_millis(300)).await;
         drop(s);
@@ -669,22 +825,46 @@ async fn uploads(db: &TestDb) {
     let mut resume = 0usize;
     for _ in 0..100 {
         let h = c
-            .request(Method::HEAD, &format!("/v1/uploads/{uid}"), &[], Body::empty())
+            .request(
+                Method::HEAD,
+                &format!("/v1/uploads/{uid}"),
+                &[],
+                Body::empty(),
+            )
             .await
             .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(h.status, 200);
-        resume = h.header("upload-offset").and_then(|v| v.parse().ok()).unwrap_or(0);
+        resume = h
+            .header("upload-offset")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0);
         if resume == first + sent {
             break;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    assert_eq!(resume, first + sent, "HEAD gives the offset after the dropped chunk");
-    let r = patch(resume, bytes[resume..].to_vec()).await;
+    assert_eq!(
+        resume,
+        first + sent,
+        "HEAD gives the offset after the dropped chunk"
+    );
+    // the broken request's handler may still be closing: a 409 "being written" says retry
+    let mut r = patch(resume, bytes[resume..].to_vec()).await;
+    for _ in 0..50 {
+        if r.status != 409 {
+            break;
+        }
+        assert!(r.text().contains("being written"), "{}", r.text());
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        r = patch(resume, bytes[resume..].to_vec()).await;
+    }
     assert_eq!(r.status, 200, "{}", r.text());
     let done = r.json();
     assert_eq!(done["state"], "complete");
-    assert_eq!(done["file"]["sha256"].as_str(), Some(sha256_file(&strip).as_str()));
+    assert_eq!(
+        done["file"]["sha256"].as_str(),
+        Some(sha256_file(&strip).as_str())
+    );
     assert!(done["file"]["summary"].is_object());
     let again = patch(n, vec![1, 2, 3]).await;
     assert_eq!(again.status, 409, "a complete upload takes no more bytes");
@@ -710,7 +890,14 @@ async fn uploads(db: &TestDb) {
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 422, "{}", r.text());
-    assert!(r.json()["detail"].as_str().unwrap_or("").contains("SHA-256"), "{}", r.text());
+    assert!(
+        r.json()["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("SHA-256"),
+        "{}",
+        r.text()
+    );
     let f = ok(c.get(&format!("/v1/flights/{fid}")).await, 200, "flight");
     let names: Vec<&str> = f["files"]
         .as_array()
@@ -723,7 +910,9 @@ async fn uploads(db: &TestDb) {
 
 fn walk(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
-    let Ok(rd) = std::fs::read_dir(dir) else { return out };
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return out;
+    };
     for e in rd.flatten() {
         let p = e.path();
         if p.is_dir() {
@@ -765,12 +954,22 @@ async fn cross_org(db: &TestDb) {
 
     let calls: Vec<(Method, String, Option<Value>)> = vec![
         (Method::GET, format!("/v1/sensors/{sensor_id}"), None),
-        (Method::GET, format!("/v1/sensors/{sensor_id}/calibrations"), None),
-        (Method::GET, format!("/v1/sensors/{sensor_id}/calibrations/1"), None),
+        (
+            Method::GET,
+            format!("/v1/sensors/{sensor_id}/calibrations"),
+            None,
+        ),
+        (
+            Method::GET,
+            format!("/v1/sensors/{sensor_id}/calibrations/1"),
+            None,
+        ),
         (
             Method::POST,
             format!("/v1/sensors/{sensor_id}/calibrations"),
-            Some(json!({ "boresight_deg": { "roll": 0, "pitch": 0, "heading": 0 }, "valid_from": "2026-01-01T00:00:00Z" })),
+            Some(
+                json!({ "boresight_deg": { "roll": 0, "pitch": 0, "heading": 0 }, "valid_from": "2026-01-01T00:00:00Z" }),
+            ),
         ),
         (
             Method::POST,
@@ -779,18 +978,28 @@ async fn cross_org(db: &TestDb) {
         ),
         (Method::GET, format!("/v1/flights/{flight_id}"), None),
         (Method::DELETE, format!("/v1/flights/{flight_id}"), None),
-        (Method::POST, format!("/v1/flights/{flight_id}/jobs"), Some(json!({ "type": "georeference" }))),
+        (
+            Method::POST,
+            format!("/v1/flights/{flight_id}/jobs"),
+            Some(json!({ "type": "georeference" })),
+        ),
         (
             Method::POST,
             format!("/v1/flights/{flight_id}/uploads"),
-            Some(json!({ "name": "y.csv", "kind": "checkpoints", "bytes": 1, "sha256": "0".repeat(64) })),
+            Some(
+                json!({ "name": "y.csv", "kind": "checkpoints", "bytes": 1, "sha256": "0".repeat(64) }),
+            ),
         ),
         (Method::GET, format!("/v1/jobs/{job_id}"), None),
         (Method::GET, format!("/v1/jobs/{job_id}/events"), None),
         (Method::POST, format!("/v1/jobs/{job_id}/cancel"), None),
         (Method::POST, format!("/v1/jobs/{job_id}/retry"), None),
         (Method::GET, format!("/v1/jobs/{job_id}/artifacts"), None),
-        (Method::GET, format!("/v1/jobs/{job_id}/artifacts/georef.json"), None),
+        (
+            Method::GET,
+            format!("/v1/jobs/{job_id}/artifacts/georef.json"),
+            None,
+        ),
         (Method::GET, format!("/v1/uploads/{uid}"), None),
         (Method::HEAD, format!("/v1/uploads/{uid}"), None),
     ];
@@ -800,7 +1009,12 @@ async fn cross_org(db: &TestDb) {
             None => b.request(method.clone(), &path, &[], Body::empty()).await,
         }
         .unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(r.status, 404, "{method} {path} by another organisation: {}", r.text());
+        assert_eq!(
+            r.status,
+            404,
+            "{method} {path} by another organisation: {}",
+            r.text()
+        );
     }
     let r = b
         .request(
@@ -813,14 +1027,32 @@ async fn cross_org(db: &TestDb) {
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 404);
     let r = b
-        .put_file(&format!("/v1/flights/{flight_id}/files/t.sbet?kind=trajectory"), &sbet)
+        .put_file(
+            &format!("/v1/flights/{flight_id}/files/t.sbet?kind=trajectory"),
+            &sbet,
+        )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 404);
     // lists show only one's own
-    assert_eq!(ok(b.get("/v1/sensors").await, 200, "b sensors").as_array().map(Vec::len), Some(0));
-    assert_eq!(ok(b.get("/v1/flights").await, 200, "b flights").as_array().map(Vec::len), Some(0));
-    assert_eq!(ok(a.get("/v1/sensors").await, 200, "a sensors").as_array().map(Vec::len), Some(1));
+    assert_eq!(
+        ok(b.get("/v1/sensors").await, 200, "b sensors")
+            .as_array()
+            .map(Vec::len),
+        Some(0)
+    );
+    assert_eq!(
+        ok(b.get("/v1/flights").await, 200, "b flights")
+            .as_array()
+            .map(Vec::len),
+        Some(0)
+    );
+    assert_eq!(
+        ok(a.get("/v1/sensors").await, 200, "a sensors")
+            .as_array()
+            .map(Vec::len),
+        Some(1)
+    );
     // b cannot attach a flight to a's sensor
     let r = b
         .post(
@@ -858,7 +1090,10 @@ async fn idempotency_and_cancel(db: &TestDb) {
             c.request(
                 Method::POST,
                 &format!("/v1/flights/{fid}/jobs"),
-                &[("content-type", "application/json".into()), ("idempotency-key", key)],
+                &[
+                    ("content-type", "application/json".into()),
+                    ("idempotency-key", key),
+                ],
                 Body::from(body.to_string()),
             )
             .await
@@ -878,29 +1113,54 @@ async fn idempotency_and_cancel(db: &TestDb) {
     assert_eq!(clash.status, 422, "{}", clash.text());
     // bad parameters are refused before queueing, naming the field
     let r = c
-        .post(&format!("/v1/flights/{fid}/jobs"), &json!({ "type": "georeference", "params": { "format": "tiff" } }))
+        .post(
+            &format!("/v1/flights/{fid}/jobs"),
+            &json!({ "type": "georeference", "params": { "format": "tiff" } }),
+        )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 422);
-    assert!(r.json()["detail"].as_str().unwrap_or("").contains("format"), "{}", r.text());
+    assert!(
+        r.json()["detail"].as_str().unwrap_or("").contains("format"),
+        "{}",
+        r.text()
+    );
     let r = c
-        .post(&format!("/v1/flights/{fid}/jobs"), &json!({ "type": "georeference", "params": { "calibration_version": 9 } }))
+        .post(
+            &format!("/v1/flights/{fid}/jobs"),
+            &json!({ "type": "georeference", "params": { "calibration_version": 9 } }),
+        )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 422);
 
     // a queued job is canceled at once; canceling again is a conflict; retry queues it again
     let id = first.json()["id"].as_str().unwrap_or_default().to_string();
-    let r = ok(c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await, 202, "cancel");
+    let r = ok(
+        c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await,
+        202,
+        "cancel",
+    );
     assert_eq!(r["state"], "canceled");
-    let r = c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await.unwrap_or_else(|e| panic!("{e}"));
+    let r = c
+        .post(&format!("/v1/jobs/{id}/cancel"), &json!({}))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 409);
-    let r = ok(c.post(&format!("/v1/jobs/{id}/retry"), &json!({})).await, 202, "retry");
+    let r = ok(
+        c.post(&format!("/v1/jobs/{id}/retry"), &json!({})).await,
+        202,
+        "retry",
+    );
     assert_eq!(r["state"], "queued");
 
     // a running job stops at its next chunk: run it on a worker step in the background
     let other_id = other.json()["id"].as_str().unwrap_or_default().to_string();
-    let _ = ok(c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await, 202, "cancel again");
+    let _ = ok(
+        c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await,
+        202,
+        "cancel again",
+    );
     let store = svc.store.clone();
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let step = tokio::spawn(async move { run_next_job(&store, &test_workers(1), &stop_rx).await });
@@ -913,9 +1173,20 @@ async fn idempotency_and_cancel(db: &TestDb) {
         assert!(t0.elapsed() < Duration::from_secs(30), "never ran: {j}");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
-    let r = ok(c.post(&format!("/v1/jobs/{other_id}/cancel"), &json!({})).await, 202, "cancel running");
-    assert!(r["cancel_requested"] == true || r["state"] == "canceled", "{r}");
-    let outcome = step.await.unwrap_or_else(|e| panic!("{e}")).unwrap_or_else(|e| panic!("{e}"));
+    let r = ok(
+        c.post(&format!("/v1/jobs/{other_id}/cancel"), &json!({}))
+            .await,
+        202,
+        "cancel running",
+    );
+    assert!(
+        r["cancel_requested"] == true || r["state"] == "canceled",
+        "{r}"
+    );
+    let outcome = step
+        .await
+        .unwrap_or_else(|e| panic!("{e}"))
+        .unwrap_or_else(|e| panic!("{e}"));
     let _ = stop_tx;
     let j = ok(c.get(&format!("/v1/jobs/{other_id}")).await, 200, "job");
     match outcome {
@@ -927,8 +1198,16 @@ async fn idempotency_and_cancel(db: &TestDb) {
         other => panic!("{other:?}"),
     }
     if j["state"] == "canceled" {
-        let arts = ok(c.get(&format!("/v1/jobs/{other_id}/artifacts")).await, 200, "artifacts");
-        assert_eq!(arts.as_array().map(Vec::len), Some(0), "a canceled job leaves no artifacts");
+        let arts = ok(
+            c.get(&format!("/v1/jobs/{other_id}/artifacts")).await,
+            200,
+            "artifacts",
+        );
+        assert_eq!(
+            arts.as_array().map(Vec::len),
+            Some(0),
+            "a canceled job leaves no artifacts"
+        );
     }
     svc.running.shutdown().await;
     svc.store.close().await;
@@ -982,7 +1261,14 @@ async fn killed_worker(db: &TestDb) {
     let mut w = lidarmill_worker(db, 2.0);
     let done = wait_job(c, &clean_id, Duration::from_secs(120)).await;
     assert_eq!(done["state"], "succeeded", "{done}");
-    let clean_arts = artifact_sha(&ok(c.get(&format!("/v1/jobs/{clean_id}/artifacts")).await, 200, "a"), ".las");
+    let clean_arts = artifact_sha(
+        &ok(
+            c.get(&format!("/v1/jobs/{clean_id}/artifacts")).await,
+            200,
+            "a",
+        ),
+        ".las",
+    );
     assert!(!clean_arts.is_empty());
 
     // the same job again: kill the worker with SIGKILL while it runs
@@ -1009,12 +1295,26 @@ async fn killed_worker(db: &TestDb) {
         let _ = w2.wait();
         assert_eq!(done["state"], "succeeded", "{done}");
         assert_eq!(done["attempts"], 2, "{done}");
-        let attempts = svc.store.job_attempts(&job_id).await.unwrap_or_else(|e| panic!("{e}"));
+        let attempts = svc
+            .store
+            .job_attempts(&job_id)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(attempts.len(), 2);
         assert_eq!(attempts[0].outcome, None, "the killed attempt never ended");
         assert_eq!(attempts[1].outcome.as_deref(), Some("succeeded"));
-        let arts = artifact_sha(&ok(c.get(&format!("/v1/jobs/{job_id}/artifacts")).await, 200, "a"), ".las");
-        assert_eq!(arts, clean_arts, "the rerun's point clouds are the clean run's, byte for byte");
+        let arts = artifact_sha(
+            &ok(
+                c.get(&format!("/v1/jobs/{job_id}/artifacts")).await,
+                200,
+                "a",
+            ),
+            ".las",
+        );
+        assert_eq!(
+            arts, clean_arts,
+            "the rerun's point clouds are the clean run's, byte for byte"
+        );
         // nothing of the killed attempt is left behind but its scratch folder, removed on retry
         let leftovers: Vec<_> = walk(&db.data.join("artifacts").join(&job_id))
             .into_iter()
@@ -1022,7 +1322,10 @@ async fn killed_worker(db: &TestDb) {
             .collect();
         assert!(leftovers.is_empty(), "{leftovers:?}");
     } else {
-        panic!("the job finished before the kill ({}): make the flight larger", j["state"]);
+        panic!(
+            "the job finished before the kill ({}): make the flight larger",
+            j["state"]
+        );
     }
     svc.running.shutdown().await;
     svc.store.close().await;
@@ -1046,7 +1349,12 @@ async fn two_worker_processes_on_postgres_never_run_the_same_job_twice() {
     let (_sensor, fid) = sensor_and_flight(c, &sim, "s").await;
     let mut ids = Vec::new();
     for _ in 0..12 {
-        let j = queue(c, &fid, json!({ "type": "georeference", "params": { "format": "laz" } })).await;
+        let j = queue(
+            c,
+            &fid,
+            json!({ "type": "georeference", "params": { "format": "laz" } }),
+        )
+        .await;
         ids.push(j["id"].as_str().unwrap_or_default().to_string());
     }
     let mut w1 = lidarmill_worker(&db, 10.0);
@@ -1059,17 +1367,28 @@ async fn two_worker_processes_on_postgres_never_run_the_same_job_twice() {
     let _ = (w1.wait(), w2.wait());
     let mut workers = std::collections::HashSet::new();
     for id in &ids {
-        let attempts = svc.store.job_attempts(id).await.unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(attempts.len(), 1, "job {id} ran {} times: {attempts:?}", attempts.len());
-        workers.insert(attempts[0].worker.split('#').next().unwrap_or("").to_string());
+        let attempts = svc
+            .store
+            .job_attempts(id)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(
+            attempts.len(),
+            1,
+            "job {id} ran {} times: {attempts:?}",
+            attempts.len()
+        );
+        workers.insert(
+            attempts[0]
+                .worker
+                .split('#')
+                .next()
+                .unwrap_or("")
+                .to_string(),
+        );
     }
     assert_eq!(workers.len(), 2, "both processes took jobs: {workers:?}");
     svc.running.shutdown().await;
     svc.store.close().await;
     db.drop_db().await;
-}
-
-#[allow(dead_code)]
-async fn raw_conn(c: &Client) -> Conn {
-    Conn::open(&c.authority).await.unwrap_or_else(|e| panic!("{e}"))
 }
