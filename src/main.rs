@@ -316,6 +316,8 @@ fn worker(store: StoreArgs, workers: WorkerArgs) -> Result<()> {
 /// A progress bar on a terminal; silent otherwise.
 struct Bar {
     label: String,
+    /// The stage a job reports, shown after the bar.
+    note: String,
     total: u64,
     started: Instant,
     last_draw: Option<Instant>,
@@ -326,6 +328,7 @@ impl Bar {
     fn new(label: &str) -> Self {
         Bar {
             label: label.to_string(),
+            note: String::new(),
             total: 1,
             started: Instant::now(),
             last_draw: None,
@@ -342,6 +345,11 @@ impl Bar {
 impl Progress for Bar {
     fn set_total(&mut self, total: u64) {
         self.total = total.max(1);
+    }
+    fn message(&mut self, text: &str) {
+        if self.note != text {
+            self.note = text.to_string();
+        }
     }
     fn advance(&mut self, done: u64) {
         if !self.enabled {
@@ -361,14 +369,18 @@ impl Progress for Bar {
         let filled = (frac * width as f64) as usize;
         let rate = done as f64 / self.started.elapsed().as_secs_f64().max(1e-9);
         let mut err = std::io::stderr();
+        let tail = if self.note.is_empty() {
+            format!("{:.1} M/s", rate / 1e6)
+        } else {
+            format!("{:<16}", self.note)
+        };
         let _ = write!(
             err,
-            "\r{} [{}{}] {:5.1}% {:.1} M/s ",
+            "\r{} [{}{}] {:5.1}% {tail} ",
             self.label,
             "#".repeat(filled),
             " ".repeat(width - filled),
             frac * 100.0,
-            rate / 1e6
         );
         let _ = err.flush();
     }

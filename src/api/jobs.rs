@@ -233,7 +233,7 @@ pub async fn get_job(
 
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs", params(("id" = String, Path)),
     responses((status = 200, description = "server-sent events: `job` with the job's JSON at each change; \
-the stream ends after the final state", content_type = "text/event-stream"),
+the stream ends after the final state (or with a `shutdown` event when this instance stops: reconnect)", content_type = "text/event-stream"),
               (status = 404, body = super::error::Problem)))]
 pub async fn job_events(
     state: St,
@@ -264,7 +264,19 @@ pub async fn job_events(
             let job = match f.current.take() {
                 Some(j) => j,
                 None => {
-                    tokio::time::sleep(poll).await;
+                    let mut stop = f.state.shutdown.clone();
+                    if *stop.borrow() {
+                        return None;
+                    }
+                    tokio::select! {
+                        _ = tokio::time::sleep(poll) => {}
+                        _ = stop.changed() => {
+                            // the service stops: the client reconnects to another instance
+                            f.done = true;
+                            let e = Event::default().event("shutdown").data("{}");
+                            return Some((Ok(e), f));
+                        }
+                    }
                     let id = f.last.as_ref().map(|l| l.0.clone()).unwrap_or_default();
                     match f.state.store.job(&f.org_id, &id).await {
                         Ok(Some(j)) => j,

@@ -34,15 +34,19 @@ pub struct AppState {
     pub uploads_busy: Arc<Mutex<HashSet<String>>>,
     /// How often the event stream looks at a job (ms).
     pub event_poll_ms: u64,
+    /// Turns true when the service stops: event streams end so that shutdown is not held up.
+    pub shutdown: tokio::sync::watch::Receiver<bool>,
 }
 
 impl AppState {
-    pub fn new(store: Store) -> AppState {
+    /// `shutdown` turning true ends the event streams.
+    pub fn new(store: Store, shutdown: tokio::sync::watch::Receiver<bool>) -> AppState {
         AppState {
             store,
             metrics: Arc::new(metrics::Metrics::default()),
             uploads_busy: Arc::new(Mutex::new(HashSet::new())),
             event_poll_ms: 250,
+            shutdown,
         }
     }
 }

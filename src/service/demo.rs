@@ -448,8 +448,7 @@ async fn drive(
     );
     let _ = writeln!(
         out,
-        "process job: {}/v1/jobs/{process_id} (its artifacts under .../artifacts)",
-        client.base_url()
+        "jobs: georeference {before_id}, process {process_id} (`lidarmill serve` serves them again: GET /v1/jobs/ID)"
     );
     let _ = writeln!(out, "report:      {}", report_path.display());
     Ok(out)
