@@ -6,7 +6,9 @@
 //!   fsync, record) and the server's peak resident memory (VmHWM).
 //! - `poll`: `LIDARMILL_BENCH_CLIENTS` (default 200) clients, each on its own kept-alive
 //!   connection, polling `GET /v1/jobs/{id}` for `LIDARMILL_BENCH_SECONDS` (default 10) s;
-//!   requests per second and latency percentiles.
+//!   requests per second and latency percentiles. Each client polls every
+//!   `LIDARMILL_BENCH_INTERVAL_MS` (default 100; 0 = back to back, a saturation test whose
+//!   latency is the queue in front of the server).
 //!
 //! `cargo bench --bench service` runs both; `cargo bench --bench service -- poll` one.
 
@@ -122,6 +124,9 @@ fn write_scan(path: &Path, bytes: u64) {
         f.write_all(&buf).unwrap_or_else(|e| panic!("{e}"));
     }
     f.flush().unwrap_or_else(|e| panic!("{e}"));
+    // on disk before the upload starts, so that its write-back does not share the disk with
+    // the upload's
+    f.get_ref().sync_all().unwrap_or_else(|e| panic!("{e}"));
 }
 
 async fn setup_flight(client: &Client) -> String {
@@ -198,6 +203,7 @@ async fn upload(data: &Path) {
 async fn poll(data: &Path) {
     let clients = env_f64("LIDARMILL_BENCH_CLIENTS", 200.0) as usize;
     let seconds = env_f64("LIDARMILL_BENCH_SECONDS", 10.0);
+    let interval_ms = env_f64("LIDARMILL_BENCH_INTERVAL_MS", 100.0);
     let server = start_server(&data.join("server-poll"), 0);
     let key = token(&data.join("server-poll"));
     let client = Client::new(&server.base, Some(key.clone())).unwrap_or_else(|e| panic!("{e}"));
@@ -213,7 +219,7 @@ async fn poll(data: &Path) {
     let path = format!("/v1/jobs/{}", j.json()["id"].as_str().unwrap_or_default());
     let deadline = Instant::now() + Duration::from_secs_f64(seconds);
     let mut tasks = Vec::new();
-    for _ in 0..clients {
+    for k in 0..clients {
         let authority = client.authority.clone();
         let path = path.clone();
         let auth = format!("Bearer {key}");
@@ -246,7 +252,7 @@ async fn poll(data: &Path) {
     all.sort_by(f64::total_cmp);
     let q = |p: f64| all[((all.len() as f64 - 1.0) * p).round() as usize];
     println!(
-        "poll: {clients} clients, {seconds:.0} s: {} requests, {:.0} req/s; latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms; server peak RSS {:.1} MB",
+        "poll: {clients} clients every {interval_ms} ms, {seconds:.0} s: {} requests, {:.0} req/s; latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms; server peak RSS {:.1} MB",
         all.len(),
         all.len() as f64 / seconds,
         q(0.5),

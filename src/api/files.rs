@@ -115,6 +115,72 @@ fn io_internal(what: &str, path: &std::path::Path, e: std::io::Error) -> ApiErro
     ApiError::Internal(format!("{what} {}: {e}", path.display()))
 }
 
+/// Bytes between two nudges of the disk (64 MiB).
+const SYNC_EVERY: u64 = 64 << 20;
+/// Body frames are gathered into chunks of this size before crossing to the writer thread.
+const GATHER: usize = 1 << 20;
+
+/// A file written through a buffer, whose write-back to the disk starts while it is being
+/// written: every [`SYNC_EVERY`] bytes a flusher thread syncs what has been written so far, so
+/// the disk works alongside the network instead of after it, and the final sync has little
+/// left to do.
+struct DurableWriter {
+    out: std::io::BufWriter<std::fs::File>,
+    written: u64,
+    last_nudge: u64,
+    nudge: Option<std::sync::mpsc::SyncSender<()>>,
+    flusher: Option<std::thread::JoinHandle<std::io::Result<()>>>,
+}
+
+impl DurableWriter {
+    fn new(file: std::fs::File) -> std::io::Result<DurableWriter> {
+        let twin = file.try_clone()?;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<()>(1);
+        let flusher = std::thread::Builder::new()
+            .name("upload-sync".into())
+            .spawn(move || {
+                while rx.recv().is_ok() {
+                    twin.sync_data()?;
+                }
+                Ok(())
+            })?;
+        Ok(DurableWriter {
+            out: std::io::BufWriter::with_capacity(WRITE_BUFFER, file),
+            written: 0,
+            last_nudge: 0,
+            nudge: Some(tx),
+            flusher: Some(flusher),
+        })
+    }
+
+    fn write_all(&mut self, b: &[u8]) -> std::io::Result<()> {
+        self.out.write_all(b)?;
+        self.written += b.len() as u64;
+        if self.written - self.last_nudge >= SYNC_EVERY {
+            self.last_nudge = self.written;
+            self.out.flush()?;
+            if let Some(tx) = &self.nudge {
+                // a sync still running takes this one with it
+                let _ = tx.try_send(());
+            }
+        }
+        Ok(())
+    }
+
+    /// Flushes and syncs; the file is on disk when this returns.
+    fn finish(mut self) -> std::io::Result<std::fs::File> {
+        self.out.flush()?;
+        self.nudge = None;
+        if let Some(f) = self.flusher.take() {
+            f.join()
+                .map_err(|_| std::io::Error::other("the upload's sync thread stopped"))??;
+        }
+        let file = self.out.into_inner().map_err(|e| e.into_error())?;
+        file.sync_data()?;
+        Ok(file)
+    }
+}
+
 /// Why the byte stream a validator read from stopped early.
 #[derive(Debug)]
 enum StreamFault {
@@ -129,7 +195,7 @@ struct Tee {
     rx: mpsc::Receiver<Result<Bytes, String>>,
     chunk: Bytes,
     pos: usize,
-    out: Option<std::io::BufWriter<std::fs::File>>,
+    out: Option<DurableWriter>,
     hasher: Sha256,
     bytes: u64,
     limit: Option<u64>,
@@ -197,18 +263,44 @@ struct Ingested {
 /// as an error.
 async fn pump(body: Body, tx: mpsc::Sender<Result<Bytes, String>>, state: &AppState) {
     let mut stream = body.into_data_stream();
+    // small frames are gathered so that the writer thread wakes once a megabyte
+    let mut gathered: Vec<u8> = Vec::new();
     while let Some(item) = stream.next().await {
-        let msg = match item {
+        match item {
             Ok(b) => {
                 state.metrics.add_upload_bytes(b.len() as u64);
-                Ok(b)
+                let out = if gathered.is_empty() && b.len() >= GATHER / 4 {
+                    b
+                } else {
+                    if gathered.capacity() == 0 {
+                        gathered.reserve_exact(GATHER);
+                    }
+                    gathered.extend_from_slice(&b);
+                    if gathered.len() < GATHER {
+                        continue;
+                    }
+                    Bytes::from(std::mem::take(&mut gathered))
+                };
+                if tx.send(Ok(out)).await.is_err() {
+                    return; // the reader stopped (a fault)
+                }
             }
-            Err(e) => Err(format!("the request body broke off: {e}")),
-        };
-        let failed = msg.is_err();
-        if tx.send(msg).await.is_err() || failed {
-            return; // the reader stopped (fault) or the body did
+            Err(e) => {
+                if !gathered.is_empty() {
+                    // what arrived before the break is kept (resumable uploads)
+                    let _ = tx
+                        .send(Ok(Bytes::from(std::mem::take(&mut gathered))))
+                        .await;
+                }
+                let _ = tx
+                    .send(Err(format!("the request body broke off: {e}")))
+                    .await;
+                return;
+            }
         }
+    }
+    if !gathered.is_empty() {
+        let _ = tx.send(Ok(Bytes::from(gathered))).await;
     }
 }
 
@@ -224,7 +316,10 @@ fn ingest_blocking(
         rx,
         chunk: Bytes::new(),
         pos: 0,
-        out: out.map(|f| std::io::BufWriter::with_capacity(WRITE_BUFFER, f)),
+        out: match out.map(DurableWriter::new).transpose() {
+            Ok(o) => o,
+            Err(e) => return Err(StreamFault::Disk(e.to_string())),
+        },
         hasher: Sha256::new(),
         bytes: 0,
         limit: kind.max_bytes(),
@@ -243,11 +338,7 @@ fn ingest_blocking(
         return Err(tee.fault.take().unwrap_or(StreamFault::Body(e.to_string())));
     }
     if let Some(out) = tee.out.take() {
-        let file = out
-            .into_inner()
-            .map_err(|e| StreamFault::Disk(e.error().to_string()))?;
-        file.sync_data()
-            .map_err(|e| StreamFault::Disk(e.to_string()))?;
+        out.finish().map_err(|e| StreamFault::Disk(e.to_string()))?;
     }
     Ok(Ingested {
         bytes: tee.bytes,
@@ -670,7 +761,15 @@ fn append_blocking(
     file: std::fs::File,
     room: u64,
 ) -> Appended {
-    let mut out = std::io::BufWriter::with_capacity(WRITE_BUFFER, file);
+    let mut out = match DurableWriter::new(file) {
+        Ok(o) => o,
+        Err(e) => {
+            return Appended {
+                written: 0,
+                fault: Some(StreamFault::Disk(e.to_string())),
+            };
+        }
+    };
     let mut written = 0u64;
     let mut fault = None;
     while let Some(msg) = rx.blocking_recv() {
@@ -693,12 +792,8 @@ fn append_blocking(
             }
         }
     }
-    let flushed = out
-        .into_inner()
-        .map_err(|e| e.error().to_string())
-        .and_then(|f| f.sync_data().map_err(|e| e.to_string()));
-    if let Err(e) = flushed {
-        fault.get_or_insert(StreamFault::Disk(e));
+    if let Err(e) = out.finish() {
+        fault.get_or_insert(StreamFault::Disk(e.to_string()));
     }
     if let Some(StreamFault::TooLarge(_)) = fault {
         fault = Some(StreamFault::Body(format!(

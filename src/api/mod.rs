@@ -21,8 +21,9 @@ use crate::store::{Org, Store};
 use axum::Router;
 use axum::extract::{FromRequestParts, State};
 use axum::http::request::Parts;
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 use utoipa::OpenApi;
 
 /// What every handler shares.
@@ -36,7 +37,14 @@ pub struct AppState {
     pub event_poll_ms: u64,
     /// Turns true when the service stops: event streams end so that shutdown is not held up.
     pub shutdown: tokio::sync::watch::Receiver<bool>,
+    /// Organisations of recently seen keys (by key hash), for [`KEY_CACHE_TTL`].
+    keys: Arc<Mutex<HashMap<String, (Org, Instant)>>>,
 }
+
+/// How long a key's organisation is remembered before the database is asked again.
+pub const KEY_CACHE_TTL: Duration = Duration::from_secs(30);
+/// Keys remembered at most (the cache is emptied when full).
+const KEY_CACHE_MAX: usize = 10_000;
 
 impl AppState {
     /// `shutdown` turning true ends the event streams.
@@ -47,7 +55,27 @@ impl AppState {
             uploads_busy: Arc::new(Mutex::new(HashSet::new())),
             event_poll_ms: 250,
             shutdown,
+            keys: Arc::new(Mutex::new(HashMap::new())),
         }
+    }
+
+    /// The organisation of an API key, from the cache or the database.
+    pub async fn org_for_key(&self, key: &str) -> Result<Option<Org>, ApiError> {
+        let hash = crate::store::sha256_hex(key.as_bytes());
+        if let Ok(cache) = self.keys.lock()
+            && let Some((org, at)) = cache.get(&hash)
+            && at.elapsed() < KEY_CACHE_TTL
+        {
+            return Ok(Some(org.clone()));
+        }
+        let found = self.store.org_for_key(key).await?;
+        if let (Some(org), Ok(mut cache)) = (&found, self.keys.lock()) {
+            if cache.len() >= KEY_CACHE_MAX {
+                cache.clear();
+            }
+            cache.insert(hash, (org.clone(), Instant::now()));
+        }
+        Ok(found)
     }
 }
 
@@ -77,7 +105,7 @@ impl FromRequestParts<AppState> for Auth {
             .ok_or_else(|| {
                 ApiError::Unauthorized("the Authorization header must be `Bearer KEY`".into())
             })?;
-        match state.store.org_for_key(key).await? {
+        match state.org_for_key(key).await? {
             Some(org) => Ok(Auth(org)),
             None => Err(ApiError::Unauthorized("the API key is not known".into())),
         }
