@@ -228,7 +228,19 @@ async fn poll(data: &Path) {
                 .await
                 .unwrap_or_else(|e| panic!("{e}"));
             let mut lat = Vec::new();
+            let mut tick = (interval_ms > 0.0).then(|| {
+                // clients spread over the interval, as independent dashboards are
+                let start = tokio::time::Instant::now()
+                    + Duration::from_secs_f64(interval_ms / 1e3 * k as f64 / clients as f64);
+                let mut t =
+                    tokio::time::interval_at(start, Duration::from_secs_f64(interval_ms / 1e3));
+                t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+                t
+            });
             while Instant::now() < deadline {
+                if let Some(t) = &mut tick {
+                    t.tick().await;
+                }
                 let t = Instant::now();
                 let r = conn
                     .request(
