@@ -1297,9 +1297,23 @@ mod tests {
     }
 
     #[test]
+    fn calibration_version_is_taken_by_every_kind_as_a_positive_integer() {
+        for t in JOB_TYPES {
+            assert!(spec(t, json!({"calibration_version": 2})).is_ok(), "{t}");
+            let m = params_message(spec(t, json!({"calibration_version": 0})));
+            assert!(m.starts_with("calibration_version: "), "{t}: {m}");
+            let m = params_message(spec(t, json!({"calibration_version": "2"})));
+            assert!(m.starts_with("calibration_version: "), "{t}: {m}");
+        }
+    }
+
+    #[test]
     fn a_misspelt_parameter_is_refused_by_its_name() {
         let m = params_message(spec("report", json!({"tpus": true})));
-        assert_eq!(m, "tpus: is not a parameter of a report job (known: tpu)");
+        assert_eq!(
+            m,
+            "tpus: is not a parameter of a report job (known: calibration_version, tpu)"
+        );
         let m = params_message(spec("georeference", json!({"method": "planes"})));
         assert!(
             m.starts_with("method: is not a parameter of a georeference job"),

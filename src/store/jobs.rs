@@ -8,7 +8,7 @@
 //! nothing but the attempt it was on.
 
 use super::records::*;
-use super::{Db, Result, Store, StoreError, new_id, now_ms, on_db};
+use super::{BeginWrite, Db, Result, Store, StoreError, new_id, now_ms, on_db};
 use sqlx::Row;
 
 /// A job a worker holds, with the fence its writes must carry.
@@ -201,7 +201,7 @@ impl Store {
                     "UPDATE jobs {set} WHERE id = (SELECT id FROM jobs WHERE {CLAIMABLE} \
                      ORDER BY run_after, created_at LIMIT 1 FOR UPDATE SKIP LOCKED) RETURNING *"
                 );
-                let mut tx = pool.begin().await?;
+                let mut tx = pool.begin_write().await?;
                 let row = sqlx::query(sqlx::AssertSqlSafe(sql))
                     .bind(now)
                     .bind(worker)
@@ -296,7 +296,7 @@ impl Store {
         let org = self.org(&claim.job.org_id).await?;
         let res: std::result::Result<Option<FinishedJob>, sqlx::Error> = on_db!(self, pool => {
             async {
-                let mut tx = pool.begin().await?;
+                let mut tx = pool.begin_write().await?;
                 // a stale fence rolls this back with the rest
                 let mut calibration_version = None;
                 if let JobFinish::Succeeded { calibration: Some((sensor_id, c)), .. } = finish {
@@ -423,7 +423,7 @@ impl Store {
         let now = now_ms();
         let res: std::result::Result<Vec<Job>, sqlx::Error> = on_db!(self, pool => {
             async {
-                let mut tx = pool.begin().await?;
+                let mut tx = pool.begin_write().await?;
                 let rows = sqlx::query(
                     "UPDATE jobs SET state = 'failed', stage = 'failed', \
                      error = 'the worker running it stopped answering on its last attempt (lease expired)', \
@@ -472,7 +472,7 @@ impl Store {
         }
         let res: std::result::Result<(), sqlx::Error> = on_db!(self, pool => {
             async {
-                let mut tx = pool.begin().await?;
+                let mut tx = pool.begin_write().await?;
                 let row = sqlx::query(
                     "UPDATE jobs SET state = 'canceled', stage = 'canceled', finished_at = $1, updated_at = $1, cancel_requested = 1 \
                      WHERE id = $2 AND state = 'queued' RETURNING *",

@@ -46,10 +46,21 @@ impl TestDb {
         let pool = sqlx::PgPool::connect(&admin)
             .await
             .unwrap_or_else(|e| panic!("TEST_DATABASE_URL {admin}: {e}"));
-        sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {db}")))
-            .execute(&pool)
-            .await
-            .unwrap_or_else(|e| panic!("creating {db}: {e}"));
+        // PostgreSQL refuses a CREATE DATABASE while another copies the template: try again
+        let mut tries = 0;
+        loop {
+            match sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {db}")))
+                .execute(&pool)
+                .await
+            {
+                Ok(_) => break,
+                Err(e) if tries < 50 && e.to_string().contains("being accessed by other users") => {
+                    tries += 1;
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                Err(e) => panic!("creating {db}: {e}"),
+            }
+        }
         pool.close().await;
         let base = match admin.rfind('/') {
             Some(i) if admin[..i].ends_with(|c: char| c != '/') => admin[..i].to_string(),
