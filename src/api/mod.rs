@@ -122,6 +122,9 @@ pub fn router(state: AppState) -> Router {
         .merge(jobs::routes())
         .merge(artifacts::routes())
         .fallback(|| async { ApiError::NotFound("no such route".into()) })
+        .method_not_allowed_fallback(|| async {
+            ApiError::MethodNotAllowed("this method is not allowed on this path".into())
+        })
         .with_state(state)
 }
 

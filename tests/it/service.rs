@@ -646,6 +646,20 @@ async fn health_and_errors(db: &TestDb) {
         r.text()
     );
 
+    // unknown paths and methods answer problem documents too
+    let r = c
+        .get("/v1/nothing-here")
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 404);
+    assert_eq!(r.header("content-type"), Some("application/problem+json"));
+    let r = c
+        .request(Method::PUT, "/v1/sensors", &[], Body::empty())
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 405);
+    assert_eq!(r.header("content-type"), Some("application/problem+json"));
+
     // the served OpenAPI document is the committed one
     let doc = anon
         .get("/openapi.json")
