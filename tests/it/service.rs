@@ -38,11 +38,10 @@ impl TestDb {
             eprintln!("TEST_DATABASE_URL not set: the PostgreSQL variant of {name} is skipped");
             return None;
         };
-        let db = format!(
-            "lidarmill_{}_{}",
-            name.replace('-', "_"),
-            &lidarmill::store::new_id()[..8]
-        );
+        // PostgreSQL cuts names at 63 bytes: keep the random part within them, so that the
+        // database of a long test name left by a failed run does not stop the next one
+        let stem: String = name.replace('-', "_").chars().take(40).collect();
+        let db = format!("lidarmill_{stem}_{}", &lidarmill::store::new_id()[..8]);
         let pool = sqlx::PgPool::connect(&admin)
             .await
             .unwrap_or_else(|e| panic!("TEST_DATABASE_URL {admin}: {e}"));
@@ -90,20 +89,21 @@ macro_rules! on_both_databases {
     ($sqlite:ident, $postgres:ident, $body:path) => {
         #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
         async fn $sqlite() {
-            let db = TestDb::sqlite(stringify!($sqlite)).await;
+            let db = $crate::service::TestDb::sqlite(stringify!($sqlite)).await;
             $body(&db).await;
             db.drop_db().await;
         }
 
         #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
         async fn $postgres() {
-            if let Some(db) = TestDb::postgres(stringify!($postgres)).await {
+            if let Some(db) = $crate::service::TestDb::postgres(stringify!($postgres)).await {
                 $body(&db).await;
                 db.drop_db().await;
             }
         }
     };
 }
+pub(crate) use on_both_databases;
 
 /// Quick workers for tests.
 pub fn test_workers(workers: usize) -> WorkerConfig {
@@ -198,45 +198,60 @@ pub fn flight_files(dir: &Path) -> Vec<(PathBuf, &'static str)> {
     files
 }
 
-fn file_name(p: &Path) -> String {
+/// The last component of a path.
+pub fn file_name(p: &Path) -> String {
     p.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default()
 }
 
-/// Creates the sensor (with the operator's sensor.json), a flight, and uploads the files.
-pub async fn sensor_and_flight(client: &Client, sim: &SimFlight, name: &str) -> (String, String) {
-    let config: Value = serde_json::from_str(
+/// The sensor.json the simulator wrote for the operator (its boresight off by a known amount).
+pub fn sensor_config(sim: &SimFlight) -> Value {
+    serde_json::from_str(
         &std::fs::read_to_string(sim.dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}")),
     )
-    .unwrap_or_else(|e| panic!("{e}"));
+    .unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Creates a sensor with the operator's sensor.json; its id.
+pub async fn create_sensor(client: &Client, sim: &SimFlight, name: &str) -> String {
     let sensor = ok(
         client
-            .post("/v1/sensors", &json!({ "name": name, "config": config }))
+            .post(
+                "/v1/sensors",
+                &json!({ "name": name, "config": sensor_config(sim) }),
+            )
             .await,
         201,
         "create sensor",
     );
-    let sensor_id = sensor["id"].as_str().unwrap_or_default().to_string();
+    sensor["id"].as_str().unwrap_or_default().to_string()
+}
+
+/// Creates a flight of the sensor flown at `flown_at` (RFC 3339); its id.
+pub async fn create_flight(client: &Client, sensor_id: &str, name: &str, flown_at: &str) -> String {
     let flight = ok(
         client
             .post(
                 "/v1/flights",
-                &json!({ "name": format!("{name} flight"), "sensor_id": sensor_id,
-                         "flown_at": "2026-05-01T10:00:00Z", "crs": "auto" }),
+                &json!({ "name": name, "sensor_id": sensor_id, "flown_at": flown_at, "crs": "auto" }),
             )
             .await,
         201,
         "create flight",
     );
-    let flight_id = flight["id"].as_str().unwrap_or_default().to_string();
-    for (path, kind) in flight_files(&sim.dir) {
-        let name = file_name(&path);
+    flight["id"].as_str().unwrap_or_default().to_string()
+}
+
+/// Uploads files to a flight with one `PUT` each, checking the stored SHA-256.
+pub async fn upload_files(client: &Client, flight_id: &str, files: &[(PathBuf, &str)]) {
+    for (path, kind) in files {
+        let name = file_name(path);
         let v = ok(
             client
                 .put_file(
                     &format!("/v1/flights/{flight_id}/files/{name}?kind={kind}"),
-                    &path,
+                    path,
                 )
                 .await,
             201,
@@ -244,10 +259,23 @@ pub async fn sensor_and_flight(client: &Client, sim: &SimFlight, name: &str) -> 
         );
         assert_eq!(
             v["sha256"].as_str(),
-            Some(sha256_file(&path).as_str()),
+            Some(sha256_file(path).as_str()),
             "{name}: the stored SHA-256 is the file's"
         );
     }
+}
+
+/// Creates the sensor (with the operator's sensor.json), a flight, and uploads the files.
+pub async fn sensor_and_flight(client: &Client, sim: &SimFlight, name: &str) -> (String, String) {
+    let sensor_id = create_sensor(client, sim, name).await;
+    let flight_id = create_flight(
+        client,
+        &sensor_id,
+        &format!("{name} flight"),
+        "2026-05-01T10:00:00Z",
+    )
+    .await;
+    upload_files(client, &flight_id, &flight_files(&sim.dir)).await;
     (sensor_id, flight_id)
 }
 
@@ -674,10 +702,7 @@ async fn uploads(db: &TestDb) {
     let svc = service(db, 0).await;
     let c = &svc.client;
     let sim = simulate_uav(&db.data.join("sim"));
-    let config: Value = serde_json::from_str(
-        &std::fs::read_to_string(sim.dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}")),
-    )
-    .unwrap_or_else(|e| panic!("{e}"));
+    let config = sensor_config(&sim);
     let sensor = ok(
         c.post("/v1/sensors", &json!({ "name": "s", "config": config }))
             .await,
@@ -908,7 +933,8 @@ async fn uploads(db: &TestDb) {
     svc.store.close().await;
 }
 
-fn walk(dir: &Path) -> Vec<PathBuf> {
+/// Every file under `dir`, recursively (none when it does not exist).
+pub fn walk(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     let Ok(rd) = std::fs::read_dir(dir) else {
         return out;
@@ -1221,7 +1247,8 @@ on_both_databases!(
 
 // ---------------------------------------------------------------- worker processes
 
-fn lidarmill_worker(db: &TestDb, lease_secs: f64) -> std::process::Child {
+/// A `lidarmill worker` process with one job slot on the test's database.
+pub fn lidarmill_worker(db: &TestDb, lease_secs: f64) -> std::process::Child {
     std::process::Command::new(env!("CARGO_BIN_EXE_lidarmill"))
         .args(["worker", "--database", &db.url, "--data"])
         .arg(&db.data)
