@@ -4,8 +4,10 @@
 //! parameters that both drivers bind by number, and runs on whichever pool the store holds
 //! (the [`on_db!`] dispatch compiles each body once per backend). Only the job claim differs:
 //! `FOR UPDATE SKIP LOCKED` on PostgreSQL, an `UPDATE ... RETURNING` in a `BEGIN IMMEDIATE`
-//! transaction on SQLite. Column types are the portable subset: TEXT, BIGINT (INTEGER on
-//! SQLite), REAL/DOUBLE PRECISION; times are milliseconds since 1970 UTC; JSON is TEXT.
+//! transaction on SQLite; and a transaction that reads before it writes begins with
+//! `BeginWrite::begin_write` (`BEGIN IMMEDIATE` on SQLite too). Column types are the portable
+//! subset: TEXT, BIGINT (INTEGER on SQLite), REAL/DOUBLE PRECISION; times are milliseconds
+//! since 1970 UTC; JSON is TEXT.
 //!
 //! Files live under the data folder at paths stored relative to it:
 //! `files/<flight>/<upload>-<name>` (validated uploads), `uploads/<id>.part` (resumable uploads
@@ -64,6 +66,29 @@ macro_rules! on_db {
     };
 }
 pub(crate) use on_db;
+
+/// Begins a transaction that writes. On SQLite that is `BEGIN IMMEDIATE`, which takes the
+/// write lock up front, waiting for it under the busy timeout: a deferred transaction that
+/// reads first cannot wait when it comes to write while another connection holds the lock
+/// (SQLite answers SQLITE_BUSY at once, whatever the timeout). On PostgreSQL, a plain `BEGIN`.
+pub(crate) trait BeginWrite {
+    type Database: sqlx::Database;
+    async fn begin_write(&self) -> sqlx::Result<sqlx::Transaction<'static, Self::Database>>;
+}
+
+impl BeginWrite for SqlitePool {
+    type Database = sqlx::Sqlite;
+    async fn begin_write(&self) -> sqlx::Result<sqlx::Transaction<'static, sqlx::Sqlite>> {
+        self.begin_with("BEGIN IMMEDIATE").await
+    }
+}
+
+impl BeginWrite for PgPool {
+    type Database = sqlx::Postgres;
+    async fn begin_write(&self) -> sqlx::Result<sqlx::Transaction<'static, sqlx::Postgres>> {
+        self.begin().await
+    }
+}
 
 /// The database and the data folder.
 #[derive(Clone, Debug)]

@@ -3,7 +3,9 @@
 //! of another organisation is simply not found.
 
 use super::records::*;
-use super::{Result, Store, StoreError, fill_random, hex, new_id, now_ms, on_db, sha256_hex};
+use super::{
+    BeginWrite, Result, Store, StoreError, fill_random, hex, new_id, now_ms, on_db, sha256_hex,
+};
 
 fn is_unique_violation(e: &sqlx::Error) -> bool {
     match e {
@@ -334,7 +336,8 @@ impl Store {
         let mut paths: Vec<String> = Vec::new();
         let res: std::result::Result<Option<String>, sqlx::Error> = on_db!(self, pool => {
             async {
-                let mut tx = pool.begin().await?;
+                // reads, then writes
+                let mut tx = pool.begin_write().await?;
                 let active: i64 = sqlx::Row::try_get(
                     &sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE flight_id = $1 AND state IN ('queued', 'running')")
                         .bind(id)
@@ -394,7 +397,8 @@ impl Store {
     /// file it replaced, for the caller to delete once the new row is in.
     pub async fn put_file(&self, f: &FileRecord) -> Result<Option<String>> {
         on_db!(self, pool => {
-            let mut tx = pool.begin().await?;
+            // reads, then writes
+            let mut tx = pool.begin_write().await?;
             let old = sqlx::query("SELECT path FROM files WHERE flight_id = $1 AND name = $2")
                 .bind(&f.flight_id)
                 .bind(&f.name)
