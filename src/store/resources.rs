@@ -353,6 +353,8 @@ impl Store {
                 for r in sqlx::query("SELECT path FROM files WHERE flight_id = $1").bind(id).fetch_all(&mut *tx).await? {
                     paths.push(sqlx::Row::try_get(&r, "path")?);
                 }
+                // the folder the flight's files were kept in (files/<flight>/<upload>-<name>)
+                paths.push(format!("files/{id}"));
                 for r in sqlx::query("SELECT id FROM uploads WHERE flight_id = $1").bind(id).fetch_all(&mut *tx).await? {
                     let uid: String = sqlx::Row::try_get(&r, "id")?;
                     paths.push(format!("uploads/{uid}.part"));
