@@ -233,7 +233,8 @@ pub async fn get_job(
 
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs", params(("id" = String, Path)),
     responses((status = 200, description = "server-sent events: `job` with the job's JSON at each change; \
-the stream ends after the final state", content_type = "text/event-stream"),
+the stream ends after the final state, or after a `shutdown` event when the server stops (follow the job again \
+from another instance)", content_type = "text/event-stream"),
               (status = 404, body = super::error::Problem)))]
 pub async fn job_events(
     state: St,
@@ -264,7 +265,16 @@ pub async fn job_events(
             let job = match f.current.take() {
                 Some(j) => j,
                 None => {
-                    tokio::time::sleep(poll).await;
+                    let stopping = tokio::select! {
+                        _ = tokio::time::sleep(poll) => false,
+                        _ = f.state.stopping() => true,
+                    };
+                    if stopping {
+                        // the server is stopping: end the stream rather than hold it up
+                        f.done = true;
+                        let e = Event::default().event("shutdown").data("{}");
+                        return Some((Ok(e), f));
+                    }
                     let id = f.last.as_ref().map(|l| l.0.clone()).unwrap_or_default();
                     match f.state.store.job(&f.org_id, &id).await {
                         Ok(Some(j)) => j,

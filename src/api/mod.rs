@@ -23,6 +23,7 @@ use axum::extract::{FromRequestParts, State};
 use axum::http::request::Parts;
 use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
+use tokio::sync::watch;
 use utoipa::OpenApi;
 
 /// What every handler shares.
@@ -34,6 +35,9 @@ pub struct AppState {
     pub uploads_busy: Arc<Mutex<HashSet<String>>>,
     /// How often the event stream looks at a job (ms).
     pub event_poll_ms: u64,
+    /// Turns true when the service stops: event streams end then, since a graceful shutdown
+    /// waits for every response to finish. `None`: never.
+    pub shutdown: Option<watch::Receiver<bool>>,
 }
 
 impl AppState {
@@ -43,6 +47,25 @@ impl AppState {
             metrics: Arc::new(metrics::Metrics::default()),
             uploads_busy: Arc::new(Mutex::new(HashSet::new())),
             event_poll_ms: 250,
+            shutdown: None,
+        }
+    }
+
+    /// The state of a service that stops when `shutdown` turns true.
+    pub fn with_shutdown(self, shutdown: watch::Receiver<bool>) -> AppState {
+        AppState {
+            shutdown: Some(shutdown),
+            ..self
+        }
+    }
+
+    /// Resolves once the service is stopping (or its stop signal is gone); never without one.
+    pub async fn stopping(&self) {
+        match self.shutdown.clone() {
+            Some(mut rx) => {
+                let _ = rx.wait_for(|s| *s).await;
+            }
+            None => std::future::pending().await,
         }
     }
 }

@@ -74,7 +74,7 @@ pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::
     let listener = tokio::net::TcpListener::bind(bind).await?;
     let addr = listener.local_addr()?;
     let (stop, rx) = watch::channel(false);
-    let state = AppState::new(store.clone());
+    let state = AppState::new(store.clone()).with_shutdown(rx.clone());
     let mut http_stop = rx.clone();
     let http = tokio::spawn(api::serve(listener, state, async move {
         let _ = http_stop.wait_for(|s| *s).await;
