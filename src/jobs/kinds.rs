@@ -1299,7 +1299,10 @@ mod tests {
     #[test]
     fn a_misspelt_parameter_is_refused_by_its_name() {
         let m = params_message(spec("report", json!({"tpus": true})));
-        assert_eq!(m, "tpus: is not a parameter of a report job (known: tpu)");
+        assert_eq!(
+            m,
+            "tpus: is not a parameter of a report job (known: calibration_version, tpu)"
+        );
         let m = params_message(spec("georeference", json!({"method": "planes"})));
         assert!(
             m.starts_with("method: is not a parameter of a georeference job"),
