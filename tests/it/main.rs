@@ -9,6 +9,7 @@ mod jobs;
 mod las_output;
 mod report;
 mod service;
+mod service_ops;
 
 use std::path::PathBuf;
 
