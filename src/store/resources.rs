@@ -112,7 +112,7 @@ impl Store {
         let now = now_ms();
         let res: std::result::Result<(), sqlx::Error> = on_db!(self, pool => {
             async {
-                let mut tx = pool.begin_write().await?;
+                let mut tx = pool.begin().await?;
                 sqlx::query("INSERT INTO sensors (id, org_id, name, config, created_at) VALUES ($1, $2, $3, $4, $5)")
                     .bind(&id)
                     .bind(org_id)
@@ -336,6 +336,7 @@ impl Store {
         let mut paths: Vec<String> = Vec::new();
         let res: std::result::Result<Option<String>, sqlx::Error> = on_db!(self, pool => {
             async {
+                // reads, then writes
                 let mut tx = pool.begin_write().await?;
                 let active: i64 = sqlx::Row::try_get(
                     &sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE flight_id = $1 AND state IN ('queued', 'running')")
@@ -352,6 +353,8 @@ impl Store {
                 for r in sqlx::query("SELECT path FROM files WHERE flight_id = $1").bind(id).fetch_all(&mut *tx).await? {
                     paths.push(sqlx::Row::try_get(&r, "path")?);
                 }
+                // the folder the flight's files were kept in (files/<flight>/<upload>-<name>)
+                paths.push(format!("files/{id}"));
                 for r in sqlx::query("SELECT id FROM uploads WHERE flight_id = $1").bind(id).fetch_all(&mut *tx).await? {
                     let uid: String = sqlx::Row::try_get(&r, "id")?;
                     paths.push(format!("uploads/{uid}.part"));
@@ -396,6 +399,7 @@ impl Store {
     /// file it replaced, for the caller to delete once the new row is in.
     pub async fn put_file(&self, f: &FileRecord) -> Result<Option<String>> {
         on_db!(self, pool => {
+            // reads, then writes
             let mut tx = pool.begin_write().await?;
             let old = sqlx::query("SELECT path FROM files WHERE flight_id = $1 AND name = $2")
                 .bind(&f.flight_id)
