@@ -181,6 +181,115 @@ impl DurableWriter {
     }
 }
 
+/// Bytes a direct write hands to the disk at once.
+const DIRECT_BLOCK: usize = 4 << 20;
+/// Alignment of direct writes (buffer address, length and file offset).
+const DIRECT_ALIGN: usize = 4096;
+
+/// A new file written with `O_DIRECT`: the bytes go from an aligned buffer to the disk without
+/// passing through the page cache, so the disk's speed is the limit rather than the
+/// cache's write-back (a third of it on the virtual disks measured in BENCHMARKS.md). The last
+/// bytes that do not fill an aligned block are written through the cache, then the file is
+/// synced.
+struct DirectWriter {
+    direct: std::fs::File,
+    path: PathBuf,
+    buf: Vec<u8>,
+    start: usize,
+    len: usize,
+    written: u64,
+}
+
+impl DirectWriter {
+    /// `Err` when the file system does not take direct writes (the caller writes buffered).
+    fn create(path: &std::path::Path) -> std::io::Result<DirectWriter> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let direct = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .custom_flags(libc::O_DIRECT)
+            .open(path)?;
+        let buf = vec![0u8; DIRECT_BLOCK + DIRECT_ALIGN];
+        let start = buf.as_ptr().align_offset(DIRECT_ALIGN);
+        Ok(DirectWriter {
+            direct,
+            path: path.to_path_buf(),
+            buf,
+            start,
+            len: 0,
+            written: 0,
+        })
+    }
+
+    fn write_all(&mut self, mut b: &[u8]) -> std::io::Result<()> {
+        while !b.is_empty() {
+            let n = (DIRECT_BLOCK - self.len).min(b.len());
+            let at = self.start + self.len;
+            self.buf[at..at + n].copy_from_slice(&b[..n]);
+            self.len += n;
+            b = &b[n..];
+            if self.len == DIRECT_BLOCK {
+                self.direct
+                    .write_all(&self.buf[self.start..self.start + DIRECT_BLOCK])?;
+                self.written += DIRECT_BLOCK as u64;
+                self.len = 0;
+            }
+        }
+        Ok(())
+    }
+
+    fn finish(self) -> std::io::Result<()> {
+        use std::io::Seek;
+        let whole = self.len / DIRECT_ALIGN * DIRECT_ALIGN;
+        let mut direct = self.direct;
+        if whole > 0 {
+            direct.write_all(&self.buf[self.start..self.start + whole])?;
+        }
+        drop(direct);
+        let mut f = std::fs::OpenOptions::new().write(true).open(&self.path)?;
+        let tail = &self.buf[self.start + whole..self.start + self.len];
+        if !tail.is_empty() {
+            f.seek(std::io::SeekFrom::Start(self.written + whole as u64))?;
+            f.write_all(tail)?;
+        }
+        // the data, and the size and extents that make it readable
+        f.sync_all()
+    }
+}
+
+/// Where an upload's bytes go: direct to the disk when the file system allows, else through
+/// the page cache with early write-back.
+enum Sink {
+    Direct(DirectWriter),
+    Buffered(DurableWriter),
+}
+
+impl Sink {
+    fn create(path: &std::path::Path) -> std::io::Result<Sink> {
+        match DirectWriter::create(path) {
+            Ok(d) => Ok(Sink::Direct(d)),
+            Err(_) => Ok(Sink::Buffered(DurableWriter::new(std::fs::File::create(
+                path,
+            )?)?)),
+        }
+    }
+
+    fn write_all(&mut self, b: &[u8]) -> std::io::Result<()> {
+        match self {
+            Sink::Direct(d) => d.write_all(b),
+            Sink::Buffered(w) => w.write_all(b),
+        }
+    }
+
+    fn finish(self) -> std::io::Result<()> {
+        match self {
+            Sink::Direct(d) => d.finish(),
+            Sink::Buffered(w) => w.finish().map(|_| ()),
+        }
+    }
+}
+
 /// Why the byte stream a validator read from stopped early.
 #[derive(Debug)]
 enum StreamFault {
@@ -195,7 +304,7 @@ struct Tee {
     rx: mpsc::Receiver<Result<Bytes, String>>,
     chunk: Bytes,
     pos: usize,
-    out: Option<DurableWriter>,
+    out: Option<Sink>,
     hasher: Sha256,
     bytes: u64,
     limit: Option<u64>,
@@ -307,7 +416,7 @@ async fn pump(body: Body, tx: mpsc::Sender<Result<Bytes, String>>, state: &AppSt
 /// Writes the stream to `out` (when given) while hashing and validating it as `kind`.
 fn ingest_blocking(
     rx: mpsc::Receiver<Result<Bytes, String>>,
-    out: Option<std::fs::File>,
+    out: Option<PathBuf>,
     kind: FileKind,
     name: &str,
     validate: bool,
@@ -316,7 +425,7 @@ fn ingest_blocking(
         rx,
         chunk: Bytes::new(),
         pos: 0,
-        out: match out.map(DurableWriter::new).transpose() {
+        out: match out.as_deref().map(Sink::create).transpose() {
             Ok(o) => o,
             Err(e) => return Err(StreamFault::Disk(e.to_string())),
         },
@@ -456,9 +565,9 @@ pub async fn put_file(
     if let Some(dir) = tmp.parent() {
         std::fs::create_dir_all(dir).map_err(|e| io_internal("creating", dir, e))?;
     }
-    let out = std::fs::File::create(&tmp).map_err(|e| io_internal("creating", &tmp, e))?;
     let (tx, rx) = mpsc::channel(CHANNEL_CHUNKS);
     let worker_name = name.clone();
+    let out = tmp.clone();
     let worker = tokio::task::spawn_blocking(move || {
         ingest_blocking(rx, Some(out), kind, &worker_name, true)
     });

@@ -843,7 +843,9 @@ async fn uploads(db: &TestDb) {
     assert_eq!(r.status, 204, "{}", r.text());
     assert_eq!(r.header("upload-offset"), Some(first.to_string().as_str()));
     // a chunk at the wrong offset: 409, and the offset to resume from
-    let r = patch(first + 10, bytes[first + 10..].to_vec()).await;
+    // (a short chunk: the server answers without reading a body it will not take, so a long
+    // one may see its connection closed before the answer, and then asks HEAD)
+    let r = patch(first + 10, bytes[first + 10..first + 4096].to_vec()).await;
     assert_eq!(r.status, 409, "{}", r.text());
     assert_eq!(r.header("upload-offset"), Some(first.to_string().as_str()));
     // a connection that drops half way through its chunk keeps what arrived
@@ -954,6 +956,36 @@ async fn uploads(db: &TestDb) {
         .map(|a| a.iter().filter_map(|x| x["name"].as_str()).collect())
         .unwrap_or_default();
     assert_eq!(names, vec!["strip-a.lmr", "traj.sbet"]);
+
+    // a PUT goes to the disk in aligned direct blocks and a buffered tail: byte for byte
+    assert!(
+        n > 4 << 20 && n % 4096 != 0,
+        "the strip ({n} bytes) exercises both paths"
+    );
+    ok(
+        c.put_file(
+            &format!("/v1/flights/{fid}/files/strip-c.lmr?kind=scan"),
+            &strip,
+        )
+        .await,
+        201,
+        "put strip",
+    );
+    let on_disk: Vec<PathBuf> = walk(&db.data.join("files"))
+        .into_iter()
+        .filter(|p| {
+            file_name(p).ends_with("-strip-c.lmr") || file_name(p).ends_with("-strip-a.lmr")
+        })
+        .collect();
+    assert_eq!(on_disk.len(), 2, "{on_disk:?}");
+    for p in &on_disk {
+        assert_eq!(
+            std::fs::read(p).unwrap_or_default(),
+            bytes,
+            "{}",
+            p.display()
+        );
+    }
     svc.running.shutdown().await;
     svc.store.close().await;
 }
