@@ -47,6 +47,12 @@ pub struct KindQuery {
     pub kind: String,
 }
 
+/// The query as read: a missing kind is our 422, not the extractor's plain-text 400.
+#[derive(Deserialize)]
+pub struct KindParam {
+    pub kind: Option<String>,
+}
+
 /// A file as stored.
 #[derive(Serialize, ToSchema)]
 pub struct StoredFile {
@@ -554,12 +560,26 @@ pub async fn put_file(
     state: St,
     Auth(org): Auth,
     Path((id, name)): Path<(String, String)>,
-    Query(q): Query<KindQuery>,
+    Query(q): Query<KindParam>,
     body: Body,
 ) -> Result<(StatusCode, Json<StoredFile>), ApiError> {
-    let flight = own_flight(&state, &org.id, &id).await?;
-    check_name(&name)?;
-    let kind = parse_kind(&q.kind)?;
+    let checked = async {
+        let flight = own_flight(&state, &org.id, &id).await?;
+        check_name(&name)?;
+        let kind = q.kind.as_deref().ok_or_else(|| {
+            ApiError::Unprocessable("kind: the ?kind= parameter is needed".into())
+        })?;
+        Ok::<_, ApiError>((flight, parse_kind(kind)?))
+    }
+    .await;
+    let (flight, kind) = match checked {
+        Ok(v) => v,
+        Err(e) => {
+            // read a short body whole, so that the client hears the answer
+            discard(body).await;
+            return Err(e);
+        }
+    };
     let tmp_rel = format!("uploads/put-{}.tmp", new_id());
     let tmp = state.store.path(&tmp_rel);
     if let Some(dir) = tmp.parent() {
@@ -754,6 +774,100 @@ pub async fn get_upload(
     Ok(resp)
 }
 
+/// Why a chunk is not taken: an error, or an answer with headers (the offset to resume from).
+enum Refusal {
+    Error(ApiError),
+    Answer(Response),
+}
+
+impl From<ApiError> for Refusal {
+    fn from(e: ApiError) -> Self {
+        Refusal::Error(e)
+    }
+}
+
+/// The upload, open, with the chunk at its offset, and its writer slot taken (freed by the
+/// caller's [`Busy`]).
+async fn patch_checks(
+    state: &AppState,
+    org_id: &str,
+    id: &str,
+    headers: &HeaderMap,
+) -> Result<(Upload, i64), Refusal> {
+    let u = own_upload(state, org_id, id).await?;
+    let claimed: i64 = headers
+        .get("upload-offset")
+        .ok_or_else(|| ApiError::BadRequest("an Upload-Offset header is needed".into()))?
+        .to_str()
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .ok_or_else(|| ApiError::BadRequest("Upload-Offset: must be a byte count".into()))?;
+    if u.state != "open" {
+        return Err(ApiError::Conflict(format!(
+            "the upload is {}{}",
+            u.state,
+            u.error
+                .as_deref()
+                .map(|e| format!(": {e}"))
+                .unwrap_or_default()
+        ))
+        .into());
+    }
+    {
+        let mut busy = state
+            .uploads_busy
+            .lock()
+            .map_err(|_| ApiError::Internal("upload lock poisoned".into()))?;
+        if !busy.insert(u.id.clone()) {
+            return Err(
+                ApiError::Conflict("another chunk of this upload is being written".into()).into(),
+            );
+        }
+    }
+    let offset = match received(state, &u) {
+        Ok(o) => o,
+        Err(e) => {
+            release(state, &u.id);
+            return Err(e.into());
+        }
+    };
+    if claimed != offset {
+        release(state, &u.id);
+        let mut resp = ApiError::Conflict(format!(
+            "Upload-Offset {claimed} is not the upload's offset {offset}; resume from {offset}"
+        ))
+        .into_response();
+        offset_headers(&mut resp, offset, u.bytes);
+        return Err(Refusal::Answer(resp));
+    }
+    Ok((u, offset))
+}
+
+fn release(state: &AppState, id: &str) {
+    if let Ok(mut set) = state.uploads_busy.lock() {
+        set.remove(id);
+    }
+}
+
+/// Bytes of a refused body read and dropped before answering: a client still sending a short
+/// body then reads the answer instead of a closed connection.
+const DISCARD_LIMIT: usize = 1 << 20;
+
+/// Reads and drops up to [`DISCARD_LIMIT`] bytes of a body (for at most a second).
+async fn discard(body: Body) {
+    let mut stream = body.into_data_stream();
+    let mut seen = 0usize;
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(1), async {
+        while let Some(Ok(b)) = stream.next().await {
+            seen += b.len();
+            if seen > DISCARD_LIMIT {
+                break;
+            }
+        }
+    })
+    .await;
+}
+
 /// Frees the upload's writer slot when dropped.
 struct Busy<'a> {
     state: &'a AppState,
@@ -762,9 +876,7 @@ struct Busy<'a> {
 
 impl Drop for Busy<'_> {
     fn drop(&mut self) {
-        if let Ok(mut set) = self.state.uploads_busy.lock() {
-            set.remove(&self.id);
-        }
+        release(self.state, &self.id);
     }
 }
 
@@ -783,48 +895,21 @@ pub async fn patch_upload(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    let u = own_upload(&state, &org.id, &id).await?;
-    let claimed: i64 = headers
-        .get("upload-offset")
-        .ok_or_else(|| ApiError::BadRequest("an Upload-Offset header is needed".into()))?
-        .to_str()
-        .ok()
-        .and_then(|s| s.trim().parse().ok())
-        .ok_or_else(|| ApiError::BadRequest("Upload-Offset: must be a byte count".into()))?;
-    if u.state != "open" {
-        return Err(ApiError::Conflict(format!(
-            "the upload is {}{}",
-            u.state,
-            u.error
-                .as_deref()
-                .map(|e| format!(": {e}"))
-                .unwrap_or_default()
-        )));
-    }
-    {
-        let mut busy = state
-            .uploads_busy
-            .lock()
-            .map_err(|_| ApiError::Internal("upload lock poisoned".into()))?;
-        if !busy.insert(u.id.clone()) {
-            return Err(ApiError::Conflict(
-                "another chunk of this upload is being written".into(),
-            ));
+    let (u, offset) = match patch_checks(&state, &org.id, &id, &headers).await {
+        Ok(v) => v,
+        Err(refusal) => {
+            // read a short chunk whole, so that the client hears the answer
+            discard(body).await;
+            return match refusal {
+                Refusal::Error(e) => Err(e),
+                Refusal::Answer(r) => Ok(r),
+            };
         }
-    }
+    };
     let _busy = Busy {
         state: &state,
         id: u.id.clone(),
     };
-    let offset = received(&state, &u)?;
-    if claimed != offset {
-        let mut resp = ApiError::Conflict(format!(
-            "Upload-Offset {claimed} is not the upload's offset {offset}; resume from {offset}"
-        ))
-        .into_response();
-        offset_headers(&mut resp, offset, u.bytes);
-        return Ok(resp);
-    }
     let part = state.store.path(&u.part_path());
     let mut file = std::fs::OpenOptions::new()
         .write(true)

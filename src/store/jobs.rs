@@ -195,46 +195,31 @@ impl Store {
         let set = "SET state = 'running', attempts = attempts + 1, fence = fence + 1, lease_owner = $2, \
                    lease_expires_at = $3, started_at = COALESCE(started_at, $1), updated_at = $1, stage = 'starting', \
                    progress = 0, error = NULL";
-        let job = match &self.db {
-            Db::Postgres(pool) => {
-                let sql = format!(
-                    "UPDATE jobs {set} WHERE id = (SELECT id FROM jobs WHERE {CLAIMABLE} \
-                     ORDER BY run_after, created_at LIMIT 1 FOR UPDATE SKIP LOCKED) RETURNING *"
-                );
-                let mut tx = pool.begin_write().await?;
-                let row = sqlx::query(sqlx::AssertSqlSafe(sql))
-                    .bind(now)
-                    .bind(worker)
-                    .bind(now + lease_ms)
-                    .fetch_optional(&mut *tx)
-                    .await?;
-                let job = row.as_ref().map(Job::from_row).transpose()?;
-                if let Some(j) = &job {
-                    record_attempt_start!(&mut *tx, j, worker, now)?;
-                }
-                tx.commit().await?;
-                job
-            }
-            Db::Sqlite(pool) => {
-                let sql = format!(
-                    "UPDATE jobs {set} WHERE id = (SELECT id FROM jobs WHERE {CLAIMABLE} \
-                     ORDER BY run_after, created_at LIMIT 1) RETURNING *"
-                );
-                let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-                let row = sqlx::query(sqlx::AssertSqlSafe(sql))
-                    .bind(now)
-                    .bind(worker)
-                    .bind(now + lease_ms)
-                    .fetch_optional(&mut *tx)
-                    .await?;
-                let job = row.as_ref().map(Job::from_row).transpose()?;
-                if let Some(j) = &job {
-                    record_attempt_start!(&mut *tx, j, worker, now)?;
-                }
-                tx.commit().await?;
-                job
-            }
+        // PostgreSQL: other claimers skip the locked row; SQLite: the transaction holds the
+        // write lock from its BEGIN IMMEDIATE, so claims are one at a time
+        let lock = match self.db {
+            Db::Postgres(_) => " FOR UPDATE SKIP LOCKED",
+            Db::Sqlite(_) => "",
         };
+        let sql = format!(
+            "UPDATE jobs {set} WHERE id = (SELECT id FROM jobs WHERE {CLAIMABLE} \
+             ORDER BY run_after, created_at LIMIT 1{lock}) RETURNING *"
+        );
+        let job = on_db!(self, pool => {
+            let mut tx = pool.begin_write().await?;
+            let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+                .bind(now)
+                .bind(worker)
+                .bind(now + lease_ms)
+                .fetch_optional(&mut *tx)
+                .await?;
+            let job = row.as_ref().map(Job::from_row).transpose()?;
+            if let Some(j) = &job {
+                record_attempt_start!(&mut *tx, j, worker, now)?;
+            }
+            tx.commit().await?;
+            job
+        });
         Ok(job.map(|job| ClaimedJob {
             fence: job.fence,
             worker: worker.to_string(),

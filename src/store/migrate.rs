@@ -3,7 +3,7 @@
 //! also records it in `schema_migrations`; concurrent starters (several workers at once) are
 //! serialised by an advisory lock on PostgreSQL and by `BEGIN IMMEDIATE` on SQLite.
 
-use super::{Db, Result, Store, StoreError, now_ms};
+use super::{BeginWrite, Db, Result, Store, StoreError, now_ms, on_db};
 use sqlx::{AssertSqlSafe, Row};
 
 /// (version, name, SQLite text, PostgreSQL text)
@@ -19,56 +19,34 @@ const CREATE_TABLE: &str = "CREATE TABLE IF NOT EXISTS schema_migrations (\
 
 /// Applies the migrations the database has not seen.
 pub async fn run(store: &Store) -> Result<()> {
-    match &store.db {
-        Db::Sqlite(pool) => {
-            let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-            sqlx::query(CREATE_TABLE).execute(&mut *tx).await?;
-            let applied: i64 =
-                sqlx::query("SELECT COALESCE(MAX(version), 0) AS v FROM schema_migrations")
-                    .fetch_one(&mut *tx)
-                    .await?
-                    .try_get("v")?;
-            check_known(applied)?;
-            for (version, name, sql, _) in MIGRATIONS.iter().filter(|m| m.0 > applied) {
-                sqlx::raw_sql(AssertSqlSafe(*sql)).execute(&mut *tx).await?;
-                sqlx::query(
-                    "INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)",
-                )
-                .bind(version)
-                .bind(name)
-                .bind(now_ms())
-                .execute(&mut *tx)
-                .await?;
-            }
-            tx.commit().await?;
-        }
-        Db::Postgres(pool) => {
-            let mut tx = pool.begin().await?;
+    let postgres = matches!(store.db, Db::Postgres(_));
+    on_db!(store, pool => {
+        // one migrator at a time: BEGIN IMMEDIATE on SQLite, an advisory lock on PostgreSQL
+        let mut tx = pool.begin_write().await?;
+        if postgres {
             // any constant shared by every lidarmill process: "lidarmill" in ASCII
             sqlx::query("SELECT pg_advisory_xact_lock(7596733938223165805)")
                 .execute(&mut *tx)
                 .await?;
-            sqlx::query(CREATE_TABLE).execute(&mut *tx).await?;
-            let applied: i64 =
-                sqlx::query("SELECT COALESCE(MAX(version), 0)::BIGINT AS v FROM schema_migrations")
-                    .fetch_one(&mut *tx)
-                    .await?
-                    .try_get("v")?;
-            check_known(applied)?;
-            for (version, name, _, sql) in MIGRATIONS.iter().filter(|m| m.0 > applied) {
-                sqlx::raw_sql(AssertSqlSafe(*sql)).execute(&mut *tx).await?;
-                sqlx::query(
-                    "INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)",
-                )
+        }
+        sqlx::query(CREATE_TABLE).execute(&mut *tx).await?;
+        let applied: i64 = sqlx::query("SELECT CAST(COALESCE(MAX(version), 0) AS BIGINT) AS v FROM schema_migrations")
+            .fetch_one(&mut *tx)
+            .await?
+            .try_get("v")?;
+        check_known(applied)?;
+        for (version, name, sqlite, pg) in MIGRATIONS.iter().filter(|m| m.0 > applied) {
+            let sql = if postgres { *pg } else { *sqlite };
+            sqlx::raw_sql(AssertSqlSafe(sql)).execute(&mut *tx).await?;
+            sqlx::query("INSERT INTO schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)")
                 .bind(version)
                 .bind(name)
                 .bind(now_ms())
                 .execute(&mut *tx)
                 .await?;
-            }
-            tx.commit().await?;
         }
-    }
+        tx.commit().await?;
+    });
     Ok(())
 }
 

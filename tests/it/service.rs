@@ -791,7 +791,13 @@ async fn uploads(db: &TestDb) {
     assert!(left.is_empty(), "{left:?}");
     let kept = walk(&db.data.join("files"));
     assert_eq!(kept.len(), 1, "{kept:?}");
-    // kinds and names are checked
+    // kinds and names are checked (a missing kind too, as a problem document)
+    let r = c
+        .put_file(&format!("/v1/flights/{fid}/files/x.sbet"), &sbet)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert_eq!(r.header("content-type"), Some("application/problem+json"));
     let r = c
         .put_file(&format!("/v1/flights/{fid}/files/x.bin?kind=photo"), &sbet)
         .await
