@@ -22,7 +22,7 @@ pub fn routes() -> Router<AppState> {
 }
 
 /// Read size when streaming a file.
-const READ_CHUNK: usize = 256 * 1024;
+const READ_CHUNK_BYTES: usize = 256 * 1024;
 
 #[derive(Serialize, ToSchema)]
 pub struct ArtifactView {
@@ -172,7 +172,7 @@ pub async fn get_artifact(
         if left == 0 {
             return None;
         }
-        let mut buf = vec![0u8; READ_CHUNK.min(left as usize)];
+        let mut buf = vec![0u8; READ_CHUNK_BYTES.min(left as usize)];
         match file.read(&mut buf).await {
             Ok(0) => Some((
                 Err(std::io::Error::new(

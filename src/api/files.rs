@@ -39,7 +39,7 @@ pub fn routes() -> Router<AppState> {
 /// Chunks in flight between the connection and the writer.
 const CHANNEL_CHUNKS: usize = 16;
 /// Write buffer of the temporary file.
-const WRITE_BUFFER: usize = 1 << 20;
+const WRITE_BUFFER_BYTES: usize = 1 << 20;
 
 #[derive(Deserialize, ToSchema, utoipa::IntoParams)]
 pub struct KindQuery {
@@ -122,12 +122,12 @@ fn io_internal(what: &str, path: &std::path::Path, e: std::io::Error) -> ApiErro
 }
 
 /// Bytes between two nudges of the disk (64 MiB).
-const SYNC_EVERY: u64 = 64 << 20;
+const SYNC_EVERY_BYTES: u64 = 64 << 20;
 /// Body frames are gathered into chunks of this size before crossing to the writer thread.
-const GATHER: usize = 1 << 20;
+const GATHER_BYTES: usize = 1 << 20;
 
 /// A file written through a buffer, whose write-back to the disk starts while it is being
-/// written: every [`SYNC_EVERY`] bytes a flusher thread syncs what has been written so far, so
+/// written: every [`SYNC_EVERY_BYTES`] bytes a flusher thread syncs what has been written so far, so
 /// the disk works alongside the network instead of after it, and the final sync has little
 /// left to do.
 struct DurableWriter {
@@ -151,7 +151,7 @@ impl DurableWriter {
                 Ok(())
             })?;
         Ok(DurableWriter {
-            out: std::io::BufWriter::with_capacity(WRITE_BUFFER, file),
+            out: std::io::BufWriter::with_capacity(WRITE_BUFFER_BYTES, file),
             written: 0,
             last_nudge: 0,
             nudge: Some(tx),
@@ -162,7 +162,7 @@ impl DurableWriter {
     fn write_all(&mut self, b: &[u8]) -> std::io::Result<()> {
         self.out.write_all(b)?;
         self.written += b.len() as u64;
-        if self.written - self.last_nudge >= SYNC_EVERY {
+        if self.written - self.last_nudge >= SYNC_EVERY_BYTES {
             self.last_nudge = self.written;
             self.out.flush()?;
             if let Some(tx) = &self.nudge {
@@ -188,9 +188,9 @@ impl DurableWriter {
 }
 
 /// Bytes a direct write hands to the disk at once.
-const DIRECT_BLOCK: usize = 4 << 20;
+const DIRECT_BLOCK_BYTES: usize = 4 << 20;
 /// Alignment of direct writes (buffer address, length and file offset).
-const DIRECT_ALIGN: usize = 4096;
+const DIRECT_ALIGN_BYTES: usize = 4096;
 
 /// A new file written with `O_DIRECT`: the bytes go from an aligned buffer to the disk without
 /// passing through the page cache, so the disk's speed is the limit rather than the
@@ -216,8 +216,8 @@ impl DirectWriter {
             .truncate(true)
             .custom_flags(libc::O_DIRECT)
             .open(path)?;
-        let buf = vec![0u8; DIRECT_BLOCK + DIRECT_ALIGN];
-        let start = buf.as_ptr().align_offset(DIRECT_ALIGN);
+        let buf = vec![0u8; DIRECT_BLOCK_BYTES + DIRECT_ALIGN_BYTES];
+        let start = buf.as_ptr().align_offset(DIRECT_ALIGN_BYTES);
         Ok(DirectWriter {
             direct,
             path: path.to_path_buf(),
@@ -230,15 +230,15 @@ impl DirectWriter {
 
     fn write_all(&mut self, mut b: &[u8]) -> std::io::Result<()> {
         while !b.is_empty() {
-            let n = (DIRECT_BLOCK - self.len).min(b.len());
+            let n = (DIRECT_BLOCK_BYTES - self.len).min(b.len());
             let at = self.start + self.len;
             self.buf[at..at + n].copy_from_slice(&b[..n]);
             self.len += n;
             b = &b[n..];
-            if self.len == DIRECT_BLOCK {
+            if self.len == DIRECT_BLOCK_BYTES {
                 self.direct
-                    .write_all(&self.buf[self.start..self.start + DIRECT_BLOCK])?;
-                self.written += DIRECT_BLOCK as u64;
+                    .write_all(&self.buf[self.start..self.start + DIRECT_BLOCK_BYTES])?;
+                self.written += DIRECT_BLOCK_BYTES as u64;
                 self.len = 0;
             }
         }
@@ -247,7 +247,7 @@ impl DirectWriter {
 
     fn finish(self) -> std::io::Result<()> {
         use std::io::Seek;
-        let whole = self.len / DIRECT_ALIGN * DIRECT_ALIGN;
+        let whole = self.len / DIRECT_ALIGN_BYTES * DIRECT_ALIGN_BYTES;
         let mut direct = self.direct;
         if whole > 0 {
             direct.write_all(&self.buf[self.start..self.start + whole])?;
@@ -384,14 +384,14 @@ async fn pump(body: Body, tx: mpsc::Sender<Result<Bytes, String>>, state: &AppSt
         match item {
             Ok(b) => {
                 state.metrics.add_upload_bytes(b.len() as u64);
-                let out = if gathered.is_empty() && b.len() >= GATHER / 4 {
+                let out = if gathered.is_empty() && b.len() >= GATHER_BYTES / 4 {
                     b
                 } else {
                     if gathered.capacity() == 0 {
-                        gathered.reserve_exact(GATHER);
+                        gathered.reserve_exact(GATHER_BYTES);
                     }
                     gathered.extend_from_slice(&b);
-                    if gathered.len() < GATHER {
+                    if gathered.len() < GATHER_BYTES {
                         continue;
                     }
                     Bytes::from(std::mem::take(&mut gathered))
@@ -851,16 +851,16 @@ fn release(state: &AppState, id: &str) {
 
 /// Bytes of a refused body read and dropped before answering: a client still sending a short
 /// body then reads the answer instead of a closed connection.
-const DISCARD_LIMIT: usize = 1 << 20;
+const DISCARD_LIMIT_BYTES: usize = 1 << 20;
 
-/// Reads and drops up to [`DISCARD_LIMIT`] bytes of a body (for at most a second).
+/// Reads and drops up to [`DISCARD_LIMIT_BYTES`] bytes of a body (for at most a second).
 async fn discard(body: Body) {
     let mut stream = body.into_data_stream();
     let mut seen = 0usize;
     let _ = tokio::time::timeout(std::time::Duration::from_secs(1), async {
         while let Some(Ok(b)) = stream.next().await {
             seen += b.len();
-            if seen > DISCARD_LIMIT {
+            if seen > DISCARD_LIMIT_BYTES {
                 break;
             }
         }
@@ -1013,7 +1013,7 @@ async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<R
             }
         };
         loop {
-            let mut buf = vec![0u8; WRITE_BUFFER];
+            let mut buf = vec![0u8; WRITE_BUFFER_BYTES];
             match f.read(&mut buf) {
                 Ok(0) => return,
                 Ok(n) => {

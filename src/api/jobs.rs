@@ -245,14 +245,17 @@ pub async fn job_events(
     struct Follow {
         state: AppState,
         org_id: String,
-        last: Option<(String, i64, u64)>,
+        job_id: String,
+        /// `updated_at` of the last state sent: every change of the row moves it.
+        sent_ms: Option<i64>,
         current: Option<Job>,
         done: bool,
     }
     let start = Follow {
         state: state.0.clone(),
         org_id: org.id.clone(),
-        last: None,
+        job_id: first.id.clone(),
+        sent_ms: None,
         current: Some(first),
         done: false,
     };
@@ -277,8 +280,7 @@ pub async fn job_events(
                             return Some((Ok(e), f));
                         }
                     }
-                    let id = f.last.as_ref().map(|l| l.0.clone()).unwrap_or_default();
-                    match f.state.store.job(&f.org_id, &id).await {
+                    match f.state.store.job(&f.org_id, &f.job_id).await {
                         Ok(Some(j)) => j,
                         Ok(None) => {
                             f.done = true;
@@ -289,15 +291,13 @@ pub async fn job_events(
                     }
                 }
             };
-            let key = (job.id.clone(), job.updated_at, job.progress.to_bits());
-            if f.last.as_ref() != Some(&key) || job.is_terminal() {
-                f.last = Some(key);
+            if f.sent_ms != Some(job.updated_at) {
+                f.sent_ms = Some(job.updated_at);
                 f.done = job.is_terminal();
                 let data = serde_json::to_string(&job_view(&job)).unwrap_or_default();
                 let e = Event::default().event("job").data(data);
                 return Some((Ok(e), f));
             }
-            f.last = Some(key);
         }
     });
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))

@@ -17,8 +17,6 @@ pub struct Metrics {
     /// Files accepted and rejected by validation.
     pub uploads_accepted: AtomicU64,
     pub uploads_rejected: AtomicU64,
-    /// HTTP requests answered.
-    pub requests: AtomicU64,
 }
 
 impl Metrics {

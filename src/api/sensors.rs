@@ -5,7 +5,7 @@ use super::jobs::{JobView, enqueue};
 use super::time::{format_ms, parse_ms};
 use super::{AppState, Auth, St};
 use crate::formats::calibration::CalibrationFile;
-use crate::formats::sensor::SensorConfig;
+use crate::formats::sensor::{BoresightDeg, SensorConfig};
 use crate::store::{CalibrationSet, NewCalibration, NewJob, Sensor};
 use axum::Router;
 use axum::extract::Path;
@@ -120,48 +120,41 @@ pub struct ReprocessView {
     pub jobs: Vec<JobView>,
 }
 
-fn f64_field(v: &Value, key: &str) -> Option<f64> {
-    v.get(key).and_then(Value::as_f64)
+impl From<&BoresightDeg> for Angles {
+    fn from(b: &BoresightDeg) -> Self {
+        Angles {
+            roll: b.roll,
+            pitch: b.pitch,
+            heading: b.heading,
+        }
+    }
 }
 
-fn angles(v: Option<&Value>) -> Option<Angles> {
-    let v = v?;
-    Some(Angles {
-        roll: f64_field(v, "roll")?,
-        pitch: f64_field(v, "pitch")?,
-        heading: f64_field(v, "heading")?,
-    })
-}
-
-pub fn calibration_view(c: &CalibrationSet) -> CalibrationView {
-    let cal = &c.calibration;
-    CalibrationView {
+/// The stored set as the API shows it; its values are read as the calibration.json they are.
+pub fn calibration_view(c: &CalibrationSet) -> Result<CalibrationView, ApiError> {
+    let cal: CalibrationFile = serde_json::from_value(c.calibration.clone()).map_err(|e| {
+        ApiError::Internal(format!(
+            "calibration set {} of sensor {} is not a calibration.json: {e}",
+            c.version, c.sensor_id
+        ))
+    })?;
+    Ok(CalibrationView {
         version: c.version,
         valid_from: format_ms(c.valid_from),
-        boresight_deg: angles(cal.get("boresight_deg")).unwrap_or(Angles {
-            roll: f64::NAN,
-            pitch: f64::NAN,
-            heading: f64::NAN,
-        }),
-        sigma_deg: angles(cal.get("sigma_deg")),
-        lever_arm_m: cal
-            .get("lever_arm_m")
-            .and_then(|v| serde_json::from_value(v.clone()).ok()),
-        range_offset_m: f64_field(cal, "range_offset_m"),
-        scan_angle_scale: f64_field(cal, "scan_angle_scale"),
-        scan_angle_offset_deg: f64_field(cal, "scan_angle_offset_deg"),
-        time_offset_s: f64_field(cal, "time_offset_s"),
-        method: cal
-            .get("method")
-            .and_then(Value::as_str)
-            .unwrap_or("")
-            .to_string(),
+        boresight_deg: Angles::from(&cal.boresight_deg),
+        sigma_deg: cal.sigma_deg.as_ref().map(Angles::from),
+        lever_arm_m: cal.lever_arm_m,
+        range_offset_m: cal.range_offset_m,
+        scan_angle_scale: cal.scan_angle_scale,
+        scan_angle_offset_deg: cal.scan_angle_offset_deg,
+        time_offset_s: cal.time_offset_s,
+        method: cal.method,
         source: c.source.clone(),
         source_job_id: c.source_job_id.clone(),
         note: c.note.clone(),
         created_at: format_ms(c.created_at),
-        calibration: cal.clone(),
-    }
+        calibration: c.calibration.clone(),
+    })
 }
 
 async fn sensor_view(state: &AppState, s: &Sensor) -> Result<SensorView, ApiError> {
@@ -171,7 +164,7 @@ async fn sensor_view(state: &AppState, s: &Sensor) -> Result<SensorView, ApiErro
         name: s.name.clone(),
         config: s.config.clone(),
         created_at: format_ms(s.created_at),
-        calibration: latest.as_ref().map(calibration_view),
+        calibration: latest.as_ref().map(calibration_view).transpose()?,
     })
 }
 
@@ -279,32 +272,31 @@ pub async fn create_calibration(
     let sensor = own_sensor(&state, &org.id, &id).await?;
     let valid_from = parse_ms(&body.valid_from)
         .map_err(|e| ApiError::Unprocessable(format!("valid_from: {e}")))?;
-    let mut cal = json!({ "method": "manual", "boresight_deg": body.boresight_deg });
-    let put = |cal: &mut Value, key: &str, v: Value| {
-        if let Some(m) = cal.as_object_mut() {
-            m.insert(key.into(), v);
-        }
+    let deg = |a: &Angles| BoresightDeg {
+        roll: a.roll,
+        pitch: a.pitch,
+        heading: a.heading,
     };
-    if let Some(v) = body.lever_arm_m {
-        put(&mut cal, "lever_arm_m", json!(v));
-    }
-    if let Some(v) = body.range_offset_m {
-        put(&mut cal, "range_offset_m", json!(v));
-    }
-    if let Some(v) = body.scan_angle_scale {
-        put(&mut cal, "scan_angle_scale", json!(v));
-    }
-    if let Some(v) = body.scan_angle_offset_deg {
-        put(&mut cal, "scan_angle_offset_deg", json!(v));
-    }
-    if let Some(v) = body.time_offset_s {
-        put(&mut cal, "time_offset_s", json!(v));
-    }
-    if let Some(v) = &body.sigma_deg {
-        put(&mut cal, "sigma_deg", json!(v));
-    }
-    CalibrationFile::from_json_str("body", &cal.to_string())
+    let cal = CalibrationFile {
+        method: "manual".into(),
+        boresight_deg: deg(&body.boresight_deg),
+        sigma_deg: body.sigma_deg.as_ref().map(deg),
+        correlation: None,
+        lever_arm_m: body.lever_arm_m,
+        lever_arm_sigma_m: None,
+        range_offset_m: body.range_offset_m,
+        range_offset_sigma_m: None,
+        scan_angle_scale: body.scan_angle_scale,
+        scan_angle_offset_deg: body.scan_angle_offset_deg,
+        time_offset_s: body.time_offset_s,
+        observations: None,
+        iterations: None,
+        residual_rmse_m: None,
+        extra: Default::default(),
+    };
+    cal.validate("body")
         .map_err(|e| ApiError::Unprocessable(e.to_string()))?;
+    let cal = serde_json::to_value(&cal).map_err(|e| ApiError::Internal(e.to_string()))?;
     let set = state
         .store
         .add_calibration(
@@ -318,7 +310,7 @@ pub async fn create_calibration(
             },
         )
         .await?;
-    Ok((StatusCode::CREATED, Json(calibration_view(&set))))
+    Ok((StatusCode::CREATED, Json(calibration_view(&set)?)))
 }
 
 #[utoipa::path(get, path = "/v1/sensors/{id}/calibrations", tag = "sensors",
@@ -332,7 +324,11 @@ pub async fn list_calibrations(
 ) -> Result<Json<Vec<CalibrationView>>, ApiError> {
     let sensor = own_sensor(&state, &org.id, &id).await?;
     let sets = state.store.calibrations(&sensor.id).await?;
-    Ok(Json(sets.iter().map(calibration_view).collect()))
+    Ok(Json(
+        sets.iter()
+            .map(calibration_view)
+            .collect::<Result<_, _>>()?,
+    ))
 }
 
 #[utoipa::path(get, path = "/v1/sensors/{id}/calibrations/{version}", tag = "sensors",
@@ -352,7 +348,7 @@ pub async fn get_calibration(
         .calibration(&sensor.id, v)
         .await?
         .ok_or_else(|| ApiError::not_found("calibration set", &version))?;
-    Ok(Json(calibration_view(&set)))
+    Ok(Json(calibration_view(&set)?))
 }
 
 #[utoipa::path(post, path = "/v1/sensors/{id}/reprocess", tag = "sensors",

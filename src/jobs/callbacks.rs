@@ -18,8 +18,8 @@ use tokio::sync::watch;
 /// Deliveries tried before a callback is given up (about 10 hours of retries).
 pub const MAX_ATTEMPTS: i64 = 15;
 /// Time a delivery may take.
-pub const TIMEOUT: Duration = Duration::from_secs(10);
-const LEASE_MS: i64 = 60_000;
+pub const DELIVERY_TIMEOUT: Duration = Duration::from_secs(10);
+const CLAIM_LEASE_MS: i64 = 60_000;
 
 /// The signature header's value for `body` under `secret`.
 pub fn signature(secret: &str, body: &[u8]) -> String {
@@ -66,15 +66,15 @@ async fn deliver(item: &OutboxItem, secret: &str) -> Result<u16, String> {
             .map_err(|e| e.to_string())?;
         Ok::<u16, String>(reply.status)
     };
-    match tokio::time::timeout(TIMEOUT, send).await {
+    match tokio::time::timeout(DELIVERY_TIMEOUT, send).await {
         Ok(r) => r,
-        Err(_) => Err(format!("no answer within {TIMEOUT:?}")),
+        Err(_) => Err(format!("no answer within {DELIVERY_TIMEOUT:?}")),
     }
 }
 
 /// Delivers one due callback, if any. `Ok(false)`: none was due.
 pub async fn deliver_next(store: &Store) -> Result<bool, crate::store::StoreError> {
-    let Some(item) = store.claim_outbox(LEASE_MS).await? else {
+    let Some(item) = store.claim_outbox(CLAIM_LEASE_MS).await? else {
         return Ok(false);
     };
     let secret = match store.org(&item.org_id).await? {

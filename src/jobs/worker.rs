@@ -17,7 +17,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 use std::time::Duration;
 use tokio::sync::watch;
 
@@ -79,8 +79,8 @@ const STOP_LEASE_LOST: u8 = 3;
 struct Control {
     progress_bits: AtomicU64,
     stage: Mutex<String>,
+    /// Why the job should stop ([`STOP_NONE`]: it should not).
     stop: AtomicU8,
-    stopping: AtomicBool,
 }
 
 impl Control {
@@ -89,7 +89,6 @@ impl Control {
             progress_bits: AtomicU64::new(0f64.to_bits()),
             stage: Mutex::new("starting".into()),
             stop: AtomicU8::new(STOP_NONE),
-            stopping: AtomicBool::new(false),
         }
     }
     fn request_stop(&self, why: u8) {
@@ -97,7 +96,6 @@ impl Control {
         let _ = self
             .stop
             .compare_exchange(STOP_NONE, why, Ordering::SeqCst, Ordering::SeqCst);
-        self.stopping.store(true, Ordering::SeqCst);
     }
     fn snapshot(&self) -> (String, f64) {
         let stage = self.stage.lock().map(|s| s.clone()).unwrap_or_default();
@@ -119,7 +117,7 @@ impl JobControl for Control {
             .store(fraction.clamp(0.0, 1.0).to_bits(), Ordering::Relaxed);
     }
     fn cancelled(&self) -> bool {
-        self.stopping.load(Ordering::Relaxed)
+        self.stop.load(Ordering::Relaxed) != STOP_NONE
     }
 }
 
@@ -151,11 +149,17 @@ impl From<StoreError> for Unresolved {
     }
 }
 
+/// What a claimed job runs on.
+struct Resolved {
+    spec: JobSpec,
+    inputs: JobInputs,
+    sensor_id: String,
+    /// When the flight was flown (ms since 1970 UTC): a set estimated from it applies from then.
+    flown_at_ms: i64,
+}
+
 /// The job's spec and inputs from its flight, sensor and calibration set.
-async fn resolve(
-    store: &Store,
-    claim: &ClaimedJob,
-) -> Result<(JobSpec, JobInputs, String), Unresolved> {
+async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<Resolved, Unresolved> {
     let job = &claim.job;
     let spec = JobSpec::from_type_and_params(&job.job_type, &job.params)
         .map_err(|e| permanent(e.to_string()))?;
@@ -223,7 +227,19 @@ async fn resolve(
         calibration_version: set.version,
         flight_crs: flight.crs.clone(),
     };
-    Ok((spec, inputs, sensor.id))
+    Ok(Resolved {
+        spec,
+        inputs,
+        sensor_id: sensor.id,
+        flown_at_ms: flight.flown_at,
+    })
+}
+
+/// When a failed attempt runs again: after the back-off if the failure is retryable and an
+/// attempt is left, else never.
+fn retry_at(claim: &ClaimedJob, retryable: bool) -> Option<i64> {
+    (retryable && claim.job.attempts < claim.job.max_attempts)
+        .then(|| now_ms() + retry_backoff_ms(claim.job.attempts))
 }
 
 /// Size and SHA-256 of a file.
@@ -291,17 +307,20 @@ pub async fn run_next_job(
         return Ok(Outcome::Idle);
     };
     let job_id = claim.job.id.clone();
-    let (spec, inputs, sensor_id) = match resolve(store, &claim).await {
+    let Resolved {
+        spec,
+        inputs,
+        sensor_id,
+        flown_at_ms,
+    } = match resolve(store, &claim).await {
         Ok(r) => r,
         Err(u) => {
-            let retry_at = (u.retryable && claim.job.attempts < claim.job.max_attempts)
-                .then(|| now_ms() + retry_backoff_ms(claim.job.attempts));
             let f = store
                 .finish_job(
                     &claim,
                     &JobFinish::Failed {
+                        retry_at: retry_at(&claim, u.retryable),
                         error: u.message,
-                        retry_at,
                     },
                 )
                 .await?;
@@ -355,14 +374,10 @@ pub async fn run_next_job(
 
     let why = control.stop.load(Ordering::SeqCst);
     let finish = match joined {
-        Err(panic) => {
-            let retry_at = (claim.job.attempts < claim.job.max_attempts)
-                .then(|| now_ms() + retry_backoff_ms(claim.job.attempts));
-            JobFinish::Failed {
-                error: format!("internal error: the job stopped abnormally ({panic})"),
-                retry_at,
-            }
-        }
+        Err(panic) => JobFinish::Failed {
+            error: format!("internal error: the job stopped abnormally ({panic})"),
+            retry_at: retry_at(&claim, true),
+        },
         Ok(Ok(output)) if why == STOP_LEASE_LOST => {
             drop(output);
             let _ = std::fs::remove_dir_all(&work_dir);
@@ -376,7 +391,8 @@ pub async fn run_next_job(
                     (
                         sensor_id.clone(),
                         NewCalibration {
-                            valid_from: 0,
+                            // the set estimated from a flight applies from that flight on
+                            valid_from: flown_at_ms,
                             calibration: serde_json::to_value(c).unwrap_or_default(),
                             source: "job".into(),
                             source_job_id: Some(claim.job.id.clone()),
@@ -390,8 +406,7 @@ pub async fn run_next_job(
             },
             Err(e) => JobFinish::Failed {
                 error: format!("storing the artifacts: {e}"),
-                retry_at: (claim.job.attempts < claim.job.max_attempts)
-                    .then(|| now_ms() + retry_backoff_ms(claim.job.attempts)),
+                retry_at: retry_at(&claim, true),
             },
         },
         Ok(Err(JobError::Cancelled)) => match why {
@@ -402,35 +417,10 @@ pub async fn run_next_job(
             }
             _ => JobFinish::Canceled,
         },
-        Ok(Err(e)) => {
-            let retry_at = (e.retryable() && claim.job.attempts < claim.job.max_attempts)
-                .then(|| now_ms() + retry_backoff_ms(claim.job.attempts));
-            JobFinish::Failed {
-                error: e.to_string(),
-                retry_at,
-            }
-        }
-    };
-    // the set estimated from a flight applies from that flight on
-    let finish = match finish {
-        JobFinish::Succeeded {
-            result,
-            artifacts,
-            calibration: Some((sid, mut c)),
-        } => {
-            if let Some(f) = store
-                .flight(&claim.job.org_id, &claim.job.flight_id)
-                .await?
-            {
-                c.valid_from = f.flown_at;
-            }
-            JobFinish::Succeeded {
-                result,
-                artifacts,
-                calibration: Some((sid, c)),
-            }
-        }
-        other => other,
+        Ok(Err(e)) => JobFinish::Failed {
+            retry_at: retry_at(&claim, e.retryable()),
+            error: e.to_string(),
+        },
     };
     let finished = store.finish_job(&claim, &finish).await;
     let _ = std::fs::remove_dir_all(&work_dir);

@@ -162,7 +162,8 @@ pub fn georef_calibrated_and_compare(
     Ok((report, acc.stats()))
 }
 
-fn stats_line(label: &str, s: &ErrorStats) -> String {
+/// One line of point-minus-truth statistics, for the demos.
+pub fn stats_line(label: &str, s: &ErrorStats) -> String {
     format!(
         "  {label:<28} RMSE E {:>9.4} m  N {:>9.4} m  h {:>9.4} m   max 3D {:>9.4} m   ({} points)",
         s.rmse_easting_m, s.rmse_northing_m, s.rmse_h_m, s.max_3d_m, s.matched

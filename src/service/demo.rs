@@ -14,7 +14,7 @@ use crate::api::time::format_ms;
 use crate::client::{Client, read_events};
 use crate::pipeline::Progress;
 use crate::pipeline::compare::{ErrorAccumulator, ErrorStats, compare_las_with_truth};
-use crate::pipeline::demo::{load_scenario, read_true_sensor};
+use crate::pipeline::demo::{load_scenario, read_true_sensor, stats_line};
 use crate::store::now_ms;
 use anyhow::{Context, Result, bail};
 use axum::body::Body;
@@ -24,8 +24,9 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// The files a simulation writes, with their kinds.
-fn flight_files(input: &Path) -> Result<Vec<(PathBuf, &'static str)>> {
+/// The files a simulation writes, with their upload kinds: the strips (in name order), the
+/// SBET, SMRMSG, targets and check points.
+pub fn flight_files(input: &Path) -> Result<Vec<(PathBuf, &'static str)>> {
     let mut files = Vec::new();
     let mut strips: Vec<PathBuf> = std::fs::read_dir(input)
         .with_context(|| format!("reading {}", input.display()))?
@@ -172,13 +173,6 @@ async fn save_body(resp: axum::http::Response<hyper::body::Incoming>, path: &Pat
     }
     f.flush().await?;
     Ok(())
-}
-
-fn stats_line(label: &str, s: &ErrorStats) -> String {
-    format!(
-        "  {label:<28} RMSE E {:>8.4} m  N {:>8.4} m  h {:>8.4} m   max 3D {:>8.4} m   ({} points)",
-        s.rmse_easting_m, s.rmse_northing_m, s.rmse_h_m, s.max_3d_m, s.matched
-    )
 }
 
 /// Runs the demo in `data` (the service's data folder); returns what it prints.

@@ -56,16 +56,6 @@ impl Running {
             let _ = h.await;
         }
     }
-
-    /// Resolves when the service is told to stop.
-    pub fn stopped(&self) -> watch::Receiver<bool> {
-        self.stop.subscribe()
-    }
-
-    /// Stops from outside (a signal).
-    pub fn stop_handle(&self) -> watch::Sender<bool> {
-        self.stop.clone()
-    }
 }
 
 /// Starts the API on `bind` with `workers` worker loops (0: API only) and the callback

@@ -278,7 +278,6 @@ impl Store {
             JobFinish::Canceled => ("canceled", None),
             JobFinish::HandedBack => ("handed back", None),
         };
-        let org = self.org(&claim.job.org_id).await?;
         let res: std::result::Result<Option<FinishedJob>, sqlx::Error> = on_db!(self, pool => {
             async {
                 let mut tx = pool.begin_write().await?;
@@ -391,7 +390,7 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
                 if job.is_terminal()
-                    && let (Some(url), Some(_)) = (&job.callback_url, &org)
+                    && let Some(url) = &job.callback_url
                 {
                     enqueue_callback!(&mut *tx, job, url, calibration_version, now)?;
                 }

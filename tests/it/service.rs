@@ -189,24 +189,7 @@ pub fn simulate_uav(dir: &Path) -> SimFlight {
 
 /// The flight's files with their kinds: strips, SBET, SMRMSG, targets, check points.
 pub fn flight_files(dir: &Path) -> Vec<(PathBuf, &'static str)> {
-    let mut strips: Vec<PathBuf> = std::fs::read_dir(dir)
-        .unwrap_or_else(|e| panic!("{e}"))
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "lmr"))
-        .collect();
-    strips.sort();
-    let mut files: Vec<(PathBuf, &str)> = strips.into_iter().map(|p| (p, "scan")).collect();
-    for (name, kind) in [
-        ("trajectory.sbet", "trajectory"),
-        ("trajectory.smrmsg", "trajectory_accuracy"),
-        ("targets.geojson", "targets"),
-        ("checkpoints.csv", "checkpoints"),
-    ] {
-        if dir.join(name).exists() {
-            files.push((dir.join(name), kind));
-        }
-    }
-    files
+    lidarmill::service::demo::flight_files(dir).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// The last component of a path.
