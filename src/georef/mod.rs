@@ -25,6 +25,8 @@
 //! local vertical in the plane of the vertical and the body's y (right) axis, positive to
 //! starboard: it includes the aircraft's roll, as the LAS specification asks.
 
+pub mod invert;
+
 use crate::formats::lmr::{FLAG_NO_RETURN, Pulse};
 use crate::geodesy::Ecef;
 use crate::geodesy::crs::Crs;
