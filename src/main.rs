@@ -12,6 +12,9 @@ use lidarmill::pipeline::calibrate::{
 };
 use lidarmill::pipeline::georef::{DEFAULT_CHUNK_PULSES, GeorefRequest, OutputFormat, run_georef};
 use lidarmill::pipeline::report::{ReportOptions, ReportRequest, run_report};
+use lidarmill::pipeline::scans::{ScanFormat, ScanOptions};
+use lidarmill::geodesy::geoid::Geoid;
+use lidarmill::georef::Calibration;
 use lidarmill::pipeline::{NoProgress, Progress};
 use lidarmill::report::base_qc::BaseQcLimits;
 use std::io::{IsTerminal, Write};
@@ -65,12 +68,18 @@ enum Command {
         #[arg(long)]
         range_noise_m: Option<f64>,
     },
-    /// Georeference raw pulse files into LAS/LAZ, one file per strip, and georef.json.
+    /// Georeference scan files (raw pulses, Optech CSD, delivered LAS/LAZ lines) into LAS/LAZ,
+    /// one file per strip, and georef.json.
     Georef {
+        /// The sensor configuration; optional for CSD files, whose header carries the boresight
+        /// and lever arm.
         #[arg(long)]
-        sensor: PathBuf,
+        sensor: Option<PathBuf>,
+        /// The trajectory (SBET or text export); optional for CSD files, which carry their own.
         #[arg(long)]
-        trajectory: PathBuf,
+        trajectory: Option<PathBuf>,
+        #[command(flatten)]
+        inputs: InputArgs,
         /// A calibration.json whose values replace the sensor's.
         #[arg(long)]
         calibration: Option<PathBuf>,
@@ -87,7 +96,7 @@ enum Command {
         /// Pulses per streamed chunk.
         #[arg(long, default_value_t = DEFAULT_CHUNK_PULSES)]
         chunk_pulses: usize,
-        /// Raw pulse files (.lmr or CSV), one per strip.
+        /// Scan files, one per strip: .lmr (or CSV), Optech .csd, delivered .las/.laz lines.
         #[arg(required = true)]
         scans: Vec<PathBuf>,
     },
@@ -95,9 +104,11 @@ enum Command {
     /// or calibration targets; writes calibration.json.
     Calibrate {
         #[arg(long)]
-        sensor: PathBuf,
+        sensor: Option<PathBuf>,
         #[arg(long)]
-        trajectory: PathBuf,
+        trajectory: Option<PathBuf>,
+        #[command(flatten)]
+        inputs: InputArgs,
         /// Calibration targets (GeoJSON); needed by --method targets, a starting value for planes.
         #[arg(long)]
         targets: Option<PathBuf>,
@@ -112,16 +123,18 @@ enum Command {
         /// Most pulses used over all strips (every k-th beyond).
         #[arg(long, default_value_t = DEFAULT_MAX_MEASUREMENTS)]
         max_pulses: usize,
-        /// Raw pulse files (.lmr or CSV), one per strip.
+        /// Scan files, one per strip: .lmr (or CSV), Optech .csd, delivered .las/.laz lines.
         #[arg(required = true)]
         scans: Vec<PathBuf>,
     },
     /// The accuracy and QC report of a flight: report.json, report.html and PNG plots.
     Report {
         #[arg(long)]
-        sensor: PathBuf,
+        sensor: Option<PathBuf>,
         #[arg(long)]
-        trajectory: PathBuf,
+        trajectory: Option<PathBuf>,
+        #[command(flatten)]
+        inputs: InputArgs,
         /// SMRMSG trajectory sigmas, used by the error propagation instead of the budget's.
         #[arg(long)]
         smrmsg: Option<PathBuf>,
@@ -159,7 +172,24 @@ enum Command {
         out: PathBuf,
         #[arg(long, default_value_t = DEFAULT_CHUNK_PULSES)]
         chunk_pulses: usize,
-        /// Raw pulse files (.lmr or CSV), one per strip.
+        /// Scan files, one per strip: .lmr (or CSV), Optech .csd, delivered .las/.laz lines.
+        #[arg(required = true)]
+        scans: Vec<PathBuf>,
+    },
+    /// The pulses behind delivered LAS/LAZ lines (or CSD files), written as .lmr: what the
+    /// scanner must have measured.
+    Pulses {
+        #[arg(long)]
+        sensor: Option<PathBuf>,
+        #[arg(long)]
+        trajectory: Option<PathBuf>,
+        #[command(flatten)]
+        inputs: InputArgs,
+        /// Write the CSV form of .lmr instead of the binary one.
+        #[arg(long)]
+        csv: bool,
+        #[arg(long)]
+        out: PathBuf,
         #[arg(required = true)]
         scans: Vec<PathBuf>,
     },
@@ -212,6 +242,74 @@ enum TokenCommand {
         #[command(flatten)]
         store: StoreArgs,
     },
+}
+
+/// How to read scan files that are not raw pulses.
+#[derive(clap::Args, Clone, Default)]
+struct InputArgs {
+    /// The GPS week of LAS lines timed in seconds of week (and of adjusted standard GPS time
+    /// to count from, instead of the first point's).
+    #[arg(long)]
+    gps_week: Option<u32>,
+    /// The CRS of LAS lines whose files carry none: EPSG:N.
+    #[arg(long)]
+    las_crs: Option<String>,
+    /// A geoid for LAS lines with orthometric heights: a grid file (.gtx) or a constant
+    /// undulation such as 31.2m.
+    #[arg(long)]
+    geoid: Option<String>,
+    /// The calibration the vendor's software made the LAS lines with (default: the sensor's).
+    #[arg(long)]
+    source_calibration: Option<PathBuf>,
+}
+
+impl InputArgs {
+    fn options(&self, sensor: &SensorConfig) -> Result<ScanOptions> {
+        let las_crs = match &self.las_crs {
+            Some(s) => match s.parse::<CrsSpec>().context("--las-crs")? {
+                CrsSpec::Epsg(code) => Some(code),
+                CrsSpec::Auto => bail!("--las-crs takes EPSG:N, not auto"),
+            },
+            None => None,
+        };
+        let geoid = self
+            .geoid
+            .as_deref()
+            .map(Geoid::parse_spec)
+            .transpose()
+            .context("--geoid")?;
+        let source_calibration = self
+            .source_calibration
+            .as_ref()
+            .map(|p| CalibrationFile::load(p).map(|c| Calibration::from(&c.apply_to(sensor))))
+            .transpose()?;
+        Ok(ScanOptions {
+            gps_week: self.gps_week,
+            las_crs,
+            geoid,
+            source_calibration,
+        })
+    }
+}
+
+/// The sensor: its file, or for CSD files the calibration in the first one's header.
+fn load_sensor(path: Option<&PathBuf>, scans: &[PathBuf]) -> Result<SensorConfig> {
+    if let Some(p) = path {
+        return Ok(SensorConfig::load(p)?);
+    }
+    let all_csd = !scans.is_empty()
+        && scans
+            .iter()
+            .all(|p| ScanFormat::sniff(p).is_ok_and(|f| f == ScanFormat::Csd));
+    if !all_csd {
+        bail!("--sensor is required (only Optech CSD files carry their sensor's calibration)");
+    }
+    Ok(lidarmill::pipeline::scans::csd_sensor(&scans[0])?)
+}
+
+/// `--trajectory`, or none (the scans' own, for CSD).
+fn trajectory_path(path: Option<PathBuf>) -> PathBuf {
+    path.unwrap_or_default()
 }
 
 #[derive(clap::Args)]
@@ -390,6 +488,7 @@ fn georef(cmd: Command) -> Result<()> {
     let Command::Georef {
         sensor,
         trajectory,
+        inputs,
         calibration,
         crs,
         format,
@@ -401,13 +500,15 @@ fn georef(cmd: Command) -> Result<()> {
     else {
         bail!("not a georef command");
     };
-    let sensor = SensorConfig::load(&sensor)?;
+    let sensor = load_sensor(sensor.as_ref(), &scans)?;
+    let inputs = inputs.options(&sensor)?;
     let calibration = calibration.map(|p| CalibrationFile::load(&p)).transpose()?;
     let crs: CrsSpec = crs.parse().context("--crs")?;
     let req = GeorefRequest {
         sensor,
         calibration,
-        trajectory_path: trajectory,
+        trajectory_path: trajectory_path(trajectory),
+        inputs,
         crs,
         format: match format {
             FormatArg::Las => OutputFormat::Las,
@@ -449,6 +550,7 @@ fn calibrate(cmd: Command) -> Result<()> {
     let Command::Calibrate {
         sensor,
         trajectory,
+        inputs,
         targets,
         method,
         estimate,
@@ -459,9 +561,12 @@ fn calibrate(cmd: Command) -> Result<()> {
     else {
         bail!("not a calibrate command");
     };
+    let sensor = load_sensor(sensor.as_ref(), &scans)?;
+    let inputs = inputs.options(&sensor)?;
     let req = CalibrateRequest {
-        sensor: SensorConfig::load(&sensor)?,
-        trajectory_path: trajectory,
+        sensor,
+        trajectory_path: trajectory_path(trajectory),
+        inputs,
         targets_path: targets,
         method: match method {
             MethodArg::Planes => Method::Planes,
@@ -525,6 +630,7 @@ fn report(cmd: Command) -> Result<()> {
     let Command::Report {
         sensor,
         trajectory,
+        inputs,
         smrmsg,
         calibration,
         checkpoints,
@@ -543,7 +649,8 @@ fn report(cmd: Command) -> Result<()> {
     else {
         bail!("not a report command");
     };
-    let config = SensorConfig::load(&sensor)?;
+    let config = load_sensor(sensor.as_ref(), &scans)?;
+    let inputs = inputs.options(&config)?;
     let calibration = calibration
         .map(|p| CalibrationFile::load(&p).map(|c| (c, p)))
         .transpose()?;
@@ -559,9 +666,10 @@ fn report(cmd: Command) -> Result<()> {
     };
     let req = ReportRequest {
         sensor: config,
-        sensor_path: sensor,
+        sensor_path: sensor.unwrap_or_default(),
         calibration,
-        trajectory_path: trajectory,
+        trajectory_path: trajectory_path(trajectory),
+        inputs,
         smrmsg_path: smrmsg,
         checkpoints_path: checkpoints,
         targets_path: targets,
@@ -616,6 +724,29 @@ fn run(cli: Cli) -> Result<()> {
         c @ Command::Georef { .. } => georef(c),
         c @ Command::Calibrate { .. } => calibrate(c),
         c @ Command::Report { .. } => report(c),
+        Command::Pulses {
+            sensor,
+            trajectory,
+            inputs,
+            csv,
+            out,
+            scans,
+        } => {
+            let sensor = load_sensor(sensor.as_ref(), &scans)?;
+            let inputs = inputs.options(&sensor)?;
+            let req = lidarmill::pipeline::scans::PulsesRequest {
+                sensor,
+                trajectory_path: trajectory_path(trajectory),
+                inputs,
+                csv,
+                out_dir: out,
+                scans,
+            };
+            for w in lidarmill::pipeline::scans::run_pulses(&req)? {
+                println!("{}: {} pulses of strip {} -> {}", w.input, w.pulses, w.strip, w.output);
+            }
+            Ok(())
+        }
         Command::Simulate {
             scenario,
             out,

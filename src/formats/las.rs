@@ -422,7 +422,7 @@ impl Drop for LasStripWriter {
 /// them into the page cache (a third of a LAS writer's time on a small machine) overlaps with
 /// encoding and the header statistics. `seek` and `flush` wait for the thread; an I/O error
 /// comes back at the next of them, or at [`BackgroundFile::finish`].
-struct BackgroundFile {
+pub(crate) struct BackgroundFile {
     tx: Option<SyncSender<IoMessage>>,
     thread: Option<JoinHandle<()>>,
     pending: Vec<u8>,
@@ -439,7 +439,7 @@ enum IoMessage {
 const BACKGROUND_BLOCK_BYTES: usize = 4 << 20;
 
 impl BackgroundFile {
-    fn new(mut file: File) -> Self {
+    pub(crate) fn new(mut file: File) -> Self {
         let (tx, rx) = sync_channel::<IoMessage>(2);
         let thread = std::thread::spawn(move || {
             let mut error: Option<std::io::Error> = None;
@@ -498,7 +498,7 @@ impl BackgroundFile {
     }
 
     /// Writes what is pending, waits for the thread and returns the first error.
-    fn finish(mut self) -> std::io::Result<()> {
+    pub(crate) fn finish(mut self) -> std::io::Result<()> {
         self.flush()?;
         self.tx = None;
         if let Some(t) = self.thread.take() {

@@ -23,12 +23,13 @@
 //!
 //! Errors name the file and the point (`point 1234`, 0-based, in file order) or the header field.
 
+use super::las::{BackgroundFile, LasError, LasSummary};
 use super::{FormatError, Place};
 use las::{PointData, PointDataBuilder, Reader};
 use serde::Serialize;
 use std::fs::File;
 use std::io::BufReader;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The time base of a LAS file's GPS time field (global encoding bit 0).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -402,6 +403,99 @@ impl LasLineReader {
             time_sorted: sorted,
             points: self.points_read,
         })
+    }
+}
+
+/// Writes a re-georeferenced line: the input's header, VLRs and EVLRs, its records as patched
+/// by the caller (only X, Y, Z, the scan angle and, where the time offset changed, the GPS time),
+/// LAS or LAZ whatever the input was. The header's bounds and counts are computed from the
+/// records written; the generating software becomes lidarmill's. Written to `<name>.partial`
+/// and renamed by [`LasLineWriter::finish`]; dropped unfinished, it removes its partial file.
+pub struct LasLineWriter {
+    writer: Option<las::Writer<BackgroundFile>>,
+    final_path: PathBuf,
+    partial_path: PathBuf,
+    points_written: u64,
+}
+
+impl LasLineWriter {
+    /// Creates `<path>.partial` with `input`'s header; LAZ when `compress`.
+    pub fn create(path: &Path, input: &las::Header, compress: bool) -> Result<Self, LasError> {
+        let las_err = |source| LasError::Las {
+            file: path.display().to_string(),
+            source,
+        };
+        let mut builder = las::Builder::from(input.clone());
+        builder.point_format.is_compressed = compress;
+        // the LAZ VLR describes the compressed stream: the writer adds its own when compressing
+        builder
+            .vlrs
+            .retain(|v| !v.user_id.eq_ignore_ascii_case("laszip encoded"));
+        builder.generating_software = format!("lidarmill {}", env!("CARGO_PKG_VERSION"));
+        let header = builder.into_header().map_err(las_err)?;
+        let mut partial = path.as_os_str().to_owned();
+        partial.push(".partial");
+        let partial_path = PathBuf::from(partial);
+        let file = File::create(&partial_path).map_err(|source| LasError::Io {
+            file: partial_path.display().to_string(),
+            source,
+        })?;
+        let writer = las::Writer::new(BackgroundFile::new(file), header).map_err(las_err)?;
+        Ok(LasLineWriter {
+            writer: Some(writer),
+            final_path: path.to_path_buf(),
+            partial_path,
+            points_written: 0,
+        })
+    }
+
+    /// Appends records (in the input's format).
+    pub fn write(&mut self, records: &PointData) -> Result<(), LasError> {
+        if let Some(w) = self.writer.as_mut() {
+            w.write_points(records).map_err(|source| LasError::Las {
+                file: self.final_path.display().to_string(),
+                source,
+            })?;
+            self.points_written += records.len() as u64;
+        }
+        Ok(())
+    }
+
+    /// Closes the file, writes the final header and renames it into place.
+    pub fn finish(mut self) -> Result<LasSummary, LasError> {
+        let file = self.final_path.display().to_string();
+        let mut bounds_m = None;
+        if let Some(mut w) = self.writer.take() {
+            let las_err = |source| LasError::Las {
+                file: file.clone(),
+                source,
+            };
+            w.close().map_err(las_err)?;
+            if self.points_written > 0 {
+                let b = w.header().bounds();
+                bounds_m = Some([[b.min.x, b.min.y, b.min.z], [b.max.x, b.max.y, b.max.z]]);
+            }
+            let inner = w.into_inner().map_err(las_err)?;
+            inner.finish().map_err(|source| LasError::Io {
+                file: file.clone(),
+                source,
+            })?;
+        }
+        std::fs::rename(&self.partial_path, &self.final_path)
+            .map_err(|source| LasError::Io { file, source })?;
+        Ok(LasSummary {
+            points: self.points_written,
+            bounds_m,
+        })
+    }
+}
+
+impl Drop for LasLineWriter {
+    fn drop(&mut self) {
+        if self.writer.is_some() {
+            self.writer = None;
+            let _ = std::fs::remove_file(&self.partial_path);
+        }
     }
 }
 

@@ -56,6 +56,8 @@
 
 use crate::calib::{CalibError, Unknown};
 use crate::formats::FormatError;
+use crate::georef::Calibration;
+use crate::pipeline::scans::ScanOptions;
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{LasError, LasFlavor};
 use crate::formats::sensor::SensorConfig;
@@ -223,6 +225,8 @@ pub struct JobInputs {
     pub calibration_version: i64,
     /// The flight's CRS: `"auto"`, `"EPSG:n"` or `n`.
     pub flight_crs: String,
+    /// The GPS week of the flight's date: the week of LAS lines timed in seconds of week.
+    pub gps_week: Option<u32>,
 }
 
 /// The worker's side of a running job.
@@ -479,6 +483,17 @@ impl Job<'_> {
             .ok_or_else(|| JobError::Input("no trajectory (SBET)".into()))
     }
 
+    /// How the flight's scans are read: LAS lines in seconds of week take the flight's week;
+    /// the calibration the vendor made delivered lines with is the sensor's configuration
+    /// (calibration set 1), whichever set the job georeferences with.
+    fn scan_options(&self) -> ScanOptions {
+        ScanOptions {
+            gps_week: self.inputs.gps_week,
+            source_calibration: Some(Calibration::from(&self.inputs.sensor)),
+            ..ScanOptions::default()
+        }
+    }
+
     fn flight_crs(&self) -> Result<CrsSpec, JobError> {
         parse_crs(&self.inputs.flight_crs)
             .map_err(|e| JobError::Input(format!("the flight's crs: {e}")))
@@ -517,6 +532,7 @@ impl Job<'_> {
             unknowns: estimate.to_vec(),
             scans: self.inputs.scans.clone(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
+            inputs: self.scan_options(),
         };
         let middle = from + CALIBRATE_READ_SHARE * (to - from);
         let mut reading = Meter::new(self.control, "calibrating", [from, middle]);
@@ -559,6 +575,7 @@ impl Job<'_> {
             out_dir: dir.clone(),
             scans: self.inputs.scans.clone(),
             chunk_pulses: DEFAULT_CHUNK_PULSES,
+            inputs: self.scan_options(),
         };
         let mut meter = Meter::new(self.control, "georeferencing", range);
         meter.at(0.0);
@@ -604,6 +621,7 @@ impl Job<'_> {
             scans: inputs.scans.clone(),
             chunk_pulses: DEFAULT_CHUNK_PULSES,
             options: ReportOptions::default(),
+            inputs: self.scan_options(),
         };
         let mut meter = Meter::new(self.control, "reporting", range);
         meter.at(0.0);
@@ -1202,6 +1220,7 @@ mod tests {
             calibration: calibration_set(),
             calibration_version: 4,
             flight_crs: "auto".into(),
+            gps_week: None,
         }
     }
 

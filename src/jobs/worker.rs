@@ -226,6 +226,7 @@ async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<Resolved, Unresolv
         calibration,
         calibration_version: set.version,
         flight_crs: flight.crs.clone(),
+        gps_week: Some(gps_week_of_ms(flight.flown_at)),
     };
     Ok(Resolved {
         spec,
@@ -233,6 +234,17 @@ async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<Resolved, Unresolv
         sensor_id: sensor.id,
         flown_at_ms: flight.flown_at,
     })
+}
+
+/// The GPS week of a time in milliseconds since 1970 UTC: the week of LAS lines timed in
+/// seconds of week. GPS time runs ahead of UTC by the leap seconds since 1980 (18 s since 2017),
+/// which matters only within 18 s of the week's start.
+pub fn gps_week_of_ms(utc_ms: i64) -> u32 {
+    // 1980-01-06 00:00:00 UTC is 315 964 800 s after 1970
+    const GPS_EPOCH_UNIX_S: i64 = 315_964_800;
+    const LEAP_S: i64 = 18;
+    let gps_s = utc_ms.div_euclid(1000) - GPS_EPOCH_UNIX_S + LEAP_S;
+    u32::try_from(gps_s.div_euclid(604_800)).unwrap_or(0)
 }
 
 /// When a failed attempt runs again: after the back-off if the failure is retryable and an

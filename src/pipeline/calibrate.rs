@@ -23,7 +23,7 @@ use crate::calib::{
     Unknown,
 };
 use crate::formats::calibration::{CalibrationFile, ResidualRmse};
-use crate::formats::lmr::PulseReader;
+use super::scans::{PulseStream, ScanFile, ScanOptions};
 use crate::formats::sensor::{BoresightDeg, SensorConfig};
 use crate::geodesy::crs::CrsSpec;
 use crate::geodesy::{LocalEnu, WGS84};
@@ -54,6 +54,8 @@ pub struct CalibrateRequest {
     pub scans: Vec<PathBuf>,
     /// Most pulses kept over all strips (every k-th beyond).
     pub max_measurements: usize,
+    /// How to read scan files other than `.lmr` (LAS lines, CSD).
+    pub inputs: ScanOptions,
 }
 
 /// Pulses kept by default: enough for every method, 40 MB of records.
@@ -84,6 +86,7 @@ fn input_error(file: &Path, message: impl Into<String>) -> PipelineError {
 pub fn read_flight(
     trajectory_path: &Path,
     scans: &[PathBuf],
+    inputs: &ScanOptions,
     max_measurements: usize,
     calibration: &Calibration,
     progress: &mut dyn Progress,
@@ -94,8 +97,18 @@ pub fn read_flight(
             message: "no scan files given".into(),
         });
     }
-    let flight = prepare_flight(scans, trajectory_path, CrsSpec::Auto, calibration)?;
-    let total: u64 = super::georef::pulse_count_estimate(scans);
+    let scans = ScanFile::open_all(scans, inputs)?;
+    let source = inputs.source_calibration.unwrap_or(*calibration);
+    let pad = Calibration {
+        time_offset_s: calibration
+            .time_offset_s
+            .abs()
+            .max(source.time_offset_s.abs()),
+        ..*calibration
+    };
+    let flight = prepare_flight(&scans, trajectory_path, CrsSpec::Auto, &pad)?;
+    let traj_file = super::georef::trajectory_label(trajectory_path, &scans);
+    let total: u64 = super::georef::pulse_count_estimate(&scans);
     progress.set_total(total.max(1));
     let mut done = 0u64;
     let trajectory = flight.trajectory;
@@ -103,22 +116,19 @@ pub fn read_flight(
     let mut names = Vec::with_capacity(scans.len());
     let mut measurements = Vec::with_capacity((total as usize / stride).min(max_measurements));
     let mut buf = Vec::new();
-    for (k, path) in scans.iter().enumerate() {
+    for (k, scan) in scans.iter().enumerate() {
         if progress.cancelled() {
             return Err(PipelineError::Cancelled);
         }
         let strip = u16::try_from(k)
-            .map_err(|_| input_error(path, "more than 65535 strips in one calibration"))?;
-        let mut reader = PulseReader::open(path)?;
-        names.push(reader.header().strip.clone());
-        let shift_s = flight.spans[k].shift_s;
+            .map_err(|_| input_error(&scan.path, "more than 65535 strips in one calibration"))?;
+        let mut reader = PulseStream::open(scan, &trajectory, source, &traj_file)?;
+        names.push(scan.strip.clone());
         let mut index = 0usize;
         while reader.read_chunk(&mut buf, 1 << 19)? > 0 {
             for p in &buf {
                 if index.is_multiple_of(stride) && p.has_return() {
-                    let mut m = Measurement::from_pulse(strip, p);
-                    m.time_s += shift_s;
-                    measurements.push(m);
+                    measurements.push(Measurement::from_pulse(strip, p));
                 }
                 index += 1;
             }
@@ -179,6 +189,7 @@ pub fn run_calibrate(
     let (trajectory, names, measurements, stride) = read_flight(
         &req.trajectory_path,
         &req.scans,
+        &req.inputs,
         req.max_measurements,
         &initial,
         progress,

@@ -148,6 +148,7 @@ pub fn georef_calibrated_and_compare(
         out_dir: out_dir.to_path_buf(),
         scans: strip_files(input, strips),
         chunk_pulses: DEFAULT_CHUNK_PULSES,
+        inputs: Default::default(),
     };
     let report = run_georef(&req, progress)?;
     let mut acc = ErrorAccumulator::default();
@@ -210,6 +211,7 @@ pub fn run_demo(
             unknowns: Unknown::BORESIGHT.to_vec(),
             scans: scans.clone(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
+            inputs: Default::default(),
         };
         let outcome = run_calibrate(&req, &mut NoProgress, &mut |_| {})?;
         p.advance(1);
@@ -247,6 +249,7 @@ pub fn run_demo(
                 scans,
                 chunk_pulses: DEFAULT_CHUNK_PULSES,
                 options: ReportOptions::default(),
+                inputs: Default::default(),
             },
             p.as_mut(),
         )?

@@ -18,7 +18,10 @@ use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{
     ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter, LasSummary,
 };
+use super::scans::{PulseStream, ScanFile, ScanFormat, ScanOptions};
+use crate::formats::las_lines::LasLineWriter;
 use crate::formats::lmr::{LMR_MAGIC, LMR_RECORD_BYTES, Pulse, PulseReader, TimeSystem};
+use las::PointData;
 use crate::formats::sbet::SbetReader;
 use crate::formats::sensor::SensorConfig;
 use crate::geodesy::crs::{Crs, CrsSpec};
@@ -57,6 +60,8 @@ pub struct GeorefRequest {
     pub out_dir: PathBuf,
     pub scans: Vec<PathBuf>,
     pub chunk_pulses: usize,
+    /// How to read scan files other than `.lmr` (LAS lines, CSD).
+    pub inputs: ScanOptions,
 }
 
 /// Per strip, in `georef.json`.
@@ -307,28 +312,23 @@ pub struct PreparedFlight {
 }
 
 /// Reads the strips' time spans and the trajectory within them, and resolves the CRS.
+///
+/// `trajectory_path` empty: the trajectory the scans carry (Optech CSD). With `CrsSpec::Auto`
+/// and delivered LAS lines, the CRS is the first line's.
 pub fn prepare_flight(
-    scans: &[PathBuf],
+    scans: &[ScanFile],
     trajectory_path: &Path,
     crs_spec: CrsSpec,
     calibration: &Calibration,
 ) -> Result<PreparedFlight, PipelineError> {
-    let mut spans = Vec::with_capacity(scans.len());
-    for path in scans {
-        let (span, info) = strip_time_span(path)?;
-        let (shift_s, week) = to_seconds_of_week(info, span.map(|s| s[0]));
-        if info.time_system == TimeSystem::GpsSow && week.is_none() {
-            return Err(PipelineError::Input {
-                file: path.display().to_string(),
-                message: "time_system gps_sow needs gps_week in the header".into(),
-            });
-        }
-        spans.push(StripSpan {
-            span_s: span,
-            shift_s,
-            gps_week: week,
-        });
-    }
+    let spans: Vec<StripSpan> = scans
+        .iter()
+        .map(|s| StripSpan {
+            span_s: s.span_s,
+            shift_s: s.shift_s,
+            gps_week: s.gps_week,
+        })
+        .collect();
     let windows: Vec<[f64; 2]> = spans
         .iter()
         .filter_map(|s| {
@@ -340,12 +340,42 @@ pub fn prepare_flight(
             })
         })
         .collect();
-    let traj_file = trajectory_path.display().to_string();
+    let traj_file = trajectory_label(trajectory_path, scans);
     let TrajectoryWindows {
         samples,
         records_read,
         gaps,
-    } = read_trajectory_windows(trajectory_path, &windows)?;
+    } = if trajectory_path.as_os_str().is_empty() {
+        if !super::scans::all_csd(scans) {
+            let first = scans
+                .iter()
+                .find(|s| s.format != super::scans::ScanFormat::Csd)
+                .map(|s| s.name())
+                .unwrap_or_default();
+            return Err(PipelineError::Input {
+                file: first,
+                message: "no trajectory given, and this file carries none of its own (only Optech CSD files do): give --trajectory".into(),
+            });
+        }
+        let samples = super::scans::csd_trajectory(scans)?;
+        let records_read = samples.len() as u64;
+        let mut gaps = Vec::new();
+        for w in samples.windows(2) {
+            if w[1].time_s - w[0].time_s > MAX_GAP_S {
+                gaps.push(Gap {
+                    start_s: w[0].time_s,
+                    end_s: w[1].time_s,
+                });
+            }
+        }
+        TrajectoryWindows {
+            samples,
+            records_read,
+            gaps,
+        }
+    } else {
+        read_trajectory_windows(trajectory_path, &windows)?
+    };
     if samples.len() < 2 {
         return Err(PipelineError::Input {
             file: traj_file,
@@ -359,12 +389,18 @@ pub fn prepare_flight(
         message: e.to_string(),
     })?;
     let (mean_lat_deg, mean_lon_deg) = whole.mean_lat_lon_deg();
-    let crs = Crs::resolve(crs_spec, mean_lat_deg, mean_lon_deg).map_err(|source| {
-        PipelineError::Crs {
-            file: traj_file.clone(),
-            source,
-        }
-    })?;
+    let las_crs = scans
+        .iter()
+        .find_map(|s| s.las.as_ref().map(|l| l.crs.crs.clone()));
+    let crs = match (crs_spec, las_crs) {
+        (CrsSpec::Auto, Some(crs)) => crs,
+        _ => Crs::resolve(crs_spec, mean_lat_deg, mean_lon_deg).map_err(|source| {
+            PipelineError::Crs {
+                file: traj_file.clone(),
+                source,
+            }
+        })?,
+    };
     Ok(PreparedFlight {
         spans,
         trajectory: whole,
@@ -372,6 +408,18 @@ pub fn prepare_flight(
         records_read,
         gaps,
     })
+}
+
+/// The trajectory's name in messages: its file, or the scans that carry it.
+pub fn trajectory_label(trajectory_path: &Path, scans: &[ScanFile]) -> String {
+    if trajectory_path.as_os_str().is_empty() {
+        match scans {
+            [one] => format!("the trajectory of {}", one.name()),
+            _ => "the trajectory of the CSD files".into(),
+        }
+    } else {
+        trajectory_path.display().to_string()
+    }
 }
 
 /// The trajectory of one strip: the records within the margin of its span (seconds of week);
@@ -406,16 +454,9 @@ pub fn strip_trajectory(
     }
 }
 
-/// The pulses of binary strips from their sizes (32-byte records), for progress totals.
-pub fn pulse_count_estimate(scans: &[PathBuf]) -> u64 {
-    scans
-        .iter()
-        .map(|p| {
-            std::fs::metadata(p)
-                .map(|m| m.len() / LMR_RECORD_BYTES as u64)
-                .unwrap_or(0)
-        })
-        .sum()
+/// The pulses of the scans, for progress totals.
+pub fn pulse_count_estimate(scans: &[ScanFile]) -> u64 {
+    scans.iter().map(|s| s.pulse_estimate).sum()
 }
 
 /// Runs the whole job; writes the LAS/LAZ files and `georef.json` into `out_dir`.
@@ -443,9 +484,33 @@ pub fn run_georef(
         source,
     })?;
 
-    let flight = prepare_flight(&req.scans, &req.trajectory_path, req.crs, &calibration)?;
+    let scans = ScanFile::open_all(&req.scans, &req.inputs)?;
+    // the calibration the delivered lines were made with
+    let source = req
+        .inputs
+        .source_calibration
+        .unwrap_or_else(|| Calibration::from(&req.sensor));
+    if let Some(las) = scans.iter().find(|s| s.las.is_some())
+        && req.crs != CrsSpec::Auto
+        && las.las.as_ref().is_some_and(|l| {
+            Some(l.crs.crs.epsg()) != Some(match req.crs {
+                CrsSpec::Epsg(code) => Some(code),
+                CrsSpec::Auto => None,
+            })
+        })
+    {
+        return Err(PipelineError::Input {
+            file: las.name(),
+            message: format!(
+                "a re-georeferenced LAS line keeps its own CRS ({}); --crs {} cannot change it",
+                las.las.as_ref().map(|l| l.crs.crs.label()).unwrap_or_default(),
+                req.crs
+            ),
+        });
+    }
+    let flight = prepare_flight(&scans, &req.trajectory_path, req.crs, &calibration)?;
     let (spans, whole, crs) = (&flight.spans, &flight.trajectory, &flight.crs);
-    let traj_file = req.trajectory_path.display().to_string();
+    let traj_file = trajectory_label(&req.trajectory_path, &scans);
     let trajectory_report = TrajectoryReport {
         file: traj_file.clone(),
         records_read: flight.records_read,
@@ -455,32 +520,37 @@ pub fn run_georef(
         gaps: flight.gaps.clone(),
     };
 
-    let total: u64 = pulse_count_estimate(&req.scans);
+    let total: u64 = pulse_count_estimate(&scans);
     progress.set_total(total.max(1));
     let mut done = 0u64;
 
     // 3. strip by strip
     let mut strips = Vec::with_capacity(req.scans.len());
     let mut taken_names = std::collections::HashSet::new();
-    for (i, path) in req.scans.iter().enumerate() {
+    for (i, scan) in scans.iter().enumerate() {
         if progress.cancelled() {
             return Err(PipelineError::Cancelled);
         }
         let StripSpan {
             span_s: span,
             shift_s,
-            gps_week: week,
+            gps_week: _,
         } = spans[i];
-        let trajectory = strip_trajectory(whole, span, shift_s, &calibration, &traj_file)?;
+        let pad = calibration.time_offset_s.abs().max(source.time_offset_s.abs());
+        let padded = Calibration {
+            time_offset_s: pad,
+            ..calibration
+        };
+        let trajectory = strip_trajectory(whole, span, shift_s, &padded, &traj_file)?;
         let report = georef_strip(
-            path,
+            scan,
             i + 1,
             &trajectory,
+            &traj_file,
             calibration,
+            source,
             crs,
             req,
-            shift_s,
-            week,
             &mut taken_names,
             &mut |n| {
                 done += n;
@@ -546,34 +616,71 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), PipelineError> 
     std::fs::rename(&partial, path).map_err(|source| PipelineError::Io { file, source })
 }
 
+/// The output path of a strip: for a delivered LAS line its own file name with the output's
+/// extension, else the strip id; a second strip of the same name gets its position appended.
+fn output_path(
+    scan: &ScanFile,
+    position: usize,
+    ext: &str,
+    out_dir: &Path,
+    taken_names: &mut std::collections::HashSet<String>,
+) -> PathBuf {
+    let base = match scan.format {
+        ScanFormat::Las => {
+            let stem = scan
+                .path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            output_name(&stem, position, ext)
+        }
+        _ => output_name(&scan.strip, position, ext),
+    };
+    let mut name = base;
+    if !taken_names.insert(name.clone()) {
+        name = output_name(&format!("{}_{position}", scan.strip), position, ext);
+        taken_names.insert(name.clone());
+    }
+    out_dir.join(name)
+}
+
 #[allow(clippy::too_many_arguments)]
 fn georef_strip(
-    path: &Path,
+    scan: &ScanFile,
     position: usize,
     trajectory: &Trajectory,
+    traj_file: &str,
     calibration: Calibration,
+    source: Calibration,
     crs: &Crs,
     req: &GeorefRequest,
-    shift_s: f64,
-    week: Option<u32>,
     taken_names: &mut std::collections::HashSet<String>,
     advance: &mut dyn FnMut(u64) -> ControlFlow<()>,
 ) -> Result<StripReport, PipelineError> {
     let started = Instant::now();
-    let mut reader = PulseReader::open(path)?;
-    let header = reader.header().clone();
-    let source_id = point_source_id(&header.strip, position);
+    let shift_s = scan.shift_s;
+    let week = scan.gps_week;
+    let source_id = point_source_id(&scan.strip, position);
     let ext = match req.format {
         OutputFormat::Las => "las",
         OutputFormat::Laz => "laz",
     };
-    // two inputs with the same strip id must not overwrite each other's output
-    let mut name = output_name(&header.strip, position, ext);
-    if !taken_names.insert(name.clone()) {
-        name = output_name(&format!("{}_{position}", header.strip), position, ext);
-        taken_names.insert(name.clone());
+    let out_path = output_path(scan, position, ext, &req.out_dir, taken_names);
+    if scan.format == ScanFormat::Las {
+        return georef_las_line(
+            scan,
+            source_id,
+            trajectory,
+            traj_file,
+            calibration,
+            source,
+            &out_path,
+            req,
+            started,
+            advance,
+        );
     }
-    let out_path = req.out_dir.join(name);
+    let mut reader = PulseStream::open(scan, trajectory, source, traj_file)?;
     // offsets near the data: the trajectory's first position, rounded to 1 km
     let first = trajectory.samples()[0];
     let g = crate::geodesy::WGS84.to_ecef(crate::geodesy::Geodetic {
@@ -585,13 +692,13 @@ fn georef_strip(
     let (e0, n0) = crs
         .project(g.lat_rad, g.lon_rad)
         .map_err(|source| PipelineError::Crs {
-            file: req.trajectory_path.display().to_string(),
+            file: traj_file.to_string(),
             source,
         })?;
     let options = LasOptions {
         flavor: req.flavor,
         crs_wkt: crs.wkt().to_string(),
-        crs_epsg: crs.epsg().0,
+        crs_epsg: crs.epsg(),
         offset_m: [
             (e0 / 1000.0).round() * 1000.0,
             (n0 / 1000.0).round() * 1000.0,
@@ -630,17 +737,12 @@ fn georef_strip(
                 match reader.read_chunk(&mut buf, chunk_pulses) {
                     Ok(0) => break,
                     Ok(_) => {
-                        if shift_s != 0.0 {
-                            for p in buf.iter_mut() {
-                                p.time_s += shift_s;
-                            }
-                        }
                         if pulse_tx.send(Ok(buf)).is_err() {
                             break;
                         }
                     }
                     Err(e) => {
-                        let _ = pulse_tx.send(Err(e.into()));
+                        let _ = pulse_tx.send(Err(e));
                         break;
                     }
                 }
@@ -716,8 +818,8 @@ fn georef_strip(
     });
     let las = result?;
     Ok(StripReport {
-        input: path.display().to_string(),
-        strip: header.strip.clone(),
+        input: scan.name(),
+        strip: scan.strip.clone(),
         output: out_path.display().to_string(),
         point_source_id: source_id,
         pulses_read,
@@ -725,10 +827,228 @@ fn georef_strip(
         pulses_skipped: skipped,
         bounds_m: las.bounds_m,
         time_span_s: time_span,
-        time_system: match header.time_system {
-            TimeSystem::GpsSow => "gps_sow".into(),
-            TimeSystem::GpsAdjusted => "gps_adjusted".into(),
-        },
+        time_system: scan.time_system.clone(),
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// A delivered LAS line re-georeferenced: its records read, their pulses recovered with the
+/// source calibration, georeferenced with `calibration`, and the records written back with only
+/// X, Y, Z, the scan angle (and, where the time offset changed, the GPS time) replaced.
+#[allow(clippy::too_many_arguments)]
+fn georef_las_line(
+    scan: &ScanFile,
+    source_id: u16,
+    trajectory: &Trajectory,
+    traj_file: &str,
+    calibration: Calibration,
+    source: Calibration,
+    out_path: &Path,
+    req: &GeorefRequest,
+    started: Instant,
+    advance: &mut dyn FnMut(u64) -> ControlFlow<()>,
+) -> Result<StripReport, PipelineError> {
+    let mut stream = PulseStream::open(scan, trajectory, source, traj_file)?;
+    let Some(las) = stream.las() else {
+        return Err(PipelineError::Input {
+            file: scan.name(),
+            message: "not a LAS line".into(),
+        });
+    };
+    let line = las.line().clone();
+    let layout = las.layout();
+    let crs = &line.crs.crs;
+    let writer = LasLineWriter::create(
+        out_path,
+        las.reader.header(),
+        req.format == OutputFormat::Laz,
+    )?;
+    let georeferencer = Georeferencer::new(trajectory, calibration, crs);
+    let chunk_pulses = req.chunk_pulses.max(1);
+    // the GPS time is the corrected time: it moves with the time offset
+    let time_change_s = calibration.time_offset_s - source.time_offset_s;
+    let scale = line.header.scale;
+    let offset = line.header.offset;
+    let (unit_h, unit_v) = (line.crs.horizontal_unit_m, line.crs.vertical_unit_m);
+    let writer_file = out_path.display().to_string();
+
+    type Chunk = (PointData, Vec<Pulse>);
+    let (chunk_tx, chunk_rx) = sync_channel::<Result<Chunk, PipelineError>>(1);
+    let (point_tx, point_rx) = sync_channel::<Option<(PointData, Vec<GeorefPoint>)>>(1);
+    let (raw_back_tx, raw_back_rx) = sync_channel::<(PointData, Vec<Pulse>)>(2);
+    let (point_back_tx, point_back_rx) = sync_channel::<Vec<GeorefPoint>>(2);
+    let mut pulses_read = 0u64;
+    let mut time_span: Option<[f64; 2]> = None;
+    let result: Result<LasSummary, PipelineError> = std::thread::scope(|scope| {
+        scope.spawn(move || {
+            loop {
+                let (mut raw, mut pulses) = match raw_back_rx.try_recv() {
+                    Ok(b) => b,
+                    Err(_) => match stream.las() {
+                        Some(l) => (l.reader.new_chunk(), Vec::with_capacity(chunk_pulses)),
+                        None => break,
+                    },
+                };
+                let Some(l) = stream.las() else { break };
+                match l.read_chunk(&mut raw, &mut pulses, chunk_pulses) {
+                    Ok(0) => break,
+                    Ok(_) => {
+                        if chunk_tx.send(Ok((raw, pulses))).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        let _ = chunk_tx.send(Err(e));
+                        break;
+                    }
+                }
+            }
+        });
+        let line = &line;
+        let writer_handle = scope.spawn(move || -> Result<LasSummary, PipelineError> {
+            let mut writer = writer;
+            for msg in point_rx {
+                let Some((mut raw, points)) = msg else {
+                    return Ok(writer.finish()?);
+                };
+                let record_len = layout.record_len;
+                let bytes = raw.resize_for(points.len());
+                for (k, (rec, p)) in bytes
+                    .chunks_exact_mut(record_len)
+                    .zip(&points)
+                    .enumerate()
+                {
+                    let mut h_m = p.h_m;
+                    if let Some(geoid) = &line.geoid {
+                        let undulation = crs
+                            .unproject(p.easting_m, p.northing_m)
+                            .ok()
+                            .and_then(|(lat, lon)| geoid.undulation_m(lat, lon).ok())
+                            .unwrap_or(f64::NAN);
+                        h_m -= undulation;
+                    }
+                    let to_int = |v_m: f64, unit_m: f64, i: usize| {
+                        let q = ((v_m / unit_m) - offset[i]) / scale[i];
+                        let r = q.round();
+                        (r.is_finite() && r >= i32::MIN as f64 && r <= i32::MAX as f64)
+                            .then_some(r as i32)
+                    };
+                    let (Some(x), Some(y), Some(z)) = (
+                        to_int(p.easting_m, unit_h, 0),
+                        to_int(p.northing_m, unit_h, 1),
+                        to_int(h_m, unit_v, 2),
+                    ) else {
+                        return Err(PipelineError::Input {
+                            file: writer_file.clone(),
+                            message: format!(
+                                "a re-georeferenced point (record {k} of a chunk) at E {:.3} N {:.3} h {:.3} does not fit the file's scale and offsets",
+                                p.easting_m, p.northing_m, h_m
+                            ),
+                        });
+                    };
+                    layout.set_xyz_raw(rec, [x, y, z]);
+                    layout.set_scan_angle_deg(rec, p.scan_angle_deg);
+                    if time_change_s != 0.0 {
+                        let t = layout.gps_time_s(rec);
+                        layout.set_gps_time_s(rec, t + time_change_s);
+                    }
+                }
+                writer.write(&raw)?;
+                let _ = point_back_tx.try_send(points);
+                let _ = raw;
+            }
+            Err(PipelineError::Input {
+                file: writer_file.clone(),
+                message: "line not completed; no file written".into(),
+            })
+        });
+        let mut previous: Option<Pulse> = None;
+        let mut failure: Option<PipelineError> = None;
+        for msg in chunk_rx {
+            let (raw, pulses) = match msg {
+                Ok(c) => c,
+                Err(e) => {
+                    failure = Some(e);
+                    break;
+                }
+            };
+            pulses_read += pulses.len() as u64;
+            for p in &pulses {
+                let t = p.time_s - scan.shift_s;
+                time_span = Some(match time_span {
+                    None => [t, t],
+                    Some([a, b]) => [a.min(t), b.max(t)],
+                });
+            }
+            let mut points = point_back_rx
+                .try_recv()
+                .unwrap_or_else(|_| Vec::with_capacity(pulses.len()));
+            points.clear();
+            let skipped =
+                georeferencer.run_chunk_parallel(&pulses, previous.as_ref(), &mut points);
+            previous = pulses.last().copied();
+            if skipped.total() > 0 || points.len() != pulses.len() {
+                failure = Some(PipelineError::Input {
+                    file: scan.name(),
+                    message: format!(
+                        "{} of its points could not be georeferenced again ({:?}); no file written",
+                        skipped.total(),
+                        skipped
+                    ),
+                });
+                break;
+            }
+            let flow = advance(pulses.len() as u64);
+            if flow.is_break() {
+                failure = Some(PipelineError::Cancelled);
+                break;
+            }
+            let raw_for_writer = raw;
+            let _ = raw_back_tx.try_send((new_like(&raw_for_writer), pulses));
+            if point_tx.send(Some((raw_for_writer, points))).is_err() {
+                break;
+            }
+        }
+        if failure.is_none() {
+            let _ = point_tx.send(None);
+        }
+        drop(point_tx);
+        let written = writer_handle.join().unwrap_or_else(|_| {
+            Err(PipelineError::Input {
+                file: out_path.display().to_string(),
+                message: "writer thread panicked".into(),
+            })
+        });
+        match failure {
+            Some(e) => Err(e),
+            None => written,
+        }
+    });
+    let las = result?;
+    Ok(StripReport {
+        input: scan.name(),
+        strip: scan.strip.clone(),
+        output: out_path.display().to_string(),
+        point_source_id: source_id,
+        pulses_read,
+        points_written: las.points,
+        pulses_skipped: SkipCounts::default(),
+        bounds_m: las.bounds_m.map(|[lo, hi]| {
+            [
+                [lo[0] * unit_h, lo[1] * unit_h, lo[2] * unit_v],
+                [hi[0] * unit_h, hi[1] * unit_h, hi[2] * unit_v],
+            ]
+        }),
+        time_span_s: time_span,
+        time_system: scan.time_system.clone(),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// An empty chunk of the same record format.
+fn new_like(raw: &PointData) -> PointData {
+    las::PointDataBuilder::new()
+        .with_format(*raw.format())
+        .with_transforms(*raw.transforms())
+        .build()
 }

@@ -14,6 +14,7 @@ pub mod compare;
 pub mod demo;
 pub mod georef;
 pub mod report;
+pub mod scans;
 pub mod simulate;
 
 use crate::calib::CalibError;

@@ -22,7 +22,8 @@ use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{
     ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter,
 };
-use crate::formats::lmr::{FLAG_NO_RETURN, Pulse, PulseReader};
+use super::scans::{PulseStream, ScanFile, ScanOptions};
+use crate::formats::lmr::{FLAG_NO_RETURN, Pulse};
 use crate::formats::rinex::RinexScanner;
 use crate::formats::sensor::SensorConfig;
 use crate::formats::smrmsg::read_smrmsg;
@@ -106,6 +107,8 @@ pub struct ReportRequest {
     pub scans: Vec<PathBuf>,
     pub chunk_pulses: usize,
     pub options: ReportOptions,
+    /// How to read scan files other than `.lmr` (LAS lines, CSD).
+    pub inputs: ScanOptions,
 }
 
 fn input_err(file: &Path, message: impl Into<String>) -> PipelineError {
@@ -299,10 +302,12 @@ fn auto_cell_m(density_per_m2: f64) -> f64 {
 /// the ground height of its first pulses.
 fn expected_density(
     req: &ReportRequest,
+    scans: &[ScanFile],
     flight: &PreparedFlight,
     calibration: &Calibration,
+    source: Calibration,
 ) -> Result<f64, PipelineError> {
-    let Some(path) = req.scans.first() else {
+    let Some(scan) = scans.first() else {
         return Ok(0.0);
     };
     let span = flight.spans[0];
@@ -313,12 +318,10 @@ fn expected_density(
         calibration,
         &req.trajectory_path.display().to_string(),
     )?;
-    let mut reader = PulseReader::open(path)?;
+    let traj_file = super::georef::trajectory_label(&req.trajectory_path, scans);
+    let mut reader = PulseStream::open(scan, &trajectory, source, &traj_file)?;
     let mut pulses = Vec::new();
     reader.read_chunk(&mut pulses, 20_000)?;
-    for p in pulses.iter_mut() {
-        p.time_s += span.shift_s;
-    }
     let g = Georeferencer::new(&trajectory, *calibration, &flight.crs);
     let mut points = Vec::new();
     g.run_chunk(&pulses, None, &mut points);
@@ -544,14 +547,22 @@ pub fn run_report(
         None => req.sensor.clone(),
     };
     let final_cal = Calibration::from(&final_sensor);
-    let flight = prepare_flight(&req.scans, &req.trajectory_path, req.crs, &final_cal)?;
+    let scans = ScanFile::open_all(&req.scans, &req.inputs)?;
+    let source = req.inputs.source_calibration.unwrap_or(sensor_cal);
+    let padded = Calibration {
+        time_offset_s: [final_cal.time_offset_s, sensor_cal.time_offset_s, source.time_offset_s]
+            .iter()
+            .fold(0.0f64, |m, t| m.max(t.abs())),
+        ..final_cal
+    };
+    let flight = prepare_flight(&scans, &req.trajectory_path, req.crs, &padded)?;
     let crs = &flight.crs;
-    let traj_file = req.trajectory_path.display().to_string();
+    let traj_file = super::georef::trajectory_label(&req.trajectory_path, &scans);
     let mut warnings = Vec::new();
 
     let cell_m = match req.options.cell_m {
         Some(c) if c > 0.0 => c,
-        _ => auto_cell_m(expected_density(req, &flight, &final_cal)?),
+        _ => auto_cell_m(expected_density(req, &scans, &flight, &final_cal, source)?),
     };
     let settings = Settings {
         cell_m,
@@ -628,7 +639,7 @@ pub fn run_report(
         phases.push(new_phase(sensor_cal, "the sensor's calibration values"));
     }
 
-    let total: u64 = super::georef::pulse_count_estimate(&req.scans);
+    let total: u64 = super::georef::pulse_count_estimate(&scans);
     progress.set_total(total.max(1));
     let mut done = 0u64;
 
@@ -640,7 +651,7 @@ pub fn run_report(
     let mut pulses_all = 0u64;
     let mut points_all = 0u64;
 
-    for (i, path) in req.scans.iter().enumerate() {
+    for (i, scan) in scans.iter().enumerate() {
         if progress.cancelled() {
             return Err(PipelineError::Cancelled);
         }
@@ -650,10 +661,9 @@ pub fn run_report(
             gps_week,
         } = flight.spans[i];
         let trajectory =
-            strip_trajectory(&flight.trajectory, span_s, shift_s, &final_cal, &traj_file)?;
-        let mut reader = PulseReader::open(path)?;
-        let header = reader.header().clone();
-        let id = header.strip.clone();
+            strip_trajectory(&flight.trajectory, span_s, shift_s, &padded, &traj_file)?;
+        let mut reader = PulseStream::open(scan, &trajectory, source, &traj_file)?;
+        let id = scan.strip.clone();
         ids.push(id.clone());
         // the line flown, from the poses at the first and last pulse
         let (start, end) = match span_s {
@@ -723,15 +733,12 @@ pub fn run_report(
                     match reader.read_chunk(&mut buf, chunk_pulses) {
                         Ok(0) => break,
                         Ok(_) => {
-                            for p in buf.iter_mut() {
-                                p.time_s += shift_s;
-                            }
                             if tx.send(Ok(buf)).is_err() {
                                 break;
                             }
                         }
                         Err(e) => {
-                            let _ = tx.send(Err(e.into()));
+                            let _ = tx.send(Err(e));
                             break;
                         }
                     }

@@ -71,6 +71,7 @@ impl Flight {
             unknowns,
             scans: self.scans(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
+            inputs: Default::default(),
         };
         let mut show = |r: &IterationRecord| eprintln!("{r}");
         run_calibrate(&req, &mut NoProgress, &mut show).unwrap_or_else(|e| panic!("{e}"))
@@ -89,6 +90,7 @@ impl Flight {
             out_dir: out.clone(),
             scans: self.scans(),
             chunk_pulses: DEFAULT_CHUNK_PULSES,
+            inputs: Default::default(),
         };
         let report = run_georef(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
         let mut acc = ErrorAccumulator::default();
@@ -277,6 +279,7 @@ fn a_single_strip_or_a_target_seen_once_is_an_error_that_says_what_is_missing() 
         unknowns: Unknown::BORESIGHT.to_vec(),
         scans: vec![flight.dir.join("strip_1.lmr")],
         max_measurements: DEFAULT_MAX_MEASUREMENTS,
+        inputs: Default::default(),
     };
     let e = run_calibrate(&one, &mut NoProgress, &mut |_| {})
         .err()
@@ -292,6 +295,7 @@ fn a_single_strip_or_a_target_seen_once_is_an_error_that_says_what_is_missing() 
         targets_path: Some(flight.dir.join("targets.geojson")),
         scans: flight.scans(),
         ..one
+        inputs: Default::default(),
     };
     let e = run_calibrate(&targets, &mut NoProgress, &mut |_| {})
         .err()
@@ -347,6 +351,7 @@ fn planes_with_targets_too_sparse_for_the_field_method_starts_from_the_sensor_an
         unknowns: lidarmill::calib::Unknown::BORESIGHT.to_vec(),
         scans: vec![input.join("strip_1.lmr"), input.join("strip_2.lmr")],
         max_measurements: DEFAULT_MAX_MEASUREMENTS,
+        inputs: Default::default(),
     };
     let outcome =
         run_calibrate(&req, &mut NoProgress, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));

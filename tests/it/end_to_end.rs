@@ -86,6 +86,7 @@ fn the_operators_zero_boresight_on_mars_3000_misplaces_points_by_hundreds_of_met
         out_dir: dir.join("out"),
         scans: vec![input.join("strip_1.lmr")],
         chunk_pulses: 100_000,
+        inputs: Default::default(),
     };
     let report = run_georef(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
     let acc = compare_las_with_truth(

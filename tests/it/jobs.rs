@@ -76,6 +76,7 @@ fn inputs() -> JobInputs {
         calibration,
         calibration_version: 1,
         flight_crs: "auto".into(),
+        gps_week: None,
     }
 }
 

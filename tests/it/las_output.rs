@@ -29,6 +29,7 @@ fn georef(
         out_dir: out.to_path_buf(),
         scans: vec![input.join("strip_1.lmr"), input.join("strip_2.lmr")],
         chunk_pulses,
+        inputs: Default::default(),
     };
     run_georef(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -236,6 +237,7 @@ fn an_output_crs_that_needs_a_datum_shift_is_refused_before_anything_is_written(
         out_dir: out.clone(),
         scans: vec![input.join("strip_1.lmr")],
         chunk_pulses: 10_000,
+        inputs: Default::default(),
     };
     let err = run_georef(&req, &mut NoProgress)
         .err()
@@ -264,6 +266,7 @@ fn two_inputs_with_the_same_strip_id_do_not_overwrite_each_others_output() {
         out_dir: dir.join("out"),
         scans: vec![input.join("strip_1.lmr"), copy],
         chunk_pulses: 50_000,
+        inputs: Default::default(),
     };
     let report = run_georef(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
     assert_ne!(report.strips[0].output, report.strips[1].output);

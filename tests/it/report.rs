@@ -94,6 +94,7 @@ fn request(dir: &Path, out: &Path, calibration: bool) -> ReportRequest {
             .collect(),
         chunk_pulses: 1 << 19,
         options: ReportOptions::default(),
+        inputs: Default::default(),
     }
 }
 
