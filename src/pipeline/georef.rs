@@ -209,6 +209,7 @@ pub fn read_trajectory_windows(
     let mut gaps = Vec::new();
     let mut read = 0u64;
     let mut previous_s: Option<f64> = None;
+    let mut first_s: Option<f64> = None;
     let in_windows = |a: f64, b: f64| {
         windows
             .iter()
@@ -229,6 +230,7 @@ pub fn read_trajectory_windows(
                 });
             }
             previous_s = Some(r.time_s);
+            first_s.get_or_insert(r.time_s);
             if in_windows(r.time_s, r.time_s) {
                 kept.push(TrajectorySample::from_sbet(
                     r.time_s,
@@ -247,6 +249,7 @@ pub fn read_trajectory_windows(
         samples: kept,
         records_read: read,
         gaps,
+        file_span_s: first_s.zip(previous_s).map(|(a, b)| [a, b]),
     })
 }
 
@@ -259,6 +262,8 @@ pub struct TrajectoryWindows {
     /// Gaps longer than 0.1 s between consecutive records of the file, where they touch a
     /// window.
     pub gaps: Vec<Gap>,
+    /// The first and last record's time in the whole file (s).
+    pub file_span_s: Option<[f64; 2]>,
 }
 
 /// The strip number for `point_source_id`: the header's strip id when it is a number that fits,
@@ -345,6 +350,7 @@ pub fn prepare_flight(
         samples,
         records_read,
         gaps,
+        file_span_s,
     } = if trajectory_path.as_os_str().is_empty() {
         if !super::scans::all_csd(scans) {
             let first = scans
@@ -368,19 +374,42 @@ pub fn prepare_flight(
                 });
             }
         }
+        let file_span_s = samples
+            .first()
+            .zip(samples.last())
+            .map(|(a, b)| [a.time_s, b.time_s]);
         TrajectoryWindows {
             samples,
             records_read,
             gaps,
+            file_span_s,
         }
     } else {
         read_trajectory_windows(trajectory_path, &windows)?
     };
     if samples.len() < 2 {
+        let strips: Vec<String> = scans
+            .iter()
+            .filter_map(|s| {
+                s.span_s.map(|[a, b]| {
+                    format!(
+                        "{} from {} to {:.3} s",
+                        s.name(),
+                        s.describe_time(a),
+                        b + s.shift_s
+                    )
+                })
+            })
+            .take(3)
+            .collect();
+        let covers = file_span_s
+            .map(|[a, b]| format!("it covers {a:.3} to {b:.3} s of the GPS week"))
+            .unwrap_or_else(|| "it is empty".into());
         return Err(PipelineError::Input {
             file: traj_file,
             message: format!(
-                "no trajectory records within {WINDOW_MARGIN_S} s of the strips' pulse times ({records_read} records read); is it the flight's trajectory?"
+                "no trajectory records within {WINDOW_MARGIN_S} s of the strips' pulse times ({records_read} records read; {covers}): {}; is it the flight's trajectory, and are the time base and the GPS week (--gps-week) right?",
+                strips.join("; ")
             ),
         });
     }

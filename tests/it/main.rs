@@ -1,6 +1,7 @@
 //! Integration tests: one binary, a module per area.
 
 mod calib;
+mod delivered;
 mod cli;
 mod end_to_end;
 mod geodesy_reference;
