@@ -64,6 +64,10 @@ enum Command {
         /// Override the scenario's range noise (m), e.g. 0 for exact ranges.
         #[arg(long)]
         range_noise_m: Option<f64>,
+        /// Also deliver the strips, georeferenced with sensor.json, as vendor LAS flight lines:
+        /// las14/line_<n>.las (LAS 1.4 format 8) and las12/line_<n>.las (LAS 1.2 format 3).
+        #[arg(long)]
+        las: bool,
     },
     /// Georeference raw pulse files into LAS/LAZ, one file per strip, and georef.json.
     Georef {
@@ -621,6 +625,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             seed,
             range_noise_m,
+            las,
         } => {
             let mut bar = Bar::new("simulate");
             let summary = lidarmill::pipeline::demo::simulate_named(
@@ -632,6 +637,22 @@ fn run(cli: Cli) -> Result<()> {
             )?;
             bar.done();
             println!("{summary}");
+            if las {
+                let mut bar = Bar::new("vendor las");
+                let s = lidarmill::pipeline::vendor_las::write_vendor_las(
+                    &out,
+                    &Default::default(),
+                    &mut bar,
+                )?;
+                bar.done();
+                println!(
+                    "vendor LAS: {} lines, {} points, in {} and {}",
+                    s.lines.len(),
+                    s.lines.iter().map(|l| l.points).sum::<u64>(),
+                    out.join("las14").display(),
+                    out.join("las12").display()
+                );
+            }
             Ok(())
         }
         Command::Demo {

@@ -4,6 +4,7 @@
 //! - [`georef`]: raw pulse files + SBET + sensor (+ calibration) -> LAS/LAZ per strip and
 //!   `georef.json`.
 //! - [`simulate`]: a scenario -> the files a flight would deliver, plus the truth.
+//! - [`vendor_las`]: a simulated flight -> its lines as a vendor delivers LAS 1.4 and 1.2.
 //! - [`calibrate`]: raw pulse files + SBET + sensor (+ targets) -> `calibration.json`.
 //! - [`compare`]: georeferenced points against the simulator's truth.
 //! - [`demo`]: the whole chain on a simulated flight.
@@ -15,6 +16,7 @@ pub mod demo;
 pub mod georef;
 pub mod report;
 pub mod simulate;
+pub mod vendor_las;
 
 use crate::calib::CalibError;
 use crate::formats::FormatError;

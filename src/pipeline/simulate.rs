@@ -14,6 +14,8 @@
 //! | `targets.geojson` | RFC 7946 FeatureCollection of Polygon features (lon/lat WGS84), properties `id`, `kind` (`gable_roof`, `flat_surface`, `pyramid`), `height_m`, `azimuth_deg`, `length_m`, `width_m`, `margin_m` |
 //! | `checkpoints.csv` | `id,x,y,z`: check points on open ground in the output CRS, ellipsoidal heights, millimetres |
 //! | `scenario.json` | the scenario as run |
+//! | `las14/line_<n>.las` | with `--las` only ([`crate::pipeline::vendor_las`]): strip `n` georeferenced with `sensor.json`, as a vendor delivers it: LAS 1.4 point format 8 (RGB, NIR, a `pulse_index` extra bytes field), WKT CRS, adjusted standard GPS time, a vendor VLR and EVLR |
+//! | `las12/line_<n>.las` | with `--las` only: the same points as LAS 1.2 point format 3 (RGB), GPS seconds of the week, the CRS as user-defined GeoTIFF keys |
 //!
 //! Every file is written to `<name>.partial` and renamed when complete. Strips are generated
 //! and written chunk by chunk ([`CHUNK_PULSES`] pulses), so memory does not grow with the
