@@ -366,6 +366,7 @@ pub fn write_vendor_las(
         out_dir: temp.0.clone(),
         scans: scans.clone(),
         chunk_pulses: DEFAULT_CHUNK_PULSES,
+        inputs: Default::default(),
     };
     progress.message("georeferencing");
     let report = run_georef(&request, progress)?;
@@ -912,6 +913,7 @@ mod tests {
                 out_dir: reference.clone(),
                 scans: vec![dir.join("strip_1.lmr"), dir.join("strip_2.lmr")],
                 chunk_pulses: 4096,
+                inputs: Default::default(),
             },
             &mut NoProgress,
         )
