@@ -5,6 +5,7 @@
 //! | [`lmr`] | raw pulses of one strip (`.lmr`) | binary (`LMRAW01\n`, JSON header, 32-byte records) or CSV |
 //! | [`sbet`] | Applanix trajectory (`.sbet`) | headerless, 17 little-endian `f64` per 136-byte record |
 //! | [`smrmsg`] | Applanix trajectory accuracy (`.smrmsg`) | headerless, 10 little-endian `f64` per 80-byte record |
+//! | [`csd`] | Optech corrected sensor data (`.csd`, DASHMap): pulses with the scanner's pose | 2048-byte header, 69-byte little-endian records |
 //! | [`sensor`] | sensor configuration (`sensor.json`) | JSON |
 //! | [`calibration`] | calibration result (`calibration.json`) | JSON |
 //! | [`rinex`] | GNSS observations of the base station (RINEX 2-4, CRINEX 1/3, gzip) | text, scanned as a stream |
@@ -33,6 +34,7 @@ use std::io::{self, Read, Write};
 use std::path::{Path, PathBuf};
 
 pub mod calibration;
+pub mod csd;
 pub mod las;
 pub mod lmr;
 pub mod records;
