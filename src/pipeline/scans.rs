@@ -70,7 +70,7 @@ impl ScanFormat {
     pub fn from_magic(head: &[u8]) -> ScanFormat {
         if head.starts_with(b"LASF") {
             ScanFormat::Las
-        } else if head.starts_with(crate::formats::csd::CSD_SIGNATURE) {
+        } else if head.starts_with(&crate::formats::csd::CSD_SIGNATURE) {
             ScanFormat::Csd
         } else {
             ScanFormat::Lmr
@@ -180,7 +180,7 @@ impl ScanFile {
     fn open_csd(path: &Path) -> Result<ScanFile, PipelineError> {
         let reader = crate::formats::csd::CsdReader::open(path)?;
         let h = reader.header();
-        let span = (h.records > 0).then_some([h.min_time_s, h.max_time_s]);
+        let span = (h.record_count > 0).then_some([h.min_time_s, h.max_time_s]);
         Ok(ScanFile {
             path: path.to_path_buf(),
             format: ScanFormat::Csd,
@@ -189,7 +189,7 @@ impl ScanFile {
             shift_s: 0.0,
             gps_week: Some(u32::from(h.gps_week)),
             time_system: "gps_sow".into(),
-            pulse_estimate: h.records,
+            pulse_estimate: u64::from(h.record_count),
             las: None,
             csd_calibration: Some(h.calibration()),
         })
