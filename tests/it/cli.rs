@@ -272,3 +272,149 @@ fn a_calibration_file_replaces_a_wrong_boresight_and_the_points_come_back_to_the
     assert!(after.max_3d_m < 0.002, "{after:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn an_optech_csd_file_georeferences_with_no_sensor_and_no_trajectory() {
+    let dir = temp_dir("cli-csd");
+    let out = dir.join("out");
+    let o = lidarmill(&[
+        "georef",
+        "--crs",
+        "EPSG:32617",
+        "--out",
+        p(&out),
+        p(&test_data("optech/sample.csd")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("georef.json")).unwrap_or_default())
+            .unwrap_or(serde_json::Value::Null);
+    let strip = &report["strips"][0];
+    // 1000 pulses with 1137 distinct echoes, every one georeferenced
+    assert_eq!(strip["pulses_read"], 1137, "{report}");
+    assert_eq!(strip["points_written"], 1137, "{report}");
+    assert_eq!(report["crs"], "EPSG:32617");
+    // PDAL's point 0 (lon -82.554028877, lat 36.534611447, h 344.809) lies 1.4 cm from the
+    // rigorous one: the points land there, in UTM 17N
+    let mut r = las::Reader::from_path(out.join("sample.las")).unwrap_or_else(|e| panic!("{e}"));
+    let first = r
+        .read_points(1)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .points()
+        .next()
+        .and_then(|p| p.ok())
+        .unwrap_or_else(|| panic!("no point"));
+    let crs = lidarmill::geodesy::crs::Crs::from_epsg(lidarmill::geodesy::crs::EpsgCode(32617))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let (e, n) = crs
+        .project(36.534611447321907f64.to_radians(), (-82.554028877408555f64).to_radians())
+        .unwrap_or_else(|e| panic!("{e}"));
+    let d = ((first.x - e).powi(2) + (first.y - n).powi(2)).sqrt();
+    assert!(d < 0.03 && (first.z - 344.809).abs() < 0.02, "{d} m, {first:?}");
+}
+
+#[test]
+fn a_las_line_without_a_crs_needs_las_crs_and_a_missing_trajectory_is_named() {
+    let dir = temp_dir("cli-las-errors");
+    let input = dir.join("in");
+    simulate_tiny(&input);
+    // a delivered line with its CRS VLR removed
+    let out = dir.join("delivered");
+    let o = lidarmill(&[
+        "georef",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--trajectory",
+        p(&input.join("trajectory.sbet")),
+        "--las-version",
+        "1.2",
+        "--out",
+        p(&out),
+        p(&input.join("strip_1.lmr")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let line = out.join("1.las");
+    let bare = dir.join("bare.las");
+    {
+        let r = las::Reader::from_path(&line).unwrap_or_else(|e| panic!("{e}"));
+        let mut builder = las::Builder::from(r.header().clone());
+        builder.vlrs.retain(|v| v.user_id != "LASF_Projection");
+        let header = builder.into_header().unwrap_or_else(|e| panic!("{e}"));
+        let mut r = las::Reader::from_path(&line).unwrap_or_else(|e| panic!("{e}"));
+        let data = r.read_all().unwrap_or_else(|e| panic!("{e}"));
+        let mut w = las::Writer::from_path(&bare, header).unwrap_or_else(|e| panic!("{e}"));
+        w.write_points(&data).unwrap_or_else(|e| panic!("{e}"));
+        w.close().unwrap_or_else(|e| panic!("{e}"));
+    }
+    let args = |extra: &[&str]| {
+        let mut a = vec![
+            "georef".to_string(),
+            "--sensor".into(),
+            p(&input.join("sensor.json")).into(),
+            "--trajectory".into(),
+            p(&input.join("trajectory.sbet")).into(),
+            "--out".into(),
+            p(&dir.join("re")).into(),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a.push(p(&bare).into());
+        a
+    };
+    let run = |a: Vec<String>| {
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        lidarmill(&refs)
+    };
+    let o = run(args(&[]));
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("bare.las") && stderr(&o).contains("--las-crs"),
+        "{}",
+        stderr(&o)
+    );
+    let o = run(args(&["--las-crs", "EPSG:32650"]));
+    assert!(o.status.success(), "{}", stderr(&o));
+    // no trajectory for a LAS line: named, with what to give
+    let o = lidarmill(&[
+        "georef",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--out",
+        p(&dir.join("re2")),
+        p(&line),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--trajectory"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_las_file_without_gps_time_is_refused_naming_its_point_format() {
+    let dir = temp_dir("cli-no-time");
+    let input = dir.join("in");
+    simulate_tiny(&input);
+    let path = dir.join("no-time.las");
+    {
+        let mut builder = las::Builder::from((1, 2));
+        builder.point_format = las::point::Format::new(0).unwrap_or_else(|e| panic!("{e}"));
+        let header = builder.into_header().unwrap_or_else(|e| panic!("{e}"));
+        let mut w = las::Writer::from_path(&path, header).unwrap_or_else(|e| panic!("{e}"));
+        w.write_point(las::Point::default())
+            .unwrap_or_else(|e| panic!("{e}"));
+        w.close().unwrap_or_else(|e| panic!("{e}"));
+    }
+    let o = lidarmill(&[
+        "calibrate",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--trajectory",
+        p(&input.join("trajectory.sbet")),
+        "--out",
+        p(&dir.join("c.json")),
+        p(&path),
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("no-time.las") && e.contains("format 0") && e.contains("GPS time"),
+        "{e}"
+    );
+}
