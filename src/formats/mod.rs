@@ -5,6 +5,9 @@
 //! | [`lmr`] | raw pulses of one strip (`.lmr`) | binary (`LMRAW01\n`, JSON header, 32-byte records) or CSV |
 //! | [`sbet`] | Applanix trajectory (`.sbet`) | headerless, 17 little-endian `f64` per 136-byte record |
 //! | [`smrmsg`] | Applanix trajectory accuracy (`.smrmsg`) | headerless, 10 little-endian `f64` per 80-byte record |
+//! | [`trajtext`] | trajectory text exports (POSPac, Inertial Explorer, StripAlign, LiDAR360, PDAL) | CSV or whitespace text, a header or a column map |
+//! | [`poq`] | RIEGL trajectory accuracy (`.poq`) | 67-byte header (`RIEGL POSITION&ORIENTATION QUALITY`), 68-byte records |
+//! | [`trajectory_file`] | any trajectory (SBET or text) and any accuracy file (SMRMSG or POQ) | told by the bytes |
 //! | [`sensor`] | sensor configuration (`sensor.json`) | JSON |
 //! | [`calibration`] | calibration result (`calibration.json`) | JSON |
 //! | [`rinex`] | GNSS observations of the base station (RINEX 2-4, CRINEX 1/3, gzip) | text, scanned as a stream |
@@ -35,12 +38,15 @@ use std::path::{Path, PathBuf};
 pub mod calibration;
 pub mod las;
 pub mod lmr;
+pub mod poq;
 pub mod records;
 pub mod rinex;
 pub mod sbet;
 pub mod sensor;
 pub mod smrmsg;
 pub mod targets;
+pub mod trajectory_file;
+pub mod trajtext;
 pub mod validate;
 
 /// Where in a file a problem is.
