@@ -39,6 +39,11 @@ pub enum LasError {
     },
     #[error("{file}: {source}")]
     Las { file: String, source: las::Error },
+    /// LAS 1.2 names the CRS by an EPSG code in its GeoTIFF keys; this CRS has none.
+    #[error(
+        "{file}: LAS 1.2 names its CRS by EPSG code (GeoTIFF keys) and {crs:?} has none; write LAS 1.4, which carries the CRS as WKT"
+    )]
+    NoEpsgCode { file: String, crs: String },
     #[error(
         "{file}: point at E {easting_m:.3} N {northing_m:.3} h {h_m:.3} does not fit the LAS integer range around the offsets"
     )]
@@ -66,8 +71,8 @@ pub struct LasOptions {
     pub flavor: LasFlavor,
     /// OGC WKT of the output CRS (LAS 1.4) ...
     pub crs_wkt: String,
-    /// ... and its EPSG code (GeoTIFF keys of LAS 1.2).
-    pub crs_epsg: u16,
+    /// ... and its EPSG code (GeoTIFF keys of LAS 1.2, which cannot be written without one).
+    pub crs_epsg: Option<u16>,
     /// Coordinate offsets (m); choose them near the data.
     pub offset_m: [f64; 3],
     /// The strip number.
@@ -283,11 +288,20 @@ impl LasStripWriter {
         };
         builder.transforms = transforms;
         if options.flavor == LasFlavor::Las12Format1 {
+            let epsg = options.crs_epsg.ok_or_else(|| LasError::NoEpsgCode {
+                file: file_name(path),
+                crs: options
+                    .crs_wkt
+                    .split('"')
+                    .nth(1)
+                    .unwrap_or("unnamed")
+                    .to_string(),
+            })?;
             builder.vlrs.push(Vlr {
                 user_id: "LASF_Projection".to_string(),
                 record_id: 34735,
                 description: "GeoKeyDirectoryTag".to_string(),
-                data: geotiff_key_directory(options.crs_epsg),
+                data: geotiff_key_directory(epsg),
             });
         }
         if extra {

@@ -34,6 +34,7 @@ use std::path::{Path, PathBuf};
 
 pub mod calibration;
 pub mod las;
+pub mod las_crs;
 pub mod lmr;
 pub mod records;
 pub mod rinex;

@@ -499,7 +499,7 @@ pub fn run_georef(
     let points_written: u64 = strips.iter().map(|s| s.points_written).sum();
     let seconds = started.elapsed().as_secs_f64();
     let report = GeorefReport {
-        crs: crs.epsg().to_string(),
+        crs: crs.label(),
         crs_name: crs.name().to_string(),
         calibration,
         calibration_source: if req.calibration.is_some() {
@@ -591,7 +591,7 @@ fn georef_strip(
     let options = LasOptions {
         flavor: req.flavor,
         crs_wkt: crs.wkt().to_string(),
-        crs_epsg: crs.epsg().0,
+        crs_epsg: crs.epsg().map(|c| c.0),
         offset_m: [
             (e0 / 1000.0).round() * 1000.0,
             (n0 / 1000.0).round() * 1000.0,

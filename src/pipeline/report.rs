@@ -690,7 +690,7 @@ pub fn run_report(
             let options = LasOptions {
                 flavor: LasFlavor::Las14Format6,
                 crs_wkt: crs.wkt().to_string(),
-                crs_epsg: crs.epsg().0,
+                crs_epsg: crs.epsg().map(|c| c.0),
                 offset_m: [
                     (offset[0] / 1000.0).round() * 1000.0,
                     (offset[1] / 1000.0).round() * 1000.0,
@@ -1170,7 +1170,7 @@ pub fn run_report(
 
     let report = Report {
         lidarmill_version: env!("CARGO_PKG_VERSION").to_string(),
-        crs: crs.epsg().to_string(),
+        crs: crs.label(),
         crs_name: crs.name().to_string(),
         inputs: Inputs {
             sensor: req.sensor_path.display().to_string(),

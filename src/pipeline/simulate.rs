@@ -341,7 +341,15 @@ pub fn simulate(
     let total = sim.total_pulse_count();
     let mut done = 0u64;
     progress(done, total);
-    let crs_epsg = sim.crs().epsg().0;
+    let crs_epsg = sim
+        .crs()
+        .epsg()
+        .ok_or_else(|| ScenarioError::Field {
+            file: "scenario".to_string(),
+            field: "crs_epsg".to_string(),
+            message: format!("{} has no EPSG code for the truth files", sim.crs().label()),
+        })?
+        .0;
     let mut strips = Vec::new();
     for k in 0..sim.strip_count() {
         let number = k + 1;

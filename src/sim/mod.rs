@@ -286,7 +286,7 @@ impl Simulation {
             if !ok {
                 return Err(invalid(
                     &format!("flight.strips[{i}]"),
-                    format!("does not project in {}", sim.crs.epsg()),
+                    format!("does not project in {}", sim.crs.label()),
                 ));
             }
         }
