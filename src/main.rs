@@ -7,14 +7,14 @@ use lidarmill::formats::calibration::CalibrationFile;
 use lidarmill::formats::las::LasFlavor;
 use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::geodesy::crs::CrsSpec;
+use lidarmill::geodesy::geoid::Geoid;
+use lidarmill::georef::Calibration;
 use lidarmill::pipeline::calibrate::{
     CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate, write_calibration,
 };
 use lidarmill::pipeline::georef::{DEFAULT_CHUNK_PULSES, GeorefRequest, OutputFormat, run_georef};
 use lidarmill::pipeline::report::{ReportOptions, ReportRequest, run_report};
 use lidarmill::pipeline::scans::{ScanFormat, ScanOptions};
-use lidarmill::geodesy::geoid::Geoid;
-use lidarmill::georef::Calibration;
 use lidarmill::pipeline::{NoProgress, Progress};
 use lidarmill::report::base_qc::BaseQcLimits;
 use std::io::{IsTerminal, Write};
@@ -265,6 +265,11 @@ struct InputArgs {
     /// The calibration the vendor's software made the LAS lines with (default: the sensor's).
     #[arg(long)]
     source_calibration: Option<PathBuf>,
+    /// The layout of a trajectory text export whose header does not say it: the columns in
+    /// order (time,lat,lon,h,roll,pitch,heading; easting,northing; wander; _ to skip), and
+    /// angles=deg|rad, time_base=sow|adjusted|gps, crs=EPSG:N.
+    #[arg(long)]
+    trajectory_columns: Option<String>,
 }
 
 impl InputArgs {
@@ -287,11 +292,18 @@ impl InputArgs {
             .as_ref()
             .map(|p| CalibrationFile::load(p).map(|c| Calibration::from(&c.apply_to(sensor))))
             .transpose()?;
+        let trajectory_text = self
+            .trajectory_columns
+            .as_deref()
+            .map(str::parse)
+            .transpose()
+            .context("--trajectory-columns")?;
         Ok(ScanOptions {
             gps_week: self.gps_week,
             las_crs,
             geoid,
             source_calibration,
+            trajectory_text,
         })
     }
 }
@@ -747,7 +759,10 @@ fn run(cli: Cli) -> Result<()> {
                 scans,
             };
             for w in lidarmill::pipeline::scans::run_pulses(&req)? {
-                println!("{}: {} pulses of strip {} -> {}", w.input, w.pulses, w.strip, w.output);
+                println!(
+                    "{}: {} pulses of strip {} -> {}",
+                    w.input, w.pulses, w.strip, w.output
+                );
             }
             Ok(())
         }

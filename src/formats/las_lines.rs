@@ -244,9 +244,9 @@ impl LasLineReader {
             .map_err(|e| las_error(file, Place::field("header"), e))?;
         let header = reader.header().clone();
         let format = header.point_format();
-        let format_number = format.to_u8().map_err(|e| {
-            las_error(file, Place::byte_field(104, "point data record format"), e)
-        })?;
+        let format_number = format
+            .to_u8()
+            .map_err(|e| las_error(file, Place::byte_field(104, "point data record format"), e))?;
         let record_len = format.len() as usize;
         let Some(layout) = RecordLayout::new(format_number, record_len) else {
             return Err(FormatError::Invalid {
@@ -372,7 +372,11 @@ impl LasLineReader {
             if n == 0 {
                 break;
             }
-            for (k, rec) in chunk.raw_bytes().chunks_exact(layout.record_len).enumerate() {
+            for (k, rec) in chunk
+                .raw_bytes()
+                .chunks_exact(layout.record_len)
+                .enumerate()
+            {
                 let t = layout.gps_time_s(rec);
                 if !t.is_finite() {
                     return Err(FormatError::NonFinite {
@@ -526,9 +530,14 @@ mod tests {
     fn a_las_1_2_format_3_file_reads_with_its_times_and_returns() {
         let mut r = LasLineReader::open(&data("simple.las")).unwrap_or_else(|e| panic!("{e}"));
         let s = r.summary().clone();
-        assert_eq!((s.version.as_str(), s.point_format, s.points), ("1.2", 3, 1065));
+        assert_eq!(
+            (s.version.as_str(), s.point_format, s.points),
+            ("1.2", 3, 1065)
+        );
         let mut chunk = r.new_chunk();
-        let n = r.read_chunk(&mut chunk, 100).unwrap_or_else(|e| panic!("{e}"));
+        let n = r
+            .read_chunk(&mut chunk, 100)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(n, 100);
         // the layout's decoding agrees with the las crate's own accessors
         let layout = r.layout();
@@ -560,11 +569,11 @@ mod tests {
 
     #[test]
     fn a_las_1_4_format_7_file_decodes_like_the_las_crate() {
-        let mut r =
-            LasLineReader::open(&data("simple1_4.las")).unwrap_or_else(|e| panic!("{e}"));
+        let mut r = LasLineReader::open(&data("simple1_4.las")).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(r.summary().point_format, 7);
         let mut chunk = r.new_chunk();
-        r.read_chunk(&mut chunk, 1000).unwrap_or_else(|e| panic!("{e}"));
+        r.read_chunk(&mut chunk, 1000)
+            .unwrap_or_else(|e| panic!("{e}"));
         let layout = r.layout();
         for (rec, p) in chunk
             .raw_bytes()
@@ -586,11 +595,16 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{e}"));
         let path = dir.join("cut.las");
         std::fs::write(&path, &bytes[..bytes.len() - 5000]).unwrap_or_else(|e| panic!("{e}"));
-        let e = LasLineReader::open(&path).map(|_| ()).map_err(|e| e.to_string());
+        let e = LasLineReader::open(&path)
+            .map(|_| ())
+            .map_err(|e| e.to_string());
         let _ = std::fs::remove_dir_all(&dir);
         let message = e.err().unwrap_or_default();
         // 5000 bytes of 34-byte records: the file ends inside point 1065 - 148 = 917
-        assert!(message.contains("cut.las") && message.contains("point 917"), "{message}");
+        assert!(
+            message.contains("cut.las") && message.contains("point 917"),
+            "{message}"
+        );
         assert!(message.contains("1065 points"), "{message}");
     }
 

@@ -1617,7 +1617,7 @@ fn parse_record(
                 place(a_column),
                 format!(
                     "easting {a} m, northing {b} m have no latitude and longitude in {} ({why})",
-                    crs.epsg()
+                    crs.label()
                 ),
             )
         })?;
@@ -1629,7 +1629,7 @@ fn parse_record(
                 place(a_column),
                 format!(
                     "easting {a} m, northing {b} m lie outside {} (no latitude and longitude)",
-                    crs.epsg()
+                    crs.label()
                 ),
             ));
         }

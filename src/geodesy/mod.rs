@@ -19,6 +19,7 @@
 //! [`NED_TO_ENU`].
 
 pub mod crs;
+pub mod geoid;
 pub mod tmerc;
 
 use crate::linalg::{Mat3, Vec3};

@@ -117,11 +117,13 @@ impl Georeferencer<'_> {
             .try_for_each(|(task, (slots, chunk))| {
                 let mut cursor = self.trajectory.cursor();
                 for (k, (slot, p)) in slots.iter_mut().zip(chunk).enumerate() {
-                    *slot = self.invert_point(&mut cursor, p).map_err(|why| InvertFailure {
-                        index: task * TASK_POINTS + k,
-                        time_s: p.time_s,
-                        in_gap: why == Lookup::InGap,
-                    })?;
+                    *slot = self
+                        .invert_point(&mut cursor, p)
+                        .map_err(|why| InvertFailure {
+                            index: task * TASK_POINTS + k,
+                            time_s: p.time_s,
+                            in_gap: why == Lookup::InGap,
+                        })?;
                 }
                 Ok(())
             })
@@ -216,7 +218,12 @@ mod tests {
         assert_eq!(back.len(), pulses.len());
         for (a, b) in pulses.iter().zip(&back) {
             assert!((a.time_s - b.time_s).abs() < 1e-9);
-            assert!((a.range_m - b.range_m).abs() < 1e-6, "{} {}", a.range_m, b.range_m);
+            assert!(
+                (a.range_m - b.range_m).abs() < 1e-6,
+                "{} {}",
+                a.range_m,
+                b.range_m
+            );
             assert!((a.scan_angle_rad - b.scan_angle_rad).abs() < 2e-7);
             assert!((a.along_angle_rad - b.along_angle_rad).abs() < 2e-7);
             assert_eq!(
@@ -240,10 +247,18 @@ mod tests {
             .invert_chunk_parallel(&vendor, &mut inverted)
             .unwrap_or_else(|f| panic!("{f:?}"));
         for (p, q) in pulses.iter().zip(&inverted) {
-            let want = truth.georeference_ecef(p).unwrap_or_else(|_| panic!("truth"));
-            let got = truth.georeference_ecef(q).unwrap_or_else(|_| panic!("inverted"));
+            let want = truth
+                .georeference_ecef(p)
+                .unwrap_or_else(|_| panic!("truth"));
+            let got = truth
+                .georeference_ecef(q)
+                .unwrap_or_else(|_| panic!("inverted"));
             // f32 scan angles: 3e-8 rad at 3.5 km
-            assert!((want.0 - got.0).norm() < 5e-4, "{}", (want.0 - got.0).norm());
+            assert!(
+                (want.0 - got.0).norm() < 5e-4,
+                "{}",
+                (want.0 - got.0).norm()
+            );
         }
     }
 

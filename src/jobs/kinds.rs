@@ -56,12 +56,11 @@
 
 use crate::calib::{CalibError, Unknown};
 use crate::formats::FormatError;
-use crate::georef::Calibration;
-use crate::pipeline::scans::ScanOptions;
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{LasError, LasFlavor};
 use crate::formats::sensor::SensorConfig;
 use crate::geodesy::crs::{Crs, CrsError, CrsSpec, EpsgCode};
+use crate::georef::Calibration;
 use crate::pipeline::calibrate::{
     CalibrateOutcome, CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate,
     write_calibration,
@@ -70,6 +69,7 @@ use crate::pipeline::georef::{
     DEFAULT_CHUNK_PULSES, GeorefReport, GeorefRequest, OutputFormat, run_georef, write_atomically,
 };
 use crate::pipeline::report::{ReportOptions, ReportRequest, run_report};
+use crate::pipeline::scans::ScanOptions;
 use crate::pipeline::{PipelineError, Progress};
 use crate::report::Report;
 use crate::report::interswath::LimitVerdict;

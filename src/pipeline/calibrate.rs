@@ -15,6 +15,7 @@
 //! `target_measurements`.
 
 use super::georef::{prepare_flight, write_atomically};
+use super::scans::{PulseStream, ScanFile, ScanOptions};
 use super::{PipelineError, Progress};
 use crate::calib::planes::{PlanesOptions, calibrate_planes};
 use crate::calib::targets::{TargetsOptions, calibrate_targets};
@@ -23,7 +24,6 @@ use crate::calib::{
     Unknown,
 };
 use crate::formats::calibration::{CalibrationFile, ResidualRmse};
-use super::scans::{PulseStream, ScanFile, ScanOptions};
 use crate::formats::sensor::{BoresightDeg, SensorConfig};
 use crate::geodesy::crs::CrsSpec;
 use crate::geodesy::{LocalEnu, WGS84};
@@ -106,7 +106,13 @@ pub fn read_flight(
             .max(source.time_offset_s.abs()),
         ..*calibration
     };
-    let flight = prepare_flight(&scans, trajectory_path, CrsSpec::Auto, &pad)?;
+    let flight = prepare_flight(
+        &scans,
+        trajectory_path,
+        inputs.trajectory_text.as_ref(),
+        CrsSpec::Auto,
+        &pad,
+    )?;
     let traj_file = super::georef::trajectory_label(trajectory_path, &scans);
     let total: u64 = super::georef::pulse_count_estimate(&scans);
     progress.set_total(total.max(1));

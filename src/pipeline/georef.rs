@@ -13,20 +13,21 @@
 //! its first pulse (or of its header's `gps_week`). LAS GPS time is adjusted standard GPS time
 //! of the corrected pulse time (`t + time_offset_s`).
 
+use super::scans::{PulseStream, ScanFile, ScanFormat, ScanOptions};
 use super::{PipelineError, Progress};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{
     ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter, LasSummary,
 };
-use super::scans::{PulseStream, ScanFile, ScanFormat, ScanOptions};
 use crate::formats::las_lines::LasLineWriter;
 use crate::formats::lmr::{LMR_MAGIC, LMR_RECORD_BYTES, Pulse, PulseReader, TimeSystem};
-use las::PointData;
-use crate::formats::sbet::SbetReader;
 use crate::formats::sensor::SensorConfig;
+use crate::formats::trajectory_file::TrajectoryReader;
+use crate::formats::trajtext::TrajTextOptions;
 use crate::geodesy::crs::{Crs, CrsSpec};
 use crate::georef::{Calibration, GeorefPoint, Georeferencer, SkipCounts};
 use crate::trajectory::{Gap, MAX_GAP_S, Trajectory, TrajectorySample};
+use las::PointData;
 use serde::Serialize;
 use std::io::{Read, Seek, SeekFrom};
 use std::ops::ControlFlow;
@@ -198,12 +199,14 @@ pub fn to_seconds_of_week(info: PulseReaderInfo, first_time_s: Option<f64>) -> (
     }
 }
 
-/// Reads the SBET, keeping the records within `windows` (s of week), validated as it goes.
+/// Reads the trajectory (an SBET or a text export, `text` its layout when the header does not
+/// say it), keeping the records within `windows` (s of week), validated as it goes.
 pub fn read_trajectory_windows(
     path: &Path,
+    text: Option<&TrajTextOptions>,
     windows: &[[f64; 2]],
 ) -> Result<TrajectoryWindows, PipelineError> {
-    let mut reader = SbetReader::open(path)?;
+    let mut reader = TrajectoryReader::open(path, text)?;
     let mut chunk = Vec::new();
     let mut kept = Vec::new();
     let mut gaps = Vec::new();
@@ -232,16 +235,7 @@ pub fn read_trajectory_windows(
             previous_s = Some(r.time_s);
             first_s.get_or_insert(r.time_s);
             if in_windows(r.time_s, r.time_s) {
-                kept.push(TrajectorySample::from_sbet(
-                    r.time_s,
-                    r.lat_rad,
-                    r.lon_rad,
-                    r.alt_m,
-                    r.roll_rad,
-                    r.pitch_rad,
-                    r.platform_heading_rad,
-                    r.wander_rad,
-                ));
+                kept.push(*r);
             }
         }
     }
@@ -250,6 +244,7 @@ pub fn read_trajectory_windows(
         records_read: read,
         gaps,
         file_span_s: first_s.zip(previous_s).map(|(a, b)| [a, b]),
+        gps_week: reader.gps_week(),
     })
 }
 
@@ -264,6 +259,9 @@ pub struct TrajectoryWindows {
     pub gaps: Vec<Gap>,
     /// The first and last record's time in the whole file (s).
     pub file_span_s: Option<[f64; 2]>,
+    /// The GPS week its seconds of week count from, where the file says (a text export in
+    /// adjusted or standard GPS time); an SBET does not say.
+    pub gps_week: Option<u32>,
 }
 
 /// The strip number for `point_source_id`: the header's strip id when it is a number that fits,
@@ -314,6 +312,8 @@ pub struct PreparedFlight {
     pub records_read: u64,
     /// The trajectory file's gaps around the strips ([`TrajectoryWindows::gaps`]).
     pub gaps: Vec<Gap>,
+    /// The first and last record's time of the whole trajectory file (s of week).
+    pub file_span_s: Option<[f64; 2]>,
 }
 
 /// Reads the strips' time spans and the trajectory within them, and resolves the CRS.
@@ -323,6 +323,7 @@ pub struct PreparedFlight {
 pub fn prepare_flight(
     scans: &[ScanFile],
     trajectory_path: &Path,
+    text: Option<&TrajTextOptions>,
     crs_spec: CrsSpec,
     calibration: &Calibration,
 ) -> Result<PreparedFlight, PipelineError> {
@@ -351,6 +352,7 @@ pub fn prepare_flight(
         records_read,
         gaps,
         file_span_s,
+        gps_week: trajectory_week,
     } = if trajectory_path.as_os_str().is_empty() {
         if !super::scans::all_csd(scans) {
             let first = scans
@@ -383,10 +385,22 @@ pub fn prepare_flight(
             records_read,
             gaps,
             file_span_s,
+            gps_week: None,
         }
     } else {
-        read_trajectory_windows(trajectory_path, &windows)?
+        read_trajectory_windows(trajectory_path, text, &windows)?
     };
+    if let Some(wt) = trajectory_week
+        && let Some(s) = scans.iter().find(|s| s.gps_week.is_some_and(|w| w != wt))
+    {
+        return Err(PipelineError::Input {
+            file: s.name(),
+            message: format!(
+                "its times count from GPS week {}, the trajectory's ({traj_file}) from week {wt}: give --gps-week {wt} if the line was flown in that week",
+                s.gps_week.unwrap_or_default()
+            ),
+        });
+    }
     if samples.len() < 2 {
         let strips: Vec<String> = scans
             .iter()
@@ -436,6 +450,7 @@ pub fn prepare_flight(
         crs,
         records_read,
         gaps,
+        file_span_s,
     })
 }
 
@@ -521,23 +536,30 @@ pub fn run_georef(
         .unwrap_or_else(|| Calibration::from(&req.sensor));
     if let Some(las) = scans.iter().find(|s| s.las.is_some())
         && req.crs != CrsSpec::Auto
-        && las.las.as_ref().is_some_and(|l| {
-            Some(l.crs.crs.epsg()) != Some(match req.crs {
-                CrsSpec::Epsg(code) => Some(code),
-                CrsSpec::Auto => None,
-            })
+        && las.las.as_ref().is_some_and(|l| match req.crs {
+            CrsSpec::Epsg(code) => l.crs.crs.epsg() != Some(code),
+            CrsSpec::Auto => false,
         })
     {
         return Err(PipelineError::Input {
             file: las.name(),
             message: format!(
                 "a re-georeferenced LAS line keeps its own CRS ({}); --crs {} cannot change it",
-                las.las.as_ref().map(|l| l.crs.crs.label()).unwrap_or_default(),
+                las.las
+                    .as_ref()
+                    .map(|l| l.crs.crs.label())
+                    .unwrap_or_default(),
                 req.crs
             ),
         });
     }
-    let flight = prepare_flight(&scans, &req.trajectory_path, req.crs, &calibration)?;
+    let flight = prepare_flight(
+        &scans,
+        &req.trajectory_path,
+        req.inputs.trajectory_text.as_ref(),
+        req.crs,
+        &calibration,
+    )?;
     let (spans, whole, crs) = (&flight.spans, &flight.trajectory, &flight.crs);
     let traj_file = trajectory_label(&req.trajectory_path, &scans);
     let trajectory_report = TrajectoryReport {
@@ -565,7 +587,10 @@ pub fn run_georef(
             shift_s,
             gps_week: _,
         } = spans[i];
-        let pad = calibration.time_offset_s.abs().max(source.time_offset_s.abs());
+        let pad = calibration
+            .time_offset_s
+            .abs()
+            .max(source.time_offset_s.abs());
         let padded = Calibration {
             time_offset_s: pad,
             ..calibration
@@ -598,7 +623,7 @@ pub fn run_georef(
     let points_written: u64 = strips.iter().map(|s| s.points_written).sum();
     let seconds = started.elapsed().as_secs_f64();
     let report = GeorefReport {
-        crs: crs.epsg().to_string(),
+        crs: crs.label(),
         crs_name: crs.name().to_string(),
         calibration,
         calibration_source: if req.calibration.is_some() {
@@ -709,7 +734,6 @@ fn georef_strip(
             advance,
         );
     }
-    let mut reader = PulseStream::open(scan, trajectory, source, traj_file)?;
     // offsets near the data: the trajectory's first position, rounded to 1 km
     let first = trajectory.samples()[0];
     let g = crate::geodesy::WGS84.to_ecef(crate::geodesy::Geodetic {
@@ -727,7 +751,7 @@ fn georef_strip(
     let options = LasOptions {
         flavor: req.flavor,
         crs_wkt: crs.wkt().to_string(),
-        crs_epsg: crs.epsg(),
+        crs_epsg: crs.epsg().map(|c| c.0),
         offset_m: [
             (e0 / 1000.0).round() * 1000.0,
             (n0 / 1000.0).round() * 1000.0,
@@ -757,8 +781,15 @@ fn georef_strip(
     let (pulse_back_tx, pulse_back_rx) = sync_channel::<Vec<Pulse>>(2);
     let (point_back_tx, point_back_rx) = sync_channel::<Vec<GeorefPoint>>(2);
     let result: Result<LasSummary, PipelineError> = std::thread::scope(|scope| {
-        // reader
+        // reader (opened on its own thread: a LAS reader stays on the thread that made it)
         scope.spawn(move || {
+            let mut reader = match PulseStream::open(scan, trajectory, source, traj_file) {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = pulse_tx.send(Err(e));
+                    return;
+                }
+            };
             loop {
                 let mut buf = pulse_back_rx
                     .try_recv()
@@ -877,21 +908,18 @@ fn georef_las_line(
     started: Instant,
     advance: &mut dyn FnMut(u64) -> ControlFlow<()>,
 ) -> Result<StripReport, PipelineError> {
-    let mut stream = PulseStream::open(scan, trajectory, source, traj_file)?;
-    let Some(las) = stream.las() else {
+    let Some(line) = scan.las.clone() else {
         return Err(PipelineError::Input {
             file: scan.name(),
             message: "not a LAS line".into(),
         });
     };
-    let line = las.line().clone();
-    let layout = las.layout();
+    // the header, for the writer (the records are read on the reader's thread)
+    let input = crate::formats::las_lines::LasLineReader::open(&scan.path)?;
+    let layout = input.layout();
     let crs = &line.crs.crs;
-    let writer = LasLineWriter::create(
-        out_path,
-        las.reader.header(),
-        req.format == OutputFormat::Laz,
-    )?;
+    let writer = LasLineWriter::create(out_path, input.header(), req.format == OutputFormat::Laz)?;
+    drop(input);
     let georeferencer = Georeferencer::new(trajectory, calibration, crs);
     let chunk_pulses = req.chunk_pulses.max(1);
     // the GPS time is the corrected time: it moves with the time offset
@@ -910,6 +938,13 @@ fn georef_las_line(
     let mut time_span: Option<[f64; 2]> = None;
     let result: Result<LasSummary, PipelineError> = std::thread::scope(|scope| {
         scope.spawn(move || {
+            let mut stream = match PulseStream::open(scan, trajectory, source, traj_file) {
+                Ok(s) => s,
+                Err(e) => {
+                    let _ = chunk_tx.send(Err(e));
+                    return;
+                }
+            };
             loop {
                 let (mut raw, mut pulses) = match raw_back_rx.try_recv() {
                     Ok(b) => b,
@@ -1013,8 +1048,7 @@ fn georef_las_line(
                 .try_recv()
                 .unwrap_or_else(|_| Vec::with_capacity(pulses.len()));
             points.clear();
-            let skipped =
-                georeferencer.run_chunk_parallel(&pulses, previous.as_ref(), &mut points);
+            let skipped = georeferencer.run_chunk_parallel(&pulses, previous.as_ref(), &mut points);
             previous = pulses.last().copied();
             if skipped.total() > 0 || points.len() != pulses.len() {
                 failure = Some(PipelineError::Input {

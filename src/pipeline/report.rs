@@ -17,16 +17,16 @@ use super::georef::{
     PreparedFlight, StripSpan, output_name, point_source_id, prepare_flight, strip_trajectory,
     write_atomically,
 };
+use super::scans::{PulseStream, ScanFile, ScanOptions};
 use super::{PipelineError, Progress};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{
     ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter,
 };
-use super::scans::{PulseStream, ScanFile, ScanOptions};
 use crate::formats::lmr::{FLAG_NO_RETURN, Pulse};
 use crate::formats::rinex::RinexScanner;
 use crate::formats::sensor::SensorConfig;
-use crate::formats::smrmsg::read_smrmsg;
+use crate::formats::trajectory_file::read_trajectory_accuracy;
 use crate::geodesy::crs::{Crs, CrsSpec};
 use crate::geodesy::{Ecef, Geodetic, WGS84, ned_to_ecef};
 use crate::georef::{Calibration, GeorefPoint, Georeferencer, SkipCounts};
@@ -268,23 +268,6 @@ fn match_sigmas(points: &[GeorefPoint], sigmas: &[PulseSigma]) -> Vec<[f32; 2]> 
         }
     }
     out
-}
-
-/// First and last record time of an SBET (s of week), from its first and last record.
-fn sbet_time_span(path: &Path) -> Result<[f64; 2], PipelineError> {
-    use std::io::{Read, Seek, SeekFrom};
-    let mut f = std::fs::File::open(path).map_err(io_err(path))?;
-    let size = f.metadata().map_err(io_err(path))?.len();
-    if size < 136 {
-        return Err(input_err(path, "no trajectory record"));
-    }
-    let mut b = [0u8; 8];
-    f.read_exact(&mut b).map_err(io_err(path))?;
-    let t0 = f64::from_le_bytes(b);
-    f.seek(SeekFrom::Start(size - size % 136 - 136))
-        .map_err(io_err(path))?;
-    f.read_exact(&mut b).map_err(io_err(path))?;
-    Ok([t0, f64::from_le_bytes(b)])
 }
 
 /// The cell size for an expected density: about [`POINTS_PER_CELL`] points, rounded up to 0.5 m.
@@ -550,12 +533,22 @@ pub fn run_report(
     let scans = ScanFile::open_all(&req.scans, &req.inputs)?;
     let source = req.inputs.source_calibration.unwrap_or(sensor_cal);
     let padded = Calibration {
-        time_offset_s: [final_cal.time_offset_s, sensor_cal.time_offset_s, source.time_offset_s]
-            .iter()
-            .fold(0.0f64, |m, t| m.max(t.abs())),
+        time_offset_s: [
+            final_cal.time_offset_s,
+            sensor_cal.time_offset_s,
+            source.time_offset_s,
+        ]
+        .iter()
+        .fold(0.0f64, |m, t| m.max(t.abs())),
         ..final_cal
     };
-    let flight = prepare_flight(&scans, &req.trajectory_path, req.crs, &padded)?;
+    let flight = prepare_flight(
+        &scans,
+        &req.trajectory_path,
+        req.inputs.trajectory_text.as_ref(),
+        req.crs,
+        &padded,
+    )?;
     let crs = &flight.crs;
     let traj_file = super::georef::trajectory_label(&req.trajectory_path, &scans);
     let mut warnings = Vec::new();
@@ -601,7 +594,7 @@ pub fn run_report(
         None => Vec::new(),
     };
     let smrmsg = match &req.smrmsg_path {
-        Some(p) => SmrmsgTable::new(read_smrmsg(p)?),
+        Some(p) => SmrmsgTable::new(read_trajectory_accuracy(p)?),
         None => SmrmsgTable::default(),
     };
     let boresight_sigma = req
@@ -662,7 +655,6 @@ pub fn run_report(
         } = flight.spans[i];
         let trajectory =
             strip_trajectory(&flight.trajectory, span_s, shift_s, &padded, &traj_file)?;
-        let mut reader = PulseStream::open(scan, &trajectory, source, &traj_file)?;
         let id = scan.strip.clone();
         ids.push(id.clone());
         // the line flown, from the poses at the first and last pulse
@@ -700,7 +692,7 @@ pub fn run_report(
             let options = LasOptions {
                 flavor: LasFlavor::Las14Format6,
                 crs_wkt: crs.wkt().to_string(),
-                crs_epsg: crs.epsg().0,
+                crs_epsg: crs.epsg().map(|c| c.0),
                 offset_m: [
                     (offset[0] / 1000.0).round() * 1000.0,
                     (offset[1] / 1000.0).round() * 1000.0,
@@ -727,7 +719,16 @@ pub fn run_report(
         let mut pulses_read = 0u64;
         let mut points_written = 0u64;
         let result: Result<(), PipelineError> = std::thread::scope(|scope| {
+            let (trajectory, traj_file) = (&trajectory, &traj_file);
             scope.spawn(move || {
+                // opened on its own thread: a LAS reader stays on the thread that made it
+                let mut reader = match PulseStream::open(scan, trajectory, source, traj_file) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        let _ = tx.send(Err(e));
+                        return;
+                    }
+                };
                 loop {
                     let mut buf = Vec::with_capacity(chunk_pulses);
                     match reader.read_chunk(&mut buf, chunk_pulses) {
@@ -756,7 +757,7 @@ pub fn run_report(
                         skipped += s;
                         points_written += points.len() as u64;
                         let sig = pulse_sigmas(
-                            &trajectory,
+                            trajectory,
                             &final_cal,
                             &sigmas,
                             &smrmsg,
@@ -820,7 +821,7 @@ pub fn run_report(
         let area_m2 = length_m * swath_width_m;
         strip_rows.push(StripSummary {
             id: id.clone(),
-            file: path.display().to_string(),
+            file: scan.name(),
             heading_deg,
             direction: compass(heading_deg).to_string(),
             length_m,
@@ -1117,7 +1118,9 @@ pub fn run_report(
             let header = scanner.header().clone();
             let mut qc = base_qc(&p.display().to_string(), header, || scanner.next_epoch())?;
             let week = flight.spans.iter().find_map(|s| s.gps_week);
-            let span = sbet_time_span(&req.trajectory_path)?;
+            let span = flight
+                .file_span_s
+                .unwrap_or([flight.trajectory.start_s(), flight.trajectory.end_s()]);
             let max_distance = qc.header.approx_position_ecef_m.map(|xyz| {
                 let base = crate::linalg::Vec3::from_array(xyz);
                 flight
@@ -1177,7 +1180,7 @@ pub fn run_report(
 
     let report = Report {
         lidarmill_version: env!("CARGO_PKG_VERSION").to_string(),
-        crs: crs.epsg().to_string(),
+        crs: crs.label(),
         crs_name: crs.name().to_string(),
         inputs: Inputs {
             sensor: req.sensor_path.display().to_string(),

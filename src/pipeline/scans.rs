@@ -22,7 +22,9 @@
 use super::PipelineError;
 use crate::formats::las::{ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S};
 use crate::formats::las_crs::LasCrs;
-use crate::formats::las_lines::{LasLineHeader, LasLineReader, LasTimeBase, LineTimes, RecordLayout};
+use crate::formats::las_lines::{
+    LasLineHeader, LasLineReader, LasTimeBase, LineTimes, RecordLayout,
+};
 use crate::formats::lmr::{Pulse, PulseReader, TimeSystem};
 use crate::geodesy::crs::{Crs, EpsgCode};
 use crate::geodesy::geoid::Geoid;
@@ -90,6 +92,9 @@ pub struct ScanOptions {
     pub geoid: Option<Geoid>,
     /// The calibration the vendor's software made the LAS lines with (default: the sensor's).
     pub source_calibration: Option<Calibration>,
+    /// The layout of a trajectory text export whose header does not say it (the column map,
+    /// angle unit, time base, CRS of easting and northing).
+    pub trajectory_text: Option<crate::formats::trajtext::TrajTextOptions>,
 }
 
 /// A delivered LAS line's particulars.
@@ -147,7 +152,10 @@ impl ScanFile {
     }
 
     /// Opens every file, in order.
-    pub fn open_all(paths: &[PathBuf], options: &ScanOptions) -> Result<Vec<ScanFile>, PipelineError> {
+    pub fn open_all(
+        paths: &[PathBuf],
+        options: &ScanOptions,
+    ) -> Result<Vec<ScanFile>, PipelineError> {
         paths.iter().map(|p| Self::open(p, options)).collect()
     }
 
@@ -155,7 +163,10 @@ impl ScanFile {
         let (span, info) = super::georef::strip_time_span(path)?;
         let (shift_s, week) = super::georef::to_seconds_of_week(info, span.map(|s| s[0]));
         if info.time_system == TimeSystem::GpsSow && week.is_none() {
-            return Err(input_error(path, "time_system gps_sow needs gps_week in the header"));
+            return Err(input_error(
+                path,
+                "time_system gps_sow needs gps_week in the header",
+            ));
         }
         let reader = PulseReader::open(path)?;
         let estimate = reader.pulse_count().unwrap_or_else(|| {
@@ -202,12 +213,21 @@ impl ScanFile {
         let crs = match crate::formats::las_crs::crs_of_las(reader.header(), &file)? {
             Some(crs) => crs,
             None => match options.las_crs {
-                Some(code) => LasCrs::given(Crs::from_epsg(code).map_err(|source| {
-                    PipelineError::Crs {
-                        file: file.clone(),
-                        source,
+                Some(code) => {
+                    let (crs, unit_m) =
+                        Crs::from_epsg_any_unit(code).map_err(|source| PipelineError::Crs {
+                            file: file.clone(),
+                            source,
+                        })?;
+                    LasCrs {
+                        description: format!("{} (given with --las-crs)", crs.label()),
+                        crs,
+                        horizontal_unit_m: unit_m,
+                        vertical_unit_m: unit_m,
+                        vertical: crate::formats::las_crs::VerticalDatum::NotStated,
+                        source: crate::formats::las_crs::CrsSource::Given,
                     }
-                })?),
+                }
                 None => {
                     return Err(input_error(
                         path,
@@ -235,9 +255,9 @@ impl ScanFile {
             LasTimeBase::WeekSeconds => (0.0, options.gps_week),
             LasTimeBase::AdjustedStandard => {
                 let week = options.gps_week.or_else(|| {
-                    times.first_s.map(|t| {
-                        ((t + ADJUSTED_GPS_OFFSET_S) / GPS_WEEK_S).floor().max(0.0) as u32
-                    })
+                    times
+                        .first_s
+                        .map(|t| ((t + ADJUSTED_GPS_OFFSET_S) / GPS_WEEK_S).floor().max(0.0) as u32)
                 });
                 match week {
                     Some(w) => (ADJUSTED_GPS_OFFSET_S - f64::from(w) * GPS_WEEK_S, Some(w)),
@@ -287,7 +307,9 @@ impl ScanFile {
             ("gps_adjusted", Some(w)) => format!(
                 "GPS time {own_time_s:.6} s (adjusted standard GPS time; {sow:.6} s of GPS week {w})"
             ),
-            ("gps_adjusted", None) => format!("GPS time {own_time_s:.6} s (adjusted standard GPS time)"),
+            ("gps_adjusted", None) => {
+                format!("GPS time {own_time_s:.6} s (adjusted standard GPS time)")
+            }
             (_, Some(w)) => format!("GPS time {own_time_s:.6} s (seconds of GPS week {w})"),
             _ => format!("GPS time {own_time_s:.6} s (seconds of the GPS week)"),
         }
@@ -305,7 +327,7 @@ enum Inner<'a> {
         shift_s: f64,
     },
     Csd {
-        reader: crate::formats::csd::CsdReader,
+        reader: crate::formats::csd::CsdReader<'static>,
         records: Vec<crate::formats::csd::CsdRecord>,
     },
     Las(Box<LasPulses<'a>>),
@@ -493,7 +515,8 @@ fn decode_points(
             let first = task * DECODE_TASK;
             let mut enh = Vec::with_capacity(slots.len());
             for (k, slot) in slots.iter_mut().enumerate() {
-                let rec = &records[(first + k) * layout.record_len..(first + k + 1) * layout.record_len];
+                let rec =
+                    &records[(first + k) * layout.record_len..(first + k + 1) * layout.record_len];
                 let [x, y, z] = layout.xyz_raw(rec);
                 let e_m = (f64::from(x) * h.scale[0] + h.offset[0]) * unit_h;
                 let n_m = (f64::from(y) * h.scale[1] + h.offset[1]) * unit_h;
@@ -527,7 +550,8 @@ fn decode_points(
             for (k, (slot, p)) in slots.iter_mut().zip(&enh).enumerate() {
                 if failed > 0 && !p.0.is_finite() {
                     let [x, y, _] = layout.xyz_raw(
-                        &records[(first + k) * layout.record_len..(first + k + 1) * layout.record_len],
+                        &records
+                            [(first + k) * layout.record_len..(first + k + 1) * layout.record_len],
                     );
                     return Err((
                         first + k,
@@ -552,7 +576,9 @@ pub fn all_csd(scans: &[ScanFile]) -> bool {
 
 /// Reads the trajectory that CSD files carry: each record's pose, kept at most every
 /// [`CSD_TRAJECTORY_STEP_S`] (the rate of an SBET), within `windows` (s of week).
-pub fn csd_trajectory(scans: &[ScanFile]) -> Result<Vec<crate::trajectory::TrajectorySample>, PipelineError> {
+pub fn csd_trajectory(
+    scans: &[ScanFile],
+) -> Result<Vec<crate::trajectory::TrajectorySample>, PipelineError> {
     let mut samples: Vec<crate::trajectory::TrajectorySample> = Vec::new();
     let mut records = Vec::new();
     for scan in scans {
@@ -644,6 +670,7 @@ pub fn run_pulses(req: &PulsesRequest) -> Result<Vec<PulsesWritten>, PipelineErr
     let flight = super::georef::prepare_flight(
         &scans,
         &req.trajectory_path,
+        req.inputs.trajectory_text.as_ref(),
         crate::geodesy::crs::CrsSpec::Auto,
         &source,
     )?;

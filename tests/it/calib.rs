@@ -295,7 +295,6 @@ fn a_single_strip_or_a_target_seen_once_is_an_error_that_says_what_is_missing() 
         targets_path: Some(flight.dir.join("targets.geojson")),
         scans: flight.scans(),
         ..one
-        inputs: Default::default(),
     };
     let e = run_calibrate(&targets, &mut NoProgress, &mut |_| {})
         .err()
@@ -380,6 +379,7 @@ fn a_callback_returning_break_stops_the_planes_method_after_that_iteration() {
     let (trajectory, names, measurements, _) = lidarmill::pipeline::calibrate::read_flight(
         &flight.dir.join("trajectory.sbet"),
         &flight.scans(),
+        &Default::default(),
         DEFAULT_MAX_MEASUREMENTS,
         &initial,
         &mut NoProgress,

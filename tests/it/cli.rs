@@ -307,10 +307,16 @@ fn an_optech_csd_file_georeferences_with_no_sensor_and_no_trajectory() {
     let crs = lidarmill::geodesy::crs::Crs::from_epsg(lidarmill::geodesy::crs::EpsgCode(32617))
         .unwrap_or_else(|e| panic!("{e}"));
     let (e, n) = crs
-        .project(36.534611447321907f64.to_radians(), (-82.554028877408555f64).to_radians())
+        .project(
+            36.534_611_447_32_f64.to_radians(),
+            (-82.554_028_877_41_f64).to_radians(),
+        )
         .unwrap_or_else(|e| panic!("{e}"));
     let d = ((first.x - e).powi(2) + (first.y - n).powi(2)).sqrt();
-    assert!(d < 0.03 && (first.z - 344.809).abs() < 0.02, "{d} m, {first:?}");
+    assert!(
+        d < 0.03 && (first.z - 344.809).abs() < 0.02,
+        "{d} m, {first:?}"
+    );
 }
 
 #[test]

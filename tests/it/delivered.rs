@@ -183,7 +183,10 @@ fn calibrate_and_check(scenario: &str, seed: u64) {
         after.rmse_horizontal_m < 0.05 && after.rmse_h_m < 0.03,
         "{after:?}"
     );
-    assert!(before.rmse_h_m > 10.0 * after.rmse_h_m, "{before:?} {after:?}");
+    assert!(
+        before.rmse_h_m > 10.0 * after.rmse_h_m,
+        "{before:?} {after:?}"
+    );
     // every attribute but the coordinates and the scan angle kept
     for (i, s) in report.strips.iter().enumerate() {
         let input = points(&flight.lines("las")[i]);
@@ -217,12 +220,19 @@ fn lines_re_georeferenced_with_their_own_calibration_are_unchanged_las_and_laz_a
     // LAS in, LAZ out; then that LAZ in, LAS out
     let laz = flight.regeoref(None, OutputFormat::Laz, "as-laz", "las");
     for (i, s) in laz.strips.iter().enumerate() {
-        assert!(s.output.ends_with(&format!("{}.laz", i + 1)), "{}", s.output);
+        assert!(
+            s.output.ends_with(&format!("{}.laz", i + 1)),
+            "{}",
+            s.output
+        );
         let back = points(Path::new(&s.output));
         assert_eq!(back.len(), original[i].len());
         for (a, b) in original[i].iter().zip(&back) {
             // within one LAS unit (1 mm)
-            assert!((a.x - b.x).abs() <= 0.0011 && (a.y - b.y).abs() <= 0.0011, "{a:?} {b:?}");
+            assert!(
+                (a.x - b.x).abs() <= 0.0011 && (a.y - b.y).abs() <= 0.0011,
+                "{a:?} {b:?}"
+            );
             assert!((a.z - b.z).abs() <= 0.0011, "{a:?} {b:?}");
             assert_eq!(
                 (a.gps_time, a.intensity, a.return_number, a.point_source_id),
@@ -236,7 +246,10 @@ fn lines_re_georeferenced_with_their_own_calibration_are_unchanged_las_and_laz_a
         flight.dir.join("trajectory.sbet"),
         OutputFormat::Las,
         flight.dir.join("from-laz"),
-        laz.strips.iter().map(|s| PathBuf::from(&s.output)).collect(),
+        laz.strips
+            .iter()
+            .map(|s| PathBuf::from(&s.output))
+            .collect(),
     );
     let las = run_georef(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
     for (i, s) in las.strips.iter().enumerate() {

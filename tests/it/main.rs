@@ -1,8 +1,8 @@
 //! Integration tests: one binary, a module per area.
 
 mod calib;
-mod delivered;
 mod cli;
+mod delivered;
 mod end_to_end;
 mod geodesy_reference;
 mod georef_vectors;
