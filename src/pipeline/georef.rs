@@ -924,6 +924,9 @@ fn georef_las_line(
     let chunk_pulses = req.chunk_pulses.max(1);
     // the GPS time is the corrected time: it moves with the time offset
     let time_change_s = calibration.time_offset_s - source.time_offset_s;
+    // the scan angle is the beam's against the vertical: it changes with the calibration, and
+    // is kept as the vendor wrote it when the calibration does not change
+    let recompute_scan_angle = calibration != source;
     let scale = line.header.scale;
     let offset = line.header.offset;
     let (unit_h, unit_v) = (line.crs.horizontal_unit_m, line.crs.vertical_unit_m);
@@ -1011,7 +1014,9 @@ fn georef_las_line(
                         });
                     };
                     layout.set_xyz_raw(rec, [x, y, z]);
-                    layout.set_scan_angle_deg(rec, p.scan_angle_deg);
+                    if recompute_scan_angle {
+                        layout.set_scan_angle_deg(rec, p.scan_angle_deg);
+                    }
                     if time_change_s != 0.0 {
                         let t = layout.gps_time_s(rec);
                         layout.set_gps_time_s(rec, t + time_change_s);

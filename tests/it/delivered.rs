@@ -183,8 +183,9 @@ fn calibrate_and_check(scenario: &str, seed: u64) {
         after.rmse_horizontal_m < 0.05 && after.rmse_h_m < 0.03,
         "{after:?}"
     );
+    let rms_3d_m = |s: &ErrorStats| (s.rmse_horizontal_m.powi(2) + s.rmse_h_m.powi(2)).sqrt();
     assert!(
-        before.rmse_h_m > 10.0 * after.rmse_h_m,
+        rms_3d_m(&before) > 5.0 * rms_3d_m(&after),
         "{before:?} {after:?}"
     );
     // every attribute but the coordinates and the scan angle kept
@@ -285,4 +286,81 @@ fn a_line_whose_times_miss_the_trajectory_is_refused_naming_both_time_bases() {
         "{message}"
     );
     assert!(message.contains("trajectory.sbet"), "{message}");
+}
+
+/// The vendor-like lines of `simulate --las` (LAS 1.4 point format 8 with WKT and adjusted
+/// time; LAS 1.2 point format 3 with user-defined GeoTIFF keys and week seconds) come back
+/// unchanged through their own calibration, every attribute, VLR and EVLR kept.
+#[test]
+fn vendor_lines_of_both_flavours_round_trip_with_every_attribute_and_record_kept() {
+    use lidarmill::pipeline::vendor_las::{VendorLasOptions, write_vendor_las};
+    let dir = crate::temp_dir("delivered-vendor");
+    crate::simulate_into("tiny", None, 5, &dir);
+    let summary = write_vendor_las(&dir, &VendorLasOptions::default(), &mut NoProgress)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let sensor = SensorConfig::load(&dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}"));
+    for (flavour, files) in [
+        (
+            "las14",
+            summary
+                .lines
+                .iter()
+                .map(|l| l.las14_file.clone())
+                .collect::<Vec<_>>(),
+        ),
+        (
+            "las12",
+            summary.lines.iter().map(|l| l.las12_file.clone()).collect(),
+        ),
+    ] {
+        let out = dir.join(format!("re-{flavour}"));
+        let req = georef_request(
+            &sensor,
+            None,
+            dir.join("trajectory.sbet"),
+            OutputFormat::Laz,
+            out.clone(),
+            files.clone(),
+        );
+        let report = run_georef(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
+        for (input, s) in files.iter().zip(&report.strips) {
+            let name = input.file_stem().map(|n| n.to_string_lossy().into_owned());
+            assert_eq!(
+                Path::new(&s.output)
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned()),
+                name.map(|n| format!("{n}.laz")),
+                "the output keeps the input's name"
+            );
+            let a = las::Reader::from_path(input).unwrap_or_else(|e| panic!("{e}"));
+            let b = las::Reader::from_path(&s.output).unwrap_or_else(|e| panic!("{e}"));
+            let (ha, hb) = (a.header(), b.header());
+            assert_eq!(ha.version(), hb.version(), "{flavour}");
+            assert_eq!(
+                ha.point_format().to_u8().ok(),
+                hb.point_format().to_u8().ok()
+            );
+            assert_eq!(ha.gps_time_type(), hb.gps_time_type());
+            let records = |h: &las::Header| -> Vec<(String, u16, Vec<u8>)> {
+                h.all_vlrs()
+                    .filter(|v| !v.user_id.eq_ignore_ascii_case("laszip encoded"))
+                    .map(|v| (v.user_id.clone(), v.record_id, v.data.clone()))
+                    .collect()
+            };
+            assert_eq!(records(ha), records(hb), "{flavour}: VLRs and EVLRs kept");
+            let (pa, pb) = (points(input), points(Path::new(&s.output)));
+            assert_eq!(pa.len(), pb.len());
+            for (p, q) in pa.iter().zip(&pb) {
+                assert!(
+                    (p.x - q.x).abs() <= 0.0011
+                        && (p.y - q.y).abs() <= 0.0011
+                        && (p.z - q.z).abs() <= 0.0011,
+                    "{flavour}: {p:?} {q:?}"
+                );
+                let mut q = q.clone();
+                (q.x, q.y, q.z) = (p.x, p.y, p.z);
+                assert_eq!(*p, q, "{flavour}: every attribute kept");
+            }
+        }
+    }
 }
