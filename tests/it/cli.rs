@@ -424,3 +424,117 @@ fn a_las_file_without_gps_time_is_refused_naming_its_point_format() {
         "{e}"
     );
 }
+
+/// A delivered line of the tiny flight, georeferenced from its strip 1 (LAS 1.4 with WKT, or
+/// LAZ), in `dir/delivered`.
+fn delivered_line(input: &Path, dir: &Path, format: &str) -> std::path::PathBuf {
+    let out = dir.join("delivered");
+    let o = lidarmill(&[
+        "georef",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--trajectory",
+        p(&input.join("trajectory.sbet")),
+        "--format",
+        format,
+        "--out",
+        p(&out),
+        p(&input.join("strip_1.lmr")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    out.join(format!("1.{format}"))
+}
+
+#[test]
+fn an_orthometric_las_needs_a_geoid_and_comes_back_unchanged_through_one() {
+    let dir = temp_dir("cli-orthometric");
+    let input = dir.join("in");
+    simulate_tiny(&input);
+    let line = delivered_line(&input, &dir, "las");
+    // the same line, its CRS stated as UTM with EGM2008 heights
+    let ortho = dir.join("ortho.las");
+    {
+        let mut r = las::Reader::from_path(&line).unwrap_or_else(|e| panic!("{e}"));
+        let mut builder = las::Builder::from(r.header().clone());
+        let wkt = lidarmill::geodesy::crs::Crs::from_epsg(lidarmill::geodesy::crs::EpsgCode(32650))
+            .unwrap_or_else(|e| panic!("{e}"))
+            .wkt()
+            .to_string();
+        let compound = format!(
+            "COMPD_CS[\"WGS 84 / UTM zone 50N + EGM2008 height\",{wkt},VERT_CS[\"EGM2008 height\",VERT_DATUM[\"EGM2008 geoid\",2005,AUTHORITY[\"EPSG\",\"1027\"]],UNIT[\"metre\",1,AUTHORITY[\"EPSG\",\"9001\"]],AXIS[\"Gravity-related height\",UP],AUTHORITY[\"EPSG\",\"3855\"]]]"
+        );
+        for v in builder.vlrs.iter_mut().chain(builder.evlrs.iter_mut()) {
+            if v.user_id == "LASF_Projection" && v.record_id == 2112 {
+                v.data = compound.as_bytes().to_vec();
+                v.data.push(0);
+            }
+        }
+        let header = builder.into_header().unwrap_or_else(|e| panic!("{e}"));
+        let data = r.read_all().unwrap_or_else(|e| panic!("{e}"));
+        let mut w = las::Writer::from_path(&ortho, header).unwrap_or_else(|e| panic!("{e}"));
+        w.write_points(&data).unwrap_or_else(|e| panic!("{e}"));
+        w.close().unwrap_or_else(|e| panic!("{e}"));
+    }
+    let run = |extra: &[&str], out: &str| {
+        let mut a: Vec<String> = [
+            "georef",
+            "--sensor",
+            p(&input.join("sensor.json")),
+            "--trajectory",
+            p(&input.join("trajectory.sbet")),
+            "--out",
+            p(&dir.join(out)),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a.push(p(&ortho).into());
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        lidarmill(&refs)
+    };
+    let o = run(&[], "no-geoid");
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("ortho.las") && e.contains("orthometric") && e.contains("--geoid"),
+        "{e}"
+    );
+    let o = run(&["--geoid", "30.5m"], "geoid");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let before = las::Reader::from_path(&ortho)
+        .and_then(|mut r| r.read_all())
+        .unwrap_or_else(|e| panic!("{e}"));
+    let after = las::Reader::from_path(dir.join("geoid/ortho.las"))
+        .and_then(|mut r| r.read_all())
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(before.len(), after.len());
+    for (a, b) in before.z_raw().zip(after.z_raw()) {
+        assert!((a - b).abs() <= 1, "orthometric heights back within one unit: {a} {b}");
+    }
+}
+
+#[test]
+fn a_truncated_laz_is_refused_naming_the_file() {
+    let dir = temp_dir("cli-truncated-laz");
+    let input = dir.join("in");
+    simulate_tiny(&input);
+    let line = delivered_line(&input, &dir, "laz");
+    let bytes = std::fs::read(&line).unwrap_or_else(|e| panic!("{e}"));
+    let cut = dir.join("cut.laz");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap_or_else(|e| panic!("{e}"));
+    let o = lidarmill(&[
+        "georef",
+        "--sensor",
+        p(&input.join("sensor.json")),
+        "--trajectory",
+        p(&input.join("trajectory.sbet")),
+        "--out",
+        p(&dir.join("out")),
+        p(&cut),
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("cut.laz") && e.lines().count() == 1, "{e}");
+    assert!(!dir.join("out/cut.las").exists(), "nothing half-written is left");
+}
