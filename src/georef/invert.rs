@@ -87,7 +87,13 @@ impl Georeferencer<'_> {
         if !length_m.is_finite() || length_m == 0.0 {
             return Err(Lookup::Outside);
         }
-        let along_angle_rad = (v_s.x / length_m).clamp(-1.0, 1.0).asin();
+        let sin_psi = (v_s.x / length_m).clamp(-1.0, 1.0);
+        // line scanners: psi is 0 to rounding; asin's series to x^3 is exact to 1e-16 there
+        let along_angle_rad = if sin_psi.abs() < 1e-3 {
+            sin_psi + sin_psi * sin_psi * sin_psi / 6.0
+        } else {
+            sin_psi.asin()
+        };
         let theta = v_s.y.atan2(v_s.z);
         let scan_angle_rad = (theta - c.scan_angle_offset_rad) / c.scan_angle_scale;
         Ok(Pulse {
@@ -127,6 +133,105 @@ impl Georeferencer<'_> {
                 }
                 Ok(())
             })
+    }
+}
+
+impl Georeferencer<'_> {
+    /// Whether points made with this georeferencer's calibration can be georeferenced with
+    /// `target`'s in one pass ([`Georeferencer::regeoreference_parallel`]): the same time
+    /// offset (so the same pose) and the same scan-angle terms (so the same beam direction in
+    /// the scanner frame).
+    pub fn fuses_with(&self, target: &Georeferencer<'_>) -> bool {
+        let (a, b) = (&self.calibration, &target.calibration);
+        a.time_offset_s == b.time_offset_s
+            && a.scan_angle_scale == b.scan_angle_scale
+            && a.scan_angle_offset_rad == b.scan_angle_offset_rad
+    }
+
+    /// Delivered points made with this georeferencer's calibration, georeferenced again with
+    /// `target`'s (same trajectory; [`Georeferencer::fuses_with`] must hold), into `out` (one
+    /// point each, in order, projected into `target`'s CRS, with the new scan angle).
+    ///
+    /// One pass per point: the pose is interpolated once, the measurement recovered as the
+    /// unit beam `u_s = v_s / |v_s|` and the range `|v_s| - rho0` (no angle is formed, since the
+    /// scan-angle terms are the same), and the forward equation applied with `target`'s
+    /// boresight, lever arm and range offset: the same numbers as [`Self::invert_chunk_parallel`]
+    /// followed by [`Georeferencer::run_chunk_parallel`], at a third of the cost.
+    pub fn regeoreference_parallel(
+        &self,
+        target: &Georeferencer<'_>,
+        points: &[DeliveredPoint],
+        out: &mut Vec<super::GeorefPoint>,
+    ) -> Result<(), InvertFailure> {
+        out.clear();
+        out.resize(points.len(), super::GeorefPoint::default());
+        out.par_chunks_mut(TASK_POINTS)
+            .zip(points.par_chunks(TASK_POINTS))
+            .enumerate()
+            .try_for_each(|(task, (slots, chunk))| {
+                self.regeoreference_range(target, chunk, slots, task * TASK_POINTS)
+            })
+    }
+
+    fn regeoreference_range(
+        &self,
+        target: &Georeferencer<'_>,
+        points: &[DeliveredPoint],
+        out: &mut [super::GeorefPoint],
+        first_index: usize,
+    ) -> Result<(), InvertFailure> {
+        let (src, dst) = (&self.calibration, &target.calibration);
+        let body_to_scanner_src = self.scanner_to_body.transpose();
+        let range_change_m = dst.range_offset_m - src.range_offset_m;
+        let traj = self.trajectory;
+        let mut cursor = traj.cursor();
+        let mut block = [(0.0f64, 0.0f64, 0.0f64); super::PROJECT_BLOCK];
+        let mut start = 0usize;
+        let mut skips = super::SkipCounts::default();
+        let fail = |k: usize, p: &DeliveredPoint, in_gap: bool| InvertFailure {
+            index: first_index + k,
+            time_s: p.time_s,
+            in_gap,
+        };
+        for (k, p) in points.iter().enumerate() {
+            let (index, fraction) = match cursor.lookup(p.time_s) {
+                Lookup::Inside { index, fraction } => (index, fraction),
+                other => return Err(fail(k, p, other == Lookup::InGap)),
+            };
+            let step = traj.interval_step(index, fraction);
+            let position = traj.position_at(index, fraction);
+            let record_to_ecef = traj.record_body_to_ecef(index);
+            let in_record = record_to_ecef.transpose() * (p.ecef_m - position);
+            let v_s =
+                body_to_scanner_src * (step.apply_transpose(in_record) - src.lever_arm_body_m);
+            let length_m = v_s.norm();
+            if !length_m.is_finite() || length_m == 0.0 {
+                return Err(fail(k, p, false));
+            }
+            let beam_body = target.scanner_to_body * (v_s * (1.0 / length_m));
+            let in_body = dst.lever_arm_body_m + beam_body * (length_m + range_change_m);
+            let x = position + *record_to_ecef * step.apply(in_body);
+            let down_body = step.apply_transpose(traj.down_body(index));
+            out[k] = super::GeorefPoint {
+                time_s: p.time_s,
+                intensity: p.intensity,
+                return_number: p.return_number,
+                number_of_returns: p.number_of_returns,
+                scan_angle_deg: super::atan2_approx(beam_body.y, beam_body.dot(down_body))
+                    .to_degrees() as f32,
+                ..Default::default()
+            };
+            block[k - start] = (x.x, x.y, x.z);
+            if k - start + 1 == super::PROJECT_BLOCK || k + 1 == points.len() {
+                let n = k - start + 1;
+                if target.project_block(&mut block[..n], &mut out[start..=k], &mut skips) != n {
+                    // a point the CRS cannot take: name the first of the block
+                    return Err(fail(start, &points[start], false));
+                }
+                start = k + 1;
+            }
+        }
+        Ok(())
     }
 }
 
@@ -259,6 +364,40 @@ mod tests {
                 "{}",
                 (want.0 - got.0).norm()
             );
+        }
+    }
+
+    #[test]
+    fn the_one_pass_regeoreferencing_gives_the_points_of_inverting_then_georeferencing() {
+        let traj = trajectory();
+        let crs = Crs::from_epsg(EpsgCode(32650)).unwrap_or_else(|e| panic!("{e}"));
+        let truth = Georeferencer::new(&traj, calibration(-2.4, 2.205, 3.2), &crs);
+        let mut wrong = calibration(0.0, 0.0, 0.0);
+        wrong.lever_arm_body_m = Vec3::new(0.3, 0.1, -0.2);
+        wrong.range_offset_m = -0.07;
+        let operator = Georeferencer::new(&traj, wrong, &crs);
+        assert!(operator.fuses_with(&truth));
+        let pulses = pulses();
+        let vendor = delivered(&operator, &pulses);
+        let mut fused = Vec::new();
+        operator
+            .regeoreference_parallel(&truth, &vendor, &mut fused)
+            .unwrap_or_else(|f| panic!("{f:?}"));
+        let mut inverted = Vec::new();
+        operator
+            .invert_chunk_parallel(&vendor, &mut inverted)
+            .unwrap_or_else(|f| panic!("{f:?}"));
+        let mut two_pass = Vec::new();
+        truth.run_chunk_parallel(&inverted, None, &mut two_pass);
+        assert_eq!(fused.len(), two_pass.len());
+        for (a, b) in fused.iter().zip(&two_pass) {
+            let d = ((a.easting_m - b.easting_m).powi(2)
+                + (a.northing_m - b.northing_m).powi(2)
+                + (a.h_m - b.h_m).powi(2))
+            .sqrt();
+            // the two-pass path carries the scan angle in f32 (1e-7 rad at 3.5 km: 0.3 mm)
+            assert!(d < 5e-4, "{d} m");
+            assert!((a.scan_angle_deg - b.scan_angle_deg).abs() < 1e-3);
         }
     }
 

@@ -25,6 +25,7 @@ use crate::formats::sensor::SensorConfig;
 use crate::formats::trajectory_file::TrajectoryReader;
 use crate::formats::trajtext::TrajTextOptions;
 use crate::geodesy::crs::{Crs, CrsSpec};
+use crate::georef::invert::DeliveredPoint;
 use crate::georef::{Calibration, GeorefPoint, Georeferencer, SkipCounts};
 use crate::trajectory::{Gap, MAX_GAP_S, Trajectory, TrajectorySample};
 use las::PointData;
@@ -921,6 +922,10 @@ fn georef_las_line(
     let writer = LasLineWriter::create(out_path, input.header(), req.format == OutputFormat::Laz)?;
     drop(input);
     let georeferencer = Georeferencer::new(trajectory, calibration, crs);
+    // the calibration the points were made with; one pass per point when only the boresight,
+    // lever arm and range offset change
+    let inverter = Georeferencer::new(trajectory, source, crs);
+    let fused = inverter.fuses_with(&georeferencer);
     let chunk_pulses = req.chunk_pulses.max(1);
     // the GPS time is the corrected time: it moves with the time offset
     let time_change_s = calibration.time_offset_s - source.time_offset_s;
@@ -932,10 +937,10 @@ fn georef_las_line(
     let (unit_h, unit_v) = (line.crs.horizontal_unit_m, line.crs.vertical_unit_m);
     let writer_file = out_path.display().to_string();
 
-    type Chunk = (PointData, Vec<Pulse>);
+    type Chunk = (PointData, Batch);
     let (chunk_tx, chunk_rx) = sync_channel::<Result<Chunk, PipelineError>>(1);
     let (point_tx, point_rx) = sync_channel::<Option<(PointData, Vec<GeorefPoint>)>>(1);
-    let (raw_back_tx, raw_back_rx) = sync_channel::<(PointData, Vec<Pulse>)>(2);
+    let (raw_back_tx, raw_back_rx) = sync_channel::<(PointData, Batch)>(2);
     let (point_back_tx, point_back_rx) = sync_channel::<Vec<GeorefPoint>>(2);
     let mut pulses_read = 0u64;
     let mut time_span: Option<[f64; 2]> = None;
@@ -949,18 +954,29 @@ fn georef_las_line(
                 }
             };
             loop {
-                let (mut raw, mut pulses) = match raw_back_rx.try_recv() {
+                let (mut raw, mut batch) = match raw_back_rx.try_recv() {
                     Ok(b) => b,
                     Err(_) => match stream.las() {
-                        Some(l) => (l.reader.new_chunk(), Vec::with_capacity(chunk_pulses)),
+                        Some(l) => (
+                            l.reader.new_chunk(),
+                            if fused {
+                                Batch::Points(Vec::with_capacity(chunk_pulses))
+                            } else {
+                                Batch::Pulses(Vec::with_capacity(chunk_pulses))
+                            },
+                        ),
                         None => break,
                     },
                 };
                 let Some(l) = stream.las() else { break };
-                match l.read_chunk(&mut raw, &mut pulses, chunk_pulses) {
+                let read = match &mut batch {
+                    Batch::Points(points) => l.read_points(&mut raw, points, chunk_pulses),
+                    Batch::Pulses(pulses) => l.read_chunk(&mut raw, pulses, chunk_pulses),
+                };
+                match read {
                     Ok(0) => break,
                     Ok(_) => {
-                        if chunk_tx.send(Ok((raw, pulses))).is_err() {
+                        if chunk_tx.send(Ok((raw, batch))).is_err() {
                             break;
                         }
                     }
@@ -1034,45 +1050,68 @@ fn georef_las_line(
         let mut previous: Option<Pulse> = None;
         let mut failure: Option<PipelineError> = None;
         for msg in chunk_rx {
-            let (raw, pulses) = match msg {
+            let (raw, batch) = match msg {
                 Ok(c) => c,
                 Err(e) => {
                     failure = Some(e);
                     break;
                 }
             };
-            pulses_read += pulses.len() as u64;
-            for p in &pulses {
-                let t = p.time_s - scan.shift_s;
+            let n = batch.len();
+            let first_index = pulses_read;
+            pulses_read += n as u64;
+            // the span of the line's own GPS times (the corrected time)
+            let (t0, t1) = batch.time_span_s(source.time_offset_s);
+            if n > 0 {
+                let (a, b) = (t0 - scan.shift_s, t1 - scan.shift_s);
                 time_span = Some(match time_span {
-                    None => [t, t],
-                    Some([a, b]) => [a.min(t), b.max(t)],
+                    None => [a, b],
+                    Some([x, y]) => [x.min(a), y.max(b)],
                 });
             }
             let mut points = point_back_rx
                 .try_recv()
-                .unwrap_or_else(|_| Vec::with_capacity(pulses.len()));
+                .unwrap_or_else(|_| Vec::with_capacity(n));
             points.clear();
-            let skipped = georeferencer.run_chunk_parallel(&pulses, previous.as_ref(), &mut points);
-            previous = pulses.last().copied();
-            if skipped.total() > 0 || points.len() != pulses.len() {
-                failure = Some(PipelineError::Input {
-                    file: scan.name(),
-                    message: format!(
-                        "{} of its points could not be georeferenced again ({:?}); no file written",
-                        skipped.total(),
-                        skipped
-                    ),
-                });
-                break;
+            match &batch {
+                Batch::Points(delivered) => {
+                    if let Err(f) =
+                        inverter.regeoreference_parallel(&georeferencer, delivered, &mut points)
+                    {
+                        failure = Some(super::scans::invert_failure(
+                            scan,
+                            trajectory,
+                            traj_file,
+                            first_index,
+                            f,
+                        ));
+                        break;
+                    }
+                }
+                Batch::Pulses(pulses) => {
+                    let skipped =
+                        georeferencer.run_chunk_parallel(pulses, previous.as_ref(), &mut points);
+                    previous = pulses.last().copied();
+                    if skipped.total() > 0 || points.len() != pulses.len() {
+                        failure = Some(PipelineError::Input {
+                            file: scan.name(),
+                            message: format!(
+                                "{} of its points could not be georeferenced again ({:?}); no file written",
+                                skipped.total(),
+                                skipped
+                            ),
+                        });
+                        break;
+                    }
+                }
             }
-            let flow = advance(pulses.len() as u64);
+            let flow = advance(n as u64);
             if flow.is_break() {
                 failure = Some(PipelineError::Cancelled);
                 break;
             }
             let raw_for_writer = raw;
-            let _ = raw_back_tx.try_send((new_like(&raw_for_writer), pulses));
+            let _ = raw_back_tx.try_send((new_like(&raw_for_writer), batch));
             if point_tx.send(Some((raw_for_writer, points))).is_err() {
                 break;
             }
@@ -1111,6 +1150,35 @@ fn georef_las_line(
         time_system: scan.time_system.clone(),
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// What the reader of a delivered line hands on: the points themselves (re-georeferenced in one
+/// pass), or the pulses recovered from them (when the time offset or the scan-angle terms
+/// change).
+enum Batch {
+    Points(Vec<DeliveredPoint>),
+    Pulses(Vec<Pulse>),
+}
+
+impl Batch {
+    fn len(&self) -> usize {
+        match self {
+            Batch::Points(p) => p.len(),
+            Batch::Pulses(p) => p.len(),
+        }
+    }
+
+    /// Earliest and latest corrected time (s of week); `(0, 0)` when empty.
+    fn time_span_s(&self, time_offset_s: f64) -> (f64, f64) {
+        let fold = |times: &mut dyn Iterator<Item = f64>| {
+            let first = times.next().unwrap_or(0.0);
+            times.fold((first, first), |(a, b), t| (a.min(t), b.max(t)))
+        };
+        match self {
+            Batch::Points(p) => fold(&mut p.iter().map(|q| q.time_s)),
+            Batch::Pulses(p) => fold(&mut p.iter().map(|q| q.time_s + time_offset_s)),
+        }
+    }
 }
 
 /// An empty chunk of the same record format.

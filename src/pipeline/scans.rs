@@ -28,7 +28,7 @@ use crate::formats::las_lines::{
 use crate::formats::lmr::{Pulse, PulseReader, TimeSystem};
 use crate::geodesy::crs::{Crs, EpsgCode};
 use crate::geodesy::geoid::Geoid;
-use crate::georef::invert::DeliveredPoint;
+use crate::georef::invert::{DeliveredPoint, InvertFailure};
 use crate::georef::{Calibration, Georeferencer};
 use crate::linalg::Vec3;
 use crate::trajectory::Trajectory;
@@ -411,7 +411,6 @@ pub struct LasPulses<'a> {
     trajectory: &'a Trajectory,
     inverter: Georeferencer<'a>,
     trajectory_file: String,
-    delivered: Vec<DeliveredPoint>,
 }
 
 impl<'a> LasPulses<'a> {
@@ -432,7 +431,6 @@ impl<'a> LasPulses<'a> {
             trajectory,
             inverter: Georeferencer::new(trajectory, source, &line.crs.crs),
             trajectory_file: trajectory_file.to_string(),
-            delivered: Vec::new(),
         })
     }
 
@@ -442,6 +440,53 @@ impl<'a> LasPulses<'a> {
 
     pub fn layout(&self) -> RecordLayout {
         self.reader.layout()
+    }
+
+    /// Reads up to `max` records into `raw` and the points they hold into `points` (one each,
+    /// in order; ECEF, times in seconds of week), for [`Georeferencer::regeoreference_parallel`].
+    pub fn read_points(
+        &mut self,
+        raw: &mut PointData,
+        points: &mut Vec<DeliveredPoint>,
+        max: usize,
+    ) -> Result<usize, PipelineError> {
+        let first_index = self.reader.points_read();
+        let n = self.reader.read_chunk(raw, max)?;
+        points.clear();
+        if n == 0 {
+            return Ok(0);
+        }
+        decode_records(
+            raw,
+            self.reader.layout(),
+            self.line,
+            self.scan.shift_s,
+            points,
+        )
+        .map_err(|f| self.failure(first_index, f))?;
+        Ok(n)
+    }
+
+    /// The inverter: this line's trajectory and source calibration.
+    pub fn inverter(&self) -> &Georeferencer<'a> {
+        &self.inverter
+    }
+
+    /// A point that failed, as an error naming the file, the point and its time in both bases.
+    fn failure(&self, first_index: u64, failure: PointFailure) -> PipelineError {
+        match failure {
+            PointFailure::Decode(k, message) => PipelineError::Input {
+                file: self.scan.name(),
+                message: format!("point {}: {message}", first_index + k as u64),
+            },
+            PointFailure::Invert(f) => invert_failure(
+                self.scan,
+                self.trajectory,
+                &self.trajectory_file,
+                first_index,
+                f,
+            ),
+        }
     }
 
     /// Reads up to `max` records into `raw` and their pulses into `pulses` (one each, in order).
@@ -457,116 +502,188 @@ impl<'a> LasPulses<'a> {
         if n == 0 {
             return Ok(0);
         }
-        decode_points(
+        invert_records(
             raw,
             self.reader.layout(),
             self.line,
             self.scan.shift_s,
-            &mut self.delivered,
+            self.trajectory,
+            &self.inverter,
+            pulses,
         )
-        .map_err(|(k, message)| PipelineError::Input {
-            file: self.scan.name(),
-            message: format!("point {}: {message}", first_index + k as u64),
-        })?;
-        self.inverter
-            .invert_chunk_parallel(&self.delivered, pulses)
-            .map_err(|f| {
-                let own = f.time_s - self.scan.shift_s;
-                PipelineError::Input {
-                    file: self.scan.name(),
-                    message: format!(
-                        "point {}: {} is {} the trajectory ({} covers {:.3} to {:.3} s of the GPS week); is the time base or the week (--gps-week) right, and is it this flight's trajectory?",
-                        first_index + f.index as u64,
-                        self.scan.describe_time(own),
-                        if f.in_gap { "inside a gap of" } else { "outside" },
-                        self.trajectory_file,
-                        self.trajectory.start_s(),
-                        self.trajectory.end_s(),
-                    ),
-                }
-            })?;
+        .map_err(|f| self.failure(first_index, f))?;
         Ok(n)
     }
 }
 
-/// Points per parallel decoding task.
-const DECODE_TASK: usize = 16 * 1024;
+/// A point of `scan` that has no trajectory (the `f.index`-th after point `first_index`), as an
+/// error naming the file, the point, its time in both bases and what the trajectory covers.
+pub fn invert_failure(
+    scan: &ScanFile,
+    trajectory: &Trajectory,
+    trajectory_file: &str,
+    first_index: u64,
+    f: InvertFailure,
+) -> PipelineError {
+    let own = f.time_s - scan.shift_s;
+    PipelineError::Input {
+        file: scan.name(),
+        message: format!(
+            "point {}: {} is {} the trajectory ({trajectory_file} covers {:.3} to {:.3} s of the GPS week); is the time base or the week (--gps-week) right, and is it this flight's trajectory?",
+            first_index + f.index as u64,
+            scan.describe_time(own),
+            if f.in_gap {
+                "inside a gap of"
+            } else {
+                "outside"
+            },
+            trajectory.start_s(),
+            trajectory.end_s(),
+        ),
+    }
+}
 
-/// Decodes records into delivered points: coordinates to metres, orthometric heights to
-/// ellipsoidal, unprojected to ECEF; times shifted to seconds of week.
-fn decode_points(
+/// Points per parallel task of [`invert_records`].
+const DECODE_TASK: usize = 8 * 1024;
+
+/// Why a record gave no pulse.
+enum PointFailure {
+    /// The record's index in the chunk and what is wrong with it.
+    Decode(usize, String),
+    Invert(InvertFailure),
+}
+
+/// Decodes records (coordinates to metres, orthometric heights to ellipsoidal, unprojected to
+/// ECEF, times shifted to seconds of week) and inverts them into pulses, in one parallel pass:
+/// each task decodes its block into a buffer of its own and inverts it at once, so the points
+/// never cross memory twice.
+fn invert_records(
+    raw: &PointData,
+    layout: RecordLayout,
+    line: &LasLine,
+    shift_s: f64,
+    trajectory: &Trajectory,
+    inverter: &Georeferencer<'_>,
+    out: &mut Vec<Pulse>,
+) -> Result<(), PointFailure> {
+    let records = raw.raw_bytes();
+    let n = records.len() / layout.record_len;
+    out.clear();
+    out.resize(n, Pulse::default());
+    out.par_chunks_mut(DECODE_TASK)
+        .enumerate()
+        .try_for_each(|(task, slots)| {
+            let first = task * DECODE_TASK;
+            let block =
+                &records[first * layout.record_len..(first + slots.len()) * layout.record_len];
+            let mut points = vec![DeliveredPoint::default(); slots.len()];
+            decode_block(block, layout, line, shift_s, first, &mut points)?;
+            let mut cursor = trajectory.cursor();
+            for (k, (slot, point)) in slots.iter_mut().zip(&points).enumerate() {
+                *slot = inverter.invert_point(&mut cursor, point).map_err(|why| {
+                    PointFailure::Invert(InvertFailure {
+                        index: first + k,
+                        time_s: point.time_s,
+                        in_gap: why == crate::trajectory::Lookup::InGap,
+                    })
+                })?;
+            }
+            Ok(())
+        })
+}
+
+/// Decodes records into delivered points, in parallel ([`decode_block`]).
+fn decode_records(
     raw: &PointData,
     layout: RecordLayout,
     line: &LasLine,
     shift_s: f64,
     out: &mut Vec<DeliveredPoint>,
-) -> Result<(), (usize, String)> {
+) -> Result<(), PointFailure> {
     let records = raw.raw_bytes();
     let n = records.len() / layout.record_len;
     out.clear();
     out.resize(n, DeliveredPoint::default());
-    let h = &line.header;
-    let unit_h = line.crs.horizontal_unit_m;
-    let unit_v = line.crs.vertical_unit_m;
-    let crs = &line.crs.crs;
     out.par_chunks_mut(DECODE_TASK)
         .enumerate()
         .try_for_each(|(task, slots)| {
             let first = task * DECODE_TASK;
-            let mut enh = Vec::with_capacity(slots.len());
-            for (k, slot) in slots.iter_mut().enumerate() {
-                let rec =
-                    &records[(first + k) * layout.record_len..(first + k + 1) * layout.record_len];
-                let [x, y, z] = layout.xyz_raw(rec);
-                let e_m = (f64::from(x) * h.scale[0] + h.offset[0]) * unit_h;
-                let n_m = (f64::from(y) * h.scale[1] + h.offset[1]) * unit_h;
-                let h_m = (f64::from(z) * h.scale[2] + h.offset[2]) * unit_v;
-                enh.push((e_m, n_m, h_m));
-                let t = layout.gps_time_s(rec);
-                if !t.is_finite() {
-                    return Err((first + k, format!("GPS time {t} is not a finite number")));
-                }
-                let (return_number, number_of_returns) = layout.returns(rec);
-                *slot = DeliveredPoint {
-                    ecef_m: Vec3::ZERO,
-                    time_s: t + shift_s,
-                    intensity: layout.intensity(rec),
-                    return_number,
-                    number_of_returns,
-                };
-            }
-            if let Some(geoid) = &line.geoid {
-                for (k, p) in enh.iter_mut().enumerate() {
-                    let (lat_rad, lon_rad) = crs
-                        .unproject(p.0, p.1)
-                        .map_err(|e| (first + k, e.to_string()))?;
-                    let undulation_m = geoid
-                        .undulation_m(lat_rad, lon_rad)
-                        .map_err(|e| (first + k, e.to_string()))?;
-                    p.2 += undulation_m;
-                }
-            }
-            let failed = crs.unproject_to_ecef_in_place(&mut enh);
-            for (k, (slot, p)) in slots.iter_mut().zip(&enh).enumerate() {
-                if failed > 0 && !p.0.is_finite() {
-                    let [x, y, _] = layout.xyz_raw(
-                        &records
-                            [(first + k) * layout.record_len..(first + k + 1) * layout.record_len],
-                    );
-                    return Err((
-                        first + k,
-                        format!(
-                            "X {} Y {} cannot be unprojected from {}",
-                            f64::from(x) * h.scale[0] + h.offset[0],
-                            f64::from(y) * h.scale[1] + h.offset[1],
-                            crs.label()
-                        ),
-                    ));
-                }
-                slot.ecef_m = Vec3::new(p.0, p.1, p.2);
-            }
-            Ok(())
+            let block =
+                &records[first * layout.record_len..(first + slots.len()) * layout.record_len];
+            decode_block(block, layout, line, shift_s, first, slots)
         })
+}
+
+/// One block of records (the first is record `first` of the chunk) into delivered points:
+/// X, Y, Z scaled, offset and converted to metres, heights made ellipsoidal with the geoid
+/// where the file's are orthometric, unprojected to ECEF; GPS times shifted to seconds of week.
+fn decode_block(
+    block: &[u8],
+    layout: RecordLayout,
+    line: &LasLine,
+    shift_s: f64,
+    first: usize,
+    out: &mut [DeliveredPoint],
+) -> Result<(), PointFailure> {
+    let h = &line.header;
+    let (unit_h, unit_v) = (line.crs.horizontal_unit_m, line.crs.vertical_unit_m);
+    let crs = &line.crs.crs;
+    let mut enh = Vec::with_capacity(out.len());
+    for rec in block.chunks_exact(layout.record_len) {
+        let [x, y, z] = layout.xyz_raw(rec);
+        enh.push((
+            (f64::from(x) * h.scale[0] + h.offset[0]) * unit_h,
+            (f64::from(y) * h.scale[1] + h.offset[1]) * unit_h,
+            (f64::from(z) * h.scale[2] + h.offset[2]) * unit_v,
+        ));
+    }
+    if let Some(geoid) = &line.geoid {
+        for (k, p) in enh.iter_mut().enumerate() {
+            let (lat_rad, lon_rad) = crs
+                .unproject(p.0, p.1)
+                .map_err(|e| PointFailure::Decode(first + k, e.to_string()))?;
+            let undulation_m = geoid
+                .undulation_m(lat_rad, lon_rad)
+                .map_err(|e| PointFailure::Decode(first + k, e.to_string()))?;
+            p.2 += undulation_m;
+        }
+    }
+    crs.unproject_to_ecef_in_place(&mut enh);
+    for (k, ((slot, rec), p)) in out
+        .iter_mut()
+        .zip(block.chunks_exact(layout.record_len))
+        .zip(&enh)
+        .enumerate()
+    {
+        if !p.0.is_finite() {
+            let [x, y, _] = layout.xyz_raw(rec);
+            return Err(PointFailure::Decode(
+                first + k,
+                format!(
+                    "X {} Y {} cannot be unprojected from {}",
+                    f64::from(x) * h.scale[0] + h.offset[0],
+                    f64::from(y) * h.scale[1] + h.offset[1],
+                    crs.label()
+                ),
+            ));
+        }
+        let t = layout.gps_time_s(rec);
+        if !t.is_finite() {
+            return Err(PointFailure::Decode(
+                first + k,
+                format!("GPS time {t} is not a finite number"),
+            ));
+        }
+        let (return_number, number_of_returns) = layout.returns(rec);
+        *slot = DeliveredPoint {
+            ecef_m: Vec3::new(p.0, p.1, p.2),
+            time_s: t + shift_s,
+            intensity: layout.intensity(rec),
+            return_number,
+            number_of_returns,
+        };
+    }
+    Ok(())
 }
 
 /// Whether every scan is a CSD file (which carries its own trajectory).

@@ -510,7 +510,10 @@ fn an_orthometric_las_needs_a_geoid_and_comes_back_unchanged_through_one() {
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(before.len(), after.len());
     for (a, b) in before.z_raw().zip(after.z_raw()) {
-        assert!((a - b).abs() <= 1, "orthometric heights back within one unit: {a} {b}");
+        assert!(
+            (a - b).abs() <= 1,
+            "orthometric heights back within one unit: {a} {b}"
+        );
     }
 }
 
@@ -536,5 +539,8 @@ fn a_truncated_laz_is_refused_naming_the_file() {
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains("cut.laz") && e.lines().count() == 1, "{e}");
-    assert!(!dir.join("out/cut.las").exists(), "nothing half-written is left");
+    assert!(
+        !dir.join("out/cut.las").exists(),
+        "nothing half-written is left"
+    );
 }

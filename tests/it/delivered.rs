@@ -364,3 +364,48 @@ fn vendor_lines_of_both_flavours_round_trip_with_every_attribute_and_record_kept
         }
     }
 }
+
+#[test]
+fn the_pulses_behind_a_delivered_line_are_the_ones_the_scanner_measured() {
+    use lidarmill::formats::lmr::read_lmr;
+    use lidarmill::pipeline::scans::{PulsesRequest, run_pulses};
+    let flight = deliver("pulses", "tiny", 5, OutputFormat::Laz);
+    let req = PulsesRequest {
+        sensor: flight.sensor.clone(),
+        trajectory_path: flight.dir.join("trajectory.sbet"),
+        inputs: ScanOptions::default(),
+        csv: false,
+        out_dir: flight.dir.join("pulses"),
+        scans: flight.lines("laz"),
+    };
+    let written = run_pulses(&req).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(written.len(), flight.strips);
+    for (i, w) in written.iter().enumerate() {
+        let (_, measured) = read_lmr(&flight.dir.join(format!("strip_{}.lmr", i + 1)))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (header, recovered) = read_lmr(Path::new(&w.output)).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(header.strip, format!("{}", i + 1));
+        let measured: Vec<_> = measured.into_iter().filter(|p| p.has_return()).collect();
+        assert_eq!(measured.len(), recovered.len());
+        let mut worst = [0.0f64; 3];
+        for (a, b) in measured.iter().zip(&recovered) {
+            worst[0] = worst[0].max((a.time_s - b.time_s).abs());
+            worst[1] = worst[1].max((a.range_m - b.range_m).abs());
+            // the angle the LAS millimetre allows at this range (plus the f32 of the pulse)
+            let allowed_rad = 1e-3 / a.range_m + 1e-7;
+            let d = f64::from(a.scan_angle_rad - b.scan_angle_rad).abs();
+            assert!(d < allowed_rad, "{d} rad at {} m", a.range_m);
+            worst[2] = worst[2].max(d);
+            assert_eq!(
+                (a.intensity, a.return_number, a.number_of_returns),
+                (b.intensity, b.return_number, b.number_of_returns)
+            );
+        }
+        eprintln!("strip {}: worst time, range, scan angle {worst:?}", i + 1);
+        // the LAS millimetre: under 1 mm of range, 1e-5 rad of angle at the tiny flight's ranges
+        assert!(
+            worst[0] < 1e-6 && worst[1] < 1e-3 && worst[2] < 1e-5,
+            "{worst:?}"
+        );
+    }
+}
