@@ -1,13 +1,15 @@
-//! The georeferencing kernel: pulses to projected coordinates, no I/O.
+//! The georeferencing kernel: pulses to projected coordinates, no I/O; and the inverse,
+//! projected coordinates back to ECEF, for re-georeferencing delivered points.
 //!
 //! `cargo bench --bench georef`; figures in BENCHMARKS.md.
 
-use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{BatchSize, BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use lidarmill::formats::lmr::Pulse;
 use lidarmill::geodesy::crs::Crs;
 use lidarmill::georef::{Calibration, Georeferencer};
 use lidarmill::linalg::Vec3;
 use lidarmill::trajectory::{Trajectory, TrajectorySample};
+use rayon::prelude::*;
 use std::hint::black_box;
 
 const PULSES: usize = 1 << 20;
@@ -93,5 +95,59 @@ fn bench_kernel(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_kernel);
+const POINTS: usize = 1 << 20;
+
+/// Points of a delivered LAS file in UTM 50N: a swath 1.2 km wide scanned line by line
+/// northwards, heights 20 to 420 m.
+fn las_points() -> Vec<(f64, f64, f64)> {
+    (0..POINTS)
+        .map(|k| {
+            let across_m = (k % 1000) as f64 * 1.2;
+            let along_m = (k / 1000) as f64 * 0.7;
+            let h_m = 20.0 + (k % 4001) as f64 * 0.1;
+            (230_000.0 + across_m, 3_375_000.0 + along_m, h_m)
+        })
+        .collect()
+}
+
+/// Easting, northing and ellipsoidal height back to ECEF (`Crs::unproject_to_ecef_in_place`,
+/// the block inverse), and the one-point inverse for comparison.
+fn bench_unproject(c: &mut Criterion) {
+    let crs = Crs::utm_for(30.5, 114.3).unwrap_or_else(|e| panic!("{e}"));
+    let points = las_points();
+    let mut group = c.benchmark_group("unproject_to_ecef");
+    group.throughput(Throughput::Elements(POINTS as u64));
+    group.sample_size(20);
+    group.bench_function(BenchmarkId::new("block_one_core", POINTS), |b| {
+        b.iter_batched_ref(
+            || points.clone(),
+            |p| black_box(crs.unproject_to_ecef_in_place(p)),
+            BatchSize::LargeInput,
+        )
+    });
+    group.bench_function(BenchmarkId::new("block_all_cores", POINTS), |b| {
+        b.iter_batched_ref(
+            || points.clone(),
+            |p| {
+                p.par_chunks_mut(1 << 14)
+                    .map(|chunk| crs.unproject_to_ecef_in_place(chunk))
+                    .sum::<u64>()
+            },
+            BatchSize::LargeInput,
+        )
+    });
+    if let Some(tm) = crs.transverse_mercator() {
+        group.bench_function(BenchmarkId::new("one_point_at_a_time", POINTS), |b| {
+            b.iter(|| {
+                points
+                    .iter()
+                    .map(|&(e, n, h)| tm.to_ecef(black_box(e), n, h).map_or(0.0, |p| p.x))
+                    .sum::<f64>()
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_kernel, bench_unproject);
 criterion_main!(benches);

@@ -391,6 +391,59 @@ impl Crs {
         })?;
         Ok((p.1, p.0))
     }
+
+    /// `(easting_m, northing_m, h_m)` in this CRS, `h_m` ellipsoidal on its ellipsoid
+    /// ([`Crs::ellipsoid`]), to ECEF `(x_m, y_m, z_m)` in place. Transverse Mercator CRSs with
+    /// `lat_0 = 0` take the fast inverse ([`TransverseMercator::unproject_block`], then
+    /// [`TransverseMercator::to_ecef`] for the points it leaves); the others, and points near
+    /// the poles, go through [`Crs::unproject`] and [`Ellipsoid::to_ecef`]. A point that cannot
+    /// be unprojected (not finite, outside the projection's domain) becomes NaN; returns how
+    /// many did.
+    pub fn unproject_to_ecef_in_place(&self, points: &mut [(f64, f64, f64)]) -> u64 {
+        let general = |(e_m, n_m, h_m): (f64, f64, f64)| -> Option<(f64, f64, f64)> {
+            let (lat_rad, lon_rad) = self.unproject(e_m, n_m).ok()?;
+            let p = self.ellipsoid.to_ecef(super::Geodetic {
+                lat_rad,
+                lon_rad,
+                h_m,
+            });
+            let v = p.0;
+            (v.x.is_finite() && v.y.is_finite() && v.z.is_finite()).then_some((v.x, v.y, v.z))
+        };
+        let mut failed = 0;
+        let mut take = |p: &mut (f64, f64, f64), v: Option<(f64, f64, f64)>| match v {
+            Some(v) => *p = v,
+            None => {
+                *p = (f64::NAN, f64::NAN, f64::NAN);
+                failed += 1;
+            }
+        };
+        match &self.tmerc {
+            Some(tm) => {
+                const BLOCK: usize = 256;
+                let mut ok = [false; BLOCK];
+                for block in points.chunks_mut(BLOCK) {
+                    let n = block.len();
+                    tm.unproject_block(block, &mut ok[..n]);
+                    for (p, _) in block.iter_mut().zip(&ok[..n]).filter(|(_, ok)| !**ok) {
+                        let (e_m, n_m, h_m) = *p;
+                        let v = tm
+                            .to_ecef(e_m, n_m, h_m)
+                            .map(|v| (v.x, v.y, v.z))
+                            .or_else(|| general(*p));
+                        take(p, v);
+                    }
+                }
+            }
+            None => {
+                for p in points.iter_mut() {
+                    let v = general(*p);
+                    take(p, v);
+                }
+            }
+        }
+        failed
+    }
 }
 
 #[cfg(test)]

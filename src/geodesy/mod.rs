@@ -1,4 +1,5 @@
-//! Ellipsoids, geodetic <-> ECEF, local level frames, and map projections ([`crs`]).
+//! Ellipsoids, geodetic <-> ECEF, local level frames, map projections ([`crs`]), and the
+//! geoid's undulation for orthometric heights ([`geoid`]).
 //!
 //! Geodetic coordinates are `(lat_rad, lon_rad, h_m)`: geodetic latitude and longitude in
 //! radians, ellipsoidal height in metres, on an [`Ellipsoid`] (WGS84 unless the output CRS is
@@ -19,6 +20,7 @@
 //! [`NED_TO_ENU`].
 
 pub mod crs;
+pub mod geoid;
 pub mod tmerc;
 
 use crate::linalg::{Mat3, Vec3};
