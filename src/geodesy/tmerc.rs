@@ -1,4 +1,5 @@
-//! A fused ECEF -> transverse Mercator transform for the hot path of georeferencing.
+//! A fused ECEF <-> transverse Mercator transform for the hot paths of georeferencing and of
+//! re-georeferencing delivered point clouds.
 //!
 //! proj4rs projects correctly (it is the reference here, and agrees with PROJ 9.5.1 to 0.01 mm),
 //! but through its general pipeline a point costs about 220 ns, and the ECEF -> geodetic step
@@ -21,6 +22,28 @@
 //! Its agreement with proj4rs (below 4e-6 m over whole zones and heights from -500 m to 20 km) and
 //! with PROJ's reference tables (1 mm) is tested; CRSs that are not transverse Mercator with
 //! `lat_0 = 0` use proj4rs.
+//!
+//! The inverse, `(E, N, h)` -> ECEF ([`TransverseMercator::to_ecef`],
+//! [`TransverseMercator::unproject_block`]), is Karney's (2011) too:
+//!
+//! 1. `xi = (N - FN) / (k0 A)`, `eta = (E - FE) / (k0 A)`, and
+//!    `zeta' = zeta - sum_j beta_j sin(2 j zeta)` (the `beta_j` to n^6 of eq. 36), by
+//!    the same complex Clenshaw summation.
+//! 2. From the Gauss-Schreiber `xi'`, `eta'`: `tan lambda = sinh eta' / cos xi'` and
+//!    `tau' = sin xi' / sqrt(sinh^2 eta' + cos^2 xi')`, as sines and cosines.
+//! 3. The geodetic `tau = tan phi` from the conformal `tau'` by Newton's method on `tau`, with
+//!    Karney's derivative `d tau / d tau' = (1 + (1 - e^2) tau^2) / ((1 - e^2) sqrt(1 + tau^2)
+//!    sqrt(1 + tau'^2))` and `sigma` by its series as in the forward.
+//! 4. Geodetic to ECEF from `tau` directly: `N cos phi = a / sqrt(1 + (1 - e^2) tau^2)`,
+//!    `cos phi = 1 / sqrt(1 + tau^2)`, `X = (N + h) cos phi cos lon`,
+//!    `Y = (N + h) cos phi sin lon`, `Z = (N (1 - e^2) + h) cos phi tau`.
+//!
+//! One point costs four transcendental functions (`sin_cos` and `exp`, twice); a block of
+//! points none but at a reference point now and then, the rest by addition formulas and short
+//! series from it (see [`TransverseMercator::unproject_block`]). The inverse agrees with
+//! proj4rs's inverse followed by geodetic -> ECEF to 5 nanometres over whole zones and heights
+//! from -500 m to 20 km, and a point projected then unprojected comes back to 5 nanometres (the
+//! forward's Bowring latitude adds up to 3.5 micrometres at 20 km height; tested).
 
 use super::Ellipsoid;
 use crate::linalg::Vec3;
@@ -301,9 +324,10 @@ impl TransverseMercator {
     /// use lidarmill::geodesy::tmerc::TransverseMercator;
     /// let tm = TransverseMercator::new(GRS80, 120f64.to_radians(), 1.0, 500_000.0, 0.0);
     /// // on the central meridian at the equator: (a + h, 0, 0) rotated to 120 degrees east
-    /// let p = tm.to_ecef(500_000.0, 0.0, 100.0).unwrap();
+    /// let p = tm.to_ecef(500_000.0, 0.0, 100.0);
     /// let q = GRS80.to_ecef(Geodetic::from_degrees(0.0, 120.0, 100.0)).0;
-    /// assert!((p - q).norm() < 1e-9);
+    /// assert!(p.is_some_and(|p| (p - q).norm() < 1e-9));
+    /// assert!(tm.to_ecef(f64::NAN, 0.0, 0.0).is_none());
     /// ```
     #[inline]
     pub fn to_ecef(&self, easting_m: f64, northing_m: f64, h_m: f64) -> Option<Vec3> {
@@ -322,23 +346,32 @@ impl TransverseMercator {
         let (dxi, deta) = self.inverse_correction(s1, c1, sh1, ch1);
         let (sin_xip, cos_xip) = (xi - dxi).sin_cos();
         let exp_etap = (eta - deta).exp();
-        let sinh_etap = 0.5 * (exp_etap - 1.0 / exp_etap);
-        let (p, valid) = self.conformal_to_ecef(sin_xip, cos_xip, sinh_etap, h_m);
+        let (sinh_etap, cosh_etap) = (
+            0.5 * (exp_etap - 1.0 / exp_etap),
+            0.5 * (exp_etap + 1.0 / exp_etap),
+        );
+        let (p, valid) = self.conformal_to_ecef(sin_xip, cos_xip, sinh_etap, cosh_etap, h_m);
         valid.then_some(p)
     }
 
     /// Turns a block of `(easting_m, northing_m, h_m)` into ECEF `(x_m, y_m, z_m)` in place:
-    /// the arithmetic of [`TransverseMercator::to_ecef`] over fixed-size lanes, in a form the
-    /// compiler vectorises, with no transcendental function but for the first point of every
-    /// 16. That point is the lanes' reference: the others take `sin xi`, `cos xi`, `sinh eta`,
-    /// `cosh eta` by the addition formulas from the reference's and the small-angle series of
-    /// the difference (within 0.01 rad, i.e. 60 km of it), and `xi'`, `eta'` from `xi`, `eta`
-    /// the same way (the correction of the series is below 0.01 within 7000 km of the central
-    /// meridian).
+    /// the arithmetic of [`TransverseMercator::to_ecef`] over lanes of 16 points, in a form the
+    /// compiler vectorises, with no transcendental function but at a reference point. The
+    /// reference is the first point of a run of 16 and serves the runs after it while their
+    /// first point is within 0.005 rad (30 km) of it; it is computed exactly, and the other
+    /// points take from it, within 0.01 rad (60 km):
+    ///
+    /// - `sin xi`, `cos xi`, `sinh eta`, `cosh eta` by the addition formulas and the
+    ///   small-angle series of the difference, and `xi'`, `eta'` from `xi`, `eta` the same way
+    ///   (the series' correction is below 0.01 within 7000 km of the central meridian);
+    /// - Newton's method for `tau` starting from the reference's `tau` plus the difference in
+    ///   `tau'` times its derivative there, within 1e-8 rad of the latitude, so that one step,
+    ///   with its derivative to first order, takes it to full precision (tested at the reach's
+    ///   edge at every latitude).
     ///
     /// `ok` has an entry per point (a shorter `ok` leaves the points past its end alone). A
-    /// point the fast form cannot take (far from its reference, or where `to_ecef` gives `None`)
-    /// is marked `false` and left as it was, for the caller to take elsewhere.
+    /// point the fast form cannot take (beyond the reference's reach, or where `to_ecef` gives
+    /// `None`) is marked `false` and left as it was, for the caller to take elsewhere.
     ///
     /// On x86-64 processors with AVX2 and FMA the same code runs compiled for them, chosen at
     /// run time, as in [`TransverseMercator::project_block`].
@@ -364,13 +397,19 @@ impl TransverseMercator {
 
     #[inline(always)]
     fn unproject_block_portable(&self, enh: &mut [(f64, f64, f64)], ok: &mut [bool]) {
+        let mut reference = None;
         for (chunk, ok_chunk) in enh.chunks_mut(LANES).zip(ok.chunks_mut(LANES)) {
-            self.unproject_lanes(chunk, ok_chunk);
+            self.unproject_lanes(chunk, ok_chunk, &mut reference);
         }
     }
 
     #[inline(always)]
-    fn unproject_lanes(&self, enh: &mut [(f64, f64, f64)], ok: &mut [bool]) {
+    fn unproject_lanes(
+        &self,
+        enh: &mut [(f64, f64, f64)],
+        ok: &mut [bool],
+        reference: &mut Option<InverseReference>,
+    ) {
         let n = enh.len().min(ok.len()).min(LANES);
         let (mut xi, mut eta, mut h) = ([0.0f64; LANES], [0.0f64; LANES], [0.0f64; LANES]);
         for i in 0..n {
@@ -383,10 +422,24 @@ impl TransverseMercator {
             ok[..n].iter_mut().for_each(|o| *o = false);
             return;
         };
-        let r = InverseReference::at(xi[first], eta[first]);
+        // the previous lanes' reference while the lanes' first point is within half the
+        // series' reach of it, else that point
+        let r = match *reference {
+            Some(r)
+                if (xi[first] - r.xi0).abs() < 0.5 * SMALL_RAD
+                    && (eta[first] - r.eta0).abs() < 0.5 * SMALL_RAD =>
+            {
+                r
+            }
+            _ => {
+                let r = self.inverse_reference(xi[first], eta[first]);
+                *reference = Some(r);
+                r
+            }
+        };
         // Stage by stage over all lanes, so that the lanes' long chains of dependent square roots
         // and divisions overlap.
-        let mut taup = [0.0f64; LANES];
+        let (mut taup, mut sec_chi) = ([0.0f64; LANES], [0.0f64; LANES]);
         let (mut sin_lon, mut cos_lon) = ([0.0f64; LANES], [0.0f64; LANES]);
         let mut good = [false; LANES];
         for i in 0..LANES {
@@ -404,28 +457,34 @@ impl TransverseMercator {
             let sin_xip = s1 * ccx - c1 * scx;
             let cos_xip = c1 * ccx + s1 * scx;
             let sinh_etap = sh1 * chce - ch1 * shce;
-            let valid;
-            (taup[i], sin_lon[i], cos_lon[i], valid) =
-                self.conformal_of_gauss_schreiber(sin_xip, cos_xip, sinh_etap);
+            let cosh_etap = ch1 * chce - sh1 * shce;
+            let c = self.conformal_of_gauss_schreiber(sin_xip, cos_xip, sinh_etap, cosh_etap);
+            (taup[i], sec_chi[i], sin_lon[i], cos_lon[i]) =
+                (c.taup, c.sec_chi, c.sin_lon, c.cos_lon);
+            let valid = c.valid;
             good[i] = valid
                 & (dxi.abs() < SMALL_RAD)
                 & (deta.abs() < SMALL_RAD)
                 & (cx.abs() < SMALL_RAD)
                 & (ce.abs() < SMALL_RAD)
+                & ((taup[i] - r.taup0).abs() < r.taup_reach)
                 & h[i].is_finite();
         }
-        let mut tau = [0.0f64; LANES];
+        // tau from the reference's by its derivative, then one Newton step (see
+        // InverseReference)
+        let (mut tau, mut sec) = ([0.0f64; LANES], [0.0f64; LANES]);
         for i in 0..LANES {
-            tau[i] = taup[i] * self.inv_e2m;
-        }
-        for _ in 0..NEWTON_STEPS {
-            for i in 0..LANES {
-                tau[i] = self.newton_step(taup[i], tau[i]);
-            }
+            let guess = r.tau0 + (taup[i] - r.taup0) * r.dtau_dtaup0;
+            let (next, sec_guess, sin_phi_guess) =
+                self.newton_step_near(taup[i], sec_chi[i], guess);
+            tau[i] = next;
+            // sqrt(1 + tau^2) at the new tau to first order in the step: the step is below
+            // 2e-8 (1 + tau^2), so the second-order term is below 2e-16 of it
+            sec[i] = sec_guess + sin_phi_guess * (next - guess);
         }
         let (mut x, mut y, mut z) = ([0.0f64; LANES], [0.0f64; LANES], [0.0f64; LANES]);
         for i in 0..LANES {
-            let p = self.geodetic_to_ecef(tau[i], sin_lon[i], cos_lon[i], h[i]);
+            let p = self.geodetic_to_ecef(tau[i], sec[i], sin_lon[i], cos_lon[i], h[i]);
             (x[i], y[i], z[i]) = (p.x, p.y, p.z);
         }
         for i in 0..n {
@@ -433,6 +492,40 @@ impl TransverseMercator {
                 enh[i] = (x[i], y[i], z[i]);
             }
             ok[i] = good[i];
+        }
+    }
+
+    /// The reference of [`TransverseMercator::unproject_block`]'s lanes at `(xi0, eta0)`, all
+    /// computed exactly.
+    #[inline(never)]
+    fn inverse_reference(&self, xi0: f64, eta0: f64) -> InverseReference {
+        let (sin_xi0, cos_xi0) = xi0.sin_cos();
+        let (sinh_eta0, cosh_eta0) = (eta0.sinh(), eta0.cosh());
+        let (cx, ce) = self.inverse_correction(sin_xi0, cos_xi0, sinh_eta0, cosh_eta0);
+        let (sin_xip, cos_xip) = (xi0 - cx).sin_cos();
+        let etap0 = eta0 - ce;
+        let taup0 = self
+            .conformal_of_gauss_schreiber(sin_xip, cos_xip, etap0.sinh(), etap0.cosh())
+            .taup;
+        let mut tau0 = taup0 * self.inv_e2m;
+        for _ in 0..NEWTON_STEPS {
+            tau0 = self.newton_step(taup0, tau0).0;
+        }
+        let e2m = 1.0 - self.e2;
+        // d tau / d tau' = (1 + (1 - e^2) tau^2) / ((1 - e^2) sqrt(1 + tau^2) sqrt(1 + tau'^2))
+        let dtau_dtaup0 = (1.0 + e2m * tau0 * tau0)
+            / (e2m * (1.0 + tau0 * tau0).sqrt() * (1.0 + taup0 * taup0).sqrt());
+        InverseReference {
+            xi0,
+            sin_xi0,
+            cos_xi0,
+            eta0,
+            sinh_eta0,
+            cosh_eta0,
+            taup0,
+            tau0,
+            dtau_dtaup0,
+            taup_reach: TAUP_REACH * (1.0 + taup0 * taup0),
         }
     }
 
@@ -447,31 +540,36 @@ impl TransverseMercator {
         clenshaw_sin(&self.beta, s2x, c2x, sh2e, ch2e)
     }
 
-    /// From the Gauss-Schreiber coordinates (`sin xi'`, `cos xi'`, `sinh eta'`) to the conformal
-    /// latitude's `tau'` and the longitude: `lambda = atan2(sinh eta', cos xi')` and
-    /// `tau' = sin xi' / sqrt(sinh^2 eta' + cos^2 xi')` (Karney 2011, section 2), as sines and
-    /// cosines with no transcendental function; returns `(tau', sin lon, cos lon, valid)`, the
-    /// longitude from Greenwich. Not valid beyond a pole (`cos xi' <= 0`) and for
-    /// `|tau'| > 70`, where [`NEWTON_STEPS`] steps from `tau' / (1 - e^2)` are not enough.
+    /// From the Gauss-Schreiber coordinates (`sin xi'`, `cos xi'`, `sinh eta'`, `cosh eta'`) to
+    /// the conformal latitude and the longitude: `lambda = atan2(sinh eta', cos xi')` and
+    /// `tau' = sin xi' / r` with `r = sqrt(sinh^2 eta' + cos^2 xi')` (Karney 2011),
+    /// as sines and cosines with no transcendental function; `sqrt(1 + tau'^2) = cosh eta' / r`
+    /// (since `r^2 + sin^2 xi' = cosh^2 eta'`). Not valid beyond a pole (`cos xi' <= 0`) and
+    /// for `|tau'| > 70`, where [`NEWTON_STEPS`] steps from `tau' / (1 - e^2)` are not enough.
     #[inline(always)]
     fn conformal_of_gauss_schreiber(
         &self,
         sin_xip: f64,
         cos_xip: f64,
         sinh_etap: f64,
-    ) -> (f64, f64, f64, bool) {
+        cosh_etap: f64,
+    ) -> Conformal {
         let inv_r = 1.0 / (sinh_etap * sinh_etap + cos_xip * cos_xip).sqrt();
         let taup = sin_xip * inv_r;
         // longitude from the central meridian, then from Greenwich
         let (sin_l, cos_l) = (sinh_etap * inv_r, cos_xip * inv_r);
-        let cos_lon = self.cos_lon0 * cos_l - self.sin_lon0 * sin_l;
-        let sin_lon = self.sin_lon0 * cos_l + self.cos_lon0 * sin_l;
-        let valid = (cos_xip > 0.0) & (taup.abs() <= TAUP_MAX);
-        (taup, sin_lon, cos_lon, valid)
+        Conformal {
+            taup,
+            sec_chi: cosh_etap * inv_r,
+            sin_lon: self.sin_lon0 * cos_l + self.cos_lon0 * sin_l,
+            cos_lon: self.cos_lon0 * cos_l - self.sin_lon0 * sin_l,
+            valid: (cos_xip > 0.0) & (taup.abs() <= TAUP_MAX),
+        }
     }
 
     /// One step of Newton's method for `tau = tan phi` from the conformal `tau'`, as Karney
-    /// (2011) gives it:
+    /// (2011) gives it; returns the new `tau` and, at the old one, `sqrt(1 + tau^2)` and
+    /// `sin phi`:
     /// `tau_{i+1} = tau_i + (tau' - tau'(tau_i)) (1 + (1 - e^2) tau_i^2)
     /// / ((1 - e^2) sqrt(1 + tau_i^2) sqrt(1 + tau'(tau_i)^2))`, with
     /// `tau'(tau) = tau sqrt(1 + sigma^2) - sigma sqrt(1 + tau^2)` and `sigma` as
@@ -481,25 +579,51 @@ impl TransverseMercator {
     /// `sqrt(1 + sigma^2)` is its series: `sigma < 0.0068`, so the terms to `sigma^6` are exact
     /// to 1e-18.
     #[inline(always)]
-    fn newton_step(&self, taup: f64, tau: f64) -> f64 {
+    fn newton_step(&self, taup: f64, tau: f64) -> (f64, f64, f64) {
         let e2m = 1.0 - self.e2;
         let sec = (1.0 + tau * tau).sqrt(); // 1 / cos phi
-        let sigma = conformal_sigma(self.e, tau / sec);
+        let sin_phi = tau * (1.0 / sec);
+        let sigma = conformal_sigma(self.e, sin_phi);
         let s2 = sigma * sigma;
         let hyp_sigma = 1.0 + s2 * (0.5 - s2 * (0.125 - s2 * 0.0625));
         let taupa = tau * hyp_sigma - sigma * sec;
-        tau + (taup - taupa) * (1.0 + e2m * tau * tau) / (e2m * sec * (1.0 + taupa * taupa).sqrt())
+        let next = tau
+            + (taup - taupa) * (1.0 + e2m * tau * tau) / (e2m * sec * (1.0 + taupa * taupa).sqrt());
+        (next, sec, sin_phi)
     }
 
-    /// `tau = tan phi`, the longitude's sine and cosine and the height to ECEF: with
+    /// [`TransverseMercator::newton_step`] from a guess within 1e-8 rad of the latitude (the
+    /// reference's, [`InverseReference`]), with one square root fewer: Newton's derivative
+    /// takes `sqrt(1 + tau'(tau)^2)` as `sqrt(1 + tau'^2) + tau' (tau'(tau) - tau') / sqrt(1 +
+    /// tau'^2)`, to first order in `tau'(tau) - tau'` (below 2e-8 of `1 + tau'^2`, so the
+    /// derivative is exact to 4e-16, and the step, below 2e-8, to 1e-23). `sec_chi` is
+    /// `sqrt(1 + tau'^2)`.
+    #[inline(always)]
+    fn newton_step_near(&self, taup: f64, sec_chi: f64, tau: f64) -> (f64, f64, f64) {
+        let e2m = 1.0 - self.e2;
+        let sec = (1.0 + tau * tau).sqrt(); // 1 / cos phi
+        let sin_phi = tau * (1.0 / sec);
+        let sigma = conformal_sigma(self.e, sin_phi);
+        let s2 = sigma * sigma;
+        let hyp_sigma = 1.0 + s2 * (0.5 - s2 * (0.125 - s2 * 0.0625));
+        let taupa = tau * hyp_sigma - sigma * sec;
+        // (1 + e2m tau^2) / (e2m sec sqrt(1 + taupa^2)), the square root to first order:
+        // sqrt(1 + taupa^2) = (sec_chi^2 + taup (taupa - taup)) / sec_chi
+        let next = tau
+            + (taup - taupa) * (1.0 + e2m * tau * tau) * sec_chi
+                / (e2m * sec * (1.0 + taup * taup + taup * (taupa - taup)));
+        (next, sec, sin_phi)
+    }
+
+    /// `tau = tan phi` (with `sec = sqrt(1 + tau^2)`), the longitude's sine and cosine and the
+    /// height to ECEF: with
     /// `N = a / sqrt(1 - e^2 sin^2 phi)`, `X = (N + h) cos phi cos lon`,
     /// `Y = (N + h) cos phi sin lon`, `Z = (N (1 - e^2) + h) sin phi`, where in terms of `tau`
     /// `N cos phi = a / sqrt(1 + (1 - e^2) tau^2)` and `cos phi = 1 / sqrt(1 + tau^2)` (one
     /// division for both reciprocals).
     #[inline(always)]
-    fn geodetic_to_ecef(&self, tau: f64, sin_lon: f64, cos_lon: f64, h_m: f64) -> Vec3 {
+    fn geodetic_to_ecef(&self, tau: f64, sec: f64, sin_lon: f64, cos_lon: f64, h_m: f64) -> Vec3 {
         let tau2 = tau * tau;
-        let sec = (1.0 + tau2).sqrt(); // 1 / cos phi
         let w = (1.0 + (1.0 - self.e2) * tau2).sqrt(); // sqrt(1 - e^2 sin^2 phi) / cos phi
         let inv_sec_w = 1.0 / (sec * w);
         let cos_phi = w * inv_sec_w;
@@ -520,15 +644,19 @@ impl TransverseMercator {
         sin_xip: f64,
         cos_xip: f64,
         sinh_etap: f64,
+        cosh_etap: f64,
         h_m: f64,
     ) -> (Vec3, bool) {
-        let (taup, sin_lon, cos_lon, valid) =
-            self.conformal_of_gauss_schreiber(sin_xip, cos_xip, sinh_etap);
-        let mut tau = taup * self.inv_e2m;
+        let c = self.conformal_of_gauss_schreiber(sin_xip, cos_xip, sinh_etap, cosh_etap);
+        let mut tau = c.taup * self.inv_e2m;
         for _ in 0..NEWTON_STEPS {
-            tau = self.newton_step(taup, tau);
+            tau = self.newton_step(c.taup, tau).0;
         }
-        (self.geodetic_to_ecef(tau, sin_lon, cos_lon, h_m), valid)
+        let sec = (1.0 + tau * tau).sqrt();
+        (
+            self.geodetic_to_ecef(tau, sec, c.sin_lon, c.cos_lon, h_m),
+            c.valid,
+        )
     }
 }
 
@@ -629,6 +757,9 @@ const ETA_MAX: f64 = 2.623_395_162_778;
 const TAUP_MAX: f64 = 70.0;
 /// Newton steps from `tau' / (1 - e^2)` to `tau` ([`TransverseMercator::newton_step`]).
 const NEWTON_STEPS: usize = 2;
+/// Reach of the reference's guess for `tau`, in conformal latitude (rad): see
+/// [`InverseReference`].
+const TAUP_REACH: f64 = 0.015;
 /// Largest argument of the small-angle series [`sin_cos_small`] and [`sinh_cosh_small`].
 const SMALL_RAD: f64 = 0.01;
 
@@ -638,8 +769,28 @@ fn in_inverse_domain(xi: f64, eta: f64) -> bool {
     (xi.abs() < std::f64::consts::FRAC_PI_2) & (eta.abs() <= ETA_MAX)
 }
 
-/// The reference point of a block of [`TransverseMercator::unproject_block`]: its `xi`, `eta`
-/// and their sines and cosines (hyperbolic for `eta`), computed exactly.
+/// The conformal latitude and the longitude of a point
+/// ([`TransverseMercator::conformal_of_gauss_schreiber`]).
+#[derive(Clone, Copy, Debug)]
+struct Conformal {
+    /// `tau' = tan chi`, chi the conformal latitude
+    taup: f64,
+    /// `sqrt(1 + tau'^2)`
+    sec_chi: f64,
+    /// sine and cosine of the longitude from Greenwich
+    sin_lon: f64,
+    cos_lon: f64,
+    /// see [`TransverseMercator::conformal_of_gauss_schreiber`]
+    valid: bool,
+}
+
+/// The reference point of [`TransverseMercator::unproject_block`]'s lanes, computed exactly:
+/// `xi`, `eta` and their sines and cosines (hyperbolic for `eta`), the conformal `tau'`, the
+/// geodetic `tau` and its derivative `d tau / d tau'`. A point near it starts Newton's method
+/// from `tau0 + (tau' - tau'0) d tau / d tau'`: within `|tau' - tau'0| < 0.015 (1 + tau'0^2)`
+/// (0.015 rad of conformal latitude, 95 km, more than the lanes' 0.01 rad box in `xi`) that
+/// guess is within 1e-8 rad of the latitude at every latitude, and one Newton step takes it
+/// to full precision (tested).
 #[derive(Clone, Copy, Debug)]
 struct InverseReference {
     xi0: f64,
@@ -648,21 +799,11 @@ struct InverseReference {
     eta0: f64,
     sinh_eta0: f64,
     cosh_eta0: f64,
-}
-
-impl InverseReference {
-    #[inline(never)]
-    fn at(xi0: f64, eta0: f64) -> Self {
-        let (sin_xi0, cos_xi0) = xi0.sin_cos();
-        InverseReference {
-            xi0,
-            sin_xi0,
-            cos_xi0,
-            eta0,
-            sinh_eta0: eta0.sinh(),
-            cosh_eta0: eta0.cosh(),
-        }
-    }
+    taup0: f64,
+    tau0: f64,
+    dtau_dtaup0: f64,
+    /// `TAUP_REACH (1 + tau'0^2)`: how far in `tau'` the guess is good.
+    taup_reach: f64,
 }
 
 /// `sigma = sinh(e atanh(e sin phi))` (Karney 2011, eq. 9) by the series of `atanh` and
@@ -1130,12 +1271,49 @@ mod tests {
             let taup = tau * (1.0 + sigma * sigma).sqrt() - sigma * (1.0 + tau * tau).sqrt();
             let mut tau_n = taup / (1.0 - e2);
             for _ in 0..NEWTON_STEPS {
-                tau_n = tm.newton_step(taup, tau_n);
+                tau_n = tm.newton_step(taup, tau_n).0;
             }
             let back = tau_n.atan();
             worst_rad = worst_rad.max((back - lat_rad).abs());
         }
         // two units in the last place of a latitude near 1.5 rad, 3 nanometres
         assert!(worst_rad < 5e-16, "worst {worst_rad} rad");
+    }
+
+    #[test]
+    fn points_up_to_the_reach_of_the_block_reference_unproject_as_alone_at_every_latitude() {
+        // the block's first point at each latitude, then points 0.0095 rad (60 km) from it
+        // north, south, east and west and diagonally: Newton's one step from the reference's
+        // guess has to land where two steps from scratch do
+        let (_, tm) = crs_and_tm(32650);
+        let k0_a_m = 0.9996 * 6_367_449.145_8;
+        let mut worst_m: f64 = 0.0;
+        for lat_i in -14..=14 {
+            let lat_deg = lat_i as f64 * 6.0;
+            let (e0, n0, _) = tm
+                .from_ecef(WGS84.to_ecef(Geodetic::from_degrees(lat_deg, 117.5, 0.0)).0)
+                .unwrap_or_else(|| panic!("{lat_deg}"));
+            let d_m = 0.0095 * k0_a_m;
+            let mut enh = vec![(e0, n0, 300.0)];
+            for (de, dn) in [
+                (0.0, 1.0),
+                (0.0, -1.0),
+                (1.0, 0.0),
+                (-1.0, 0.0),
+                (0.7, 0.7),
+                (-0.7, -0.7),
+            ] {
+                enh.push((e0 + de * d_m, n0 + dn * d_m, 300.0));
+            }
+            let mut block = enh.clone();
+            let mut ok = vec![false; block.len()];
+            tm.unproject_block(&mut block, &mut ok);
+            for ((&(e, n, h), b), &k) in enh.iter().zip(&block).zip(&ok) {
+                let p = tm.to_ecef(e, n, h).unwrap_or_else(|| panic!("{e} {n}"));
+                assert!(k, "lat {lat_deg}: {e} {n} not taken");
+                worst_m = worst_m.max(distance_m(*b, p));
+            }
+        }
+        assert!(worst_m < 1e-8, "worst {worst_m} m");
     }
 }
