@@ -5,13 +5,24 @@
 //! of the file's kind as it reads, so a file is written, hashed and validated in one pass.
 //! Only a file that validates is moved into the flight's folder and recorded, replacing a file
 //! of the same name; an invalid one answers 422 and leaves nothing behind.
+//!
+//! A LAS/LAZ scan is validated in two steps (`formats::validate`): its header as it streams
+//! in, then the whole file from the disk once written (a LAZ cannot be decompressed from a
+//! stream), both before it is kept, after a `PUT` as after the last `PATCH` of a resumable
+//! upload. What the file does not say comes from the upload and the flight: a trajectory text
+//! export's column map (`columns`, kept with the file for the jobs), and the CRS of LAS lines
+//! that carry none (the flight's `crs` when it is an EPSG code).
 
 use super::error::{ApiError, Json};
 use super::flights::{FileView, file_view, own_flight};
 use super::time::format_ms;
 use super::{AppState, Auth, St};
-use crate::formats::validate::{FileKind, validate_stream};
-use crate::store::{FileRecord, Upload, hex, new_id, now_ms};
+use crate::formats::trajtext::TrajTextOptions;
+use crate::formats::validate::{
+    FileKind, StreamCheck, ValidateOptions, validate_las_file, validate_stream,
+};
+use crate::geodesy::crs::CrsSpec;
+use crate::store::{FileRecord, Flight, Upload, UploadSpec, hex, new_id, now_ms};
 use axum::Router;
 use axum::body::{Body, Bytes};
 use axum::extract::{Path, Query};
@@ -43,14 +54,21 @@ const WRITE_BUFFER_BYTES: usize = 1 << 20;
 
 #[derive(Deserialize, ToSchema, utoipa::IntoParams)]
 pub struct KindQuery {
-    /// scan, trajectory, trajectory_accuracy, gnss_base, checkpoints, targets
+    /// scan (.lmr binary or CSV, Optech CSD, LAS, LAZ), trajectory (SBET or a text export),
+    /// trajectory_accuracy (SMRMSG or POQ), gnss_base, checkpoints, targets
     pub kind: String,
+    /// For a trajectory text export whose header does not name its columns: the column map,
+    /// e.g. `time,lat,lon,h,roll,pitch,heading` (also `easting,northing`, `wander`, `week`,
+    /// `_` to skip), with `angles=deg|rad`, `time_base=sow|adjusted|gps`, `crs=EPSG:N`. Kept
+    /// with the file for the jobs.
+    pub columns: Option<String>,
 }
 
 /// The query as read: a missing kind is our 422, not the extractor's plain-text 400.
 #[derive(Deserialize)]
 pub struct KindParam {
     pub kind: Option<String>,
+    pub columns: Option<String>,
 }
 
 /// A file as stored.
@@ -62,6 +80,8 @@ pub struct StoredFile {
     pub sha256: String,
     #[schema(value_type = Object)]
     pub summary: serde_json::Value,
+    /// The column map a trajectory text export was read with, as stored.
+    pub columns: Option<String>,
 }
 
 #[derive(Deserialize, ToSchema)]
@@ -73,6 +93,8 @@ pub struct NewUpload {
     pub bytes: i64,
     /// The whole file's SHA-256, hexadecimal; checked when the last chunk arrives.
     pub sha256: String,
+    /// For a trajectory text export: its column map, as for `PUT` (`?columns=`).
+    pub columns: Option<String>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -83,6 +105,8 @@ pub struct UploadView {
     pub kind: String,
     pub bytes: i64,
     pub sha256: String,
+    /// The column map given for a trajectory text export.
+    pub columns: Option<String>,
     /// Bytes received: where the next chunk starts.
     pub offset: i64,
     /// open, complete or failed
@@ -98,6 +122,77 @@ fn parse_kind(text: &str) -> Result<FileKind, ApiError> {
         let all: Vec<&str> = FileKind::ALL.iter().map(|k| k.as_str()).collect();
         ApiError::Unprocessable(format!("kind: {text:?} is not one of {}", all.join(", ")))
     })
+}
+
+/// A trajectory text export's column map, parsed; only a trajectory takes one.
+fn parse_columns(
+    kind: FileKind,
+    columns: Option<&str>,
+) -> Result<Option<TrajTextOptions>, ApiError> {
+    let Some(text) = columns.filter(|c| !c.trim().is_empty()) else {
+        return Ok(None);
+    };
+    if kind != FileKind::Trajectory {
+        return Err(ApiError::Unprocessable(format!(
+            "columns: only a trajectory (a text export) takes a column map, not a {kind} file"
+        )));
+    }
+    text.parse::<TrajTextOptions>()
+        .map(Some)
+        .map_err(|e| ApiError::Unprocessable(format!("columns: {e}")))
+}
+
+/// What validation takes from the upload and the flight: the column map, and the flight's CRS
+/// for LAS lines that carry none when it is an EPSG code.
+fn validate_options(flight: &Flight, trajectory_text: Option<TrajTextOptions>) -> ValidateOptions {
+    let las_crs = match flight.crs.parse::<CrsSpec>() {
+        Ok(CrsSpec::Epsg(code)) => Some(code),
+        _ => None,
+    };
+    ValidateOptions {
+        trajectory_text,
+        las_crs,
+    }
+}
+
+/// The column map to keep with a file: the one given, for a file read as a text export.
+fn columns_to_keep(options: &ValidateOptions, summary: &serde_json::Value) -> Option<String> {
+    options
+        .trajectory_text
+        .as_ref()
+        .filter(|_| summary["format"] == "text")
+        .map(|o| o.to_string())
+}
+
+/// The second step of a LAS/LAZ scan's validation, from the file on disk, off the runtime:
+/// its summary, or the complaint.
+async fn check_las_on_disk(
+    path: PathBuf,
+    name: &str,
+    options: &ValidateOptions,
+) -> Result<Result<serde_json::Value, String>, ApiError> {
+    let name = name.to_string();
+    let options = options.clone();
+    tokio::task::spawn_blocking(move || {
+        validate_las_file(&path, &name, &options).map_err(|e| e.to_string())
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("upload checker: {e}")))
+}
+
+/// The summary of a file that passed its stream check: the stream's, or for a LAS/LAZ scan the
+/// whole file's from `path`.
+async fn whole_summary(
+    validation: Result<StreamCheck, String>,
+    path: &std::path::Path,
+    name: &str,
+    options: &ValidateOptions,
+) -> Result<Result<serde_json::Value, String>, ApiError> {
+    match validation {
+        Ok(StreamCheck::Complete(summary)) => Ok(Ok(summary)),
+        Ok(StreamCheck::LasHeader(_)) => check_las_on_disk(path.to_path_buf(), name, options).await,
+        Err(message) => Ok(Err(message)),
+    }
 }
 
 /// A file name: 1 to 200 of `A-Z a-z 0-9 . _ -`, not starting with a dot.
@@ -371,7 +466,7 @@ struct Ingested {
     bytes: u64,
     sha256: String,
     /// The validator's summary, or its complaint.
-    validation: Result<serde_json::Value, String>,
+    validation: Result<StreamCheck, String>,
 }
 
 /// Feeds the body's chunks to `tx`, counting bytes for the metrics; a broken body is passed on
@@ -425,7 +520,7 @@ fn ingest_blocking(
     out: Option<PathBuf>,
     kind: FileKind,
     name: &str,
-    validate: bool,
+    options: &ValidateOptions,
 ) -> Result<Ingested, StreamFault> {
     let mut tee = Tee {
         rx,
@@ -440,11 +535,7 @@ fn ingest_blocking(
         limit: kind.max_bytes(),
         fault: None,
     };
-    let validation = if validate {
-        validate_stream(kind, name, &mut tee).map_err(|e| e.to_string())
-    } else {
-        Ok(serde_json::Value::Null)
-    };
+    let validation = validate_stream(kind, name, &mut tee, options).map_err(|e| e.to_string());
     if let Some(f) = tee.fault.take() {
         return Err(f);
     }
@@ -472,11 +563,12 @@ fn fault_error(name: &str, f: StreamFault) -> ApiError {
     }
 }
 
-/// A file that validated: its size, hash and summary.
+/// A file that validated: its size, hash, summary and column map.
 struct Checked {
     bytes: u64,
     sha256: String,
     summary: serde_json::Value,
+    trajectory_columns: Option<String>,
 }
 
 /// Moves a validated file into the flight's folder and records it; deletes the file it replaced.
@@ -492,6 +584,7 @@ async fn keep_file(
         bytes,
         sha256,
         summary,
+        trajectory_columns,
     } = checked;
     let rel = format!("files/{flight_id}/{}-{name}", new_id());
     let dest = state.store.path(&rel);
@@ -508,6 +601,7 @@ async fn keep_file(
         summary,
         path: rel,
         created_at: now_ms(),
+        trajectory_columns,
     };
     match state.store.put_file(&record).await {
         Ok(Some(old)) => {
@@ -533,6 +627,7 @@ fn stored(r: &FileRecord) -> StoredFile {
         bytes: r.bytes,
         sha256: r.sha256.clone(),
         summary: r.summary.clone(),
+        columns: r.trajectory_columns.clone(),
     }
 }
 
@@ -569,10 +664,13 @@ pub async fn put_file(
         let kind = q.kind.as_deref().ok_or_else(|| {
             ApiError::Unprocessable("kind: the ?kind= parameter is needed".into())
         })?;
-        Ok::<_, ApiError>((flight, parse_kind(kind)?))
+        let kind = parse_kind(kind)?;
+        let columns = parse_columns(kind, q.columns.as_deref())?;
+        let options = validate_options(&flight, columns);
+        Ok::<_, ApiError>((flight, kind, options))
     }
     .await;
-    let (flight, kind) = match checked {
+    let (flight, kind, options) = match checked {
         Ok(v) => v,
         Err(e) => {
             // read a short body whole, so that the client hears the answer
@@ -588,8 +686,9 @@ pub async fn put_file(
     let (tx, rx) = mpsc::channel(CHANNEL_CHUNKS);
     let worker_name = name.clone();
     let out = tmp.clone();
+    let worker_options = options.clone();
     let worker = tokio::task::spawn_blocking(move || {
-        ingest_blocking(rx, Some(out), kind, &worker_name, true)
+        ingest_blocking(rx, Some(out), kind, &worker_name, &worker_options)
     });
     pump(body, tx, &state).await;
     let outcome = worker
@@ -606,13 +705,18 @@ pub async fn put_file(
             return Err(e);
         }
     };
-    let summary = match ingested.validation {
-        Ok(s) => s,
-        Err(message) => {
+    let summary = match whole_summary(ingested.validation, &tmp, &name, &options).await {
+        Ok(Ok(s)) => s,
+        Ok(Err(message)) => {
             let _ = std::fs::remove_file(&tmp);
             return Err(reject(&state, &name, message));
         }
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
     };
+    let trajectory_columns = columns_to_keep(&options, &summary);
     let record = keep_file(
         &state,
         &flight.id,
@@ -623,6 +727,7 @@ pub async fn put_file(
             bytes: ingested.bytes,
             sha256: ingested.sha256,
             summary,
+            trajectory_columns,
         },
     )
     .await?;
@@ -637,6 +742,7 @@ fn upload_view(u: &Upload, file: Option<FileView>) -> UploadView {
         kind: u.kind.clone(),
         bytes: u.bytes,
         sha256: u.sha256.clone(),
+        columns: u.trajectory_columns.clone(),
         offset: u.received,
         state: u.state.clone(),
         error: u.error.clone(),
@@ -669,6 +775,7 @@ pub async fn create_upload(
     let flight = own_flight(&state, &org.id, &id).await?;
     check_name(&body.name)?;
     let kind = parse_kind(&body.kind)?;
+    let columns = parse_columns(kind, body.columns.as_deref())?.map(|o| o.to_string());
     if body.bytes <= 0 {
         return Err(ApiError::Unprocessable("bytes: must be positive".into()));
     }
@@ -692,10 +799,13 @@ pub async fn create_upload(
         .create_upload(
             &org.id,
             &flight.id,
-            &body.name,
-            kind.as_str(),
-            body.bytes,
-            &sha,
+            &UploadSpec {
+                name: &body.name,
+                kind: kind.as_str(),
+                bytes: body.bytes,
+                sha256: &sha,
+                trajectory_columns: columns.as_deref(),
+            },
         )
         .await?;
     let part = state.store.path(&upload.part_path());
@@ -1000,6 +1110,10 @@ fn append_blocking(
 /// The last chunk is in: hash and validate the whole file in one pass, then keep or discard it.
 async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<Response, ApiError> {
     let kind = parse_kind(&u.kind)?;
+    let flight = own_flight(state, &u.org_id, &u.flight_id).await?;
+    // stored as parsed when the upload was created
+    let columns = parse_columns(kind, u.trajectory_columns.as_deref())?;
+    let options = validate_options(&flight, columns);
     let name = u.name.clone();
     let path = part.clone();
     let (tx, rx) = mpsc::channel::<Result<Bytes, String>>(CHANNEL_CHUNKS);
@@ -1029,7 +1143,10 @@ async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<R
             }
         }
     });
-    let checker = tokio::task::spawn_blocking(move || ingest_blocking(rx, None, kind, &name, true));
+    let checker_options = options.clone();
+    let checker = tokio::task::spawn_blocking(move || {
+        ingest_blocking(rx, None, kind, &name, &checker_options)
+    });
     let _ = reader.await;
     let outcome = checker
         .await
@@ -1056,10 +1173,11 @@ async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<R
         );
         return fail_upload(state, &u, &part, message).await;
     }
-    let summary = match ingested.validation {
+    let summary = match whole_summary(ingested.validation, &part, &u.name, &options).await? {
         Ok(s) => s,
         Err(message) => return fail_upload(state, &u, &part, message).await,
     };
+    let trajectory_columns = columns_to_keep(&options, &summary);
     let record = keep_file(
         state,
         &u.flight_id,
@@ -1070,6 +1188,7 @@ async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<R
             bytes: ingested.bytes,
             sha256: ingested.sha256,
             summary,
+            trajectory_columns,
         },
     )
     .await?;

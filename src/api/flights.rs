@@ -42,6 +42,8 @@ pub struct FileView {
     /// What validation found in it (records, time span, ...).
     #[schema(value_type = Object)]
     pub summary: Value,
+    /// The column map a trajectory text export was read with, as stored.
+    pub columns: Option<String>,
     pub uploaded_at: String,
 }
 
@@ -81,6 +83,7 @@ pub fn file_view(f: &FileRecord) -> FileView {
         bytes: f.bytes,
         sha256: f.sha256.clone(),
         summary: f.summary.clone(),
+        columns: f.trajectory_columns.clone(),
         uploaded_at: format_ms(f.created_at),
     }
 }

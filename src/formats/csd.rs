@@ -373,7 +373,7 @@ impl CsdHeader {
 }
 
 /// One pulse record. Angles in radians, the longitude normalised to (-pi, pi].
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct CsdRecord {
     /// GPS seconds of week (s).
     pub gps_time_s: f64,

@@ -111,6 +111,25 @@ pub struct LasCrs {
     pub description: String,
 }
 
+impl LasCrs {
+    /// The CRS of EPSG `code`, given for a file that carries none (its unit is the CRS's own:
+    /// metres or feet); `how` says where it came from in the description, e.g. `given with
+    /// --las-crs`. Heights are taken as ellipsoidal ([`VerticalDatum::NotStated`]).
+    ///
+    /// Errors: a code the embedded table does not know, or not a projected CRS.
+    pub fn given(code: EpsgCode, how: &str) -> Result<LasCrs, CrsError> {
+        let (crs, unit_m) = Crs::from_epsg_any_unit(code)?;
+        Ok(LasCrs {
+            description: format!("{} ({how})", crs.label()),
+            crs,
+            horizontal_unit_m: unit_m,
+            vertical_unit_m: unit_m,
+            vertical: VerticalDatum::NotStated,
+            source: CrsSource::Given,
+        })
+    }
+}
+
 /// How the WKT VLR is named in errors.
 const WKT_VLR: &str = "OGC WKT VLR (LASF_Projection 2112)";
 /// How the GeoTIFF key directory is named in errors.

@@ -186,6 +186,55 @@ pub struct LasLineHeader {
     pub evlrs: usize,
 }
 
+/// What `header` says of a delivered line, and where its records keep their fields; `file`
+/// names it in errors.
+///
+/// Errors: a point format without GPS time (0, 2) or unknown, or records shorter than their
+/// format's fields, named at the header's byte 104.
+pub fn line_header(
+    file: &str,
+    header: &las::Header,
+) -> Result<(LasLineHeader, RecordLayout), FormatError> {
+    let format = header.point_format();
+    let format_number = format
+        .to_u8()
+        .map_err(|e| las_error(file, Place::byte_field(104, "point data record format"), e))?;
+    let record_len = format.len() as usize;
+    let Some(layout) = RecordLayout::new(format_number, record_len) else {
+        return Err(FormatError::Invalid {
+            file: file.to_string(),
+            place: Place::byte_field(104, "point data record format"),
+            message: format!(
+                "point data record format {format_number} has no GPS time; a delivered line needs the time of every point (formats 1, 3, 4, 5, 6 to 10)"
+            ),
+        });
+    };
+    let v = header.version();
+    let t = header.transforms();
+    let b = header.bounds();
+    let summary = LasLineHeader {
+        version: format!("{}.{}", v.major, v.minor),
+        point_format: format_number,
+        record_bytes: record_len,
+        extra_bytes: format.extra_bytes,
+        compressed: format.is_compressed,
+        points: header.number_of_points(),
+        time_base: match header.gps_time_type() {
+            las::GpsTimeType::Standard => LasTimeBase::AdjustedStandard,
+            las::GpsTimeType::Week => LasTimeBase::WeekSeconds,
+        },
+        file_source_id: header.file_source_id(),
+        scale: [t.x.scale, t.y.scale, t.z.scale],
+        offset: [t.x.offset, t.y.offset, t.z.offset],
+        bounds: [[b.min.x, b.min.y, b.min.z], [b.max.x, b.max.y, b.max.z]],
+        system_identifier: header.system_identifier().to_string(),
+        generating_software: header.generating_software().to_string(),
+        vlrs: header.vlrs().len(),
+        evlrs: header.evlrs().len(),
+    };
+    Ok((summary, layout))
+}
+
 /// Reads a LAS/LAZ line's records in chunks.
 pub struct LasLineReader {
     file: String,
@@ -207,7 +256,13 @@ fn las_error(file: &str, place: Place, e: las::Error) -> FormatError {
 impl LasLineReader {
     /// Opens a LAS or LAZ file; refuses one whose points carry no GPS time.
     pub fn open(path: &Path) -> Result<LasLineReader, FormatError> {
-        let file = path.display().to_string();
+        Self::open_named(path, &path.display().to_string())
+    }
+
+    /// [`LasLineReader::open`], naming the file `file` in errors (an upload's name rather than
+    /// the path it is stored at).
+    pub fn open_named(path: &Path, file: &str) -> Result<LasLineReader, FormatError> {
+        let file = file.to_string();
         let f = File::open(path).map_err(|source| FormatError::Io {
             file: file.clone(),
             source,
@@ -243,43 +298,7 @@ impl LasLineReader {
         let reader = Reader::new(BufReader::with_capacity(4 << 20, f))
             .map_err(|e| las_error(file, Place::field("header"), e))?;
         let header = reader.header().clone();
-        let format = header.point_format();
-        let format_number = format
-            .to_u8()
-            .map_err(|e| las_error(file, Place::byte_field(104, "point data record format"), e))?;
-        let record_len = format.len() as usize;
-        let Some(layout) = RecordLayout::new(format_number, record_len) else {
-            return Err(FormatError::Invalid {
-                file: file.to_string(),
-                place: Place::byte_field(104, "point data record format"),
-                message: format!(
-                    "point data record format {format_number} has no GPS time; a delivered line needs the time of every point (formats 1, 3, 4, 5, 6 to 10)"
-                ),
-            });
-        };
-        let v = header.version();
-        let t = header.transforms();
-        let b = header.bounds();
-        let summary = LasLineHeader {
-            version: format!("{}.{}", v.major, v.minor),
-            point_format: format_number,
-            record_bytes: record_len,
-            extra_bytes: format.extra_bytes,
-            compressed: format.is_compressed,
-            points: header.number_of_points(),
-            time_base: match header.gps_time_type() {
-                las::GpsTimeType::Standard => LasTimeBase::AdjustedStandard,
-                las::GpsTimeType::Week => LasTimeBase::WeekSeconds,
-            },
-            file_source_id: header.file_source_id(),
-            scale: [t.x.scale, t.y.scale, t.z.scale],
-            offset: [t.x.offset, t.y.offset, t.z.offset],
-            bounds: [[b.min.x, b.min.y, b.min.z], [b.max.x, b.max.y, b.max.z]],
-            system_identifier: header.system_identifier().to_string(),
-            generating_software: header.generating_software().to_string(),
-            vlrs: header.vlrs().len(),
-            evlrs: header.evlrs().len(),
-        };
+        let (summary, layout) = line_header(file, &header)?;
         Ok(LasLineReader {
             file: file.to_string(),
             reader,

@@ -91,7 +91,7 @@ const MAX_CSV_LINE_BYTES: u64 = 1 << 16;
 const FILE_BUFFER_BYTES: usize = 1 << 16;
 
 /// One emitted pulse (one return of it, for multi-return scanners).
-#[derive(Clone, Copy, Debug, PartialEq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Default, Serialize)]
 pub struct Pulse {
     /// Time in the header's time system (s).
     pub time_s: f64,

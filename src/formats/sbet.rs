@@ -57,7 +57,7 @@ pub const SBET_FIELD_NAMES: [&str; SBET_FIELD_COUNT] = [
 ];
 
 /// One SBET epoch. `alt_m` is the WGS84 ellipsoidal height.
-#[derive(Clone, Copy, Debug, PartialEq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize)]
 pub struct SbetRecord {
     pub time_s: f64,
     pub lat_rad: f64,

@@ -42,7 +42,7 @@ pub const SMRMSG_FIELD_NAMES: [&str; SMRMSG_FIELD_COUNT] = [
 ];
 
 /// One SMRMSG epoch: one-sigma accuracies of the matching SBET solution.
-#[derive(Clone, Copy, Debug, PartialEq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize)]
 pub struct SmrmsgRecord {
     pub time_s: f64,
     pub north_sigma_m: f64,

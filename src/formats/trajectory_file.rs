@@ -56,8 +56,10 @@ impl TrajectoryFormat {
     }
 }
 
-/// Whether a file's first bytes are text (see the module docs).
-fn is_text(head: &[u8]) -> bool {
+/// Whether a file's first bytes (up to [`TEXT_SAMPLE_BYTES`] are looked at) are text: UTF-8
+/// without control characters other than tab, line feed, carriage return and form feed (see the
+/// module docs).
+pub fn is_text(head: &[u8]) -> bool {
     let sample = &head[..head.len().min(TEXT_SAMPLE_BYTES)];
     let text = match std::str::from_utf8(sample) {
         Ok(text) => text,

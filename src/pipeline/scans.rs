@@ -26,7 +26,7 @@ use crate::formats::las_lines::{
     LasLineHeader, LasLineReader, LasTimeBase, LineTimes, RecordLayout,
 };
 use crate::formats::lmr::{Pulse, PulseReader, TimeSystem};
-use crate::geodesy::crs::{Crs, EpsgCode};
+use crate::geodesy::crs::EpsgCode;
 use crate::geodesy::geoid::Geoid;
 use crate::georef::invert::DeliveredPoint;
 use crate::georef::{Calibration, Georeferencer};
@@ -213,21 +213,12 @@ impl ScanFile {
         let crs = match crate::formats::las_crs::crs_of_las(reader.header(), &file)? {
             Some(crs) => crs,
             None => match options.las_crs {
-                Some(code) => {
-                    let (crs, unit_m) =
-                        Crs::from_epsg_any_unit(code).map_err(|source| PipelineError::Crs {
-                            file: file.clone(),
-                            source,
-                        })?;
-                    LasCrs {
-                        description: format!("{} (given with --las-crs)", crs.label()),
-                        crs,
-                        horizontal_unit_m: unit_m,
-                        vertical_unit_m: unit_m,
-                        vertical: crate::formats::las_crs::VerticalDatum::NotStated,
-                        source: crate::formats::las_crs::CrsSource::Given,
+                Some(code) => LasCrs::given(code, "given with --las-crs").map_err(|source| {
+                    PipelineError::Crs {
+                        file: file.clone(),
+                        source,
                     }
-                }
+                })?,
                 None => {
                     return Err(input_error(
                         path,

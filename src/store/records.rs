@@ -171,6 +171,8 @@ pub struct FileRecord {
     /// Relative to the data folder.
     pub path: String,
     pub created_at: i64,
+    /// A trajectory text export's column map (the upload's `columns`), for the jobs.
+    pub trajectory_columns: Option<String>,
 }
 
 impl FileRecord {
@@ -184,8 +186,22 @@ impl FileRecord {
             summary: r.json("summary")?,
             path: r.text("path")?,
             created_at: r.int("created_at")?,
+            trajectory_columns: r.opt_text("trajectory_columns")?,
         })
     }
+}
+
+/// What a new resumable upload is.
+#[derive(Clone, Copy, Debug)]
+pub struct UploadSpec<'a> {
+    pub name: &'a str,
+    pub kind: &'a str,
+    /// The whole file's size.
+    pub bytes: i64,
+    /// The whole file's SHA-256, lower-case hexadecimal.
+    pub sha256: &'a str,
+    /// A trajectory text export's column map.
+    pub trajectory_columns: Option<&'a str>,
 }
 
 /// A resumable upload.
@@ -204,6 +220,8 @@ pub struct Upload {
     pub error: Option<String>,
     pub created_at: i64,
     pub updated_at: i64,
+    /// The column map given for a trajectory text export, kept for the file.
+    pub trajectory_columns: Option<String>,
 }
 
 impl Upload {
@@ -221,6 +239,7 @@ impl Upload {
             error: r.opt_text("error")?,
             created_at: r.int("created_at")?,
             updated_at: r.int("updated_at")?,
+            trajectory_columns: r.opt_text("trajectory_columns")?,
         })
     }
 

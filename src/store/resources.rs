@@ -409,10 +409,11 @@ impl Store {
                 .map(|r| sqlx::Row::try_get::<String, _>(&r, "path"))
                 .transpose()?;
             sqlx::query(
-                "INSERT INTO files (flight_id, name, kind, bytes, sha256, summary, path, created_at) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8) \
+                "INSERT INTO files (flight_id, name, kind, bytes, sha256, summary, path, created_at, trajectory_columns) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) \
                  ON CONFLICT (flight_id, name) DO UPDATE SET kind = excluded.kind, bytes = excluded.bytes, \
-                 sha256 = excluded.sha256, summary = excluded.summary, path = excluded.path, created_at = excluded.created_at",
+                 sha256 = excluded.sha256, summary = excluded.summary, path = excluded.path, created_at = excluded.created_at, \
+                 trajectory_columns = excluded.trajectory_columns",
             )
             .bind(&f.flight_id)
             .bind(&f.name)
@@ -422,6 +423,7 @@ impl Store {
             .bind(f.summary.to_string())
             .bind(&f.path)
             .bind(f.created_at)
+            .bind(&f.trajectory_columns)
             .execute(&mut *tx)
             .await?;
             tx.commit().await?;
@@ -445,26 +447,24 @@ impl Store {
         &self,
         org_id: &str,
         flight_id: &str,
-        name: &str,
-        kind: &str,
-        bytes: i64,
-        sha256: &str,
+        spec: &UploadSpec<'_>,
     ) -> Result<Upload> {
         let id = new_id();
         let now = now_ms();
         on_db!(self, pool => {
             sqlx::query(
-                "INSERT INTO uploads (id, org_id, flight_id, name, kind, bytes, sha256, received, state, created_at, updated_at) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, 0, 'open', $8, $8)",
+                "INSERT INTO uploads (id, org_id, flight_id, name, kind, bytes, sha256, received, state, created_at, updated_at, trajectory_columns) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, 0, 'open', $8, $8, $9)",
             )
             .bind(&id)
             .bind(org_id)
             .bind(flight_id)
-            .bind(name)
-            .bind(kind)
-            .bind(bytes)
-            .bind(sha256)
+            .bind(spec.name)
+            .bind(spec.kind)
+            .bind(spec.bytes)
+            .bind(spec.sha256)
             .bind(now)
+            .bind(spec.trajectory_columns)
             .execute(pool)
             .await?;
         });

@@ -33,7 +33,7 @@ use serde::Serialize;
 pub const MAX_GAP_S: f64 = 0.1;
 
 /// One trajectory record: time (s), geodetic position (WGS84) and attitude (radians).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct TrajectorySample {
     pub time_s: f64,
     pub lat_rad: f64,

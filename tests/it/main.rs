@@ -10,6 +10,7 @@ mod jobs;
 mod las_output;
 mod report;
 mod service;
+mod service_inputs;
 mod service_ops;
 
 use std::path::PathBuf;

@@ -1346,6 +1346,7 @@ async fn recording_a_file_or_deleting_a_flight_waits_while_another_connection_wr
         summary: json!({}),
         path: format!("files/{}/x-trajectory.sbet", flight.id),
         created_at: 0,
+        trajectory_columns: None,
     };
     let writer = sqlx::SqlitePool::connect(&db.url)
         .await
