@@ -22,9 +22,16 @@
 //! georeferences with the new set and reports the new set against the operator's.
 //!
 //! Files are written only under `work_dir`, a folder per stage (`calibrate/`, `georeference/`,
-//! `report/`); artifact names are flat and unique within the job. The JSON files name the
-//! inputs by their upload names and the outputs by their artifact names, never by the paths
-//! the worker read or wrote, and so do error messages.
+//! `report/`); artifact names are flat and unique within the job. The scans are read through
+//! links named as they were uploaded (`inputs/<name>`, once the inputs are checked, removed
+//! when the job ends), so that a delivered line's output and a strip named after its file
+//! carry the upload's name. The JSON files name the inputs by their upload names and the
+//! outputs by their artifact names, never by the paths the worker read or wrote, and so do
+//! error messages.
+//!
+//! Inputs the files do not describe come from the flight: LAS times count from its GPS week,
+//! LAS lines without CRS are in its `crs` when that is an EPSG code, and a trajectory text is
+//! read with the column map stored with its upload ([`JobInputs::trajectory_text`]).
 //!
 //! Progress is the fraction of the whole job, monotonic, reported at least once per chunk of
 //! pulses and per calibration iteration, with the stage's name: `calibrating` (reading the
@@ -59,6 +66,7 @@ use crate::formats::FormatError;
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::{LasError, LasFlavor};
 use crate::formats::sensor::SensorConfig;
+use crate::formats::trajtext::TrajTextOptions;
 use crate::geodesy::crs::{Crs, CrsError, CrsSpec, EpsgCode};
 use crate::georef::Calibration;
 use crate::pipeline::calibrate::{
@@ -210,9 +218,9 @@ pub struct JobInputs {
     pub scans: Vec<PathBuf>,
     /// Their upload names, same order: used in messages and in the JSON files for the paths.
     pub scan_names: Vec<String>,
-    /// SBET.
+    /// The trajectory: SBET or a text export.
     pub trajectory: Option<PathBuf>,
-    /// SMRMSG.
+    /// The trajectory accuracy: SMRMSG or POQ.
     pub trajectory_accuracy: Option<PathBuf>,
     /// RINEX observations of the GNSS base.
     pub gnss_base: Option<PathBuf>,
@@ -227,6 +235,9 @@ pub struct JobInputs {
     pub flight_crs: String,
     /// The GPS week of the flight's date: the week of LAS lines timed in seconds of week.
     pub gps_week: Option<u32>,
+    /// How to read a trajectory text export: the column map stored with its upload (`None`:
+    /// an SBET, or a text whose header names its columns).
+    pub trajectory_text: Option<TrajTextOptions>,
 }
 
 /// The worker's side of a running job.
@@ -336,6 +347,19 @@ pub fn run_job(
     work_dir: &Path,
     control: &dyn JobControl,
 ) -> Result<JobOutput, JobError> {
+    // nothing is written before the inputs are checked
+    let labels = Labels::new(inputs, work_dir);
+    let first = Job {
+        inputs,
+        work_dir,
+        control,
+        labels: &labels,
+    };
+    first
+        .check_cancelled()
+        .and_then(|()| first.check_flight(spec.type_name()))
+        .map_err(|e| e.map_message(|m| labels.text(m)))?;
+    let inputs = &named_scans(inputs, work_dir)?;
     let labels = Labels::new(inputs, work_dir);
     let job = Job {
         inputs,
@@ -343,7 +367,10 @@ pub fn run_job(
         control,
         labels: &labels,
     };
-    job.run(spec).map_err(|e| e.map_message(|m| labels.text(m)))
+    let outcome = job.run(spec);
+    // the links are a view of the stored files for this run only
+    let _ = std::fs::remove_dir_all(work_dir.join(INPUTS_FOLDER));
+    outcome.map_err(|e| e.map_message(|m| labels.text(m)))
 }
 
 /// One running job.
@@ -483,13 +510,21 @@ impl Job<'_> {
             .ok_or_else(|| JobError::Input("no trajectory (SBET)".into()))
     }
 
-    /// How the flight's scans are read: LAS lines in seconds of week take the flight's week;
-    /// the calibration the vendor made delivered lines with is the sensor's configuration
-    /// (calibration set 1), whichever set the job georeferences with.
+    /// How the flight's inputs are read: LAS lines in seconds of week take the flight's week,
+    /// those that carry no CRS the flight's CRS when it is an EPSG code; the calibration the
+    /// vendor made delivered lines with is the sensor's configuration (calibration set 1),
+    /// whichever set the job georeferences with; a trajectory text export is read with the
+    /// column map stored with its upload.
     fn scan_options(&self) -> ScanOptions {
+        let las_crs = match parse_crs(&self.inputs.flight_crs) {
+            Ok(CrsSpec::Epsg(code)) => Some(code),
+            _ => None,
+        };
         ScanOptions {
             gps_week: self.inputs.gps_week,
+            las_crs,
             source_calibration: Some(Calibration::from(&self.inputs.sensor)),
+            trajectory_text: self.inputs.trajectory_text.clone(),
             ..ScanOptions::default()
         }
     }
@@ -960,6 +995,72 @@ fn content_type(name: &str) -> &'static str {
     }
 }
 
+/// Folder of the work folder where the scans appear under their upload names while the job
+/// runs (removed when it ends).
+const INPUTS_FOLDER: &str = "inputs";
+
+/// `inputs` with each scan seen under its upload name: a link `work_dir/inputs/<name>` to the
+/// stored file (a symbolic link to its absolute path, else a hard link; the stored path itself
+/// when neither can be made or the name is not a plain file name). The pipelines name a
+/// delivered line's output, and a CSD file's or an unnumbered line's strip, by the file's
+/// name, so that the artifacts carry the names the files were uploaded with.
+fn named_scans(inputs: &JobInputs, work_dir: &Path) -> Result<JobInputs, JobError> {
+    let dir = work_dir.join(INPUTS_FOLDER);
+    std::fs::create_dir_all(&dir).map_err(|source| {
+        JobError::from(PipelineError::Io {
+            file: dir.display().to_string(),
+            source,
+        })
+    })?;
+    let mut named = inputs.clone();
+    let mut taken = HashSet::new();
+    for (scan, name) in named.scans.iter_mut().zip(&inputs.scan_names) {
+        let plain = Path::new(name)
+            .file_name()
+            .is_some_and(|n| n == name.as_str())
+            && name != "."
+            && name != "..";
+        if !plain || !taken.insert(name.clone()) {
+            continue;
+        }
+        let link = dir.join(name);
+        let _ = std::fs::remove_file(&link);
+        let target = std::path::absolute(&*scan).unwrap_or_else(|_| scan.clone());
+        if std::os::unix::fs::symlink(&target, &link).is_ok()
+            || std::fs::hard_link(&target, &link).is_ok()
+        {
+            *scan = link;
+        }
+    }
+    Ok(named)
+}
+
+/// What a trajectory file is called in messages: its role and form, told by its first bytes.
+fn trajectory_role(path: &Path) -> &'static str {
+    let mut head = vec![0u8; crate::formats::trajectory_file::TEXT_SAMPLE_BYTES];
+    let n = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+        .unwrap_or(0);
+    if n > 0 && crate::formats::trajectory_file::is_text(&head[..n]) {
+        "trajectory (text)"
+    } else {
+        "trajectory (SBET)"
+    }
+}
+
+/// What a trajectory accuracy file is called in messages, told by its first bytes.
+fn accuracy_role(path: &Path) -> &'static str {
+    let mut head = [0u8; 5];
+    let n = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+        .unwrap_or(0);
+    if head[..n] == *b"RIEGL" {
+        "trajectory accuracy (POQ)"
+    } else {
+        "trajectory accuracy (SMRMSG)"
+    }
+}
+
 /// Paths of the inputs and of the work folder, and what messages and files call them instead.
 struct Labels {
     /// (path as displayed, label), longest path first.
@@ -974,9 +1075,14 @@ impl Labels {
             .zip(&inputs.scan_names)
             .map(|(p, n)| (p.display().to_string(), n.clone()))
             .collect();
+        let trajectory = inputs.trajectory.as_deref().map_or("", trajectory_role);
+        let accuracy = inputs
+            .trajectory_accuracy
+            .as_deref()
+            .map_or("", accuracy_role);
         for (path, label) in [
-            (&inputs.trajectory, "trajectory (SBET)"),
-            (&inputs.trajectory_accuracy, "trajectory accuracy (SMRMSG)"),
+            (&inputs.trajectory, trajectory),
+            (&inputs.trajectory_accuracy, accuracy),
             (&inputs.gnss_base, "GNSS base (RINEX)"),
             (&inputs.checkpoints, "check points"),
             (&inputs.targets, "targets"),
@@ -1221,6 +1327,7 @@ mod tests {
             calibration_version: 4,
             flight_crs: "auto".into(),
             gps_week: None,
+            trajectory_text: None,
         }
     }
 

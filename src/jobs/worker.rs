@@ -9,6 +9,7 @@
 use super::kinds::{JobControl, JobError, JobInputs, JobOutput, JobSpec, run_job};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::sensor::SensorConfig;
+use crate::formats::trajtext::TrajTextOptions;
 use crate::store::{
     Artifact, ClaimedJob, JobFinish, NewCalibration, Store, StoreError, hex, now_ms,
 };
@@ -214,6 +215,17 @@ async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<Resolved, Unresolv
         }
     };
     let scans: Vec<_> = files.iter().filter(|f| f.kind == "scan").collect();
+    // the column map is checked when the file is uploaded; a stored one that does not parse
+    // is a broken input, not a passing failure
+    let trajectory_text = files
+        .iter()
+        .filter(|f| f.kind == "trajectory")
+        .find_map(|f| f.trajectory_columns.as_deref())
+        .map(|c| {
+            c.parse::<TrajTextOptions>()
+                .map_err(|e| permanent(format!("the trajectory's columns: {e}")))
+        })
+        .transpose()?;
     let inputs = JobInputs {
         scans: scans.iter().map(|f| store.path(&f.path)).collect(),
         scan_names: scans.iter().map(|f| f.name.clone()).collect(),
@@ -227,6 +239,7 @@ async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<Resolved, Unresolv
         calibration_version: set.version,
         flight_crs: flight.crs.clone(),
         gps_week: Some(gps_week_of_ms(flight.flown_at)),
+        trajectory_text,
     };
     Ok(Resolved {
         spec,

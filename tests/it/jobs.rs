@@ -77,6 +77,7 @@ fn inputs() -> JobInputs {
         calibration_version: 1,
         flight_crs: "auto".into(),
         gps_week: None,
+        trajectory_text: None,
     }
 }
 

@@ -1,5 +1,6 @@
 //! The service on real flight inputs, over real HTTP on loopback: uploads of every scan form
-//! (LAS, LAZ, CSD), trajectory text exports with their column map, POQ accuracy files.
+//! (LAS, LAZ, CSD), trajectory text exports with their column map, POQ accuracy files, and a
+//! `process` job on delivered LAS lines.
 
 use crate::service::{TestDb, ok, on_both_databases, service, wait_job, walk};
 use axum::body::Body;
@@ -8,6 +9,7 @@ use lidarmill::client::{Client, Reply};
 use lidarmill::formats::las_lines::{LasLineReader, LasLineWriter};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 /// A sensor configuration valid for the uploads (no job runs on it).
 fn plain_sensor() -> Value {
@@ -348,4 +350,192 @@ on_both_databases!(
     las_laz_csd_poq_and_trajectory_text_uploads_are_validated_by_their_bytes_on_sqlite,
     las_laz_csd_poq_and_trajectory_text_uploads_are_validated_by_their_bytes_on_postgres,
     uploads_of_every_form
+);
+
+// ---------------------------------------------------------------- a flight of delivered lines
+
+/// The SBET as a headerless text export in radians (each value in its shortest exact form),
+/// read with [`TEXT_COLUMNS`].
+fn sbet_as_text(sbet: &Path, out: &Path) {
+    use std::fmt::Write;
+    let records = lidarmill::formats::sbet::read_sbet(sbet).unwrap_or_else(|e| panic!("{e}"));
+    let mut text = String::from("% time lat lon h roll pitch platform_heading wander (rad)\n");
+    for r in &records {
+        let _ = writeln!(
+            text,
+            "{} {} {} {} {} {} {} {}",
+            r.time_s,
+            r.lat_rad,
+            r.lon_rad,
+            r.alt_m,
+            r.roll_rad,
+            r.pitch_rad,
+            r.platform_heading_rad,
+            r.wander_rad
+        );
+    }
+    std::fs::write(out, text).unwrap_or_else(|e| panic!("{e}"));
+}
+
+const TEXT_COLUMNS: &str = "time,lat,lon,h,roll,pitch,heading,wander,angles=rad";
+
+/// A time in the middle of GPS week `week`, RFC 3339.
+fn mid_week(week: u32) -> String {
+    const GPS_EPOCH_UNIX_S: i64 = 315_964_800;
+    let unix_s = GPS_EPOCH_UNIX_S + i64::from(week) * 604_800 + 3 * 86_400;
+    lidarmill::api::time::format_ms(unix_s * 1000)
+}
+
+async fn delivered_flight(db: &TestDb) {
+    let svc = service(db, 1).await;
+    let c = &svc.client;
+    let sim = db.data.join("sim");
+    crate::simulate_into("tiny", None, 5, &sim);
+    lidarmill::pipeline::vendor_las::write_vendor_las(
+        &sim,
+        &Default::default(),
+        &mut lidarmill::pipeline::NoProgress,
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let week = lidarmill::formats::lmr::PulseReader::open(&sim.join("strip_1.lmr"))
+        .unwrap_or_else(|e| panic!("{e}"))
+        .header()
+        .gps_week
+        .unwrap_or_else(|| panic!("the strip names its week"));
+    let text = sim.join("trajectory.txt");
+    sbet_as_text(&sim.join("trajectory.sbet"), &text);
+
+    let config: Value = serde_json::from_str(
+        &std::fs::read_to_string(sim.join("sensor.json")).unwrap_or_else(|e| panic!("{e}")),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let sensor = ok(
+        c.post("/v1/sensors", &json!({ "name": "tiny", "config": config }))
+            .await,
+        201,
+        "sensor",
+    );
+    let sensor_id = sensor["id"].as_str().unwrap_or_default().to_string();
+    // the lines' adjusted standard GPS time counts from the flight's week
+    let flight = new_flight(c, &sensor_id, "auto", &mid_week(week)).await;
+
+    // the delivered lines: one by PUT, one resumable
+    let line_1 = sim.join("las14/line_1.las");
+    let line_2 = sim.join("las14/line_2.las");
+    let r = put(c, &flight, "line_1.las", "kind=scan", &line_1).await;
+    assert_eq!(r.status, 201, "{}", r.text());
+    assert_eq!(r.json()["summary"]["strip"], "1");
+    let bytes = std::fs::read(&line_2).unwrap_or_else(|e| panic!("{e}"));
+    let r = upload_in_two(c, &flight, "line_2.las", "scan", &bytes, None).await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    let line_2_points = las::Reader::from_path(&line_2)
+        .map(|r| r.header().number_of_points())
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        r.json()["file"]["summary"]["points"],
+        line_2_points,
+        "{}",
+        r.text()
+    );
+    // a line without GPS time is refused naming it
+    let no_time = sim.join("no-time.las");
+    las_without_time(&no_time);
+    let detail = refused(
+        &put(c, &flight, "no-time.las", "kind=scan", &no_time).await,
+        "LAS without GPS time",
+    );
+    assert!(
+        detail.starts_with("no-time.las: ") && detail.contains("has no GPS time"),
+        "{detail}"
+    );
+    // the trajectory as a text export, with its column map
+    let r = put(
+        c,
+        &flight,
+        "trajectory.txt",
+        &format!("kind=trajectory&columns={TEXT_COLUMNS}"),
+        &text,
+    )
+    .await;
+    assert_eq!(r.status, 201, "{}", r.text());
+    assert_eq!(r.json()["summary"]["format"], "text");
+    assert_eq!(r.json()["columns"], TEXT_COLUMNS);
+
+    // process: calibrate on the lines, re-georeference them, report
+    let job = ok(
+        c.post(
+            &format!("/v1/flights/{flight}/jobs"),
+            &json!({ "type": "process", "params": { "method": "planes" } }),
+        )
+        .await,
+        201,
+        "queue job",
+    );
+    let job_id = job["id"].as_str().unwrap_or_default().to_string();
+    let job = wait_job(c, &job_id, Duration::from_secs(600)).await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let strips = job["result"]["georeference"]["strips"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    let outputs: Vec<&str> = strips.iter().filter_map(|s| s["output"].as_str()).collect();
+    assert_eq!(outputs, ["line_1.las", "line_2.las"], "{}", job["result"]);
+
+    // the artifacts are the re-georeferenced lines under their input names
+    let arts = ok(
+        c.get(&format!("/v1/jobs/{job_id}/artifacts")).await,
+        200,
+        "artifacts",
+    );
+    let arts = arts.as_array().cloned().unwrap_or_default();
+    let clouds: Vec<&str> = arts
+        .iter()
+        .filter(|a| a["kind"] == "point_cloud")
+        .filter_map(|a| a["name"].as_str())
+        .collect();
+    assert_eq!(clouds, ["line_1.las", "line_2.las"], "{arts:?}");
+    for (name, input) in [("line_1.las", &line_1), ("line_2.las", &line_2)] {
+        let got = c
+            .get(&format!("/v1/jobs/{job_id}/artifacts/{name}"))
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(got.status, 200);
+        let out = las::Reader::new(std::io::Cursor::new(got.body.to_vec()))
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let delivered = las::Reader::from_path(input).unwrap_or_else(|e| panic!("{e}"));
+        let (h, d) = (out.header(), delivered.header());
+        assert_eq!(h.number_of_points(), d.number_of_points(), "{name}");
+        assert_eq!(h.point_format(), d.point_format(), "{name}");
+        // the vendor's records ride along; the generating software is lidarmill's
+        let vendor = |hd: &las::Header| {
+            hd.all_vlrs()
+                .filter(|v| v.user_id == lidarmill::pipeline::vendor_las::VENDOR_USER_ID)
+                .count()
+        };
+        assert_eq!(vendor(h), vendor(d), "{name}");
+        assert!(vendor(h) > 0, "{name}");
+        assert!(
+            h.generating_software().starts_with("lidarmill"),
+            "{name}: {}",
+            h.generating_software()
+        );
+    }
+    let georef = c
+        .get(&format!("/v1/jobs/{job_id}/artifacts/georef.json"))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    let georef: Value = serde_json::from_slice(&georef.body).unwrap_or_default();
+    let text = georef.to_string();
+    assert!(
+        text.contains("line_1.las") && !text.contains(&db.data.display().to_string()),
+        "georef.json names the inputs by their upload names: {text}"
+    );
+    svc.running.shutdown().await;
+    svc.store.close().await;
+}
+
+on_both_databases!(
+    a_flight_of_delivered_las_lines_and_a_trajectory_text_is_processed_into_lines_of_the_same_names_on_sqlite,
+    a_flight_of_delivered_las_lines_and_a_trajectory_text_is_processed_into_lines_of_the_same_names_on_postgres,
+    delivered_flight
 );
