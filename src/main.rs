@@ -233,6 +233,21 @@ enum Command {
         #[command(subcommand)]
         command: TokenCommand,
     },
+    /// What files are and hold, one JSON object per file and line: the kind told from the
+    /// bytes (scan: lmr, csv, csd, las, laz; trajectory: sbet, text; accuracy: smrmsg, poq;
+    /// RINEX; check points; targets; sensor.json; calibration.json), the upload summary, the
+    /// first and last record, and the problems found. Exit status 1 when a file has problems.
+    Info {
+        /// The CRS of LAS lines whose files carry none: EPSG:N.
+        #[arg(long)]
+        las_crs: Option<String>,
+        /// The layout of a trajectory text export whose header does not say it (as for
+        /// georef).
+        #[arg(long)]
+        trajectory_columns: Option<String>,
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
     /// Print the OpenAPI document.
     Openapi,
 }
@@ -274,13 +289,7 @@ struct InputArgs {
 
 impl InputArgs {
     fn options(&self, sensor: &SensorConfig) -> Result<ScanOptions> {
-        let las_crs = match &self.las_crs {
-            Some(s) => match s.parse::<CrsSpec>().context("--las-crs")? {
-                CrsSpec::Epsg(code) => Some(code),
-                CrsSpec::Auto => bail!("--las-crs takes EPSG:N, not auto"),
-            },
-            None => None,
-        };
+        let las_crs = self.las_crs.as_deref().map(parse_las_crs).transpose()?;
         let geoid = self
             .geoid
             .as_deref()
@@ -735,6 +744,34 @@ fn report(cmd: Command) -> Result<()> {
     Ok(())
 }
 
+/// `lidarmill info`: prints one object per file; whether any has problems.
+fn info(las_crs: Option<String>, columns: Option<String>, files: &[PathBuf]) -> Result<bool> {
+    let options = lidarmill::formats::validate::ValidateOptions {
+        trajectory_text: columns
+            .as_deref()
+            .map(str::parse)
+            .transpose()
+            .context("--trajectory-columns")?,
+        las_crs: las_crs.as_deref().map(parse_las_crs).transpose()?,
+    };
+    let mut out = std::io::stdout().lock();
+    let mut any_problem = false;
+    for f in files {
+        let v = lidarmill::formats::info::info(f, &options);
+        any_problem |= v["problems"].as_array().is_some_and(|p| !p.is_empty());
+        writeln!(out, "{v}").context("writing to stdout")?;
+    }
+    Ok(any_problem)
+}
+
+/// `--las-crs EPSG:N`.
+fn parse_las_crs(s: &str) -> Result<lidarmill::geodesy::crs::EpsgCode> {
+    match s.parse::<CrsSpec>().context("--las-crs")? {
+        CrsSpec::Epsg(code) => Ok(code),
+        CrsSpec::Auto => bail!("--las-crs takes EPSG:N, not auto"),
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         c @ Command::Georef { .. } => georef(c),
@@ -853,11 +890,30 @@ fn run(cli: Cli) -> Result<()> {
             print!("{}", lidarmill::api::openapi_json());
             Ok(())
         }
+        // handled in main: its exit status tells whether a file has problems
+        Command::Info { .. } => bail!("info is run by main"),
     }
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    if let Command::Info {
+        las_crs,
+        trajectory_columns,
+        files,
+    } = cli.command
+    {
+        return match info(las_crs, trajectory_columns, &files) {
+            Ok(false) => ExitCode::SUCCESS,
+            Ok(true) => ExitCode::from(1),
+            Err(e) => {
+                let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
+                eprintln!("error: {}", chain.join(": "));
+                ExitCode::from(2)
+            }
+        };
+    }
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             // one line: the error and its causes

@@ -14,9 +14,10 @@
 //! | [`rinex`] | GNSS observations of the base station (RINEX 2-4, CRINEX 1/3, gzip) | text, scanned as a stream |
 //! | [`targets`] | calibration targets (`targets.geojson`) | GeoJSON |
 //!
-//! [`validate`] checks an uploaded flight file by its kind (scan, SBET, SMRMSG, RINEX, check
-//! points, targets) in one pass over a stream, with the readers here, and summarises what it
-//! holds.
+//! [`validate`] checks an uploaded flight file by its kind (scan: `.lmr`, CSD, LAS, LAZ;
+//! trajectory: SBET, text; accuracy: SMRMSG, POQ; RINEX; check points; targets) in one pass over
+//! a stream, with the readers here, and summarises what it holds. [`info`] tells any file's kind
+//! from its bytes and describes it with the same summary (`lidarmill info`).
 //!
 //! Conventions shared by every format here:
 //!
@@ -38,6 +39,7 @@ use std::path::{Path, PathBuf};
 
 pub mod calibration;
 pub mod csd;
+pub mod info;
 pub mod las;
 pub mod las_crs;
 pub mod las_lines;

@@ -424,3 +424,199 @@ fn a_las_file_without_gps_time_is_refused_naming_its_point_format() {
         "{e}"
     );
 }
+
+/// The objects `lidarmill info` printed, one a line.
+fn info_objects(o: &Output) -> Vec<serde_json::Value> {
+    String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect()
+}
+
+#[test]
+fn info_tells_every_test_file_by_its_bytes_and_summarises_it() {
+    let files = [
+        "las/simple.las",
+        "optech/sample.csd",
+        "sbet/2-points.sbet",
+        "trajtext/pospac_export.txt",
+        "smrmsg/smrmsg.smrmsg",
+        "poq/sbet_mission_1.poq",
+        "rinex/07590920.05o",
+        "rinex/sample.crx",
+    ];
+    let paths: Vec<std::path::PathBuf> = files.iter().map(|f| test_data(f)).collect();
+    let mut args = vec!["info", "--las-crs", "EPSG:32617"];
+    args.extend(paths.iter().map(|f| p(f)));
+    let o = lidarmill(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let objects = info_objects(&o);
+    assert_eq!(objects.len(), files.len());
+    for (v, path) in objects.iter().zip(&paths) {
+        assert_eq!(v["file"], p(path));
+        assert_eq!(v["problems"], serde_json::json!([]), "{v}");
+    }
+    let kinds: Vec<(&str, &str)> = objects
+        .iter()
+        .map(|v| {
+            (
+                v["kind"].as_str().unwrap_or_default(),
+                v["format"].as_str().unwrap_or_default(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            ("scan", "las"),
+            ("scan", "csd"),
+            ("trajectory", "sbet"),
+            ("trajectory", "text"),
+            ("trajectory_accuracy", "smrmsg"),
+            ("trajectory_accuracy", "poq"),
+            ("gnss_base", "rinex"),
+            ("gnss_base", "rinex"),
+        ]
+    );
+    // the values tests/data/README.md gives
+    let [las, csd, sbet, pospac, smrmsg, poq, rinex, crinex] = &objects[..] else {
+        panic!("{objects:?}");
+    };
+    assert_eq!(
+        (las["points"].as_u64(), las["point_format"].as_u64()),
+        (Some(1065), Some(3))
+    );
+    assert_eq!(
+        (csd["pulses"].as_u64(), csd["gps_week"].as_u64()),
+        (Some(1000), Some(1660))
+    );
+    assert_eq!(csd["first"]["intensities"][0], 384);
+    assert_eq!(sbet["records"], 2);
+    let h0 = sbet["first"]["alt_m"].as_f64().unwrap_or_default();
+    assert!((h0 - 107.715295330).abs() < 1e-9, "{h0}");
+    assert_eq!(
+        (
+            pospac["records"].as_u64(),
+            pospac["layout"]["header_line"].as_u64()
+        ),
+        (Some(10), Some(25))
+    );
+    assert_eq!(
+        (
+            smrmsg["records"].as_u64(),
+            smrmsg["last"]["time_s"].as_f64()
+        ),
+        (Some(21902), Some(558159.0))
+    );
+    assert_eq!(
+        (poq["records"].as_u64(), poq["first"]["time_s"].as_f64()),
+        (Some(5572), Some(53810.0))
+    );
+    assert_eq!(
+        (rinex["marker"].as_str(), rinex["epochs"].as_u64()),
+        (Some("0759"), Some(120))
+    );
+    assert_eq!(rinex["first"]["time"], "2005-04-02T00:00:00.0");
+    assert_eq!(rinex["last"]["time"], "2005-04-02T00:59:30.0");
+    assert_eq!(crinex["crinex_version"], "3.0");
+}
+
+#[test]
+fn info_reports_problems_instead_of_failing_and_exits_1() {
+    let headerless = test_data("trajtext/sbet_2_points_headerless.txt");
+    let bad = test_data("sbet/badfile.sbet");
+    let las = test_data("las/simple.las");
+    let o = lidarmill(&["info", p(&bad), p(&headerless), p(&las)]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let objects = info_objects(&o);
+    let problems: Vec<String> = objects
+        .iter()
+        .map(|v| v["problems"][0].as_str().unwrap_or_default().to_string())
+        .collect();
+    assert!(
+        problems[0].ends_with("badfile.sbet: size 271 bytes is not a multiple of the 136-byte record (trailing 135 bytes at byte 136)"),
+        "{problems:?}"
+    );
+    assert!(
+        problems[1].contains("sbet_2_points_headerless.txt: line "),
+        "{problems:?}"
+    );
+    assert!(
+        problems[2].contains("simple.las: VLRs: no CRS record"),
+        "{problems:?}"
+    );
+    // the column map and the CRS the files do not give
+    let o = lidarmill(&[
+        "info",
+        "--trajectory-columns",
+        "time,lat,lon,h,roll,pitch,heading,wander,_",
+        "--las-crs",
+        "EPSG:32617",
+        p(&headerless),
+        p(&las),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let objects = info_objects(&o);
+    assert_eq!(objects[0]["records"], 2);
+    assert_eq!(objects[1]["crs_epsg"], 32617);
+    // a column map that does not parse is an error of the command, not of a file
+    let o = lidarmill(&["info", "--trajectory-columns", "time,latt", p(&headerless)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("--trajectory-columns"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn info_knows_a_simulated_flight_s_raw_pulses_sensor_targets_and_check_points() {
+    let dir = temp_dir("cli-info-sim");
+    simulate_tiny(&dir);
+    let names = [
+        "strip_1.lmr",
+        "sensor.json",
+        "targets.geojson",
+        "checkpoints.csv",
+        "trajectory.sbet",
+        "trajectory.smrmsg",
+    ];
+    let paths: Vec<std::path::PathBuf> = names.iter().map(|n| dir.join(n)).collect();
+    let mut args = vec!["info"];
+    args.extend(paths.iter().map(|f| p(f)));
+    let o = lidarmill(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let objects = info_objects(&o);
+    let kinds: Vec<&str> = objects
+        .iter()
+        .map(|v| v["kind"].as_str().unwrap_or_default())
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            "scan",
+            "sensor",
+            "targets",
+            "checkpoints",
+            "trajectory",
+            "trajectory_accuracy"
+        ]
+    );
+    let [strip, sensor, targets, checkpoints, sbet, _] = &objects[..] else {
+        panic!("{objects:?}");
+    };
+    assert_eq!(
+        (strip["format"].as_str(), strip["gps_week"].as_u64()),
+        (Some("lmr"), Some(2300))
+    );
+    assert_eq!(strip["first"]["time_s"], strip["time_span_s"][0]);
+    assert_eq!(sensor["name"], "tiny-sensor");
+    assert!(
+        targets["features"].as_u64().is_some_and(|n| n > 0),
+        "{targets}"
+    );
+    assert!(targets["first"]["id"].is_string(), "{targets}");
+    assert_eq!(checkpoints["first"]["id"], "CP01");
+    assert_eq!(sbet["records"], 8021);
+    let _ = std::fs::remove_dir_all(&dir);
+}
