@@ -13,6 +13,7 @@
 //! | [`calibration`] | calibration result (`calibration.json`) | JSON |
 //! | [`rinex`] | GNSS observations of the base station (RINEX 2-4, CRINEX 1/3, gzip) | text, scanned as a stream |
 //! | [`targets`] | calibration targets (`targets.geojson`) | GeoJSON |
+//! | [`checkpoints`] | surveyed check points (`checkpoints.csv`) | CSV `id,x,y,z` |
 //!
 //! [`validate`] checks an uploaded flight file by its kind (scan: `.lmr`, CSD, LAS, LAZ;
 //! trajectory: SBET, text; accuracy: SMRMSG, POQ; RINEX; check points; targets) in one pass over
@@ -38,6 +39,7 @@ use std::io::{self, Read, Write};
 use std::path::{Path, PathBuf};
 
 pub mod calibration;
+pub mod checkpoints;
 pub mod csd;
 pub mod info;
 pub mod las;

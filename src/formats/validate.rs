@@ -22,7 +22,7 @@
 //! | `trajectory_accuracy` | Applanix SMRMSG | [`super::smrmsg::SmrmsgReader`] | `format` `"smrmsg"`, the same as an SBET |
 //! | `trajectory_accuracy` | RIEGL POQ | [`PoqReader`] | `format` `"poq"`, the same, and `header` (version and the intervals it states) |
 //! | `gnss_base` | RINEX 2, 3, 4 observations, CRINEX 1, 3, each plain or gzip | [`RinexScanner`] | `version`, `crinex_version`?, `gzip`, `satellite_system`, `systems`?, `marker`, `marker_number`?, `receiver`?, `antenna`?, `approx_position_xyz_m` (ECEF, null when absent), `time_system`, `first_epoch`, `last_epoch` (ISO calendar times in that system), `interval_s`, `interval_from_header`, `epochs`, `events` |
-//! | `checkpoints` | check point CSV `id,x,y,z` | [`crate::report::checkpoints::parse_checkpoints_csv`] | `points` |
+//! | `checkpoints` | check point CSV `id,x,y,z` | [`super::checkpoints::parse_checkpoints_csv`] | `points` |
 //! | `targets` | calibration targets GeoJSON | [`parse_targets`] | `features`, `by_type` (a count per target kind, zeros included) |
 //!
 //! A key marked `?` is left out when the file does not give it.
@@ -72,6 +72,7 @@ use std::path::Path;
 use serde::Serialize;
 use serde_json::Value;
 
+use super::checkpoints::parse_checkpoints_csv;
 use super::csd::{CSD_SIGNATURE, CsdReader, CsdRecord};
 use super::las_crs::{LasCrs, VerticalDatum, crs_of_las};
 use super::las_lines::{LasLineHeader, LasLineReader, LasTimeBase, RecordLayout, line_header};
@@ -87,8 +88,6 @@ use super::trajtext::{TextLayout, TrajTextOptions, TrajTextReader};
 use super::{FormatError, Place, invalid, io_error, read_full};
 use crate::formats::las::{ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S};
 use crate::geodesy::crs::EpsgCode;
-use crate::report::ReportError;
-use crate::report::checkpoints::parse_checkpoints_csv;
 use crate::trajectory::TrajectorySample;
 
 /// Largest check point CSV accepted: 256 MiB, read whole in memory, where the points take about
@@ -1481,26 +1480,7 @@ struct CheckpointsSummary {
 }
 
 fn validate_checkpoints(file: &str, text: &str) -> Result<Found, FormatError> {
-    let points = parse_checkpoints_csv(file, text).map_err(|e| match e {
-        ReportError::Line {
-            file,
-            line,
-            message,
-        } => FormatError::Invalid {
-            file,
-            place: Place::line(line),
-            message,
-        },
-        ReportError::Field {
-            file,
-            field,
-            message,
-        } => FormatError::Invalid {
-            file,
-            place: Place::Field(field),
-            message,
-        },
-    })?;
+    let points = parse_checkpoints_csv(file, text)?;
     if points.is_empty() {
         return Err(invalid(
             file,

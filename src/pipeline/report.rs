@@ -20,6 +20,7 @@ use super::georef::{
 use super::scans::{PulseStream, ScanFile, ScanOptions};
 use super::{PipelineError, Progress};
 use crate::formats::calibration::CalibrationFile;
+use crate::formats::checkpoints::{CheckPoint, parse_checkpoints_csv};
 use crate::formats::las::{
     ADJUSTED_GPS_OFFSET_S, GPS_WEEK_S, LasFlavor, LasOptions, LasStripWriter,
 };
@@ -31,7 +32,7 @@ use crate::geodesy::crs::{Crs, CrsSpec};
 use crate::geodesy::{Ecef, Geodetic, WGS84, ned_to_ecef};
 use crate::georef::{Calibration, GeorefPoint, Georeferencer, SkipCounts};
 use crate::report::base_qc::{BaseQcLimits, base_qc};
-use crate::report::checkpoints::{CheckPoint, CheckpointAccumulator, parse_checkpoints_csv};
+use crate::report::checkpoints::CheckpointAccumulator;
 use crate::report::interswath::{
     CellCriteria, LBS_INTERSWATH_RMSDZ_M, overall, strip_pairs, verdicts,
 };

@@ -13,9 +13,9 @@
 //!   quadrature when given (`RMSEv = sqrt(RMSEv_data^2 + RMSEv_checkpoints^2)`), and at least 30
 //!   check points ([`ASPRS_2023_MIN_CHECK_POINTS`]); fewer raise a warning.
 
-use super::ReportError;
 use super::interswath::{DiffStats, LimitVerdict};
 use super::surface::{PlaneFit, PlaneMoments};
+use crate::formats::checkpoints::CheckPoint;
 use serde::Serialize;
 use std::collections::HashMap;
 
@@ -30,15 +30,6 @@ pub const NVA_95_FACTOR: f64 = 1.96;
 /// USGS LBS absolute vertical accuracy, non-vegetated RMSEz limits (m), by quality level.
 pub const LBS_NVA_RMSEZ_M: [(&str, f64); 4] =
     [("QL0", 0.05), ("QL1", 0.10), ("QL2", 0.10), ("QL3", 0.20)];
-
-/// A surveyed check point.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct CheckPoint {
-    pub id: String,
-    pub x_m: f64,
-    pub y_m: f64,
-    pub z_m: f64,
-}
 
 /// Sums of the points near every check point, filled as the points stream by.
 #[derive(Clone, Debug)]
@@ -237,85 +228,9 @@ pub fn summarize(rows: Vec<CheckpointRow>, checkpoint_sigma_m: f64) -> Checkpoin
     }
 }
 
-/// Parses a check point CSV (`id,x,y,z` header, FORMATS.md section 6); `#` lines and blank
-/// lines are skipped, and so is a byte-order mark at the start (spreadsheets' "CSV UTF-8" writes
-/// one). Errors name the file, the 1-based line and the column.
-pub fn parse_checkpoints_csv(file: &str, text: &str) -> Result<Vec<CheckPoint>, ReportError> {
-    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
-    let err = |line: usize, message: String| ReportError::Line {
-        file: file.to_string(),
-        line: line as u64,
-        message,
-    };
-    let mut out = Vec::new();
-    let mut columns: Option<[usize; 4]> = None;
-    for (k, raw) in text.lines().enumerate() {
-        let line_no = k + 1;
-        let l = raw.trim();
-        if l.is_empty() || l.starts_with('#') {
-            continue;
-        }
-        let fields: Vec<&str> = l.split(',').map(str::trim).collect();
-        let Some(cols) = columns else {
-            let find = |name: &str| fields.iter().position(|f| f.eq_ignore_ascii_case(name));
-            match (find("id"), find("x"), find("y"), find("z")) {
-                (Some(a), Some(b), Some(c), Some(d)) => columns = Some([a, b, c, d]),
-                _ => {
-                    return Err(err(
-                        line_no,
-                        format!("header {l:?}: expected the columns id,x,y,z"),
-                    ));
-                }
-            }
-            continue;
-        };
-        let get = |i: usize, name: &str| -> Result<f64, ReportError> {
-            let t = fields.get(cols[i]).copied().unwrap_or("");
-            match t.parse::<f64>() {
-                Ok(v) if v.is_finite() => Ok(v),
-                _ => Err(err(
-                    line_no,
-                    format!("column {name}: {t:?} is not a finite number"),
-                )),
-            }
-        };
-        out.push(CheckPoint {
-            id: fields.get(cols[0]).copied().unwrap_or("").to_string(),
-            x_m: get(1, "x")?,
-            y_m: get(2, "y")?,
-            z_m: get(3, "z")?,
-        });
-    }
-    if columns.is_none() {
-        return Err(err(1, "no header line id,x,y,z".into()));
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_check_point_csv_reads_and_a_bad_number_names_its_line() {
-        let cps = parse_checkpoints_csv("cp.csv", "# survey\nid,x,y,z\na,1,2,3.5\n\nb,4,5,6\n")
-            .unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(cps.len(), 2);
-        assert_eq!(cps[0].z_m, 3.5);
-        let e = parse_checkpoints_csv("cp.csv", "id,x,y,z\na,1,2,3\nb,1,x,3\n")
-            .err()
-            .map(|e| e.to_string())
-            .unwrap_or_default();
-        assert_eq!(e, "cp.csv: line 3: column y: \"x\" is not a finite number");
-    }
-
-    #[test]
-    fn a_byte_order_mark_before_the_column_line_is_skipped() {
-        let cps = parse_checkpoints_csv("cp.csv", "\u{feff}id,x,y,z\r\na,1,2,3\r\n")
-            .unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(cps.len(), 1);
-        assert_eq!((cps[0].id.as_str(), cps[0].z_m), ("a", 3.0));
-    }
 
     #[test]
     fn a_surface_5_cm_above_every_check_point_gives_rmsez_5_cm_and_a_warning_under_30() {
