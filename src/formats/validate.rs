@@ -2634,13 +2634,13 @@ mod tests {
         let returns = s["returns"].as_u64().unwrap_or_default();
         // two pulses have a fourth echo beyond the third (tests/data/README.md)
         assert!(returns <= 1000 && echoes >= returns + 2, "{s}");
-        assert!(close(&s["time_span_s"][0], 575644.74484563898, 1e-9), "{s}");
-        assert!(close(&s["time_span_s"][1], 575644.75883187703, 1e-9), "{s}");
+        assert!(close(&s["time_span_s"][0], 575644.744845639, 1e-9), "{s}");
+        assert!(close(&s["time_span_s"][1], 575644.758831877, 1e-9), "{s}");
         // misalignment plus IMU mounting angles
         for (i, expected) in [
             0.028 + 0.002250602070446688,
             0.014 - 0.0021128955924643355,
-            0.002 + 0.0054852207731677788,
+            0.002 + 0.005485220773167779,
         ]
         .iter()
         .enumerate()
