@@ -458,11 +458,6 @@ impl<'a> LasPulses<'a> {
         Ok(n)
     }
 
-    /// The inverter: this line's trajectory and source calibration.
-    pub fn inverter(&self) -> &Georeferencer<'a> {
-        &self.inverter
-    }
-
     /// A point that failed, as an error naming the file, the point and its time in both bases.
     fn failure(&self, first_index: u64, failure: PointFailure) -> PipelineError {
         match failure {
