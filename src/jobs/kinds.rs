@@ -321,7 +321,6 @@ impl From<PipelineError> for JobError {
             }
             PipelineError::Format(_)
             | PipelineError::Las(_)
-            | PipelineError::Report(_)
             | PipelineError::Calib(_)
             | PipelineError::Crs { .. }
             | PipelineError::Input { .. } => false,

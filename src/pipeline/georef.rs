@@ -862,20 +862,7 @@ fn georef_strip(
                 break;
             }
         }
-        if failure.is_none() {
-            let _ = point_tx.send(None);
-        }
-        drop(point_tx);
-        let written = writer_handle.join().unwrap_or_else(|_| {
-            Err(PipelineError::Input {
-                file: out_path.display().to_string(),
-                message: "writer thread panicked".into(),
-            })
-        });
-        match failure {
-            Some(e) => Err(e),
-            None => written,
-        }
+        end_strip(point_tx, failure, writer_handle, &out_path)
     });
     let las = result?;
     Ok(StripReport {
@@ -915,12 +902,11 @@ fn georef_las_line(
             message: "not a LAS line".into(),
         });
     };
-    // the header, for the writer (the records are read on the reader's thread)
-    let input = crate::formats::las_lines::LasLineReader::open(&scan.path)?;
-    let layout = input.layout();
+    // the records are read on the reader's thread; the header is the one read when opened
+    let layout = line.layout;
     let crs = &line.crs.crs;
-    let writer = LasLineWriter::create(out_path, input.header(), req.format == OutputFormat::Laz)?;
-    drop(input);
+    let writer =
+        LasLineWriter::create(out_path, &line.las_header, req.format == OutputFormat::Laz)?;
     let georeferencer = Georeferencer::new(trajectory, calibration, crs);
     // the calibration the points were made with; one pass per point when only the boresight,
     // lever arm and range offset change
@@ -1116,20 +1102,7 @@ fn georef_las_line(
                 break;
             }
         }
-        if failure.is_none() {
-            let _ = point_tx.send(None);
-        }
-        drop(point_tx);
-        let written = writer_handle.join().unwrap_or_else(|_| {
-            Err(PipelineError::Input {
-                file: out_path.display().to_string(),
-                message: "writer thread panicked".into(),
-            })
-        });
-        match failure {
-            Some(e) => Err(e),
-            None => written,
-        }
+        end_strip(point_tx, failure, writer_handle, out_path)
     });
     let las = result?;
     Ok(StripReport {
@@ -1150,6 +1123,31 @@ fn georef_las_line(
         time_system: scan.time_system.clone(),
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// The end of a strip's three stages: tells the writer the strip is complete unless it failed
+/// (a channel closed without the end mark makes the writer remove its partial file), waits for
+/// it, and gives the first failure, else what was written.
+fn end_strip<T>(
+    point_tx: std::sync::mpsc::SyncSender<Option<T>>,
+    failure: Option<PipelineError>,
+    writer: std::thread::ScopedJoinHandle<'_, Result<LasSummary, PipelineError>>,
+    out_path: &Path,
+) -> Result<LasSummary, PipelineError> {
+    if failure.is_none() {
+        let _ = point_tx.send(None);
+    }
+    drop(point_tx);
+    let written = writer.join().unwrap_or_else(|_| {
+        Err(PipelineError::Input {
+            file: out_path.display().to_string(),
+            message: "writer thread panicked".into(),
+        })
+    });
+    match failure {
+        Some(e) => Err(e),
+        None => written,
+    }
 }
 
 /// What the reader of a delivered line hands on: the points themselves (re-georeferenced in one

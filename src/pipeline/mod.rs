@@ -32,8 +32,6 @@ pub enum PipelineError {
     #[error(transparent)]
     Las(#[from] LasError),
     #[error(transparent)]
-    Report(#[from] crate::report::ReportError),
-    #[error(transparent)]
     Calib(#[from] CalibError),
     #[error("{file}: {source}")]
     Crs { file: String, source: CrsError },

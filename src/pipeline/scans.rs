@@ -101,6 +101,9 @@ pub struct ScanOptions {
 #[derive(Clone, Debug)]
 pub struct LasLine {
     pub header: LasLineHeader,
+    /// The file's own header, VLRs and EVLRs: the template of a re-georeferenced line.
+    pub las_header: las::Header,
+    pub layout: RecordLayout,
     pub crs: LasCrs,
     pub times: LineTimes,
     /// The geoid, where the heights are orthometric.
@@ -210,6 +213,7 @@ impl ScanFile {
         let file = path.display().to_string();
         let reader = LasLineReader::open(path)?;
         let header = reader.summary().clone();
+        let (las_header, layout) = (reader.header().clone(), reader.layout());
         let crs = match crate::formats::las_crs::crs_of_las(reader.header(), &file)? {
             Some(crs) => crs,
             None => match options.las_crs {
@@ -274,6 +278,8 @@ impl ScanFile {
             pulse_estimate: header.points,
             las: Some(LasLine {
                 header,
+                las_header,
+                layout,
                 crs,
                 times,
                 geoid: if orthometric {

@@ -94,23 +94,6 @@ use crate::georef::{Calibration, SkipCounts};
 use crate::trajectory::Gap;
 use serde::Serialize;
 
-/// Why a report could not be made.
-#[derive(Debug, thiserror::Error)]
-pub enum ReportError {
-    #[error("{file}: line {line}: {message}")]
-    Line {
-        file: String,
-        line: u64,
-        message: String,
-    },
-    #[error("{file}: {field}: {message}")]
-    Field {
-        file: String,
-        field: String,
-        message: String,
-    },
-}
-
 /// The files read.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct Inputs {
