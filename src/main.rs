@@ -31,6 +31,17 @@ use std::time::Instant;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Log lines as `text` or `json` (one object a line), on stderr.
+    #[arg(
+        long,
+        global = true,
+        default_value = "text",
+        env = "LIDARMILL_LOG_FORMAT"
+    )]
+    log_format: String,
+    /// What to log: a level (`info`), or targets with levels (`info,lidarmill::http=warn`).
+    #[arg(long, global = true, default_value = "info", env = "LIDARMILL_LOG")]
+    log_level: String,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -220,6 +231,8 @@ enum Command {
         store: StoreArgs,
         #[command(flatten)]
         workers: WorkerArgs,
+        #[command(flatten)]
+        api: ApiArgs,
     },
     /// Workers only (more machines on one PostgreSQL and one shared data folder).
     Worker {
@@ -258,6 +271,12 @@ enum TokenCommand {
     Create {
         #[arg(long)]
         org: String,
+        /// What the key may do: read, write, or admin (also manage keys over the API).
+        #[arg(long, default_value = "admin")]
+        scope: String,
+        /// What the key is for, as `GET /v1/keys` lists it.
+        #[arg(long, default_value = "created on the command line")]
+        name: String,
         #[command(flatten)]
         store: StoreArgs,
     },
@@ -356,6 +375,74 @@ impl StoreArgs {
     }
 }
 
+/// The API's openings and limits.
+#[derive(clap::Args)]
+struct ApiArgs {
+    /// An origin whose browsers may call the API (CORS), as `https://dashboard.example.com`;
+    /// repeat for more. None by default.
+    #[arg(
+        long = "cors-origin",
+        env = "LIDARMILL_CORS_ORIGINS",
+        value_delimiter = ','
+    )]
+    cors_origins: Vec<String>,
+    /// Largest JSON request body (bytes); file uploads stream and are not bound by it.
+    #[arg(long, default_value_t = 1 << 20)]
+    json_limit_bytes: usize,
+    /// Time a request may take (s), except uploads, downloads and event streams; 0: no limit.
+    #[arg(long, default_value_t = 30.0)]
+    request_timeout_secs: f64,
+    /// Requests served at once; more are answered 503 at once.
+    #[arg(long, default_value_t = 1024)]
+    max_concurrent_requests: usize,
+    /// Requests per second each API key may make on average (429 and Retry-After beyond); 0:
+    /// no limit.
+    #[arg(long, default_value_t = 50.0)]
+    rate_limit_per_s: f64,
+    /// Requests each key may make in a burst.
+    #[arg(long, default_value_t = 200.0)]
+    rate_burst: f64,
+}
+
+impl ApiArgs {
+    fn config(&self) -> Result<lidarmill::api::ApiConfig> {
+        for o in &self.cors_origins {
+            let ok = (o.starts_with("http://") || o.starts_with("https://"))
+                && !o
+                    .trim_end_matches('/')
+                    .contains(['?', '#'])
+                && o.split("://")
+                    .nth(1)
+                    .is_some_and(|h| !h.is_empty() && !h.trim_end_matches('/').contains('/'));
+            if !ok {
+                bail!(
+                    "--cors-origin {o:?}: an origin is scheme://host[:port], as https://dashboard.example.com"
+                );
+            }
+        }
+        if !(self.request_timeout_secs >= 0.0 && self.request_timeout_secs.is_finite()) {
+            bail!("--request-timeout-secs must be 0 or more");
+        }
+        if !(self.rate_limit_per_s >= 0.0 && self.rate_limit_per_s.is_finite()) {
+            bail!("--rate-limit-per-s must be 0 or more");
+        }
+        if !(self.rate_burst >= 1.0 && self.rate_burst.is_finite()) {
+            bail!("--rate-burst must be 1 or more");
+        }
+        if self.max_concurrent_requests == 0 || self.json_limit_bytes == 0 {
+            bail!("--max-concurrent-requests and --json-limit-bytes must be more than 0");
+        }
+        Ok(lidarmill::api::ApiConfig {
+            cors_origins: self.cors_origins.clone(),
+            json_limit_bytes: self.json_limit_bytes,
+            request_timeout: std::time::Duration::from_secs_f64(self.request_timeout_secs),
+            max_concurrent_requests: self.max_concurrent_requests,
+            rate_per_key_per_s: self.rate_limit_per_s,
+            rate_burst: self.rate_burst,
+        })
+    }
+}
+
 #[derive(clap::Args)]
 struct WorkerArgs {
     /// Jobs run at once.
@@ -388,15 +475,16 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
-fn serve(bind: String, store: StoreArgs, workers: WorkerArgs) -> Result<()> {
+fn serve(bind: String, store: StoreArgs, workers: WorkerArgs, api: ApiArgs) -> Result<()> {
     let cfg = workers.config()?;
+    let api = api.config()?;
     let opts = store.options();
     runtime()?.block_on(async move {
         lidarmill::service::check_data_dir(&opts.data)
             .with_context(|| format!("data folder {}", opts.data.display()))?;
         let store = opts.open().await.context("opening the database")?;
         let n = cfg.workers;
-        let running = lidarmill::service::start(store.clone(), &bind, cfg)
+        let running = lidarmill::service::start_with(store.clone(), &bind, cfg, api)
             .await
             .with_context(|| format!("listening on {bind}"))?;
         eprintln!(
@@ -872,17 +960,31 @@ fn run(cli: Cli) -> Result<()> {
             bind,
             store,
             workers,
-        } => serve(bind, store, workers),
+            api,
+        } => serve(bind, store, workers, api),
         Command::Worker { store, workers } => worker(store, workers),
         Command::Token {
-            command: TokenCommand::Create { org, store },
+            command:
+                TokenCommand::Create {
+                    org,
+                    scope,
+                    name,
+                    store,
+                },
         } => {
             let org = org.trim();
             if org.is_empty() {
                 bail!("--org must not be empty");
             }
-            let key =
-                runtime()?.block_on(lidarmill::service::create_token(&store.options(), org))?;
+            let Some(scope) = lidarmill::store::Scope::parse(&scope) else {
+                bail!("--scope {scope:?}: read, write or admin");
+            };
+            let key = runtime()?.block_on(lidarmill::service::create_token(
+                &store.options(),
+                org,
+                &name,
+                scope,
+            ))?;
             println!("{key}");
             Ok(())
         }
@@ -895,8 +997,37 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// Log lines (the service's requests and jobs) on stderr, as text or JSON, at the level of
+/// `--log-level` or `LIDARMILL_LOG` (`error`, `warn`, `info`, `debug`, `trace`, or targets
+/// with levels: `info,lidarmill::http=warn`).
+fn init_logging(format: &str, level: &str) -> Result<()> {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    let filter: tracing_subscriber::filter::Targets = level
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--log-level {level:?}: {e}"))?;
+    let registry = tracing_subscriber::registry().with(filter);
+    let fmt = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_target(true);
+    let done = match format {
+        "json" => registry
+            .with(fmt.json().flatten_event(true).with_current_span(false))
+            .try_init(),
+        "text" => registry
+            .with(fmt.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())))
+            .try_init(),
+        other => bail!("--log-format {other:?}: text or json"),
+    };
+    done.map_err(|e| anyhow::anyhow!("logging: {e}"))
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Err(e) = init_logging(&cli.log_format, &cli.log_level) {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
     if let Command::Info {
         las_crs,
         trajectory_columns,

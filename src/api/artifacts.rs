@@ -1,13 +1,14 @@
 //! A job's results: the list, and each file with `Range` (206), `ETag` (its SHA-256) and
 //! `If-None-Match` (304), streamed from disk.
 
+use super::error::Path;
 use super::error::{ApiError, Json};
-use super::jobs::own_job;
+use super::lists::{CURSOR_DOC, LIMIT_DOC, List, QueryParams};
+use super::own::own_job;
 use super::{AppState, Auth, St};
 use crate::store::Artifact;
 use axum::Router;
 use axum::body::{Body, Bytes};
-use axum::extract::Path;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -47,16 +48,22 @@ fn artifact_view(a: &Artifact) -> ArtifactView {
     }
 }
 
-#[utoipa::path(get, path = "/v1/jobs/{id}/artifacts", tag = "artifacts", params(("id" = String, Path)),
-    responses((status = 200, body = Vec<ArtifactView>), (status = 404, body = super::error::Problem)))]
+#[utoipa::path(get, path = "/v1/jobs/{id}/artifacts", tag = "artifacts",
+    params(("id" = String, Path),
+           ("limit" = Option<i64>, Query, minimum = 1, maximum = 1000, description = LIMIT_DOC),
+           ("cursor" = Option<String>, Query, description = CURSOR_DOC)),
+    responses((status = 200, description = "the job's outputs, by name", body = List<ArtifactView>)))]
 pub async fn list_artifacts(
     state: St,
     Auth(org): Auth,
     Path(id): Path<String>,
-) -> Result<Json<Vec<ArtifactView>>, ApiError> {
+    q: QueryParams,
+) -> Result<Json<List<ArtifactView>>, ApiError> {
+    q.only(&["limit", "cursor"])?;
     let job = own_job(&state, &org.id, &id).await?;
-    let list = state.store.artifacts(&job.id).await?;
-    Ok(Json(list.iter().map(artifact_view).collect()))
+    let page = q.page("name", false)?;
+    let list = state.store.list_artifacts(&job.id, &page).await?;
+    Ok(Json(q.list("name", list, artifact_view)))
 }
 
 /// A `Range` that lies outside the file, or does not parse.

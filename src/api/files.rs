@@ -14,7 +14,8 @@
 //! that carry none (the flight's `crs` when it is an EPSG code).
 
 use super::error::{ApiError, Json};
-use super::flights::{FileView, file_view, own_flight};
+use super::error::{Path, Query};
+use super::own::{FileView, file_view, own_flight};
 use super::time::format_ms;
 use super::{AppState, Auth, St};
 use crate::formats::trajtext::TrajTextOptions;
@@ -25,7 +26,6 @@ use crate::geodesy::crs::CrsSpec;
 use crate::store::{FileRecord, Flight, Upload, UploadSpec, hex, new_id, now_ms};
 use axum::Router;
 use axum::body::{Body, Bytes};
-use axum::extract::{Path, Query};
 use axum::http::{HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{patch, post, put};
@@ -56,6 +56,7 @@ const WRITE_BUFFER_BYTES: usize = 1 << 20;
 pub struct KindQuery {
     /// scan (.lmr binary or CSV, Optech CSD, LAS, LAZ), trajectory (SBET or a text export),
     /// trajectory_accuracy (SMRMSG or POQ), gnss_base, checkpoints, targets
+    #[param(value_type = FileKindParam)]
     pub kind: String,
     /// For a trajectory text export whose header does not name its columns: the column map,
     /// e.g. `time,lat,lon,h,roll,pitch,heading` (also `easting,northing`, `wander`, `week`,
@@ -69,6 +70,18 @@ pub struct KindQuery {
 pub struct KindParam {
     pub kind: Option<String>,
     pub columns: Option<String>,
+}
+
+/// The kinds of file a flight takes.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FileKindParam {
+    Scan,
+    Trajectory,
+    TrajectoryAccuracy,
+    GnssBase,
+    Checkpoints,
+    Targets,
 }
 
 /// A file as stored.
@@ -87,11 +100,17 @@ pub struct StoredFile {
 #[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewUpload {
+    /// 1 to 200 of `A-Z a-z 0-9 . _ -`, not starting with a dot.
+    #[schema(pattern = r"^[A-Za-z0-9_-][A-Za-z0-9._-]{0,199}$")]
     pub name: String,
+    #[schema(value_type = FileKindParam)]
     pub kind: String,
-    /// The whole file's size.
+    /// The whole file's size, bytes.
+    #[serde(deserialize_with = "super::de::int")]
+    #[schema(minimum = 1, maximum = 1_099_511_627_776_i64)]
     pub bytes: i64,
     /// The whole file's SHA-256, hexadecimal; checked when the last chunk arrives.
+    #[schema(pattern = r"^[0-9A-Fa-f]{64}$")]
     pub sha256: String,
     /// For a trajectory text export: its column map, as for `PUT` (`?columns=`).
     pub columns: Option<String>,
@@ -860,7 +879,8 @@ pub async fn head_upload(
     Ok(resp)
 }
 
-/// `GET /v1/uploads/{id}`: the upload as JSON (not in the contract's list; handy for dashboards).
+#[utoipa::path(get, path = "/v1/uploads/{id}", tag = "files", params(("id" = String, Path)),
+    responses((status = 200, description = "the upload, with its offset and, once complete, its file", body = UploadView)))]
 pub async fn get_upload(
     state: St,
     Auth(org): Auth,
@@ -992,7 +1012,7 @@ impl Drop for Busy<'_> {
 
 #[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "files",
     params(("id" = String, Path), ("Upload-Offset" = i64, Header, description = "where this chunk starts: the upload's current offset")),
-    request_body(content = Vec<u8>, content_type = "application/offset+octet-stream", description = "the next bytes"),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "the next bytes (any content type: `application/offset+octet-stream` as the tus protocol sends, too)"),
     responses((status = 204, description = "appended; `Upload-Offset` is the new offset"),
               (status = 200, description = "the last chunk: the file validated and is stored", body = UploadView),
               (status = 404, body = super::error::Problem),

@@ -1,18 +1,20 @@
 //! Flights: what was flown, when, with which sensor, and its files and jobs.
 
+use super::error::Path;
 use super::error::{ApiError, Json};
-use super::jobs::{JobView, job_view};
-use super::sensors::own_sensor;
-use super::time::{format_ms, parse_ms};
+use super::lists::{CURSOR_DOC, LIMIT_DOC, List, QueryParams};
+use super::own::{
+    FileView, FlightView, JobView, check_display_name, file_view, flight_view, job_view,
+    own_flight, own_sensor,
+};
+use super::time::parse_ms;
 use super::{AppState, Auth, St};
 use crate::geodesy::crs::{Crs, CrsSpec};
-use crate::store::{FileRecord, Flight};
+use crate::store::{FlightFilter, FlightOrder};
 use axum::Router;
-use axum::extract::Path;
 use axum::http::StatusCode;
 use axum::routing::{get, post};
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 use utoipa::ToSchema;
 
 pub fn routes() -> Router<AppState> {
@@ -24,37 +26,19 @@ pub fn routes() -> Router<AppState> {
 #[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewFlight {
+    /// 1 to 200 characters, not only spaces.
+    #[schema(min_length = 1, max_length = 200, pattern = r"\S")]
     pub name: String,
+    /// A sensor of the organisation (404 when there is none of this id).
+    #[schema(min_length = 1, max_length = 200)]
     pub sensor_id: String,
     /// When it was flown (RFC 3339); chooses the calibration set valid then.
+    #[schema(format = DateTime)]
     pub flown_at: String,
-    /// `auto` (UTM of the flight's mean longitude) or `EPSG:NNNN`; default `auto`.
+    /// `auto` (UTM of the flight's mean longitude) or `EPSG:N` of a projected CRS in metres
+    /// in the embedded EPSG table (422 for any other); default `auto`.
+    #[schema(pattern = r"^(auto|EPSG:[1-9][0-9]{0,5})$")]
     pub crs: Option<String>,
-}
-
-#[derive(Serialize, ToSchema)]
-pub struct FileView {
-    pub name: String,
-    /// scan, trajectory, trajectory_accuracy, gnss_base, checkpoints, targets
-    pub kind: String,
-    pub bytes: i64,
-    pub sha256: String,
-    /// What validation found in it (records, time span, ...).
-    #[schema(value_type = Object)]
-    pub summary: Value,
-    /// The column map a trajectory text export was read with, as stored.
-    pub columns: Option<String>,
-    pub uploaded_at: String,
-}
-
-#[derive(Serialize, ToSchema)]
-pub struct FlightView {
-    pub id: String,
-    pub name: String,
-    pub sensor_id: String,
-    pub flown_at: String,
-    pub crs: String,
-    pub created_at: String,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -65,40 +49,19 @@ pub struct FlightDetail {
     pub jobs: Vec<JobView>,
 }
 
-pub fn flight_view(f: &Flight) -> FlightView {
-    FlightView {
-        id: f.id.clone(),
-        name: f.name.clone(),
-        sensor_id: f.sensor_id.clone(),
-        flown_at: format_ms(f.flown_at),
-        crs: f.crs.clone(),
-        created_at: format_ms(f.created_at),
-    }
-}
-
-pub fn file_view(f: &FileRecord) -> FileView {
-    FileView {
-        name: f.name.clone(),
-        kind: f.kind.clone(),
-        bytes: f.bytes,
-        sha256: f.sha256.clone(),
-        summary: f.summary.clone(),
-        columns: f.trajectory_columns.clone(),
-        uploaded_at: format_ms(f.created_at),
-    }
-}
-
-/// The flight of the caller's organisation, or 404.
-pub async fn own_flight(state: &AppState, org_id: &str, id: &str) -> Result<Flight, ApiError> {
-    state
-        .store
-        .flight(org_id, id)
-        .await?
-        .ok_or_else(|| ApiError::not_found("flight", id))
-}
-
 /// `auto` or a supported EPSG code, in its stored form.
 pub fn check_crs(field: &str, text: &str) -> Result<String, ApiError> {
+    let digits = text.strip_prefix("EPSG:").unwrap_or("");
+    let well_formed = text == "auto"
+        || (!digits.is_empty()
+            && digits.len() <= 6
+            && !digits.starts_with('0')
+            && digits.bytes().all(|b| b.is_ascii_digit()));
+    if !well_formed {
+        return Err(ApiError::Unprocessable(format!(
+            "{field}: {text:?} is neither `auto` nor `EPSG:N`"
+        )));
+    }
     let spec: CrsSpec = text
         .parse()
         .map_err(|e| ApiError::Unprocessable(format!("{field}: {e}")))?;
@@ -115,16 +78,11 @@ pub async fn create_flight(
     Auth(org): Auth,
     Json(body): Json<NewFlight>,
 ) -> Result<(StatusCode, Json<FlightView>), ApiError> {
-    let name = body.name.trim();
-    if name.is_empty() || name.len() > 200 {
-        return Err(ApiError::Unprocessable(
-            "name: must be 1 to 200 characters".into(),
-        ));
-    }
+    let name = check_display_name("name", &body.name, 200)?;
     let sensor = match own_sensor(&state, &org.id, &body.sensor_id).await {
         Ok(s) => s,
         Err(ApiError::NotFound(m)) => {
-            return Err(ApiError::Unprocessable(format!("sensor_id: {m}")));
+            return Err(ApiError::NotFound(format!("sensor_id: {m}")));
         }
         Err(e) => return Err(e),
     };
@@ -138,11 +96,70 @@ pub async fn create_flight(
     Ok((StatusCode::CREATED, Json(flight_view(&flight))))
 }
 
+/// The orders a list of flights can be in.
+pub const FLIGHT_ORDERS: [&str; 4] = ["flown_at", "-flown_at", "created_at", "-created_at"];
+
 #[utoipa::path(get, path = "/v1/flights", tag = "flights",
-    responses((status = 200, body = Vec<FlightView>)))]
-pub async fn list_flights(state: St, Auth(org): Auth) -> Result<Json<Vec<FlightView>>, ApiError> {
-    let flights = state.store.flights(&org.id).await?;
-    Ok(Json(flights.iter().map(flight_view).collect()))
+    params(("sensor_id" = Option<String>, Query, min_length = 1, max_length = 200, description = "flights of this sensor"),
+           ("flown_from" = Option<String>, Query, format = DateTime, description = "flown at or after (RFC 3339)"),
+           ("flown_to" = Option<String>, Query, format = DateTime, description = "flown before (RFC 3339)"),
+           ("q" = Option<String>, Query, min_length = 1, max_length = 200, description = "the name contains this, case-insensitively"),
+           ("order" = Option<FlightOrderParam>, Query, description = "`-` for descending; default `flown_at`"),
+           ("limit" = Option<i64>, Query, minimum = 1, maximum = 1000, description = LIMIT_DOC),
+           ("cursor" = Option<String>, Query, description = CURSOR_DOC)),
+    responses((status = 200, body = List<FlightView>)))]
+pub async fn list_flights(
+    state: St,
+    Auth(org): Auth,
+    q: QueryParams,
+) -> Result<Json<List<FlightView>>, ApiError> {
+    q.only(&[
+        "sensor_id",
+        "flown_from",
+        "flown_to",
+        "q",
+        "order",
+        "limit",
+        "cursor",
+    ])?;
+    let order = q.one("order")?.unwrap_or("flown_at");
+    if !FLIGHT_ORDERS.contains(&order) {
+        return Err(ApiError::BadRequest(format!(
+            "query parameter order: {order:?} is not one of {}",
+            FLIGHT_ORDERS.join(", ")
+        )));
+    }
+    let descending = order.starts_with('-');
+    let by = if order.ends_with("flown_at") {
+        FlightOrder::FlownAt
+    } else {
+        FlightOrder::CreatedAt
+    };
+    let filter = FlightFilter {
+        sensor_id: q.text("sensor_id", 200)?,
+        flown_from: q.time("flown_from")?,
+        flown_to: q.time("flown_to")?,
+        name_contains: q.text("q", 200)?,
+    };
+    let page = q.page(order, descending)?;
+    let flights = state
+        .store
+        .list_flights(&org.id, &filter, by, &page)
+        .await?;
+    Ok(Json(q.list(order, flights, flight_view)))
+}
+
+/// `order` of `GET /v1/flights`.
+#[derive(Serialize, ToSchema)]
+pub enum FlightOrderParam {
+    #[serde(rename = "flown_at")]
+    FlownAt,
+    #[serde(rename = "-flown_at")]
+    FlownAtDesc,
+    #[serde(rename = "created_at")]
+    CreatedAt,
+    #[serde(rename = "-created_at")]
+    CreatedAtDesc,
 }
 
 #[utoipa::path(get, path = "/v1/flights/{id}", tag = "flights", params(("id" = String, Path)),

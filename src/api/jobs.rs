@@ -1,12 +1,12 @@
 //! Jobs: queue one on a flight, follow it (polling or server-sent events), cancel, retry.
 
+use super::error::Path;
 use super::error::{ApiError, Json};
-use super::flights::own_flight;
-use super::time::{format_ms, format_opt};
+use super::lists::{CURSOR_DOC, LIMIT_DOC, List, QueryParams};
+use super::own::{JobView, job_view, own_flight, own_job};
 use super::{AppState, Auth, St};
-use crate::store::{Flight, Job, NewJob, Org};
+use crate::store::{Flight, Job, JobFilter, NewJob, Org};
 use axum::Router;
-use axum::extract::Path;
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::routing::{get, post};
@@ -22,7 +22,11 @@ pub const DEFAULT_MAX_ATTEMPTS: i64 = 3;
 
 pub fn routes() -> Router<AppState> {
     Router::new()
-        .route("/v1/flights/{id}/jobs", post(create_job))
+        .route("/v1/jobs", get(list_jobs))
+        .route(
+            "/v1/flights/{id}/jobs",
+            post(create_job).get(list_flight_jobs),
+        )
         .route("/v1/jobs/{id}", get(get_job))
         .route("/v1/jobs/{id}/events", get(job_events))
         .route("/v1/jobs/{id}/cancel", post(cancel_job))
@@ -34,79 +38,27 @@ pub fn routes() -> Router<AppState> {
 pub struct NewJobRequest {
     /// `georeference`, `calibrate`, `report` or `process`.
     #[serde(rename = "type")]
+    #[schema(value_type = JobTypeParam)]
     pub job_type: String,
     /// georeference: `calibration_version`, `crs`, `format` (las | laz); calibrate: `method`
     /// (planes | targets), `estimate` (list of unknowns); report: `calibration_version`, `tpu`;
-    /// process: `method`, `estimate`, `format`, `tpu`.
+    /// process: `method`, `estimate`, `format`, `tpu`. The schema per type is in
+    /// `NewJobRequest`'s `oneOf`.
     #[schema(value_type = Object)]
     #[serde(default)]
     pub params: Value,
     /// POSTed the job's final state, signed `X-Lidarmill-Signature: sha256=HEX`
     /// (HMAC-SHA256 of the body under the organisation's callback secret).
+    #[schema(pattern = "^https?://", max_length = 2000)]
     pub callback_url: Option<String>,
 }
 
-#[derive(Serialize, ToSchema)]
-pub struct JobView {
-    pub id: String,
-    pub flight_id: String,
-    #[serde(rename = "type")]
-    pub job_type: String,
-    #[schema(value_type = Object)]
-    pub params: Value,
-    /// queued, running, succeeded, failed, canceled
-    pub state: String,
-    pub stage: Option<String>,
-    /// 0 to 1.
-    pub progress: f64,
-    pub attempts: i64,
-    pub max_attempts: i64,
-    pub cancel_requested: bool,
-    pub error: Option<String>,
-    #[schema(value_type = Option<Object>)]
-    pub result: Option<Value>,
-    pub callback_url: Option<String>,
-    pub created_at: String,
-    pub started_at: Option<String>,
-    pub finished_at: Option<String>,
-    pub updated_at: String,
-    /// When a queued job may run next (after a back-off).
-    pub run_after: String,
-}
-
-pub fn job_view(j: &Job) -> JobView {
-    JobView {
-        id: j.id.clone(),
-        flight_id: j.flight_id.clone(),
-        job_type: j.job_type.clone(),
-        params: j.params.clone(),
-        state: j.state.clone(),
-        stage: j.stage.clone(),
-        progress: j.progress,
-        attempts: j.attempts,
-        max_attempts: j.max_attempts,
-        cancel_requested: j.cancel_requested,
-        error: j.error.clone(),
-        result: j.result.clone(),
-        callback_url: j.callback_url.clone(),
-        created_at: format_ms(j.created_at),
-        started_at: format_opt(j.started_at),
-        finished_at: format_opt(j.finished_at),
-        updated_at: format_ms(j.updated_at),
-        run_after: format_ms(j.run_after),
+pub fn check_callback_url(url: &str) -> Result<(), ApiError> {
+    if url.chars().count() > 2000 {
+        return Err(ApiError::Unprocessable(
+            "callback_url: must be at most 2000 characters".into(),
+        ));
     }
-}
-
-/// The job of the caller's organisation, or 404.
-pub async fn own_job(state: &AppState, org_id: &str, id: &str) -> Result<Job, ApiError> {
-    state
-        .store
-        .job(org_id, id)
-        .await?
-        .ok_or_else(|| ApiError::not_found("job", id))
-}
-
-fn check_callback_url(url: &str) -> Result<(), ApiError> {
     let rest = url
         .strip_prefix("http://")
         .ok_or_else(|| {
@@ -136,8 +88,14 @@ pub async fn enqueue(
     flight: &Flight,
     new: NewJob,
 ) -> Result<(JobView, bool), ApiError> {
+    let mut new = new;
+    super::de::integers_as_integers(&mut new.params);
     crate::jobs::check_params(&new.job_type, &new.params).map_err(ApiError::Unprocessable)?;
-    if let Some(v) = new.params.get("calibration_version") {
+    if let Some(v) = new
+        .params
+        .get("calibration_version")
+        .filter(|v| !v.is_null())
+    {
         let Some(v) = v.as_i64() else {
             return Err(ApiError::Unprocessable(
                 "params.calibration_version: must be an integer".into(),
@@ -333,4 +291,124 @@ pub async fn retry_job(
         .await?
         .ok_or_else(|| ApiError::not_found("job", &id))?;
     Ok((StatusCode::ACCEPTED, Json(job_view(&job))))
+}
+
+/// Job states, as filters take them.
+pub const JOB_STATES: [&str; 5] = ["queued", "running", "succeeded", "failed", "canceled"];
+/// Job types.
+pub const JOB_TYPES: [&str; 4] = ["georeference", "calibrate", "report", "process"];
+const JOB_ORDERS: [&str; 2] = ["created_at", "-created_at"];
+
+/// `state` of a job filter.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStateParam {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Canceled,
+}
+
+/// `type` of a job filter.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobTypeParam {
+    Georeference,
+    Calibrate,
+    Report,
+    Process,
+}
+
+/// `order` of a list of jobs.
+#[derive(Serialize, ToSchema)]
+pub enum JobOrderParam {
+    #[serde(rename = "created_at")]
+    CreatedAt,
+    #[serde(rename = "-created_at")]
+    CreatedAtDesc,
+}
+
+/// A page of jobs after the filters of the query (`flight` fixed for a flight's jobs).
+async fn jobs_page(
+    state: &AppState,
+    org: &Org,
+    q: &QueryParams,
+    flight_id: Option<String>,
+) -> Result<List<JobView>, ApiError> {
+    let mut known = vec![
+        "state",
+        "type",
+        "sensor_id",
+        "created_from",
+        "created_to",
+        "order",
+        "limit",
+        "cursor",
+    ];
+    if flight_id.is_none() {
+        known.push("flight_id");
+    }
+    q.only(&known)?;
+    let order = q.one("order")?.unwrap_or("created_at");
+    if !JOB_ORDERS.contains(&order) {
+        return Err(ApiError::BadRequest(format!(
+            "query parameter order: {order:?} is not one of {}",
+            JOB_ORDERS.join(", ")
+        )));
+    }
+    let filter = JobFilter {
+        states: q.any_of("state", &JOB_STATES)?,
+        types: q.any_of("type", &JOB_TYPES)?,
+        flight_id: match flight_id {
+            Some(f) => Some(f),
+            None => q.text("flight_id", 200)?,
+        },
+        sensor_id: q.text("sensor_id", 200)?,
+        created_from: q.time("created_from")?,
+        created_to: q.time("created_to")?,
+    };
+    let page = q.page(order, order.starts_with('-'))?;
+    let jobs = state.store.list_jobs(&org.id, &filter, &page).await?;
+    Ok(q.list(order, jobs, job_view))
+}
+
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs",
+    params(("state" = Option<Vec<JobStateParam>>, Query, explode = true, description = "any of these states (repeat the parameter)"),
+           ("type" = Option<Vec<JobTypeParam>>, Query, explode = true, description = "any of these types"),
+           ("flight_id" = Option<String>, Query, min_length = 1, max_length = 200, description = "jobs of this flight"),
+           ("sensor_id" = Option<String>, Query, min_length = 1, max_length = 200, description = "jobs of flights of this sensor"),
+           ("created_from" = Option<String>, Query, format = DateTime, description = "made at or after (RFC 3339)"),
+           ("created_to" = Option<String>, Query, format = DateTime, description = "made before (RFC 3339)"),
+           ("order" = Option<JobOrderParam>, Query, description = "default `created_at`, oldest first"),
+           ("limit" = Option<i64>, Query, minimum = 1, maximum = 1000, description = LIMIT_DOC),
+           ("cursor" = Option<String>, Query, description = CURSOR_DOC)),
+    responses((status = 200, description = "the organisation's jobs across its flights", body = List<JobView>)))]
+pub async fn list_jobs(
+    state: St,
+    Auth(org): Auth,
+    q: QueryParams,
+) -> Result<Json<List<JobView>>, ApiError> {
+    Ok(Json(jobs_page(&state, &org, &q, None).await?))
+}
+
+#[utoipa::path(get, path = "/v1/flights/{id}/jobs", tag = "jobs",
+    params(("id" = String, Path),
+           ("state" = Option<Vec<JobStateParam>>, Query, explode = true, description = "any of these states (repeat the parameter)"),
+           ("type" = Option<Vec<JobTypeParam>>, Query, explode = true, description = "any of these types"),
+           ("sensor_id" = Option<String>, Query, min_length = 1, max_length = 200, description = "jobs of flights of this sensor"),
+           ("created_from" = Option<String>, Query, format = DateTime, description = "made at or after (RFC 3339)"),
+           ("created_to" = Option<String>, Query, format = DateTime, description = "made before (RFC 3339)"),
+           ("order" = Option<JobOrderParam>, Query, description = "default `created_at`, oldest first"),
+           ("limit" = Option<i64>, Query, minimum = 1, maximum = 1000, description = LIMIT_DOC),
+           ("cursor" = Option<String>, Query, description = CURSOR_DOC)),
+    responses((status = 200, description = "the flight's jobs", body = List<JobView>)))]
+pub async fn list_flight_jobs(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+    q: QueryParams,
+) -> Result<Json<List<JobView>>, ApiError> {
+    let flight = own_flight(&state, &org.id, &id).await?;
+    Ok(Json(jobs_page(&state, &org, &q, Some(flight.id)).await?))
 }

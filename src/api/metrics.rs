@@ -2,7 +2,9 @@
 //! gauges read from the database, so every instance tells the same queue).
 
 use crate::store::Store;
+use std::collections::BTreeMap;
 use std::fmt::Write;
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Bounds (s) of the job duration histogram.
@@ -10,8 +12,23 @@ pub const DURATION_BUCKETS_S: [f64; 10] = [
     1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 900.0, 1800.0, 3600.0,
 ];
 
+/// Bounds (s) of the request latency histogram.
+pub const LATENCY_BUCKETS_S: [f64; 12] = [
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0,
+];
+
+/// One histogram's counts per bucket (not cumulative), its sum and count.
+#[derive(Default, Debug, Clone)]
+struct Histogram {
+    counts: [u64; LATENCY_BUCKETS_S.len()],
+    sum_s: f64,
+    n: u64,
+}
+
 #[derive(Default, Debug)]
 pub struct Metrics {
+    /// Request latencies by (method, route template, status class).
+    latency: Mutex<BTreeMap<(String, String, String), Histogram>>,
     /// Bytes of upload bodies received (whole and resumable).
     pub upload_bytes: AtomicU64,
     /// Files accepted and rejected by validation.
@@ -22,6 +39,62 @@ pub struct Metrics {
 impl Metrics {
     pub fn add_upload_bytes(&self, n: u64) {
         self.upload_bytes.fetch_add(n, Ordering::Relaxed);
+    }
+
+    /// Counts one request of `route` (its template, never the path with ids) that took `secs`.
+    pub fn observe_request(&self, method: &str, route: &str, status: u16, secs: f64) {
+        let class = format!("{}xx", status / 100);
+        let Ok(mut m) = self.latency.lock() else {
+            return;
+        };
+        let h = m
+            .entry((method.to_string(), route.to_string(), class))
+            .or_default();
+        if let Some(i) = LATENCY_BUCKETS_S.iter().position(|b| secs <= *b) {
+            h.counts[i] += 1;
+        }
+        h.sum_s += secs;
+        h.n += 1;
+    }
+
+    fn write_latency(&self, s: &mut String) {
+        let _ = writeln!(
+            s,
+            "# HELP lidarmill_http_request_duration_seconds Time from a request's arrival to its answer's head, by route."
+        );
+        let _ = writeln!(
+            s,
+            "# TYPE lidarmill_http_request_duration_seconds histogram"
+        );
+        let Ok(m) = self.latency.lock() else {
+            return;
+        };
+        for ((method, route, class), h) in m.iter() {
+            let labels = format!("method=\"{method}\",route=\"{route}\",status=\"{class}\"");
+            let mut cumulative = 0;
+            for (b, c) in LATENCY_BUCKETS_S.iter().zip(&h.counts) {
+                cumulative += c;
+                let _ = writeln!(
+                    s,
+                    "lidarmill_http_request_duration_seconds_bucket{{{labels},le=\"{b}\"}} {cumulative}"
+                );
+            }
+            let _ = writeln!(
+                s,
+                "lidarmill_http_request_duration_seconds_bucket{{{labels},le=\"+Inf\"}} {}",
+                h.n
+            );
+            let _ = writeln!(
+                s,
+                "lidarmill_http_request_duration_seconds_sum{{{labels}}} {}",
+                h.sum_s
+            );
+            let _ = writeln!(
+                s,
+                "lidarmill_http_request_duration_seconds_count{{{labels}}} {}",
+                h.n
+            );
+        }
     }
 }
 
@@ -80,5 +153,37 @@ pub async fn render(store: &Store, m: &Metrics) -> Result<String, crate::store::
         let _ = writeln!(s, "# TYPE {name} counter");
         let _ = writeln!(s, "{name} {}", v.load(Ordering::Relaxed));
     }
+    m.write_latency(&mut s);
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latency_buckets_are_cumulative_per_route() {
+        let m = Metrics::default();
+        m.observe_request("GET", "/v1/jobs/{id}", 200, 0.004);
+        m.observe_request("GET", "/v1/jobs/{id}", 200, 0.3);
+        m.observe_request("GET", "/v1/jobs/{id}", 200, 20.0);
+        let mut s = String::new();
+        m.write_latency(&mut s);
+        let l = r#"method="GET",route="/v1/jobs/{id}",status="2xx""#;
+        for (le, n) in [
+            ("0.0025", 0),
+            ("0.005", 1),
+            ("0.25", 1),
+            ("0.5", 2),
+            ("10", 2),
+            ("+Inf", 3),
+        ] {
+            let line =
+                format!("lidarmill_http_request_duration_seconds_bucket{{{l},le=\"{le}\"}} {n}\n");
+            assert!(s.contains(&line), "{line} not in\n{s}");
+        }
+        assert!(s.contains(&format!(
+            "lidarmill_http_request_duration_seconds_count{{{l}}} 3\n"
+        )));
+    }
 }

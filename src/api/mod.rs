@@ -6,81 +6,169 @@
 //! what came in, call the store, and shape the answer.
 
 pub mod artifacts;
+pub mod contract;
+pub mod de;
 pub mod error;
 pub mod files;
 pub mod flights;
 pub mod jobs;
+pub mod keys;
+pub mod lists;
 pub mod metrics;
+pub mod observe;
 pub mod ops;
+pub mod own;
 pub mod sensors;
 pub mod time;
 
 pub use error::ApiError;
 
-use crate::store::{Org, Store};
+use crate::store::{ApiKey, Org, Scope, Store};
 use axum::Router;
-use axum::extract::{FromRequestParts, State};
+use axum::extract::{DefaultBodyLimit, FromRequestParts, State};
 use axum::http::request::Parts;
-use std::collections::{HashMap, HashSet};
+use axum::http::{HeaderName, HeaderValue, Method};
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use utoipa::OpenApi;
+
+/// The limits and openings of the API, as `serve` is told them.
+#[derive(Clone, Debug)]
+pub struct ApiConfig {
+    /// Origins whose browsers may call the API (`--cors-origin`); empty: none.
+    pub cors_origins: Vec<String>,
+    /// Largest JSON request body, bytes.
+    pub json_limit_bytes: usize,
+    /// Time a request other than a stream (uploads, downloads, event streams) may take.
+    pub request_timeout: Duration,
+    /// Requests served at once; more are answered 503 at once.
+    pub max_concurrent_requests: usize,
+    /// Requests per second each key may make on average, and in a burst; 0: no limit.
+    pub rate_per_key_per_s: f64,
+    pub rate_burst: f64,
+}
+
+impl Default for ApiConfig {
+    fn default() -> Self {
+        ApiConfig {
+            cors_origins: Vec::new(),
+            json_limit_bytes: 1 << 20,
+            request_timeout: Duration::from_secs(30),
+            max_concurrent_requests: 1024,
+            rate_per_key_per_s: 50.0,
+            rate_burst: 200.0,
+        }
+    }
+}
 
 /// What every handler shares.
 #[derive(Clone)]
 pub struct AppState {
     pub store: Store,
     pub metrics: Arc<metrics::Metrics>,
+    pub config: Arc<ApiConfig>,
     /// Resumable uploads a request is writing to right now (one writer each).
-    pub uploads_busy: Arc<Mutex<HashSet<String>>>,
+    pub uploads_busy: Arc<Mutex<std::collections::HashSet<String>>>,
     /// How often the event stream looks at a job (ms).
     pub event_poll_ms: u64,
     /// Turns true when the service stops: event streams end so that shutdown is not held up.
     pub shutdown: tokio::sync::watch::Receiver<bool>,
-    /// Organisations of recently seen keys (by key hash), for [`KEY_CACHE_TTL`].
-    keys: Arc<Mutex<HashMap<String, (Org, Instant)>>>,
+    /// Token buckets per key id: (tokens, last refill).
+    buckets: Arc<Mutex<HashMap<String, (f64, Instant)>>>,
 }
 
-/// How long a key's organisation is remembered before the database is asked again.
-pub const KEY_CACHE_TTL: Duration = Duration::from_secs(30);
-/// Keys remembered at most (the cache is emptied when full).
-const KEY_CACHE_MAX: usize = 10_000;
+/// Keys whose buckets are remembered at most (full buckets are dropped first).
+const BUCKETS_MAX: usize = 100_000;
 
 impl AppState {
     /// `shutdown` turning true ends the event streams.
-    pub fn new(store: Store, shutdown: tokio::sync::watch::Receiver<bool>) -> AppState {
+    pub fn new(
+        store: Store,
+        shutdown: tokio::sync::watch::Receiver<bool>,
+        config: ApiConfig,
+    ) -> AppState {
         AppState {
             store,
             metrics: Arc::new(metrics::Metrics::default()),
-            uploads_busy: Arc::new(Mutex::new(HashSet::new())),
+            config: Arc::new(config),
+            uploads_busy: Arc::new(Mutex::new(Default::default())),
             event_poll_ms: 250,
             shutdown,
-            keys: Arc::new(Mutex::new(HashMap::new())),
+            buckets: Arc::new(Mutex::new(HashMap::new())),
         }
     }
 
-    /// The organisation of an API key, from the cache or the database.
-    pub async fn org_for_key(&self, key: &str) -> Result<Option<Org>, ApiError> {
-        let hash = crate::store::sha256_hex(key.as_bytes());
-        if let Ok(cache) = self.keys.lock()
-            && let Some((org, at)) = cache.get(&hash)
-            && at.elapsed() < KEY_CACHE_TTL
-        {
-            return Ok(Some(org.clone()));
+    /// Takes one request from the key's bucket; `Err(seconds)` until one is there again.
+    fn take_token(&self, key_id: &str) -> Result<(), u64> {
+        let rate = self.config.rate_per_key_per_s;
+        if rate <= 0.0 {
+            return Ok(());
         }
-        let found = self.store.org_for_key(key).await?;
-        if let (Some(org), Ok(mut cache)) = (&found, self.keys.lock()) {
-            if cache.len() >= KEY_CACHE_MAX {
-                cache.clear();
-            }
-            cache.insert(hash, (org.clone(), Instant::now()));
+        let burst = self.config.rate_burst.max(1.0);
+        let now = Instant::now();
+        let Ok(mut b) = self.buckets.lock() else {
+            return Ok(());
+        };
+        if b.len() >= BUCKETS_MAX && !b.contains_key(key_id) {
+            b.retain(|_, (tokens, at)| {
+                *tokens + now.duration_since(*at).as_secs_f64() * rate < burst
+            });
         }
-        Ok(found)
+        let (tokens, at) = b.entry(key_id.to_string()).or_insert((burst, now));
+        *tokens = (*tokens + now.duration_since(*at).as_secs_f64() * rate).min(burst);
+        *at = now;
+        if *tokens >= 1.0 {
+            *tokens -= 1.0;
+            Ok(())
+        } else {
+            Err(((1.0 - *tokens) / rate).ceil().max(1.0) as u64)
+        }
     }
 }
 
-/// The caller's organisation, from `Authorization: Bearer KEY`.
+/// The caller's organisation, from `Authorization: Bearer KEY`, with the key's scope checked
+/// against the request: a `read` key may only `GET` and `HEAD`, key management needs `admin`.
+/// The key is looked up in the database on every request, so a revoked or expired key fails
+/// on its next one.
 pub struct Auth(pub Org);
+
+/// The key a request was made with (in the request's extensions after [`Auth`]).
+#[derive(Clone)]
+pub struct CallerKey(pub ApiKey);
+
+/// The scope a request needs.
+fn scope_needed(method: &Method, path: &str) -> Scope {
+    if path == "/v1/keys" || path.starts_with("/v1/keys/") {
+        Scope::Admin
+    } else if method == Method::GET || method == Method::HEAD {
+        Scope::Read
+    } else {
+        Scope::Write
+    }
+}
+
+/// The bearer key of an `Authorization` header.
+fn bearer(parts: &Parts) -> Result<&str, ApiError> {
+    let header = parts
+        .headers
+        .get(axum::http::header::AUTHORIZATION)
+        .ok_or_else(|| {
+            ApiError::Unauthorized("an Authorization: Bearer KEY header is needed".into())
+        })?;
+    let text = header
+        .to_str()
+        .map_err(|_| ApiError::Unauthorized("the Authorization header is not text".into()))?;
+    let (scheme, key) = text.split_once(' ').ok_or_else(|| {
+        ApiError::Unauthorized("the Authorization header must be `Bearer KEY`".into())
+    })?;
+    if !scheme.eq_ignore_ascii_case("bearer") || key.trim().is_empty() {
+        return Err(ApiError::Unauthorized(
+            "the Authorization header must be `Bearer KEY`".into(),
+        ));
+    }
+    Ok(key.trim())
+}
 
 impl FromRequestParts<AppState> for Auth {
     type Rejection = ApiError;
@@ -89,33 +177,102 @@ impl FromRequestParts<AppState> for Auth {
         parts: &mut Parts,
         state: &AppState,
     ) -> Result<Self, Self::Rejection> {
-        let header = parts
-            .headers
-            .get(axum::http::header::AUTHORIZATION)
-            .ok_or_else(|| {
-                ApiError::Unauthorized("an Authorization: Bearer KEY header is needed".into())
-            })?;
-        let text = header
-            .to_str()
-            .map_err(|_| ApiError::Unauthorized("the Authorization header is not text".into()))?;
-        let key = text
-            .strip_prefix("Bearer ")
-            .or_else(|| text.strip_prefix("bearer "))
-            .map(str::trim)
-            .ok_or_else(|| {
-                ApiError::Unauthorized("the Authorization header must be `Bearer KEY`".into())
-            })?;
-        match state.org_for_key(key).await? {
-            Some(org) => Ok(Auth(org)),
-            None => Err(ApiError::Unauthorized("the API key is not known".into())),
+        let secret = bearer(parts)?;
+        let Some((key, org)) = state.store.key_for_secret(secret).await? else {
+            return Err(ApiError::Unauthorized(
+                "the API key is not known, revoked or expired".into(),
+            ));
+        };
+        if let Some(ctx) = parts.extensions.get::<observe::RequestContext>() {
+            ctx.set_org(&org.id);
         }
+        let needed = scope_needed(&parts.method, parts.uri.path());
+        if !key.scope.covers(needed) {
+            return Err(ApiError::Forbidden(format!(
+                "this key's scope is `{}`; {} {} needs a `{}` key",
+                key.scope.as_str(),
+                parts.method,
+                parts
+                    .extensions
+                    .get::<axum::extract::MatchedPath>()
+                    .map(|p| p.as_str())
+                    .unwrap_or(parts.uri.path()),
+                needed.as_str()
+            )));
+        }
+        if let Err(secs) = state.take_token(&key.id) {
+            return Err(ApiError::TooManyRequests(
+                format!(
+                    "this key made more than {} requests in a burst; try again in {secs} s",
+                    state.config.rate_burst
+                ),
+                secs,
+            ));
+        }
+        parts.extensions.insert(CallerKey(key));
+        Ok(Auth(org))
     }
 }
 
-/// The whole service.
+/// Headers a browser on another origin may send, and read.
+const CORS_REQUEST_HEADERS: [&str; 8] = [
+    "authorization",
+    "content-type",
+    "idempotency-key",
+    "upload-offset",
+    "x-request-id",
+    "if-none-match",
+    "range",
+    "last-event-id",
+];
+const CORS_EXPOSED_HEADERS: [&str; 8] = [
+    "upload-offset",
+    "etag",
+    "location",
+    "x-request-id",
+    "content-range",
+    "retry-after",
+    "accept-ranges",
+    "content-length",
+];
+
+fn cors(origins: &[String]) -> Option<tower_http::cors::CorsLayer> {
+    use tower_http::cors::{AllowOrigin, CorsLayer};
+    if origins.is_empty() {
+        return None;
+    }
+    let list: Vec<HeaderValue> = origins
+        .iter()
+        .filter_map(|o| HeaderValue::from_str(o.trim_end_matches('/')).ok())
+        .collect();
+    fn names(h: &[&'static str]) -> Vec<HeaderName> {
+        h.iter().map(|n| HeaderName::from_static(n)).collect()
+    }
+    Some(
+        CorsLayer::new()
+            .allow_origin(AllowOrigin::list(list))
+            .allow_methods([
+                Method::GET,
+                Method::HEAD,
+                Method::POST,
+                Method::PUT,
+                Method::PATCH,
+                Method::DELETE,
+            ])
+            .allow_headers(names(&CORS_REQUEST_HEADERS))
+            .expose_headers(names(&CORS_EXPOSED_HEADERS))
+            .allow_credentials(false)
+            .max_age(Duration::from_secs(600)),
+    )
+}
+
+/// The whole service, with its layers: from the outside in, CORS, the concurrency limit (503
+/// when full), the request log, metrics and timeout ([`observe`]), the JSON body limit.
 pub fn router(state: AppState) -> Router {
-    Router::new()
+    let config = state.config.clone();
+    let app = Router::new()
         .merge(ops::routes())
+        .merge(keys::routes())
         .merge(sensors::routes())
         .merge(flights::routes())
         .merge(files::routes())
@@ -125,7 +282,26 @@ pub fn router(state: AppState) -> Router {
         .method_not_allowed_fallback(|| async {
             ApiError::MethodNotAllowed("this method is not allowed on this path".into())
         })
-        .with_state(state)
+        .layer(DefaultBodyLimit::max(config.json_limit_bytes))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            observe::observe,
+        ))
+        .with_state(state);
+    let app = app.layer(
+        tower::ServiceBuilder::new()
+            .layer(axum::error_handling::HandleErrorLayer::new(
+                observe::overloaded,
+            ))
+            .load_shed()
+            .layer(tower::limit::GlobalConcurrencyLimitLayer::new(
+                config.max_concurrent_requests.max(1),
+            )),
+    );
+    match cors(&config.cors_origins) {
+        Some(c) => app.layer(c),
+        None => app,
+    }
 }
 
 /// `GET /openapi.json`.
@@ -144,6 +320,10 @@ Every /v1 call needs `Authorization: Bearer KEY` (`lidarmill token create --org 
         ops::metrics,
         ops::openapi_json,
         ops::organisation,
+        keys::create_key,
+        keys::list_keys,
+        keys::get_key,
+        keys::revoke_key,
         sensors::create_sensor,
         sensors::list_sensors,
         sensors::get_sensor,
@@ -159,7 +339,10 @@ Every /v1 call needs `Authorization: Bearer KEY` (`lidarmill token create --org 
         files::create_upload,
         files::patch_upload,
         files::head_upload,
+        files::get_upload,
         jobs::create_job,
+        jobs::list_jobs,
+        jobs::list_flight_jobs,
         jobs::get_job,
         jobs::job_events,
         jobs::cancel_job,
@@ -167,6 +350,14 @@ Every /v1 call needs `Authorization: Bearer KEY` (`lidarmill token create --org 
         artifacts::list_artifacts,
         artifacts::get_artifact,
     ),
+    components(schemas(
+        flights::FlightOrderParam,
+        jobs::JobOrderParam,
+        jobs::JobStateParam,
+        jobs::JobTypeParam,
+        files::FileKindParam,
+        sensors::SensorConfigSchema,
+    )),
     modifiers(&BearerAuth),
     security(("bearer" = []))
 )]
@@ -187,9 +378,10 @@ impl utoipa::Modify for BearerAuth {
 
 /// The OpenAPI document, pretty JSON with a final newline (as committed).
 pub fn openapi_json() -> String {
-    let mut s = ApiDoc::openapi()
-        .to_pretty_json()
-        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    let doc = serde_json::to_value(ApiDoc::openapi())
+        .map(contract::finish)
+        .and_then(|d| serde_json::to_string_pretty(&d));
+    let mut s = doc.unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
     s.push('\n');
     s
 }

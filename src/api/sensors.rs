@@ -1,14 +1,16 @@
 //! Sensors and their calibration sets; reprocessing a sensor's flights.
 
+use super::error::Path;
 use super::error::{ApiError, Json};
-use super::jobs::{JobView, enqueue};
+use super::jobs::enqueue;
+use super::lists::{CURSOR_DOC, LIMIT_DOC, List, QueryParams};
+use super::own::{JobView, check_display_name, own_sensor};
 use super::time::{format_ms, parse_ms};
 use super::{AppState, Auth, St};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::sensor::{BoresightDeg, SensorConfig};
 use crate::store::{CalibrationSet, NewCalibration, NewJob, Sensor};
 use axum::Router;
-use axum::extract::Path;
 use axum::http::StatusCode;
 use axum::routing::{get, post};
 use serde::{Deserialize, Serialize};
@@ -34,22 +36,43 @@ pub fn routes() -> Router<AppState> {
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Angles {
+    #[schema(minimum = -45, maximum = 45)]
     pub roll: f64,
+    #[schema(minimum = -45, maximum = 45)]
     pub pitch: f64,
+    #[schema(minimum = -45, maximum = 45)]
+    pub heading: f64,
+}
+
+/// One sigma per angle (degrees).
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Sigmas {
+    #[schema(minimum = 0)]
+    pub roll: f64,
+    #[schema(minimum = 0)]
+    pub pitch: f64,
+    #[schema(minimum = 0)]
     pub heading: f64,
 }
 
 #[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewSensor {
-    /// Unique within the organisation.
+    /// Unique within the organisation; 1 to 200 characters, not only spaces.
+    #[schema(min_length = 1, max_length = 200, pattern = r"\S")]
     pub name: String,
-    /// A sensor.json object (FORMATS.md section 4); its calibration values become set 1.
-    #[schema(value_type = Object)]
+    /// A sensor.json object (docs/conventions.md); its calibration values become set 1.
+    #[schema(value_type = SensorConfigSchema)]
     pub config: Value,
     /// From when set 1 applies (RFC 3339); default 1970-01-01T00:00:00Z.
+    #[schema(format = DateTime)]
     pub valid_from: Option<String>,
 }
+
+/// The schema of a sensor.json object (written out in `api::contract`).
+#[derive(ToSchema)]
+pub struct SensorConfigSchema {}
 
 #[derive(Serialize, ToSchema)]
 pub struct SensorView {
@@ -68,7 +91,7 @@ pub struct CalibrationView {
     pub version: i64,
     pub valid_from: String,
     pub boresight_deg: Angles,
-    pub sigma_deg: Option<Angles>,
+    pub sigma_deg: Option<Sigmas>,
     pub lever_arm_m: Option<[f64; 3]>,
     pub range_offset_m: Option<f64>,
     pub scan_angle_scale: Option<f64>,
@@ -91,15 +114,22 @@ pub struct CalibrationView {
 #[serde(deny_unknown_fields)]
 pub struct NewCalibrationSet {
     pub boresight_deg: Angles,
-    /// Values left out are the sensor configuration's.
+    /// Body frame x, y, z (m), each under 10 m and the length under 10 m. Values left out
+    /// are the sensor configuration's.
+    #[schema(min_items = 3, max_items = 3, value_type = Option<Vec<f64>>)]
     pub lever_arm_m: Option<[f64; 3]>,
+    #[schema(exclusive_minimum = -100, exclusive_maximum = 100)]
     pub range_offset_m: Option<f64>,
+    #[schema(exclusive_minimum = 0.5, exclusive_maximum = 1.5)]
     pub scan_angle_scale: Option<f64>,
+    #[schema(minimum = -45, maximum = 45)]
     pub scan_angle_offset_deg: Option<f64>,
     pub time_offset_s: Option<f64>,
-    pub sigma_deg: Option<Angles>,
+    pub sigma_deg: Option<Sigmas>,
     /// From when it applies (RFC 3339).
+    #[schema(format = DateTime)]
     pub valid_from: String,
+    #[schema(max_length = 2000)]
     pub note: Option<String>,
 }
 
@@ -107,11 +137,16 @@ pub struct NewCalibrationSet {
 #[serde(deny_unknown_fields)]
 pub struct ReprocessRequest {
     /// Flights flown at or after this time (RFC 3339)...
+    #[schema(format = DateTime)]
     pub from: String,
     /// ...and before this one.
+    #[schema(format = DateTime)]
     pub to: String,
     /// The set to use; default: for each flight the set valid at its flight time.
+    #[serde(default, deserialize_with = "super::de::opt_int")]
+    #[schema(minimum = 1, maximum = 2147483647)]
     pub calibration_version: Option<i64>,
+    #[schema(pattern = "^https?://", max_length = 2000)]
     pub callback_url: Option<String>,
 }
 
@@ -142,7 +177,11 @@ pub fn calibration_view(c: &CalibrationSet) -> Result<CalibrationView, ApiError>
         version: c.version,
         valid_from: format_ms(c.valid_from),
         boresight_deg: Angles::from(&cal.boresight_deg),
-        sigma_deg: cal.sigma_deg.as_ref().map(Angles::from),
+        sigma_deg: cal.sigma_deg.as_ref().map(|s| Sigmas {
+            roll: s.roll,
+            pitch: s.pitch,
+            heading: s.heading,
+        }),
         lever_arm_m: cal.lever_arm_m,
         range_offset_m: cal.range_offset_m,
         scan_angle_scale: cal.scan_angle_scale,
@@ -168,15 +207,6 @@ async fn sensor_view(state: &AppState, s: &Sensor) -> Result<SensorView, ApiErro
     })
 }
 
-/// The sensor of the caller's organisation, or 404.
-pub async fn own_sensor(state: &AppState, org_id: &str, id: &str) -> Result<Sensor, ApiError> {
-    state
-        .store
-        .sensor(org_id, id)
-        .await?
-        .ok_or_else(|| ApiError::not_found("sensor", id))
-}
-
 /// The calibration set of a sensor's configuration.
 pub fn calibration_of_config(config: &SensorConfig) -> Value {
     json!({
@@ -198,12 +228,7 @@ pub async fn create_sensor(
     Auth(org): Auth,
     Json(body): Json<NewSensor>,
 ) -> Result<(StatusCode, Json<SensorView>), ApiError> {
-    let name = body.name.trim();
-    if name.is_empty() || name.len() > 200 {
-        return Err(ApiError::Unprocessable(
-            "name: must be 1 to 200 characters".into(),
-        ));
-    }
+    let name = check_display_name("name", &body.name, 200)?;
     if !body.config.is_object() {
         return Err(ApiError::Unprocessable(
             "config: must be a sensor.json object".into(),
@@ -238,13 +263,27 @@ pub async fn create_sensor(
 }
 
 #[utoipa::path(get, path = "/v1/sensors", tag = "sensors",
-    responses((status = 200, body = Vec<SensorView>)))]
-pub async fn list_sensors(state: St, Auth(org): Auth) -> Result<Json<Vec<SensorView>>, ApiError> {
-    let mut out = Vec::new();
-    for s in state.store.sensors(&org.id).await? {
-        out.push(sensor_view(&state, &s).await?);
+    params(("limit" = Option<i64>, Query, minimum = 1, maximum = 1000, description = LIMIT_DOC),
+           ("cursor" = Option<String>, Query, description = CURSOR_DOC)),
+    responses((status = 200, description = "the organisation's sensors, oldest first", body = List<SensorView>)))]
+pub async fn list_sensors(
+    state: St,
+    Auth(org): Auth,
+    q: QueryParams,
+) -> Result<Json<List<SensorView>>, ApiError> {
+    q.only(&["limit", "cursor"])?;
+    let page = q.page("created_at", false)?;
+    let sensors = state.store.list_sensors(&org.id, &page).await?;
+    let mut views = Vec::with_capacity(sensors.items.len());
+    for s in &sensors.items {
+        views.push(sensor_view(&state, s).await?);
     }
-    Ok(Json(out))
+    let mut list = q.list("created_at", sensors, |_| ());
+    Ok(Json(List {
+        items: views,
+        next_cursor: list.next_cursor.take(),
+        next: list.next.take(),
+    }))
 }
 
 #[utoipa::path(get, path = "/v1/sensors/{id}", tag = "sensors",
@@ -270,6 +309,11 @@ pub async fn create_calibration(
     Json(body): Json<NewCalibrationSet>,
 ) -> Result<(StatusCode, Json<CalibrationView>), ApiError> {
     let sensor = own_sensor(&state, &org.id, &id).await?;
+    if body.note.as_ref().is_some_and(|n| n.chars().count() > 2000) {
+        return Err(ApiError::Unprocessable(
+            "note: must be at most 2000 characters".into(),
+        ));
+    }
     let valid_from = parse_ms(&body.valid_from)
         .map_err(|e| ApiError::Unprocessable(format!("valid_from: {e}")))?;
     let deg = |a: &Angles| BoresightDeg {
@@ -280,7 +324,11 @@ pub async fn create_calibration(
     let cal = CalibrationFile {
         method: "manual".into(),
         boresight_deg: deg(&body.boresight_deg),
-        sigma_deg: body.sigma_deg.as_ref().map(deg),
+        sigma_deg: body.sigma_deg.as_ref().map(|s| BoresightDeg {
+            roll: s.roll,
+            pitch: s.pitch,
+            heading: s.heading,
+        }),
         correlation: None,
         lever_arm_m: body.lever_arm_m,
         lever_arm_sigma_m: None,
@@ -314,21 +362,31 @@ pub async fn create_calibration(
 }
 
 #[utoipa::path(get, path = "/v1/sensors/{id}/calibrations", tag = "sensors",
-    params(("id" = String, Path)),
-    responses((status = 200, description = "the history, oldest first", body = Vec<CalibrationView>),
-              (status = 404, body = super::error::Problem)))]
+    params(("id" = String, Path),
+           ("limit" = Option<i64>, Query, minimum = 1, maximum = 1000, description = LIMIT_DOC),
+           ("cursor" = Option<String>, Query, description = CURSOR_DOC)),
+    responses((status = 200, description = "the history, oldest first", body = List<CalibrationView>)))]
 pub async fn list_calibrations(
     state: St,
     Auth(org): Auth,
     Path(id): Path<String>,
-) -> Result<Json<Vec<CalibrationView>>, ApiError> {
+    q: QueryParams,
+) -> Result<Json<List<CalibrationView>>, ApiError> {
+    q.only(&["limit", "cursor"])?;
     let sensor = own_sensor(&state, &org.id, &id).await?;
-    let sets = state.store.calibrations(&sensor.id).await?;
-    Ok(Json(
-        sets.iter()
-            .map(calibration_view)
-            .collect::<Result<_, _>>()?,
-    ))
+    let page = q.page("version", false)?;
+    let sets = state.store.list_calibrations(&sensor.id, &page).await?;
+    let views = sets
+        .items
+        .iter()
+        .map(calibration_view)
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut list = q.list("version", sets, |_| ());
+    Ok(Json(List {
+        items: views,
+        next_cursor: list.next_cursor.take(),
+        next: list.next.take(),
+    }))
 }
 
 #[utoipa::path(get, path = "/v1/sensors/{id}/calibrations/{version}", tag = "sensors",
@@ -366,6 +424,9 @@ pub async fn reprocess(
     let to = parse_ms(&body.to).map_err(|e| ApiError::Unprocessable(format!("to: {e}")))?;
     if to <= from {
         return Err(ApiError::Unprocessable("to: must be after from".into()));
+    }
+    if let Some(url) = &body.callback_url {
+        super::jobs::check_callback_url(url)?;
     }
     if let Some(v) = body.calibration_version
         && state.store.calibration(&sensor.id, v).await?.is_none()

@@ -217,7 +217,10 @@ pub async fn run(
     .await
     .context("starting the service")?;
     let org = store.ensure_org("demo").await?;
-    let key = store.create_api_key(&org.id).await?;
+    let key = store
+        .create_api_key(&org.id, "demo", crate::store::Scope::Admin, None)
+        .await?
+        .secret;
     let client = Client::new(&running.base_url(), Some(key))?;
 
     let outcome = drive(

@@ -4,9 +4,10 @@
 
 pub mod demo;
 
-use crate::api::{self, AppState};
+use crate::api::{self, ApiConfig, AppState};
 use crate::jobs::callbacks::run_dispatcher;
 use crate::jobs::worker::{WorkerConfig, run_workers};
+use crate::store::Scope;
 use crate::store::{Store, StoreError, default_database_url};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -59,12 +60,22 @@ impl Running {
 }
 
 /// Starts the API on `bind` with `workers` worker loops (0: API only) and the callback
-/// dispatcher.
+/// dispatcher, with the API's default limits.
 pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::Result<Running> {
+    start_with(store, bind, workers, ApiConfig::default()).await
+}
+
+/// [`start`] with the API's limits and openings.
+pub async fn start_with(
+    store: Store,
+    bind: &str,
+    workers: WorkerConfig,
+    api: ApiConfig,
+) -> std::io::Result<Running> {
     let listener = tokio::net::TcpListener::bind(bind).await?;
     let addr = listener.local_addr()?;
     let (stop, rx) = watch::channel(false);
-    let state = AppState::new(store.clone(), rx.clone());
+    let state = AppState::new(store.clone(), rx.clone(), api);
     let mut http_stop = rx.clone();
     let http = tokio::spawn(api::serve(listener, state, async move {
         let _ = http_stop.wait_for(|s| *s).await;
@@ -123,13 +134,20 @@ pub async fn termination() {
     }
 }
 
-/// `lidarmill token create`: the organisation (created when missing) and a new key.
-pub async fn create_token(opts: &StoreOptions, org: &str) -> Result<String, StoreError> {
+/// `lidarmill token create`: the organisation (created when missing) and a new key of that
+/// name and scope (the first key of an organisation is an `admin` one, which makes the others
+/// over the API).
+pub async fn create_token(
+    opts: &StoreOptions,
+    org: &str,
+    name: &str,
+    scope: Scope,
+) -> Result<String, StoreError> {
     let store = opts.open().await?;
     let org = store.ensure_org(org).await?;
-    let key = store.create_api_key(&org.id).await?;
+    let key = store.create_api_key(&org.id, name, scope, None).await?;
     store.close().await;
-    Ok(key)
+    Ok(key.secret)
 }
 
 /// The data folder exists and is writable.

@@ -20,6 +20,12 @@ const MIGRATIONS: &[(i64, &str, &str, &str)] = &[
         include_str!("../../migrations/sqlite/0002_trajectory_columns.sql"),
         include_str!("../../migrations/postgres/0002_trajectory_columns.sql"),
     ),
+    (
+        3,
+        "key_scopes",
+        include_str!("../../migrations/sqlite/0003_key_scopes.sql"),
+        include_str!("../../migrations/postgres/0003_key_scopes.sql"),
+    ),
 ];
 
 const CREATE_TABLE: &str = "CREATE TABLE IF NOT EXISTS schema_migrations (\

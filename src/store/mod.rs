@@ -13,11 +13,17 @@
 //! (a succeeded attempt's outputs, moved there whole before the row that names them commits).
 
 mod jobs;
+mod keys;
+mod lists;
 mod migrate;
 mod records;
 mod resources;
 
 pub use jobs::{ClaimedJob, FinishedJob, JobFinish};
+pub use keys::NewKey;
+pub use lists::{
+    Cursor, DEFAULT_PAGE, FlightFilter, FlightOrder, JobFilter, MAX_PAGE, Page, PageRequest,
+};
 pub use records::*;
 
 use sqlx::postgres::{PgConnectOptions, PgPoolOptions};
@@ -212,21 +218,10 @@ pub fn now_ms() -> i64 {
         .unwrap_or(0)
 }
 
-/// A random identifier in the UUID v4 text form.
+/// A new identifier: a UUID v7 in its text form, so that ids sort by the time they were made
+/// (milliseconds, then a counter within the same millisecond, then random bits).
 pub fn new_id() -> String {
-    let mut b = [0u8; 16];
-    fill_random(&mut b);
-    b[6] = (b[6] & 0x0f) | 0x40;
-    b[8] = (b[8] & 0x3f) | 0x80;
-    let h = hex(&b);
-    format!(
-        "{}-{}-{}-{}-{}",
-        &h[0..8],
-        &h[8..12],
-        &h[12..16],
-        &h[16..20],
-        &h[20..32]
-    )
+    uuid::Uuid::now_v7().to_string()
 }
 
 /// Fills `buf` from the operating system's random source.
@@ -259,12 +254,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn ids_are_uuid_v4_text_and_differ() {
-        let a = new_id();
-        let b = new_id();
-        assert_eq!(a.len(), 36);
-        assert_eq!(&a[14..15], "4");
-        assert_ne!(a, b);
+    fn ids_are_uuid_v7_text_that_sort_by_creation() {
+        let ids: Vec<String> = (0..2000).map(|_| new_id()).collect();
+        for w in ids.windows(2) {
+            assert_eq!(w[0].len(), 36);
+            assert_eq!(&w[0][14..15], "7", "{}", w[0]);
+            assert!(w[0] < w[1], "{} then {}", w[0], w[1]);
+        }
+        let t_ms = u64::from_str_radix(&ids[0][..8], 16).unwrap() << 16
+            | u64::from_str_radix(&ids[0][9..13], 16).unwrap();
+        assert!((t_ms as i64 - now_ms()).abs() < 60_000, "time field {t_ms}");
     }
 
     #[test]

@@ -413,3 +413,79 @@ impl OutboxItem {
         })
     }
 }
+
+/// What an API key may do.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scope {
+    /// Read everything of its organisation; change nothing.
+    Read,
+    /// Read and change sensors, flights, files and jobs.
+    Write,
+    /// Also make, list and revoke keys.
+    Admin,
+}
+
+impl Scope {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Scope::Read => "read",
+            Scope::Write => "write",
+            Scope::Admin => "admin",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Scope> {
+        match s {
+            "read" => Some(Scope::Read),
+            "write" => Some(Scope::Write),
+            "admin" => Some(Scope::Admin),
+            _ => None,
+        }
+    }
+
+    /// `self` allows what `needed` allows.
+    pub fn covers(self, needed: Scope) -> bool {
+        let rank = |s: Scope| match s {
+            Scope::Read => 0,
+            Scope::Write => 1,
+            Scope::Admin => 2,
+        };
+        rank(self) >= rank(needed)
+    }
+}
+
+/// An API key as stored: its hash, never the key.
+#[derive(Clone, Debug)]
+pub struct ApiKey {
+    pub id: String,
+    pub org_id: String,
+    pub name: String,
+    pub scope: Scope,
+    /// The key's first characters, to tell keys apart in lists.
+    pub prefix: String,
+    pub created_at: i64,
+    pub expires_at: Option<i64>,
+    pub revoked_at: Option<i64>,
+}
+
+impl ApiKey {
+    pub(crate) fn from_row(r: &impl Get) -> Result<Self, StoreError> {
+        let scope = r.text("scope")?;
+        Ok(ApiKey {
+            id: r.text("id")?,
+            org_id: r.text("org_id")?,
+            name: r.text("name")?,
+            scope: Scope::parse(&scope)
+                .ok_or_else(|| StoreError::Corrupt(format!("api_keys.scope {scope:?}")))?,
+            prefix: r.text("prefix")?,
+            created_at: r.int("created_at")?,
+            expires_at: r.opt_int("expires_at")?,
+            revoked_at: r.opt_int("revoked_at")?,
+        })
+    }
+
+    /// Not revoked and not expired at `now_ms`.
+    pub fn is_live(&self, now_ms: i64) -> bool {
+        self.revoked_at.is_none() && self.expires_at.is_none_or(|t| t > now_ms)
+    }
+}

@@ -3,9 +3,7 @@
 //! of another organisation is simply not found.
 
 use super::records::*;
-use super::{
-    BeginWrite, Result, Store, StoreError, fill_random, hex, new_id, now_ms, on_db, sha256_hex,
-};
+use super::{BeginWrite, Result, Store, StoreError, fill_random, hex, new_id, now_ms, on_db};
 
 fn is_unique_violation(e: &sqlx::Error) -> bool {
     match e {
@@ -62,37 +60,6 @@ impl Store {
                 .bind(id)
                 .fetch_optional(pool)
                 .await?;
-            row.as_ref().map(Org::from_row).transpose()
-        })
-    }
-
-    /// A new API key for the organisation; only its hash is kept.
-    pub async fn create_api_key(&self, org_id: &str) -> Result<String> {
-        let mut raw = [0u8; 32];
-        fill_random(&mut raw);
-        let key = format!("lm_{}", hex(&raw));
-        on_db!(self, pool => {
-            sqlx::query("INSERT INTO api_keys (key_hash, org_id, prefix, created_at) VALUES ($1, $2, $3, $4)")
-                .bind(sha256_hex(key.as_bytes()))
-                .bind(org_id)
-                .bind(&key[..11])
-                .bind(now_ms())
-                .execute(pool)
-                .await?;
-        });
-        Ok(key)
-    }
-
-    /// The organisation a key belongs to.
-    pub async fn org_for_key(&self, key: &str) -> Result<Option<Org>> {
-        let hash = sha256_hex(key.as_bytes());
-        on_db!(self, pool => {
-            let row = sqlx::query(
-                "SELECT o.* FROM api_keys k JOIN organisations o ON o.id = k.org_id WHERE k.key_hash = $1",
-            )
-            .bind(hash)
-            .fetch_optional(pool)
-            .await?;
             row.as_ref().map(Org::from_row).transpose()
         })
     }

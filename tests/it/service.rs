@@ -154,9 +154,10 @@ pub async fn client_for(store: &Store, running: &Running, org: &str) -> Client {
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     let key = store
-        .create_api_key(&o.id)
+        .create_api_key(&o.id, "tests", lidarmill::store::Scope::Admin, None)
         .await
-        .unwrap_or_else(|e| panic!("{e}"));
+        .unwrap_or_else(|e| panic!("{e}"))
+        .secret;
     Client::new(&running.base_url(), Some(key)).unwrap_or_else(|e| panic!("{e}"))
 }
 
