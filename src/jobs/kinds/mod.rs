@@ -60,44 +60,40 @@
 //!   comparison: [{metric, before, after, unit}], warnings}`; `before` values are null without
 //!   a calibration to compare.
 //! - `process`: `{calibration, georeference, report}`, each as above.
+//!
+//! # Layout
+//!
+//! This module holds what the kinds share: the params' parsing ([`JobSpec`]), the inputs'
+//! checks and links, progress ([`JobControl`] through a stage's `Meter`), artifact naming and
+//! the relabelling of paths in messages. Each kind has its file: `georeference.rs`,
+//! `calibrate.rs`, `report.rs` and `process.rs` (which runs the other three's stages).
+
+mod calibrate;
+mod georeference;
+mod process;
+mod report;
 
 use crate::calib::{CalibError, Unknown};
 use crate::formats::FormatError;
 use crate::formats::calibration::CalibrationFile;
-use crate::formats::las::{LasError, LasFlavor};
+use crate::formats::las::LasError;
 use crate::formats::sensor::SensorConfig;
 use crate::formats::trajtext::TrajTextOptions;
 use crate::geodesy::crs::{Crs, CrsError, CrsSpec, EpsgCode};
 use crate::georef::Calibration;
-use crate::pipeline::calibrate::{
-    CalibrateOutcome, CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate,
-    write_calibration,
-};
-use crate::pipeline::georef::{
-    DEFAULT_CHUNK_PULSES, GeorefReport, GeorefRequest, OutputFormat, run_georef, write_atomically,
-};
-use crate::pipeline::report::{ReportOptions, ReportRequest, run_report};
+use crate::pipeline::calibrate::Method;
+use crate::pipeline::georef::{OutputFormat, write_atomically};
 use crate::pipeline::scans::ScanOptions;
 use crate::pipeline::{PipelineError, Progress};
-use crate::report::Report;
-use crate::report::interswath::LimitVerdict;
-use crate::report::render::html::render_html;
 use serde::Serialize;
-use serde_json::{Map, Value, json};
-use std::collections::{HashMap, HashSet};
+use serde_json::{Map, Value};
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
 /// The job types, as the queue names them.
 pub const JOB_TYPES: [&str; 4] = ["georeference", "calibrate", "report", "process"];
 
-/// Share of the calibrating stage given to reading the strips.
-const CALIBRATE_READ_SHARE: f64 = 0.3;
-/// Iterations after which half of the calibrating stage's remaining share is reported done.
-const ITERATION_HALF_LIFE: f64 = 10.0;
-/// The process job's stages, as fractions of the whole job.
-const PROCESS_CALIBRATE: [f64; 2] = [0.0, 0.35];
-const PROCESS_GEOREFERENCE: [f64; 2] = [0.35, 0.7];
-const PROCESS_REPORT: [f64; 2] = [0.7, 1.0];
+/// A stage that is the whole job, as a fraction of it.
 const WHOLE_JOB: [f64; 2] = [0.0, 1.0];
 
 /// What a job does, from its type and its JSON params.
@@ -383,84 +379,25 @@ struct Job<'a> {
 impl Job<'_> {
     fn run(&self, spec: &JobSpec) -> Result<JobOutput, JobError> {
         self.check_cancelled()?;
-        let inputs = self.inputs;
-        let operator = inputs.calibration.apply_to(&inputs.sensor);
-        let version_label = format!("calibration version {}", inputs.calibration_version);
+        self.check_flight(spec.type_name())?;
         let mut artifacts = Artifacts::default();
         let (result, new_calibration) = match spec {
             JobSpec::Georeference { crs, format } => {
-                self.check_flight("georeference")?;
-                let crs = match crs {
-                    Some(c) => *c,
-                    None => self.flight_crs()?,
-                };
-                let result = self.georeference(
-                    &inputs.sensor,
-                    &inputs.calibration,
-                    &version_label,
-                    crs,
-                    *format,
-                    WHOLE_JOB,
-                    &mut artifacts,
-                )?;
-                (result, None)
+                (self.georeference_job(*crs, *format, &mut artifacts)?, None)
             }
             JobSpec::Calibrate { method, estimate } => {
-                self.check_flight("calibrate")?;
-                let (set, result) =
-                    self.calibrate(*method, estimate, &operator, WHOLE_JOB, &mut artifacts)?;
+                let (set, result) = self.calibrate_job(*method, estimate, &mut artifacts)?;
                 (result, Some(set))
             }
-            JobSpec::Report { tpu } => {
-                self.check_flight("report")?;
-                let crs = self.flight_crs()?;
-                // the sensor's own values are the "before" unless the set changes nothing
-                let after = (operator != inputs.sensor)
-                    .then_some((&inputs.calibration, version_label.as_str()));
-                let result =
-                    self.report(&inputs.sensor, after, *tpu, crs, WHOLE_JOB, &mut artifacts)?;
-                (result, None)
-            }
+            JobSpec::Report { tpu } => (self.report_job(*tpu, &mut artifacts)?, None),
             JobSpec::Process {
                 method,
                 estimate,
                 format,
                 tpu,
             } => {
-                self.check_flight("process")?;
-                let crs = self.flight_crs()?;
-                let (set, calibration) = self.calibrate(
-                    *method,
-                    estimate,
-                    &operator,
-                    PROCESS_CALIBRATE,
-                    &mut artifacts,
-                )?;
-                self.check_cancelled()?;
-                let new_label = "the new calibration (calibration.json)";
-                let georeference = self.georeference(
-                    &operator,
-                    &set,
-                    new_label,
-                    crs,
-                    *format,
-                    PROCESS_GEOREFERENCE,
-                    &mut artifacts,
-                )?;
-                self.check_cancelled()?;
-                let report = self.report(
-                    &operator,
-                    Some((&set, new_label)),
-                    *tpu,
-                    crs,
-                    PROCESS_REPORT,
-                    &mut artifacts,
-                )?;
-                let result = json!({
-                    "calibration": calibration,
-                    "georeference": georeference,
-                    "report": report,
-                });
+                let (set, result) =
+                    self.process_job(*method, estimate, *format, *tpu, &mut artifacts)?;
                 (result, Some(set))
             }
         };
@@ -469,6 +406,16 @@ impl Job<'_> {
             result,
             new_calibration,
         })
+    }
+
+    /// The job's calibration set applied to the sensor: "the operator's calibration".
+    fn operator(&self) -> SensorConfig {
+        self.inputs.calibration.apply_to(&self.inputs.sensor)
+    }
+
+    /// How the JSON files name the job's calibration set.
+    fn version_label(&self) -> String {
+        format!("calibration version {}", self.inputs.calibration_version)
     }
 
     fn check_cancelled(&self) -> Result<(), JobError> {
@@ -542,180 +489,6 @@ impl Job<'_> {
             })
         })?;
         Ok(dir)
-    }
-
-    /// Estimates a new set from `operator`; writes `calibrate/calibration.json`.
-    fn calibrate(
-        &self,
-        method: Method,
-        estimate: &[Unknown],
-        operator: &SensorConfig,
-        [from, to]: [f64; 2],
-        artifacts: &mut Artifacts,
-    ) -> Result<(CalibrationFile, Value), JobError> {
-        if method == Method::Targets && self.inputs.targets.is_none() {
-            return Err(JobError::Input(
-                "no calibration targets (targets.geojson): the targets method needs them".into(),
-            ));
-        }
-        let req = CalibrateRequest {
-            sensor: operator.clone(),
-            trajectory_path: self.trajectory()?,
-            targets_path: self.inputs.targets.clone(),
-            method,
-            unknowns: estimate.to_vec(),
-            scans: self.inputs.scans.clone(),
-            max_measurements: DEFAULT_MAX_MEASUREMENTS,
-            inputs: self.scan_options(),
-        };
-        let middle = from + CALIBRATE_READ_SHARE * (to - from);
-        let mut reading = Meter::new(self.control, "calibrating", [from, middle]);
-        let mut iterating = Meter::new(self.control, "calibrating", [middle, to]);
-        reading.at(0.0);
-        let mut iterations = 0u32;
-        let outcome = run_calibrate(&req, &mut reading, &mut |_| {
-            iterations += 1;
-            iterating.at(1.0 - 0.5f64.powf(f64::from(iterations) / ITERATION_HALF_LIFE));
-        })?;
-        let set = complete_set(outcome.file.clone(), operator);
-        let path = self.stage_dir("calibrate")?.join("calibration.json");
-        write_calibration(&path, &set)?;
-        artifacts.add(&path, "calibration");
-        iterating.at(1.0);
-        let summary = calibration_summary(&set, &outcome);
-        Ok((set, summary))
-    }
-
-    /// Georeferences every strip with `calibration` on `sensor`; writes `georeference/`.
-    #[allow(clippy::too_many_arguments)]
-    fn georeference(
-        &self,
-        sensor: &SensorConfig,
-        calibration: &CalibrationFile,
-        calibration_label: &str,
-        crs: CrsSpec,
-        format: OutputFormat,
-        range: [f64; 2],
-        artifacts: &mut Artifacts,
-    ) -> Result<Value, JobError> {
-        let dir = self.stage_dir("georeference")?;
-        let req = GeorefRequest {
-            sensor: sensor.clone(),
-            calibration: Some(calibration.clone()),
-            trajectory_path: self.trajectory()?,
-            crs,
-            format,
-            flavor: LasFlavor::Las14Format6,
-            out_dir: dir.clone(),
-            scans: self.inputs.scans.clone(),
-            chunk_pulses: DEFAULT_CHUNK_PULSES,
-            inputs: self.scan_options(),
-        };
-        let mut meter = Meter::new(self.control, "georeferencing", range);
-        meter.at(0.0);
-        let mut report = run_georef(&req, &mut meter)?;
-        for (strip, name) in report.strips.iter_mut().zip(&self.inputs.scan_names) {
-            strip.output = artifacts.add(Path::new(&strip.output), "point_cloud");
-            strip.input = name.clone();
-        }
-        report.trajectory.file = self.labels.text(&report.trajectory.file);
-        report.calibration_source = calibration_label.to_string();
-        let json_path = dir.join("georef.json");
-        write_json(&json_path, &report)?;
-        artifacts.add(&json_path, "summary");
-        meter.at(1.0);
-        Ok(georeference_summary(&report, &self.inputs.scan_names))
-    }
-
-    /// The report of `after` (or of `before` alone) on `before`; writes `report/`.
-    fn report(
-        &self,
-        before: &SensorConfig,
-        after: Option<(&CalibrationFile, &str)>,
-        tpu: bool,
-        crs: CrsSpec,
-        range: [f64; 2],
-        artifacts: &mut Artifacts,
-    ) -> Result<Value, JobError> {
-        let dir = self.stage_dir("report")?;
-        let inputs = self.inputs;
-        let req = ReportRequest {
-            sensor: before.clone(),
-            // names only: the report shows them, nothing reads them
-            sensor_path: PathBuf::from("sensor.json"),
-            calibration: after.map(|(c, label)| (c.clone(), PathBuf::from(label))),
-            trajectory_path: self.trajectory()?,
-            smrmsg_path: inputs.trajectory_accuracy.clone(),
-            checkpoints_path: inputs.checkpoints.clone(),
-            targets_path: inputs.targets.clone(),
-            base_path: inputs.gnss_base.clone(),
-            tpu_las: tpu,
-            crs,
-            out_dir: dir.clone(),
-            scans: inputs.scans.clone(),
-            chunk_pulses: DEFAULT_CHUNK_PULSES,
-            options: ReportOptions::default(),
-            inputs: self.scan_options(),
-        };
-        let mut meter = Meter::new(self.control, "reporting", range);
-        meter.at(0.0);
-        let mut report = run_report(&req, &mut meter)?;
-
-        let json_path = dir.join("report.json");
-        let html_path = dir.join("report.html");
-        artifacts.add(&json_path, "report");
-        artifacts.add(&html_path, "report");
-        let mut pngs = HashMap::new();
-        for plot in &report.plots {
-            let path = dir.join(&plot.file);
-            let bytes = std::fs::read(&path).map_err(|source| PipelineError::Io {
-                file: path.display().to_string(),
-                source,
-            })?;
-            pngs.insert(plot.file.clone(), bytes);
-            artifacts.add(&path, "plot");
-        }
-        let tpu_names: Vec<String> = report
-            .tpu
-            .las_files
-            .iter()
-            .map(|f| artifacts.add(Path::new(f), "point_cloud"))
-            .collect();
-        self.relabel_report(&mut report, tpu_names);
-        write_json(&json_path, &report)?;
-        write_atomically(&html_path, render_html(&report, &pngs).as_bytes())?;
-        meter.at(1.0);
-        Ok(report_summary(&report))
-    }
-
-    /// The report's file paths as upload names, roles and artifact names.
-    fn relabel_report(&self, r: &mut Report, tpu_names: Vec<String>) {
-        let text = |s: &str| self.labels.text(s);
-        let inputs = &mut r.inputs;
-        inputs.trajectory = text(&inputs.trajectory);
-        for file in [
-            &mut inputs.smrmsg,
-            &mut inputs.checkpoints,
-            &mut inputs.targets,
-            &mut inputs.base,
-        ]
-        .into_iter()
-        .flatten()
-        {
-            *file = text(file);
-        }
-        inputs.scans = self.inputs.scan_names.clone();
-        for (row, name) in r.flight.strips.iter_mut().zip(&self.inputs.scan_names) {
-            row.file = name.clone();
-        }
-        r.flight.trajectory.file = text(&r.flight.trajectory.file);
-        r.tpu.las_files = tpu_names;
-        if let Some(b) = r.base.as_mut() {
-            b.file = text(&b.file);
-        }
-        for w in r.warnings.iter_mut() {
-            *w = text(w);
-        }
     }
 }
 
@@ -1111,158 +884,18 @@ impl Labels {
     }
 }
 
-/// `set` with every scan and time term written, so that applying it to the sensor's
-/// configuration gives exactly the values it was estimated with, whatever the configuration
-/// holds.
-fn complete_set(mut set: CalibrationFile, operator: &SensorConfig) -> CalibrationFile {
-    set.lever_arm_m.get_or_insert(operator.lever_arm_m);
-    set.range_offset_m.get_or_insert(operator.range_offset_m);
-    set.scan_angle_scale
-        .get_or_insert(operator.scan_angle_scale);
-    set.scan_angle_offset_deg
-        .get_or_insert(operator.scan_angle_offset_deg);
-    set.time_offset_s.get_or_insert(operator.time_offset_s);
-    set
-}
-
 fn write_json(path: &Path, value: &impl Serialize) -> Result<(), JobError> {
     let text = serde_json::to_string_pretty(value)
         .map_err(|e| JobError::Failed(format!("{}: {e}", path.display())))?;
     Ok(write_atomically(path, text.as_bytes())?)
 }
 
-fn georeference_summary(r: &GeorefReport, scan_names: &[String]) -> Value {
-    let strips: Vec<Value> = r
-        .strips
-        .iter()
-        .zip(scan_names)
-        .map(|(s, name)| {
-            json!({
-                "name": name,
-                "strip": s.strip,
-                "output": s.output,
-                "pulses_read": s.pulses_read,
-                "points_written": s.points_written,
-                "skipped": s.pulses_skipped,
-                "skipped_total": s.pulses_skipped.total(),
-            })
-        })
-        .collect();
-    json!({
-        "crs": r.crs,
-        "crs_name": r.crs_name,
-        "format": r.format,
-        "calibration_source": r.calibration_source,
-        "pulses_read": r.pulses_read,
-        "points_written": r.points_written,
-        "seconds": r.seconds,
-        "strips": strips,
-    })
-}
-
-fn calibration_summary(set: &CalibrationFile, outcome: &CalibrateOutcome) -> Value {
-    let compact = CalibrationFile {
-        correlation: None,
-        extra: Map::new(),
-        ..set.clone()
-    };
-    let mut out = match serde_json::to_value(&compact) {
-        Ok(Value::Object(m)) => m,
-        _ => Map::new(),
-    };
-    let r = &outcome.result;
-    out.insert(
-        "estimated".into(),
-        json!(r.unknowns.iter().map(|u| u.name()).collect::<Vec<_>>()),
-    );
-    let sigmas: Map<String, Value> = r
-        .unknowns
-        .iter()
-        .zip(&r.sigmas)
-        .map(|(u, s)| (u.name().to_string(), json!(s * u.report_factor())))
-        .collect();
-    out.insert("sigmas".into(), Value::Object(sigmas));
-    out.insert("patches".into(), json!(r.patches));
-    out.insert("measurements".into(), json!(outcome.measurements));
-    out.insert("warnings".into(), json!(r.warnings));
-    out.insert("seconds".into(), json!(outcome.total_s));
-    Value::Object(out)
-}
-
-fn verdicts(v: &[LimitVerdict]) -> Value {
-    json!(
-        v.iter()
-            .map(|v| json!({
-                "quality_level": v.quality_level,
-                "limit_m": v.limit_m,
-                "passes": v.passes,
-            }))
-            .collect::<Vec<_>>()
-    )
-}
-
-fn report_summary(r: &Report) -> Value {
-    let a = &r.accuracy;
-    let checkpoints = a.checkpoints.as_ref().map(|c| {
-        json!({
-            "check_points": c.check_points,
-            "used": c.used,
-            "rmse_z_m": c.rmse_z_m,
-            "rmse_z_before_m": r
-                .before
-                .as_ref()
-                .and_then(|b| b.checkpoints.as_ref())
-                .map(|b| b.rmse_z_m),
-            "nva_95_m": c.nva_95_m,
-            "usgs_lbs_nva": verdicts(&c.usgs_lbs_nva),
-            "asprs_2023_accuracy_class_cm": c.asprs_2023.accuracy_class_cm,
-            "enough_check_points": c.asprs_2023.enough_check_points,
-        })
-    });
-    let base = r.base.as_ref().map(|b| {
-        json!({
-            "marker": b.header.marker_name,
-            "epochs": b.epochs,
-            "epochs_expected": b.epochs_expected,
-            "epochs_missing": b.epochs_missing,
-            "satellites_min": b.satellites_min,
-            "covered": b.coverage.as_ref().map(|c| c.covered),
-            "baseline_max_m": b.baseline.as_ref().map(|x| x.max_m),
-            "baseline_within_limit": b.baseline.as_ref().map(|x| x.within_limit),
-            "warnings": b.warnings,
-        })
-    });
-    let t = &r.tpu;
-    json!({
-        "crs": r.crs,
-        "strips": r.flight.strips.len(),
-        "pulses": r.flight.pulses,
-        "points": r.flight.points,
-        "calibration_source": a.source,
-        "interswath_rmsdz_m": {
-            "before": r.before.as_ref().map(|b| b.interswath.overall.rms_m),
-            "after": a.interswath.overall.rms_m,
-        },
-        "interswath_cells": a.interswath.overall.count,
-        "usgs_lbs_interswath": verdicts(&a.interswath.usgs_lbs),
-        "checkpoints": checkpoints,
-        "tpu": {
-            "points": t.points,
-            "rms_horizontal_m": t.rms_horizontal_m,
-            "rms_vertical_m": t.rms_vertical_m,
-            "max_horizontal_m": t.max_horizontal_m,
-            "max_vertical_m": t.max_vertical_m,
-        },
-        "base": base,
-        "comparison": r.calibration.as_ref().map_or(&[][..], |c| c.comparison.as_slice()),
-        "warnings": r.warnings,
-    })
-}
-
 #[cfg(test)]
 mod tests {
+    use super::calibrate::complete_set;
     use super::*;
     use crate::formats::sensor::{BoresightDeg, ErrorBudget, ScanPattern, ScannerConfig};
+    use serde_json::json;
     use std::sync::Mutex;
 
     fn spec(job_type: &str, params: Value) -> Result<JobSpec, JobError> {
