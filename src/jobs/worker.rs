@@ -5,13 +5,22 @@
 //! [`run_next_job`] is one step (claim, run, finish), for tests that enqueue and drain with
 //! no sleeps; [`run_workers`] loops N of them until shutdown, when running jobs stop at their
 //! next chunk and are handed back to the queue.
+//!
+//! Every change of a job's state is one `tracing` event (target `lidarmill::jobs::worker`)
+//! with the fields `job`, `flight`, `org`, `attempt`, `stage` and `kind`: claimed, running,
+//! each new stage, and the end of the attempt (succeeded; failed with its `error`; failed and
+//! queued again after `retry_in_ms`; canceled; lease lost; handed back at shutdown). The job
+//! itself runs inside a `job` span with the same fields, so that the kinds' own events carry
+//! them too. Neither the job's params nor its callback are logged; installing a subscriber
+//! is the binary's business.
 
 use super::kinds::{JobControl, JobError, JobInputs, JobOutput, JobSpec, run_job};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::sensor::SensorConfig;
 use crate::formats::trajtext::TrajTextOptions;
 use crate::store::{
-    Artifact, ClaimedJob, JobFinish, NewCalibration, Store, StoreError, hex, now_ms,
+    Artifact, ClaimedJob, FinishedJob, Job, JobFinish, NewCalibration, Store, StoreError, hex,
+    now_ms,
 };
 use sha2::{Digest, Sha256};
 use std::io::Read;
@@ -76,8 +85,59 @@ const STOP_USER: u8 = 1;
 const STOP_SHUTDOWN: u8 = 2;
 const STOP_LEASE_LOST: u8 = 3;
 
+/// What a job's events say it is: the fields of every state-change event.
+#[derive(Clone, Debug)]
+struct JobTag {
+    job: String,
+    flight: String,
+    org: String,
+    attempt: i64,
+    kind: String,
+}
+
+impl JobTag {
+    fn of(job: &Job) -> JobTag {
+        JobTag {
+            job: job.id.clone(),
+            flight: job.flight_id.clone(),
+            org: job.org_id.clone(),
+            attempt: job.attempts,
+            kind: job.job_type.clone(),
+        }
+    }
+
+    /// The span the job runs in: the kinds' events carry its fields.
+    fn span(&self) -> tracing::Span {
+        tracing::info_span!(
+            "job",
+            job = %self.job,
+            flight = %self.flight,
+            org = %self.org,
+            attempt = self.attempt,
+            kind = %self.kind,
+        )
+    }
+}
+
+/// One event about a job: `job_event!(level, tag, stage, fields..., "message")`.
+macro_rules! job_event {
+    ($level:ident, $tag:expr, $stage:expr, $($rest:tt)+) => {{
+        let tag: &JobTag = $tag;
+        tracing::$level!(
+            job = %tag.job,
+            flight = %tag.flight,
+            org = %tag.org,
+            attempt = tag.attempt,
+            stage = %$stage,
+            kind = %tag.kind,
+            $($rest)+
+        )
+    }};
+}
+
 /// Shared between the blocking job and the heartbeat.
 struct Control {
+    tag: JobTag,
     progress_bits: AtomicU64,
     stage: Mutex<String>,
     /// Why the job should stop ([`STOP_NONE`]: it should not).
@@ -85,8 +145,9 @@ struct Control {
 }
 
 impl Control {
-    fn new() -> Control {
+    fn new(tag: JobTag) -> Control {
         Control {
+            tag,
             progress_bits: AtomicU64::new(0f64.to_bits()),
             stage: Mutex::new("starting".into()),
             stop: AtomicU8::new(STOP_NONE),
@@ -113,6 +174,13 @@ impl JobControl for Control {
             && *s != stage
         {
             *s = stage.to_string();
+            job_event!(
+                info,
+                &self.tag,
+                stage,
+                progress = fraction,
+                "job stage changed"
+            );
         }
         self.progress_bits
             .store(fraction.clamp(0.0, 1.0).to_bits(), Ordering::Relaxed);
@@ -315,6 +383,57 @@ fn place_artifacts(
     Ok((rel_dir, list))
 }
 
+/// The event of an attempt's end, as the store recorded it (`finished`).
+fn log_end(
+    tag: &JobTag,
+    stage: &str,
+    finish: &JobFinish,
+    finished: &Result<Option<FinishedJob>, StoreError>,
+) {
+    match finished {
+        Err(e) => job_event!(error, tag, stage, error = %e, "job end not recorded"),
+        Ok(None) => job_event!(
+            warn,
+            tag,
+            stage,
+            "job lease lost: another worker may hold it"
+        ),
+        Ok(Some(f)) => match finish {
+            JobFinish::Succeeded {
+                artifacts,
+                calibration,
+                ..
+            } => job_event!(
+                info,
+                tag,
+                stage,
+                artifacts = artifacts.len(),
+                new_calibration = calibration.is_some(),
+                "job succeeded"
+            ),
+            JobFinish::Failed {
+                error,
+                retry_at: Some(at),
+            } => job_event!(
+                warn,
+                tag,
+                stage,
+                error = %error,
+                retry_in_ms = (at - now_ms()).max(0),
+                state = %f.job.state,
+                "job failed; retried after a back-off"
+            ),
+            JobFinish::Failed { error, .. } => {
+                job_event!(error, tag, stage, error = %error, "job failed")
+            }
+            JobFinish::Canceled => job_event!(info, tag, stage, "job canceled"),
+            JobFinish::HandedBack => {
+                job_event!(info, tag, stage, "job handed back to the queue at shutdown")
+            }
+        },
+    }
+}
+
 /// Claims and runs one job. `stop` turning true stops it at its next chunk and hands it back.
 pub async fn run_next_job(
     store: &Store,
@@ -322,9 +441,12 @@ pub async fn run_next_job(
     stop: &watch::Receiver<bool>,
 ) -> Result<Outcome, StoreError> {
     for job in store.fail_exhausted().await? {
-        eprintln!(
-            "lidarmill: job {} failed: its lease expired on its last attempt",
-            job.id
+        job_event!(
+            error,
+            &JobTag::of(&job),
+            job.stage.as_deref().unwrap_or("failed"),
+            error = "its lease expired on its last attempt",
+            "job failed"
         );
     }
     let lease_ms = cfg.lease.as_millis() as i64;
@@ -332,6 +454,16 @@ pub async fn run_next_job(
         return Ok(Outcome::Idle);
     };
     let job_id = claim.job.id.clone();
+    let tag = JobTag::of(&claim.job);
+    job_event!(
+        info,
+        &tag,
+        "starting",
+        worker = %claim.worker,
+        fence = claim.fence,
+        max_attempts = claim.job.max_attempts,
+        "job claimed"
+    );
     let Resolved {
         spec,
         inputs,
@@ -340,16 +472,13 @@ pub async fn run_next_job(
     } = match resolve(store, &claim).await {
         Ok(r) => r,
         Err(u) => {
-            let f = store
-                .finish_job(
-                    &claim,
-                    &JobFinish::Failed {
-                        retry_at: retry_at(&claim, u.retryable),
-                        error: u.message,
-                    },
-                )
-                .await?;
-            return Ok(match f {
+            let finish = JobFinish::Failed {
+                retry_at: retry_at(&claim, u.retryable),
+                error: u.message,
+            };
+            let f = store.finish_job(&claim, &finish).await;
+            log_end(&tag, "starting", &finish, &f);
+            return Ok(match f? {
                 Some(f) => Outcome::Ran {
                     job_id,
                     state: f.job.state,
@@ -367,11 +496,15 @@ pub async fn run_next_job(
         });
     }
 
-    let control = Arc::new(Control::new());
+    job_event!(info, &tag, "starting", "job running");
+    let control = Arc::new(Control::new(tag.clone()));
     let task = {
         let control = control.clone();
         let work_dir = work_dir.clone();
-        tokio::task::spawn_blocking(move || run_job(&spec, &inputs, &work_dir, control.as_ref()))
+        let span = tag.span();
+        tokio::task::spawn_blocking(move || {
+            span.in_scope(|| run_job(&spec, &inputs, &work_dir, control.as_ref()))
+        })
     };
     tokio::pin!(task);
     let mut stop = stop.clone();
@@ -386,7 +519,7 @@ pub async fn run_next_job(
                     Ok(None) => control.request_stop(STOP_LEASE_LOST),
                     Ok(Some(true)) => control.request_stop(STOP_USER),
                     Ok(Some(false)) => {}
-                    Err(e) => eprintln!("lidarmill: job {job_id}: heartbeat: {e}"),
+                    Err(e) => job_event!(warn, &tag, stage, error = %e, "job heartbeat failed"),
                 }
             }
             changed = stop.changed() => {
@@ -398,6 +531,15 @@ pub async fn run_next_job(
     };
 
     let why = control.stop.load(Ordering::SeqCst);
+    let stage = control.snapshot().0;
+    let lost = || {
+        job_event!(
+            warn,
+            &tag,
+            stage,
+            "job lease lost: another worker may hold it"
+        )
+    };
     let finish = match joined {
         Err(panic) => JobFinish::Failed {
             error: format!("internal error: the job stopped abnormally ({panic})"),
@@ -406,6 +548,7 @@ pub async fn run_next_job(
         Ok(Ok(output)) if why == STOP_LEASE_LOST => {
             drop(output);
             let _ = std::fs::remove_dir_all(&work_dir);
+            lost();
             return Ok(Outcome::Lost { job_id });
         }
         Ok(Ok(output)) => match place_artifacts(store, &claim, &output) {
@@ -438,6 +581,7 @@ pub async fn run_next_job(
             STOP_SHUTDOWN => JobFinish::HandedBack,
             STOP_LEASE_LOST => {
                 let _ = std::fs::remove_dir_all(&work_dir);
+                lost();
                 return Ok(Outcome::Lost { job_id });
             }
             _ => JobFinish::Canceled,
@@ -448,6 +592,7 @@ pub async fn run_next_job(
         },
     };
     let finished = store.finish_job(&claim, &finish).await;
+    log_end(&tag, &stage, &finish, &finished);
     let _ = std::fs::remove_dir_all(&work_dir);
     let art_dir = store.path(&format!("artifacts/{}/{}", claim.job.id, claim.fence));
     match finished {
@@ -492,7 +637,7 @@ async fn worker_loop(store: Store, cfg: WorkerConfig, mut stop: watch::Receiver<
             Ok(Outcome::Idle) => true,
             Ok(_) => false,
             Err(e) => {
-                eprintln!("lidarmill: worker {}: {e}", cfg.name);
+                tracing::error!(worker = %cfg.name, error = %e, "worker step failed");
                 true
             }
         };

@@ -6,6 +6,7 @@ mod delivered;
 mod end_to_end;
 mod geodesy_reference;
 mod georef_vectors;
+mod job_logs;
 mod jobs;
 mod las_output;
 mod report;

@@ -65,6 +65,13 @@ impl Job<'_> {
         write_calibration(&path, &set)?;
         artifacts.add(&path, "calibration");
         iterating.at(1.0);
+        tracing::info!(
+            stage = "calibrating",
+            iterations,
+            measurements = outcome.measurements,
+            seconds = outcome.total_s,
+            "calibration set estimated"
+        );
         let summary = calibration_summary(&set, &outcome);
         Ok((set, summary))
     }

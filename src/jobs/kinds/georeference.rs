@@ -73,6 +73,14 @@ impl Job<'_> {
         write_json(&json_path, &report)?;
         artifacts.add(&json_path, "summary");
         meter.at(1.0);
+        tracing::info!(
+            stage = "georeferencing",
+            strips = report.strips.len(),
+            pulses_read = report.pulses_read,
+            points_written = report.points_written,
+            seconds = report.seconds,
+            "strips georeferenced"
+        );
         Ok(georeference_summary(&report, &self.inputs.scan_names))
     }
 }

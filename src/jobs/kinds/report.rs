@@ -89,6 +89,12 @@ impl Job<'_> {
         write_json(&json_path, &report)?;
         write_atomically(&html_path, render_html(&report, &pngs).as_bytes())?;
         meter.at(1.0);
+        tracing::info!(
+            stage = "reporting",
+            strips = report.flight.strips.len(),
+            points = report.flight.points,
+            "accuracy report written"
+        );
         Ok(report_summary(&report))
     }
 
