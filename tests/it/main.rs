@@ -9,6 +9,7 @@ mod georef_vectors;
 mod job_logs;
 mod jobs;
 mod las_output;
+mod migrations;
 mod report;
 mod service;
 mod service_inputs;
