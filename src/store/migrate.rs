@@ -4,10 +4,12 @@
 //! success). Adding a migration is the two files and one line in [`MIGRATIONS`].
 //!
 //! The texts are embedded with `include_str!` and the [`Migrator`] is built from them here,
-//! rather than by `sqlx::migrate!`: that macro needs sqlx's `macros` feature, which builds
-//! `sqlx-macros` and `sqlx-macros-core` and rebuilds sqlx's drivers with their `offline`
-//! feature, more build time on every clean build for what one line per migration does. A test
-//! checks that the list names every file of both folders.
+//! rather than by `sqlx::migrate!`: that macro needs sqlx's `macros` feature, whose proc macro
+//! depends on sqlx itself, so that sqlx, its drivers, tokio and the bundled SQLite (a C build)
+//! are compiled a second time for the host, and sqlx's drivers once more with their `offline`
+//! feature: 136 units more in `cargo build --release`'s graph (357 against 233), on every clean
+//! build, for what one line per migration does. A test checks that the list names every file
+//! of both folders.
 //!
 //! Each migration runs once, in a transaction that also records it. Concurrent starters
 //! (several workers at once) are serialised: on PostgreSQL by sqlx's own advisory lock over
