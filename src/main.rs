@@ -220,6 +220,8 @@ enum Command {
         store: StoreArgs,
         #[command(flatten)]
         workers: WorkerArgs,
+        #[command(flatten)]
+        callbacks: CallbackArgs,
     },
     /// Workers only (more machines on one PostgreSQL and one shared data folder).
     Worker {
@@ -227,6 +229,8 @@ enum Command {
         store: StoreArgs,
         #[command(flatten)]
         workers: WorkerArgs,
+        #[command(flatten)]
+        callbacks: CallbackArgs,
     },
     /// API keys.
     Token {
@@ -381,6 +385,30 @@ impl WorkerArgs {
     }
 }
 
+#[derive(clap::Args)]
+struct CallbackArgs {
+    /// Deliver job callbacks to private, loopback, link-local and reserved addresses too
+    /// (receivers inside one's own network); cloud metadata addresses stay refused.
+    #[arg(long, env = "LIDARMILL_CALLBACK_ALLOW_PRIVATE",
+          value_parser = clap::builder::BoolishValueParser::new(), num_args = 0..=1,
+          default_missing_value = "true", default_value = "false")]
+    callback_allow_private: bool,
+    /// A PEM file of CA certificates trusted for https callback receivers besides the web PKI
+    /// roots (a private CA).
+    #[arg(long, value_name = "FILE")]
+    callback_ca: Option<PathBuf>,
+}
+
+impl CallbackArgs {
+    fn policy(&self) -> Result<lidarmill::jobs::callbacks::CallbackPolicy> {
+        lidarmill::jobs::callbacks::CallbackPolicy::new(
+            self.callback_allow_private,
+            self.callback_ca.as_deref(),
+        )
+        .context("--callback-ca")
+    }
+}
+
 fn runtime() -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -388,15 +416,21 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
-fn serve(bind: String, store: StoreArgs, workers: WorkerArgs) -> Result<()> {
+fn serve(
+    bind: String,
+    store: StoreArgs,
+    workers: WorkerArgs,
+    callbacks: CallbackArgs,
+) -> Result<()> {
     let cfg = workers.config()?;
+    let policy = callbacks.policy()?;
     let opts = store.options();
     runtime()?.block_on(async move {
         lidarmill::service::check_data_dir(&opts.data)
             .with_context(|| format!("data folder {}", opts.data.display()))?;
         let store = opts.open().await.context("opening the database")?;
         let n = cfg.workers;
-        let running = lidarmill::service::start(store.clone(), &bind, cfg)
+        let running = lidarmill::service::start(store.clone(), &bind, cfg, policy)
             .await
             .with_context(|| format!("listening on {bind}"))?;
         eprintln!(
@@ -413,8 +447,9 @@ fn serve(bind: String, store: StoreArgs, workers: WorkerArgs) -> Result<()> {
     })
 }
 
-fn worker(store: StoreArgs, workers: WorkerArgs) -> Result<()> {
+fn worker(store: StoreArgs, workers: WorkerArgs, callbacks: CallbackArgs) -> Result<()> {
     let cfg = workers.config()?;
+    let policy = callbacks.policy()?;
     let opts = store.options();
     runtime()?.block_on(async move {
         let store = opts.open().await.context("opening the database")?;
@@ -424,7 +459,7 @@ fn worker(store: StoreArgs, workers: WorkerArgs) -> Result<()> {
             cfg.workers,
             store.backend()
         );
-        let (stop, handles) = lidarmill::service::start_workers(store.clone(), cfg);
+        let (stop, handles) = lidarmill::service::start_workers(store.clone(), cfg, policy);
         lidarmill::service::termination().await;
         eprintln!("lidarmill: stopping: handing running jobs back");
         let _ = stop.send(true);
@@ -872,8 +907,13 @@ fn run(cli: Cli) -> Result<()> {
             bind,
             store,
             workers,
-        } => serve(bind, store, workers),
-        Command::Worker { store, workers } => worker(store, workers),
+            callbacks,
+        } => serve(bind, store, workers, callbacks),
+        Command::Worker {
+            store,
+            workers,
+            callbacks,
+        } => worker(store, workers, callbacks),
         Command::Token {
             command: TokenCommand::Create { org, store },
         } => {

@@ -106,26 +106,13 @@ pub async fn own_job(state: &AppState, org_id: &str, id: &str) -> Result<Job, Ap
         .ok_or_else(|| ApiError::not_found("job", id))
 }
 
-fn check_callback_url(url: &str) -> Result<(), ApiError> {
-    let rest = url
-        .strip_prefix("http://")
-        .ok_or_else(|| {
-            if url.starts_with("https://") {
-                ApiError::Unprocessable(
-                    "callback_url: https is not supported by this build; use http:// behind a TLS-terminating proxy"
-                        .into(),
-                )
-            } else {
-                ApiError::Unprocessable(format!("callback_url: {url:?} is not an http:// URL"))
-            }
-        })?;
-    let host = rest.split(['/', '?']).next().unwrap_or("");
-    if host.is_empty() {
-        return Err(ApiError::Unprocessable(format!(
-            "callback_url: {url:?} has no host"
-        )));
-    }
-    Ok(())
+/// An `http://` or `https://` URL whose host resolves to addresses callbacks may go to.
+async fn check_callback_url(state: &AppState, url: &str) -> Result<(), ApiError> {
+    state
+        .callbacks
+        .check_url(url)
+        .await
+        .map_err(|why| ApiError::Unprocessable(format!("callback_url: {why}")))
 }
 
 /// Checks a job's type and parameters against its flight (the calibration version must exist
@@ -155,7 +142,7 @@ pub async fn enqueue(
         }
     }
     if let Some(url) = &new.callback_url {
-        check_callback_url(url)?;
+        check_callback_url(state, url).await?;
     }
     let (job, created) = state.store.create_job(&org.id, &new).await?;
     if !created

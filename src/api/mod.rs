@@ -37,6 +37,8 @@ pub struct AppState {
     pub event_poll_ms: u64,
     /// Turns true when the service stops: event streams end so that shutdown is not held up.
     pub shutdown: tokio::sync::watch::Receiver<bool>,
+    /// Where job callbacks may go (checked as a job is created).
+    pub callbacks: crate::jobs::callbacks::CallbackPolicy,
     /// Organisations of recently seen keys (by key hash), for [`KEY_CACHE_TTL`].
     keys: Arc<Mutex<HashMap<String, (Org, Instant)>>>,
 }
@@ -47,14 +49,20 @@ pub const KEY_CACHE_TTL: Duration = Duration::from_secs(30);
 const KEY_CACHE_MAX: usize = 10_000;
 
 impl AppState {
-    /// `shutdown` turning true ends the event streams.
-    pub fn new(store: Store, shutdown: tokio::sync::watch::Receiver<bool>) -> AppState {
+    /// `shutdown` turning true ends the event streams; `callbacks` says where job callbacks
+    /// may go.
+    pub fn new(
+        store: Store,
+        shutdown: tokio::sync::watch::Receiver<bool>,
+        callbacks: crate::jobs::callbacks::CallbackPolicy,
+    ) -> AppState {
         AppState {
             store,
             metrics: Arc::new(metrics::Metrics::default()),
             uploads_busy: Arc::new(Mutex::new(HashSet::new())),
             event_poll_ms: 250,
             shutdown,
+            callbacks,
             keys: Arc::new(Mutex::new(HashMap::new())),
         }
     }

@@ -6,20 +6,97 @@
 //! HMAC-SHA256 of the exact body bytes under the organisation's callback secret, and on
 //! anything but a 2xx answer tries again with exponential back-off (5 s doubling, at most an
 //! hour apart) until [`MAX_ATTEMPTS`].
+//!
+//! URLs are `http://` or `https://`; the TLS certificate is checked against the web PKI roots
+//! and the [`CallbackPolicy`]'s extra roots (`--callback-ca`). The host is looked up at every
+//! delivery and the connection made to the very addresses [`egress::resolve`] let through
+//! (refused: loopback, private, link-local, metadata and the other special-purpose ranges,
+//! unless `allow_private`); a refused address is a failed attempt like any other. Redirects are
+//! not followed: a 3xx is a failed attempt. A connection gets [`CONNECT_TIMEOUT`], the whole
+//! delivery [`DELIVERY_TIMEOUT`]; the receiver's answer body is not read.
 
-use crate::client::{Conn, parse_url};
+use crate::client::{
+    ClientError, Connector, Egress, Http, http_client, parse_url, send_request, tls_config,
+};
+use crate::jobs::egress;
 use crate::store::{OutboxItem, Store, hex, now_ms};
 use axum::body::Body;
-use axum::http::Method;
+use axum::http::{Method, Request};
 use hmac::{KeyInit, Mac};
+use rustls_pki_types::CertificateDer;
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
 
 /// Deliveries tried before a callback is given up (about 10 hours of retries).
 pub const MAX_ATTEMPTS: i64 = 15;
-/// Time a delivery may take.
+/// Time a delivery may take, from the lookup to the answer's status line.
 pub const DELIVERY_TIMEOUT: Duration = Duration::from_secs(10);
+/// Time a connection to the receiver may take to open, per address.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 const CLAIM_LEASE_MS: i64 = 60_000;
+
+/// Where callbacks may go, for the API's check at job creation and for the dispatcher.
+#[derive(Clone, Debug, Default)]
+pub struct CallbackPolicy {
+    /// Receivers at private, loopback, link-local and reserved addresses are taken
+    /// (`--callback-allow-private`); metadata, unspecified, multicast and broadcast never are.
+    pub allow_private: bool,
+    /// Roots trusted besides the web PKI's, for receivers with a private CA (`--callback-ca`).
+    pub extra_roots: Vec<CertificateDer<'static>>,
+}
+
+impl CallbackPolicy {
+    /// The policy with the PEM roots of `ca_file`, if any, checked to make a TLS configuration.
+    pub fn new(
+        allow_private: bool,
+        ca_file: Option<&std::path::Path>,
+    ) -> Result<CallbackPolicy, ClientError> {
+        let extra_roots = match ca_file {
+            Some(f) => crate::client::read_pem_roots(f)?,
+            None => Vec::new(),
+        };
+        tls_config(&extra_roots)?;
+        Ok(CallbackPolicy {
+            allow_private,
+            extra_roots,
+        })
+    }
+
+    /// The egress rule of deliveries.
+    pub fn egress(&self) -> Egress {
+        Egress::Checked {
+            allow_private: self.allow_private,
+        }
+    }
+
+    /// Checks a callback URL as a job is created: its form, and the addresses its host
+    /// resolves to now. The same check runs again at every delivery.
+    pub async fn check_url(&self, url: &str) -> Result<(), String> {
+        let t = parse_url(url).map_err(|e| match e {
+            ClientError::Url { message, .. } => format!("{url:?}: {message}"),
+            other => other.to_string(),
+        })?;
+        egress::resolve(&t.host, t.port, self.allow_private)
+            .await
+            .map(|_| ())
+            .map_err(|e| format!("{url:?}: {e}"))
+    }
+
+    /// The client deliveries go through: checked egress, TLS with the roots, a fresh connection
+    /// (and lookup) per delivery.
+    pub fn sender(&self) -> Result<Http, ClientError> {
+        let connector = Connector {
+            egress: self.egress(),
+            connect_timeout: CONNECT_TIMEOUT,
+        };
+        Ok(http_client(
+            connector,
+            Arc::new(tls_config(&self.extra_roots)?),
+            0,
+        ))
+    }
+}
 
 /// The signature header's value for `body` under `secret`.
 pub fn signature(secret: &str, body: &[u8]) -> String {
@@ -35,8 +112,8 @@ pub fn backoff_ms(attempts: i64) -> i64 {
     (5_000i64.saturating_mul(1i64 << exp)).min(3_600_000)
 }
 
-/// One POST.
-async fn deliver(item: &OutboxItem, secret: &str) -> Result<u16, String> {
+/// One POST; the answer's status.
+async fn deliver(http: &Http, item: &OutboxItem, secret: &str) -> Result<u16, String> {
     let target = parse_url(&item.url).map_err(|e| e.to_string())?;
     let headers = [
         ("content-type", "application/json".to_string()),
@@ -51,20 +128,24 @@ async fn deliver(item: &OutboxItem, secret: &str) -> Result<u16, String> {
             signature(secret, item.body.as_bytes()),
         ),
     ];
+    let origin = target.origin();
+    let mut req = Request::builder()
+        .method(Method::POST)
+        .uri(format!("{origin}{}", target.path))
+        .body(Body::from(item.body.clone()))
+        .map_err(|e| e.to_string())?;
+    for (k, v) in headers {
+        let value = v
+            .parse()
+            .map_err(|_| format!("header {k}: not a header value"))?;
+        req.headers_mut().insert(k, value);
+    }
+    // the status is enough: the body is dropped with the connection
     let send = async {
-        let mut conn = Conn::open(&target.authority)
+        send_request(http, &origin, req)
             .await
-            .map_err(|e| e.to_string())?;
-        let reply = conn
-            .request(
-                Method::POST,
-                &target.path,
-                &headers,
-                Body::from(item.body.clone()),
-            )
-            .await
-            .map_err(|e| e.to_string())?;
-        Ok::<u16, String>(reply.status)
+            .map(|resp| resp.status().as_u16())
+            .map_err(|e| e.to_string())
     };
     match tokio::time::timeout(DELIVERY_TIMEOUT, send).await {
         Ok(r) => r,
@@ -72,8 +153,9 @@ async fn deliver(item: &OutboxItem, secret: &str) -> Result<u16, String> {
     }
 }
 
-/// Delivers one due callback, if any. `Ok(false)`: none was due.
-pub async fn deliver_next(store: &Store) -> Result<bool, crate::store::StoreError> {
+/// Delivers one due callback through `http` ([`CallbackPolicy::sender`]), if any. `Ok(false)`:
+/// none was due.
+pub async fn deliver_next(http: &Http, store: &Store) -> Result<bool, crate::store::StoreError> {
     let Some(item) = store.claim_outbox(CLAIM_LEASE_MS).await? else {
         return Ok(false);
     };
@@ -91,9 +173,12 @@ pub async fn deliver_next(store: &Store) -> Result<bool, crate::store::StoreErro
             return Ok(true);
         }
     };
-    let outcome = deliver(&item, &secret).await;
+    let outcome = deliver(http, &item, &secret).await;
     let error = match outcome {
         Ok(s) if (200..300).contains(&s) => None,
+        Ok(s) if (300..400).contains(&s) => Some(format!(
+            "the receiver answered HTTP {s}, a redirect, which is not followed"
+        )),
         Ok(s) => Some(format!("the receiver answered HTTP {s}")),
         Err(e) => Some(e),
     };
@@ -110,13 +195,20 @@ pub async fn deliver_next(store: &Store) -> Result<bool, crate::store::StoreErro
     Ok(true)
 }
 
-/// Delivers callbacks until `stop` says so.
-pub async fn run_dispatcher(store: Store, mut stop: watch::Receiver<bool>) {
+/// Delivers callbacks under `policy` until `stop` says so.
+pub async fn run_dispatcher(store: Store, policy: CallbackPolicy, mut stop: watch::Receiver<bool>) {
+    let http = match policy.sender() {
+        Ok(h) => h,
+        Err(e) => {
+            eprintln!("lidarmill: callbacks: no delivery: {e}");
+            return;
+        }
+    };
     loop {
         if *stop.borrow() {
             return;
         }
-        let busy = match deliver_next(&store).await {
+        let busy = match deliver_next(&http, &store).await {
             Ok(b) => b,
             Err(e) => {
                 eprintln!("lidarmill: callbacks: {e}");

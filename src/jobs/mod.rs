@@ -5,6 +5,7 @@
 //! heartbeat holds the lease; [`callbacks`] delivers the final states to integrators.
 
 pub mod callbacks;
+pub mod egress;
 pub mod kinds;
 pub mod worker;
 

@@ -213,6 +213,7 @@ pub async fn run(
         store.clone(),
         "127.0.0.1:0",
         crate::jobs::worker::WorkerConfig::default(),
+        crate::jobs::callbacks::CallbackPolicy::default(),
     )
     .await
     .context("starting the service")?;

@@ -5,7 +5,7 @@
 pub mod demo;
 
 use crate::api::{self, AppState};
-use crate::jobs::callbacks::run_dispatcher;
+use crate::jobs::callbacks::{CallbackPolicy, run_dispatcher};
 use crate::jobs::worker::{WorkerConfig, run_workers};
 use crate::store::{Store, StoreError, default_database_url};
 use std::net::SocketAddr;
@@ -59,12 +59,17 @@ impl Running {
 }
 
 /// Starts the API on `bind` with `workers` worker loops (0: API only) and the callback
-/// dispatcher.
-pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::Result<Running> {
+/// dispatcher, callbacks going where `callbacks` lets them.
+pub async fn start(
+    store: Store,
+    bind: &str,
+    workers: WorkerConfig,
+    callbacks: CallbackPolicy,
+) -> std::io::Result<Running> {
     let listener = tokio::net::TcpListener::bind(bind).await?;
     let addr = listener.local_addr()?;
     let (stop, rx) = watch::channel(false);
-    let state = AppState::new(store.clone(), rx.clone());
+    let state = AppState::new(store.clone(), rx.clone(), callbacks.clone());
     let mut http_stop = rx.clone();
     let http = tokio::spawn(api::serve(listener, state, async move {
         let _ = http_stop.wait_for(|s| *s).await;
@@ -77,7 +82,7 @@ pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::
             rx.clone(),
         )));
     }
-    background.push(tokio::spawn(run_dispatcher(store.clone(), rx)));
+    background.push(tokio::spawn(run_dispatcher(store.clone(), callbacks, rx)));
     Ok(Running {
         addr,
         store,
@@ -91,11 +96,12 @@ pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::
 pub fn start_workers(
     store: Store,
     workers: WorkerConfig,
+    callbacks: CallbackPolicy,
 ) -> (watch::Sender<bool>, Vec<JoinHandle<()>>) {
     let (stop, rx) = watch::channel(false);
     let handles = vec![
         tokio::spawn(run_workers(store.clone(), workers, rx.clone())),
-        tokio::spawn(run_dispatcher(store, rx)),
+        tokio::spawn(run_dispatcher(store, callbacks, rx)),
     ];
     (stop, handles)
 }

@@ -2,6 +2,7 @@
 //! `TEST_DATABASE_URL` is set (each test makes its own database).
 
 use lidarmill::client::{Client, Reply, read_events};
+use lidarmill::jobs::callbacks::CallbackPolicy;
 use lidarmill::jobs::worker::{Outcome, WorkerConfig, run_next_job};
 use lidarmill::service::{Running, start};
 use lidarmill::store::Store;
@@ -136,9 +137,19 @@ pub struct Svc {
 
 pub async fn service(db: &TestDb, workers: usize) -> Svc {
     let store = db.store().await;
-    let running = start(store.clone(), "127.0.0.1:0", test_workers(workers))
-        .await
-        .unwrap_or_else(|e| panic!("starting the service: {e}"));
+    // the tests' callback receivers listen on loopback
+    let callbacks = CallbackPolicy {
+        allow_private: true,
+        ..CallbackPolicy::default()
+    };
+    let running = start(
+        store.clone(),
+        "127.0.0.1:0",
+        test_workers(workers),
+        callbacks,
+    )
+    .await
+    .unwrap_or_else(|e| panic!("starting the service: {e}"));
     let client = client_for(&store, &running, "survey-co").await;
     Svc {
         running,
