@@ -237,6 +237,68 @@ mod tests {
         );
     }
 
+    fn item(url: String) -> OutboxItem {
+        OutboxItem {
+            id: "d1".into(),
+            org_id: "o".into(),
+            job_id: "j".into(),
+            url,
+            body: "{}".into(),
+            state: "pending".into(),
+            attempts: 0,
+            next_attempt_at: 0,
+            last_error: None,
+            created_at: 0,
+            delivered_at: None,
+        }
+    }
+
+    #[tokio::test]
+    async fn a_delivery_to_a_name_resolving_to_loopback_is_refused_before_connecting() {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        let port = listener
+            .local_addr()
+            .unwrap_or_else(|e| panic!("{e}"))
+            .port();
+        let to = item(format!("http://localhost:{port}/hook"));
+
+        let public_only = CallbackPolicy::default()
+            .sender()
+            .unwrap_or_else(|e| panic!("{e}"));
+        let e = deliver(&public_only, &to, "s")
+            .await
+            .err()
+            .unwrap_or_else(|| panic!("delivered to loopback"));
+        assert!(
+            e.contains("localhost resolves to") && e.contains("loopback"),
+            "{e}"
+        );
+        assert!(
+            tokio::time::timeout(Duration::from_millis(200), listener.accept())
+                .await
+                .is_err(),
+            "a connection was opened to the refused address"
+        );
+
+        // allowed, the same delivery reaches the listener and reads its status
+        let app = axum::Router::new().route(
+            "/hook",
+            axum::routing::post(|| async { axum::http::StatusCode::ACCEPTED }),
+        );
+        tokio::spawn(async move {
+            let _ = axum::serve(listener, app).await;
+        });
+        let private_too = CallbackPolicy {
+            allow_private: true,
+            ..CallbackPolicy::default()
+        }
+        .sender()
+        .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(deliver(&private_too, &to, "s").await, Ok(202));
+    }
+
     #[test]
     fn back_off_doubles_from_five_seconds_to_an_hour() {
         assert_eq!(backoff_ms(0), 5_000);

@@ -2,7 +2,8 @@
 //! functions over files on disk ([`kinds::run_job`]), with progress and cooperative
 //! cancellation through [`kinds::JobControl`]. [`worker`] claims a job, resolves its flight's
 //! files to paths and calls `run_job` from a blocking thread, off the async runtime, while a
-//! heartbeat holds the lease; [`callbacks`] delivers the final states to integrators.
+//! heartbeat holds the lease; [`callbacks`] delivers the final states to integrators, to the
+//! addresses [`egress`] lets them go to.
 
 pub mod callbacks;
 pub mod egress;

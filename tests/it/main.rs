@@ -1,6 +1,7 @@
 //! Integration tests: one binary, a module per area.
 
 mod calib;
+mod callbacks;
 mod cli;
 mod delivered;
 mod end_to_end;

@@ -107,8 +107,13 @@ async fn callbacks(db: &TestDb) {
     let sim = simulate_uav(&db.data.join("sim"));
     let (_sensor, fid) = sensor_and_flight(c, &sim, "s").await;
 
-    // only plain http:// URLs are taken, and the refusal names the field
-    for url in ["https://hooks.example.org/lidarmill", "ftp://x"] {
+    // not http(s), the metadata address (refused even with allow_private) or a name that does
+    // not resolve: refused, naming the field
+    for url in [
+        "ftp://x",
+        "http://169.254.169.254/latest/meta-data/",
+        "https://hooks.invalid/lidarmill",
+    ] {
         let r = c
             .post(
                 &format!("/v1/flights/{fid}/jobs"),
