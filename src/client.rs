@@ -1,8 +1,8 @@
 //! An HTTP/1.1 client, for what lidarmill itself calls: the service from `lidarmill demo`,
 //! callbacks to integrators, and the tests and benchmarks. `http://` and `https://`.
 //!
-//! Requests go through hyper-util's client (connection handling, `Host`, the request target)
-//! over a [`Connector`]: the host is looked up once, the addresses are checked by
+//! [`Client`] and callbacks send through hyper-util's client (connections, `Host`, the request
+//! target), [`Conn`] holds one connection of hyper's own; both over a [`Connector`]: the host is looked up once, the addresses are checked by
 //! [`crate::jobs::egress`] when the caller asks for it, and the connection is opened to those
 //! very addresses, each within a connect timeout; for `https://`, hyper-rustls runs TLS over it
 //! with rustls (the `ring` provider), the certificate checked against the web PKI roots of
@@ -18,6 +18,7 @@ use axum::body::{Body, Bytes};
 use axum::http::{HeaderMap, HeaderName, HeaderValue, Method, Request, Response, Uri};
 use http_body_util::BodyExt;
 use hyper::body::Incoming;
+use hyper::client::conn::http1::SendRequest;
 use hyper_rustls::HttpsConnector;
 use hyper_util::client::legacy;
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
@@ -320,23 +321,52 @@ impl Reply {
     }
 }
 
-/// One kept-alive connection to `http://authority`, opened at the first request and reused
-/// by the next ones.
+/// One kept-alive connection, opened at once: hyper's connection API over a stream of the
+/// [`Connector`], without the pool's bookkeeping per request (the benchmarks hold 200 of them).
 pub struct Conn {
-    http: Http,
-    origin: String,
+    sender: SendRequest<Body>,
+    authority: String,
 }
 
 impl Conn {
+    /// To `http://authority`.
     pub async fn open(authority: &str) -> Result<Conn, ClientError> {
-        let t = parse_url(&format!("http://{authority}"))?;
-        let connector = Connector {
-            egress: Egress::Any,
-            connect_timeout: CONNECT_TIMEOUT,
+        Conn::open_url(&format!("http://{authority}")).await
+    }
+
+    /// To the origin of `url`, `http://` or `https://` (a certificate of the web PKI).
+    pub async fn open_url(url: &str) -> Result<Conn, ClientError> {
+        let t = parse_url(url)?;
+        let connect_error = |e: Box<dyn std::error::Error + Send + Sync>| ClientError::Connect {
+            addr: t.authority.clone(),
+            source: std::io::Error::other(e),
         };
+        let mut connector = HttpsConnector::from((
+            Connector {
+                egress: Egress::Any,
+                connect_timeout: CONNECT_TIMEOUT,
+            },
+            web_pki()?,
+        ));
+        let uri: Uri = t
+            .origin()
+            .parse()
+            .map_err(|e: axum::http::uri::InvalidUri| ClientError::Http(e.to_string()))?;
+        std::future::poll_fn(|cx| tower_service::Service::poll_ready(&mut connector, cx))
+            .await
+            .map_err(connect_error)?;
+        let io = tower_service::Service::call(&mut connector, uri)
+            .await
+            .map_err(connect_error)?;
+        let (sender, conn) = hyper::client::conn::http1::handshake(io)
+            .await
+            .map_err(|e| ClientError::Http(e.to_string()))?;
+        tokio::spawn(async move {
+            let _ = conn.await;
+        });
         Ok(Conn {
-            http: http_client(connector, web_pki()?, 1),
-            origin: t.origin(),
+            sender,
+            authority: t.authority,
         })
     }
 
@@ -348,8 +378,18 @@ impl Conn {
         headers: &[(&str, String)],
         body: Body,
     ) -> Result<Response<Incoming>, ClientError> {
-        let req = build_request(method, &self.origin, path, headers, body)?;
-        send_request(&self.http, &self.origin, req).await
+        let mut req = build_request(method, "", path, headers, body)?;
+        if let Ok(v) = HeaderValue::from_str(&self.authority) {
+            req.headers_mut().insert(axum::http::header::HOST, v);
+        }
+        self.sender
+            .ready()
+            .await
+            .map_err(|e| ClientError::Http(e.to_string()))?;
+        self.sender
+            .send_request(req)
+            .await
+            .map_err(|e| ClientError::Http(e.to_string()))
     }
 
     /// Sends a request and reads the whole answer.
