@@ -368,6 +368,15 @@ mod tests {
             assert_eq!(a.len(), 1);
             assert!(a[0].ip().is_loopback());
         }
+        // numeric forms a resolver may read as 127.0.0.1 are judged by what they resolve to
+        // (a resolver that does not read them refuses them as names that do not resolve)
+        for odd in ["2130706433", "0x7f000001", "127.1", "localhost."] {
+            match resolve(odd, 80, false).await {
+                Err(EgressError::Refused { addr, .. }) => assert!(addr.is_loopback(), "{odd}"),
+                Err(EgressError::Resolve { .. }) => {}
+                other => panic!("{odd}: {other:?}"),
+            }
+        }
         assert!(matches!(
             resolve("name.invalid", 80, true).await,
             Err(EgressError::Resolve { .. })
