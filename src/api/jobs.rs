@@ -53,31 +53,19 @@ pub struct NewJobRequest {
     pub callback_url: Option<String>,
 }
 
-pub fn check_callback_url(url: &str) -> Result<(), ApiError> {
+/// An `http://` or `https://` URL of at most 2000 characters whose host resolves to addresses
+/// callbacks may go to.
+pub async fn check_callback_url(state: &AppState, url: &str) -> Result<(), ApiError> {
     if url.chars().count() > 2000 {
         return Err(ApiError::Unprocessable(
             "callback_url: must be at most 2000 characters".into(),
         ));
     }
-    let rest = url
-        .strip_prefix("http://")
-        .ok_or_else(|| {
-            if url.starts_with("https://") {
-                ApiError::Unprocessable(
-                    "callback_url: https is not supported by this build; use http:// behind a TLS-terminating proxy"
-                        .into(),
-                )
-            } else {
-                ApiError::Unprocessable(format!("callback_url: {url:?} is not an http:// URL"))
-            }
-        })?;
-    let host = rest.split(['/', '?']).next().unwrap_or("");
-    if host.is_empty() {
-        return Err(ApiError::Unprocessable(format!(
-            "callback_url: {url:?} has no host"
-        )));
-    }
-    Ok(())
+    state
+        .callbacks
+        .check_url(url)
+        .await
+        .map_err(|why| ApiError::Unprocessable(format!("callback_url: {why}")))
 }
 
 /// Checks a job's type and parameters against its flight (the calibration version must exist
@@ -113,7 +101,7 @@ pub async fn enqueue(
         }
     }
     if let Some(url) = &new.callback_url {
-        check_callback_url(url)?;
+        check_callback_url(state, url).await?;
     }
     let (job, created) = state.store.create_job(&org.id, &new).await?;
     if !created

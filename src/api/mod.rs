@@ -76,16 +76,20 @@ pub struct AppState {
     pub shutdown: tokio::sync::watch::Receiver<bool>,
     /// Token buckets per key id: (tokens, last refill).
     buckets: Arc<Mutex<HashMap<String, (f64, Instant)>>>,
+    /// Where job callbacks may go (checked as a job is created).
+    pub callbacks: crate::jobs::callbacks::CallbackPolicy,
 }
 
 /// Keys whose buckets are remembered at most (full buckets are dropped first).
 const BUCKETS_MAX: usize = 100_000;
 
 impl AppState {
-    /// `shutdown` turning true ends the event streams.
+    /// `shutdown` turning true ends the event streams; `callbacks` says where job callbacks
+    /// may go.
     pub fn new(
         store: Store,
         shutdown: tokio::sync::watch::Receiver<bool>,
+        callbacks: crate::jobs::callbacks::CallbackPolicy,
         config: ApiConfig,
     ) -> AppState {
         AppState {
@@ -96,6 +100,7 @@ impl AppState {
             event_poll_ms: 250,
             shutdown,
             buckets: Arc::new(Mutex::new(HashMap::new())),
+            callbacks,
         }
     }
 

@@ -426,7 +426,7 @@ pub async fn reprocess(
         return Err(ApiError::Unprocessable("to: must be after from".into()));
     }
     if let Some(url) = &body.callback_url {
-        super::jobs::check_callback_url(url)?;
+        super::jobs::check_callback_url(&state, url).await?;
     }
     if let Some(v) = body.calibration_version
         && state.store.calibration(&sensor.id, v).await?.is_none()

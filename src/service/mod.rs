@@ -5,7 +5,7 @@
 pub mod demo;
 
 use crate::api::{self, ApiConfig, AppState};
-use crate::jobs::callbacks::run_dispatcher;
+use crate::jobs::callbacks::{CallbackPolicy, run_dispatcher};
 use crate::jobs::worker::{WorkerConfig, run_workers};
 use crate::store::Scope;
 use crate::store::{Store, StoreError, default_database_url};
@@ -60,9 +60,14 @@ impl Running {
 }
 
 /// Starts the API on `bind` with `workers` worker loops (0: API only) and the callback
-/// dispatcher, with the API's default limits.
-pub async fn start(store: Store, bind: &str, workers: WorkerConfig) -> std::io::Result<Running> {
-    start_with(store, bind, workers, ApiConfig::default()).await
+/// dispatcher, callbacks going where `callbacks` lets them, with the API's default limits.
+pub async fn start(
+    store: Store,
+    bind: &str,
+    workers: WorkerConfig,
+    callbacks: CallbackPolicy,
+) -> std::io::Result<Running> {
+    start_with(store, bind, workers, callbacks, ApiConfig::default()).await
 }
 
 /// [`start`] with the API's limits and openings.
@@ -70,12 +75,13 @@ pub async fn start_with(
     store: Store,
     bind: &str,
     workers: WorkerConfig,
+    callbacks: CallbackPolicy,
     api: ApiConfig,
 ) -> std::io::Result<Running> {
     let listener = tokio::net::TcpListener::bind(bind).await?;
     let addr = listener.local_addr()?;
     let (stop, rx) = watch::channel(false);
-    let state = AppState::new(store.clone(), rx.clone(), api);
+    let state = AppState::new(store.clone(), rx.clone(), callbacks.clone(), api);
     let mut http_stop = rx.clone();
     let http = tokio::spawn(api::serve(listener, state, async move {
         let _ = http_stop.wait_for(|s| *s).await;
@@ -88,7 +94,7 @@ pub async fn start_with(
             rx.clone(),
         )));
     }
-    background.push(tokio::spawn(run_dispatcher(store.clone(), rx)));
+    background.push(tokio::spawn(run_dispatcher(store.clone(), callbacks, rx)));
     Ok(Running {
         addr,
         store,
@@ -102,11 +108,12 @@ pub async fn start_with(
 pub fn start_workers(
     store: Store,
     workers: WorkerConfig,
+    callbacks: CallbackPolicy,
 ) -> (watch::Sender<bool>, Vec<JoinHandle<()>>) {
     let (stop, rx) = watch::channel(false);
     let handles = vec![
         tokio::spawn(run_workers(store.clone(), workers, rx.clone())),
-        tokio::spawn(run_dispatcher(store, rx)),
+        tokio::spawn(run_dispatcher(store, callbacks, rx)),
     ];
     (stop, handles)
 }
