@@ -7,8 +7,8 @@ use criterion::{BatchSize, BenchmarkId, Criterion, Throughput, criterion_group, 
 use lidarmill::formats::lmr::Pulse;
 use lidarmill::geodesy::crs::Crs;
 use lidarmill::georef::{Calibration, Georeferencer};
-use lidarmill::linalg::Vec3;
 use lidarmill::trajectory::{Trajectory, TrajectorySample};
+use nalgebra::Vector3;
 use rayon::prelude::*;
 use std::hint::black_box;
 
@@ -70,7 +70,7 @@ fn bench_kernel(c: &mut Criterion) {
         boresight_roll_rad: -0.04,
         boresight_pitch_rad: 0.038,
         boresight_heading_rad: 0.056,
-        lever_arm_body_m: Vec3::new(0.12, -0.35, 0.21),
+        lever_arm_body_m: Vector3::new(0.12, -0.35, 0.21),
         range_offset_m: 0.05,
         ..Calibration::default()
     };

@@ -93,8 +93,9 @@ pub mod targets;
 use crate::formats::lmr::Pulse;
 use crate::geodesy::{Geodetic, LocalEnu, WGS84};
 use crate::georef::Calibration;
-use crate::linalg::{Mat3, Vec3};
+use crate::linalg::{log_rotation, rot_x, rot_y, rot_z};
 use crate::trajectory::{Lookup, Trajectory};
+use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
 /// One pulse with a return, in trajectory time.
@@ -421,19 +422,19 @@ pub enum CalibError {
 /// A pose in the working frame, with the interval's rates for the time offset's Jacobian.
 #[derive(Clone, Copy, Debug)]
 pub struct LocalPose {
-    pub position_m: Vec3,
-    pub body_to_local: Mat3,
+    pub position_m: Vector3<f64>,
+    pub body_to_local: Rotation3<f64>,
     /// Velocity of the IMU in the working frame (m/s).
-    pub velocity_mps: Vec3,
+    pub velocity_mps: Vector3<f64>,
     /// Angular rate in the body frame (rad/s).
-    pub rate_body_radps: Vec3,
+    pub rate_body_radps: Vector3<f64>,
 }
 
 /// Looks up poses in the working frame.
 pub struct PoseSource<'a> {
     trajectory: &'a Trajectory,
-    ecef_to_local: Mat3,
-    origin_ecef_m: Vec3,
+    ecef_to_local: Rotation3<f64>,
+    origin_ecef_m: Vector3<f64>,
 }
 
 impl<'a> PoseSource<'a> {
@@ -461,13 +462,13 @@ impl<'a> PoseSource<'a> {
             let dt = s[index + 1].time_s - s[index].time_s;
             let a = self.trajectory.pose_at(index, 0.0);
             let b = self.trajectory.pose_at(index, 1.0);
-            let w = (a.body_to_ecef.transpose() * b.body_to_ecef).log_rotation();
+            let w = log_rotation(&(a.body_to_ecef.transpose() * b.body_to_ecef));
             (
                 self.ecef_to_local * (b.position_ecef_m - a.position_ecef_m) * (1.0 / dt),
                 w * (1.0 / dt),
             )
         } else {
-            (Vec3::ZERO, Vec3::ZERO)
+            (Vector3::zeros(), Vector3::zeros())
         };
         LocalPose {
             position_m: self.ecef_to_local * (p.position_ecef_m - self.origin_ecef_m),
@@ -486,17 +487,17 @@ impl<'a> PoseSource<'a> {
 #[derive(Clone, Copy, Debug)]
 pub struct Model {
     pub calibration: Calibration,
-    rz: Mat3,
-    ry: Mat3,
-    rx: Mat3,
-    scanner_to_body: Mat3,
+    rz: Rotation3<f64>,
+    ry: Rotation3<f64>,
+    rx: Rotation3<f64>,
+    scanner_to_body: Rotation3<f64>,
 }
 
 impl Model {
     pub fn new(calibration: Calibration) -> Model {
-        let rz = Mat3::rot_z(calibration.boresight_heading_rad);
-        let ry = Mat3::rot_y(calibration.boresight_pitch_rad);
-        let rx = Mat3::rot_x(calibration.boresight_roll_rad);
+        let rz = rot_z(calibration.boresight_heading_rad);
+        let ry = rot_y(calibration.boresight_pitch_rad);
+        let rx = rot_x(calibration.boresight_roll_rad);
         Model {
             calibration,
             rz,
@@ -508,7 +509,7 @@ impl Model {
 
     /// `theta'` and `u_s` of a measurement.
     #[inline]
-    fn beam(&self, m: &Measurement) -> (f64, Vec3, Vec3) {
+    fn beam(&self, m: &Measurement) -> (f64, Vector3<f64>, Vector3<f64>) {
         let c = &self.calibration;
         let theta = c.scan_angle_scale * f64::from(m.scan_angle_rad) + c.scan_angle_offset_rad;
         let psi = f64::from(m.along_angle_rad);
@@ -516,14 +517,14 @@ impl Model {
         let (sp, cp) = psi.sin_cos();
         (
             theta,
-            Vec3::new(sp, cp * st, cp * ct),
-            Vec3::new(0.0, cp * ct, -cp * st),
+            Vector3::new(sp, cp * st, cp * ct),
+            Vector3::new(0.0, cp * ct, -cp * st),
         )
     }
 
     /// The point in the working frame (m).
     #[inline]
-    pub fn point(&self, pose: &LocalPose, m: &Measurement) -> Vec3 {
+    pub fn point(&self, pose: &LocalPose, m: &Measurement) -> Vector3<f64> {
         let (_, u_s, _) = self.beam(m);
         let q = m.range_m + self.calibration.range_offset_m;
         pose.position_m
@@ -538,8 +539,8 @@ impl Model {
         pose: &LocalPose,
         m: &Measurement,
         unknowns: &[Unknown],
-        out: &mut [Vec3],
-    ) -> Vec3 {
+        out: &mut [Vector3<f64>],
+    ) -> Vector3<f64> {
         let c = &self.calibration;
         let (theta, u_s, du) = self.beam(m);
         let q = m.range_m + c.range_offset_m;
@@ -548,24 +549,27 @@ impl Model {
         for (k, u) in unknowns.iter().enumerate() {
             out[k] = match u {
                 Unknown::BoresightRoll => {
-                    r * (self.rz * self.ry * self.rx * Vec3::new(1.0, 0.0, 0.0).cross(u_s)) * q
+                    r * (self.rz * self.ry * self.rx * Vector3::new(1.0, 0.0, 0.0).cross(&u_s)) * q
                 }
                 Unknown::BoresightPitch => {
-                    r * (self.rz * self.ry * Vec3::new(0.0, 1.0, 0.0).cross(self.rx * u_s)) * q
+                    r * (self.rz * self.ry * Vector3::new(0.0, 1.0, 0.0).cross(&(self.rx * u_s)))
+                        * q
                 }
                 Unknown::BoresightHeading => {
-                    r * (self.rz * Vec3::new(0.0, 0.0, 1.0).cross(self.ry * self.rx * u_s)) * q
+                    r * (self.rz * Vector3::new(0.0, 0.0, 1.0).cross(&(self.ry * self.rx * u_s)))
+                        * q
                 }
-                Unknown::LeverArmX => r.col(0),
-                Unknown::LeverArmY => r.col(1),
-                Unknown::LeverArmZ => r.col(2),
+                Unknown::LeverArmX => r.matrix().column(0).into_owned(),
+                Unknown::LeverArmY => r.matrix().column(1).into_owned(),
+                Unknown::LeverArmZ => r.matrix().column(2).into_owned(),
                 Unknown::RangeOffset => r * v,
                 Unknown::ScanAngleScale => {
                     r * (self.scanner_to_body * du) * (q * f64::from(m.scan_angle_rad))
                 }
                 Unknown::ScanAngleOffset => r * (self.scanner_to_body * du) * q,
                 Unknown::TimeOffset => {
-                    pose.velocity_mps + r * pose.rate_body_radps.cross(c.lever_arm_body_m + v * q)
+                    pose.velocity_mps
+                        + r * pose.rate_body_radps.cross(&(c.lever_arm_body_m + v * q))
                 }
             };
         }
@@ -580,7 +584,7 @@ pub fn georeference_all(
     poses: &PoseSource<'_>,
     model: &Model,
     measurements: &[Measurement],
-) -> Vec<Option<Vec3>> {
+) -> Vec<Option<Vector3<f64>>> {
     use rayon::prelude::*;
     const TASK: usize = 32 * 1024;
     let dt = model.calibration.time_offset_s;
@@ -628,7 +632,7 @@ pub fn strip_directions(
                 Some([d.x / n, d.y / n])
             } else {
                 // a hovering strip: the body's x axis
-                let x = pa.body_to_local.col(0);
+                let x = pa.body_to_local.matrix().column(0).into_owned();
                 let n = (x.x * x.x + x.y * x.y).sqrt().max(1e-12);
                 Some([x.x / n, x.y / n])
             }
@@ -692,7 +696,7 @@ mod tests {
             boresight_roll_rad: -0.04,
             boresight_pitch_rad: 0.038,
             boresight_heading_rad: 0.056,
-            lever_arm_body_m: Vec3::new(0.12, -0.35, 0.21),
+            lever_arm_body_m: Vector3::new(0.12, -0.35, 0.21),
             range_offset_m: 0.07,
             scan_angle_scale: 1.001,
             scan_angle_offset_rad: 0.0003,
@@ -713,7 +717,7 @@ mod tests {
             let pose = poses
                 .pose(m.time_s + cal.time_offset_s, true)
                 .unwrap_or_else(|| panic!("pose"));
-            let mut jac = vec![Vec3::ZERO; ALL.len()];
+            let mut jac = vec![Vector3::zeros(); ALL.len()];
             let x0 = model.point_and_jacobian(&pose, &m, &ALL, &mut jac);
             assert!((x0 - model.point(&pose, &m)).norm() < 1e-9);
             for (j, u) in ALL.iter().enumerate() {

@@ -43,14 +43,15 @@
 //! (`n` observations, `P` patches, `u` unknowns).
 
 use super::LocalPose;
-use super::linalg::{Plane, SymMatrix, fit_plane};
+use super::linalg::{Plane, fit_plane, spd_cholesky};
 use super::{
     CalibError, CalibInput, CalibResult, IterationRecord, Measurement, Model, PoseSource, Timings,
     Unknown, georeference_all, has_opposite_strips, strip_directions,
 };
 use crate::georef::Calibration;
-use crate::linalg::Vec3;
 use crate::trajectory::Lookup;
+use nalgebra::Vector3;
+use nalgebra::{DMatrix, DVector, Matrix3};
 use rayon::prelude::*;
 use std::ops::ControlFlow;
 use std::time::Instant;
@@ -153,7 +154,7 @@ fn robust_weight(r: f64, sigma: f64) -> f64 {
 /// Bins points into cells and keeps the planar overlaps (module docs).
 #[allow(clippy::too_many_arguments)]
 fn find_patches(
-    points: &[Option<Vec3>],
+    points: &[Option<Vector3<f64>>],
     measurements: &[Measurement],
     cell_m: f64,
     roughness_m: f64,
@@ -211,7 +212,8 @@ fn find_patches(
                 }
                 let step = members.len().div_ceil(options.max_points_per_strip);
                 let chosen: Vec<u32> = members.iter().step_by(step).map(|m| m.2).collect();
-                let pts: Vec<Vec3> = chosen.iter().filter_map(|&i| points[i as usize]).collect();
+                let pts: Vec<Vector3<f64>> =
+                    chosen.iter().filter_map(|&i| points[i as usize]).collect();
                 let Some(plane) = fit_plane(&pts, None) else {
                     continue;
                 };
@@ -229,7 +231,7 @@ fn find_patches(
             }
             let n0 = parts[0].0.normal;
             let cos_tol = normal_tolerance_rad.cos();
-            parts.retain(|(p, _)| p.normal.dot(n0) >= cos_tol);
+            parts.retain(|(p, _)| p.normal.dot(&n0) >= cos_tol);
             if parts.len() < 2 {
                 return (None, strip_groups, strip_points);
             }
@@ -272,7 +274,7 @@ fn patch_points(
     model: &Model,
     measurements: &[Measurement],
     patch: &Patch,
-) -> Vec<Vec3> {
+) -> Vec<Vector3<f64>> {
     let dt = model.calibration.time_offset_s;
     let fresh = patch.lookups.len() != patch.members.len();
     patch
@@ -283,7 +285,7 @@ fn patch_points(
             let m = &measurements[i as usize];
             patch
                 .pose(poses, m, k, dt, false, fresh)
-                .map_or(Vec3::new(f64::NAN, f64::NAN, f64::NAN), |p| {
+                .map_or(Vector3::new(f64::NAN, f64::NAN, f64::NAN), |p| {
                     model.point(&p, m)
                 })
         })
@@ -301,13 +303,13 @@ fn residuals(
         .par_iter()
         .map(|patch| {
             let pts = patch_points(poses, model, measurements, patch);
-            let ok: Vec<(Vec3, f64)> = pts
+            let ok: Vec<(Vector3<f64>, f64)> = pts
                 .iter()
                 .zip(&patch.weights)
-                .filter(|(p, _)| p.is_finite())
+                .filter(|(p, _)| p.iter().all(|c| c.is_finite()))
                 .map(|(p, w)| (*p, *w))
                 .collect();
-            let (p, w): (Vec<Vec3>, Vec<f64>) = ok.into_iter().unzip();
+            let (p, w): (Vec<Vector3<f64>>, Vec<f64>) = ok.into_iter().unzip();
             match fit_plane(&p, Some(&w)) {
                 Some(plane) => pts.iter().map(|x| plane.distance_m(*x)).collect(),
                 None => vec![f64::NAN; pts.len()],
@@ -337,18 +339,18 @@ fn normal_equations(
     measurements: &[Measurement],
     patches: &[Patch],
     unknowns: &[Unknown],
-) -> (SymMatrix, Vec<f64>, f64) {
+) -> (DMatrix<f64>, Vec<f64>, f64) {
     let u = unknowns.len();
     let rates = unknowns.contains(&Unknown::TimeOffset);
     let dt = model.calibration.time_offset_s;
-    let parts: Vec<(SymMatrix, Vec<f64>, f64)> = patches
+    let parts: Vec<(DMatrix<f64>, Vec<f64>, f64)> = patches
         .par_iter()
         .map(|patch| {
-            let mut n_red = SymMatrix::zeros(u);
+            let mut n_red = DMatrix::zeros(u, u);
             let mut g = vec![0.0; u];
-            let mut jac = vec![Vec3::ZERO; u];
+            let mut jac = vec![Vector3::zeros(); u];
             let mut pts = Vec::with_capacity(patch.members.len());
-            let mut rows: Vec<Vec3> = Vec::with_capacity(patch.members.len() * u);
+            let mut rows: Vec<Vector3<f64>> = Vec::with_capacity(patch.members.len() * u);
             let fresh = patch.lookups.len() != patch.members.len();
             for (k, &i) in patch.members.iter().enumerate() {
                 let m = &measurements[i as usize];
@@ -358,40 +360,40 @@ fn normal_equations(
                         rows.extend_from_slice(&jac);
                     }
                     None => {
-                        pts.push(Vec3::new(f64::NAN, f64::NAN, f64::NAN));
-                        rows.extend(std::iter::repeat_n(Vec3::ZERO, u));
+                        pts.push(Vector3::new(f64::NAN, f64::NAN, f64::NAN));
+                        rows.extend(std::iter::repeat_n(Vector3::zeros(), u));
                     }
                 }
             }
-            let ok: Vec<(Vec3, f64)> = pts
+            let ok: Vec<(Vector3<f64>, f64)> = pts
                 .iter()
                 .zip(&patch.weights)
-                .filter(|(p, _)| p.is_finite())
+                .filter(|(p, _)| p.iter().all(|c| c.is_finite()))
                 .map(|(p, w)| (*p, *w))
                 .collect();
-            let (okp, okw): (Vec<Vec3>, Vec<f64>) = ok.into_iter().unzip();
+            let (okp, okw): (Vec<Vector3<f64>>, Vec<f64>) = ok.into_iter().unzip();
             let Some(plane) = fit_plane(&okp, Some(&okw)) else {
                 return (n_red, g, 0.0);
             };
             let mut cost = 0.0;
             let [t1, t2] = plane.axes;
-            let mut npp = SymMatrix::zeros(3);
+            let mut npp = Matrix3::zeros();
             let mut npx = vec![0.0; 3 * u];
             let mut b = vec![0.0; u];
             for ((x, row), &w) in pts.iter().zip(rows.chunks_exact(u)).zip(&patch.weights) {
-                if !x.is_finite() || w == 0.0 {
+                if !x.iter().all(|c| c.is_finite()) || w == 0.0 {
                     continue;
                 }
                 let d = *x - plane.centroid_m;
-                let r = plane.normal.dot(d);
+                let r = plane.normal.dot(&d);
                 cost += w * r * r;
-                let a = [t1.dot(d), t2.dot(d), -1.0];
+                let a = [t1.dot(&d), t2.dot(&d), -1.0];
                 for (k, bk) in b.iter_mut().enumerate() {
-                    *bk = plane.normal.dot(row[k]);
+                    *bk = plane.normal.dot(&row[k]);
                 }
                 for p in 0..3 {
                     for q in 0..3 {
-                        npp.add(p, q, w * a[p] * a[q]);
+                        npp[(p, q)] += w * a[p] * a[q];
                     }
                     for k in 0..u {
                         npx[p * u + k] += w * a[p] * b[k];
@@ -400,12 +402,12 @@ fn normal_equations(
                 for k in 0..u {
                     g[k] += w * b[k] * r;
                     for l in 0..u {
-                        n_red.add(k, l, w * b[k] * b[l]);
+                        n_red[(k, l)] += w * b[k] * b[l];
                     }
                 }
             }
-            let Some(inv) = npp.inverse() else {
-                return (SymMatrix::zeros(u), vec![0.0; u], 0.0);
+            let Some(inv) = spd_cholesky(npp).map(|f| f.inverse()) else {
+                return (DMatrix::zeros(u, u), vec![0.0; u], 0.0);
             };
             // N_red -= N_px^T N_pp^-1 N_px
             for k in 0..u {
@@ -413,23 +415,21 @@ fn normal_equations(
                     let mut s = 0.0;
                     for p in 0..3 {
                         for q in 0..3 {
-                            s += npx[p * u + k] * inv.get(p, q) * npx[q * u + l];
+                            s += npx[p * u + k] * inv[(p, q)] * npx[q * u + l];
                         }
                     }
-                    n_red.add(k, l, -s);
+                    n_red[(k, l)] -= s;
                 }
             }
             (n_red, g, cost)
         })
         .collect();
-    let mut n = SymMatrix::zeros(u);
+    let mut n = DMatrix::zeros(u, u);
     let mut g = vec![0.0; u];
     let mut cost = 0.0;
     for (pn, pg, pc) in parts {
         cost += pc;
-        for (a, b) in n.a.iter_mut().zip(&pn.a) {
-            *a += b;
-        }
+        n += pn;
         for (a, b) in g.iter_mut().zip(&pg) {
             *a += b;
         }
@@ -531,7 +531,7 @@ pub fn calibrate_planes(
     let mut last_round = false;
     let mut total_iterations = 0u32;
     let mut timings = Timings::default();
-    let final_state: Option<(Vec<Patch>, SymMatrix, f64, usize)> = loop {
+    let final_state: Option<(Vec<Patch>, DMatrix<f64>, f64, usize)> = loop {
         round += 1;
         let model = Model::new(cal);
         let clock = Instant::now();
@@ -603,14 +603,14 @@ pub fn calibrate_planes(
             for _ in 0..8 {
                 let mut damped = n.clone();
                 for k in 0..u {
-                    let d = n.get(k, k);
-                    damped.add(k, k, lambda * d);
+                    damped[(k, k)] += lambda * n[(k, k)];
                 }
-                let Some(step) = damped.solve(&g.iter().map(|v| -v).collect::<Vec<_>>()) else {
+                let minus_g = DVector::from_iterator(u, g.iter().map(|v| -v));
+                let Some(step) = spd_cholesky(damped).map(|f| f.solve(&minus_g)) else {
                     lambda *= 10.0;
                     continue;
                 };
-                let trial = apply(&cal, unknowns, &step);
+                let trial = apply(&cal, unknowns, step.as_slice());
                 let trial_res = residuals(&poses, &Model::new(trial), ms, &patches);
                 let (trial_cost, _) = weighted_cost(&patches, &trial_res);
                 if trial_cost <= cost {
@@ -624,7 +624,7 @@ pub fn calibrate_planes(
             let (step_deg, converged) = match accepted {
                 Some((trial, step)) => {
                     cal = trial;
-                    let step_deg = step[..3]
+                    let step_deg = step.as_slice()[..3]
                         .iter()
                         .map(|v| v.abs().to_degrees())
                         .fold(0.0, f64::max);
@@ -682,7 +682,7 @@ pub fn calibrate_planes(
         });
     }
     let sigma0_sq = cost / redundancy;
-    let Some(inv) = n.inverse() else {
+    let Some(inv) = spd_cholesky(n).map(|f| f.inverse()) else {
         return Err(CalibError::Singular(format!(
             "the patches cannot separate {}",
             unknowns
@@ -692,7 +692,7 @@ pub fn calibrate_planes(
                 .join(", ")
         )));
     };
-    let sigmas: Vec<f64> = (0..u).map(|k| (sigma0_sq * inv.get(k, k)).sqrt()).collect();
+    let sigmas: Vec<f64> = (0..u).map(|k| (sigma0_sq * inv[(k, k)]).sqrt()).collect();
     let correlation: Vec<Vec<f64>> = (0..u)
         .map(|i| {
             (0..u)
@@ -700,7 +700,7 @@ pub fn calibrate_planes(
                     if i == j {
                         1.0
                     } else {
-                        (inv.get(i, j) / (inv.get(i, i) * inv.get(j, j)).sqrt()).clamp(-1.0, 1.0)
+                        (inv[(i, j)] / (inv[(i, i)] * inv[(j, j)]).sqrt()).clamp(-1.0, 1.0)
                     }
                 })
                 .collect()
@@ -773,10 +773,10 @@ mod tests {
                 for j in 0..10 {
                     let (x, y) = (0.25 + i as f64 * 0.5, 0.25 + j as f64 * 1.0);
                     let noise = 0.002 * (((i * 7 + j * 3 + strip as usize) % 5) as f64 - 2.0);
-                    points.push(Some(Vec3::new(x, y, 0.01 * x + noise)));
+                    points.push(Some(Vector3::new(x, y, 0.01 * x + noise)));
                     ms.push(measurement(strip));
                     let step = if x > 5.0 { 3.0 } else { 0.0 };
-                    points.push(Some(Vec3::new(x + 10.0, y, step + noise)));
+                    points.push(Some(Vector3::new(x + 10.0, y, step + noise)));
                     ms.push(measurement(strip));
                 }
             }

@@ -41,7 +41,7 @@ use super::{
     CalibError, CalibInput, CalibResult, IterationRecord, Model, PoseSource, TargetKind,
     TargetMeasurement, TargetPolygon, Timings, Unknown, georeference_all,
 };
-use crate::linalg::Vec3;
+use nalgebra::Vector3;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
@@ -68,9 +68,9 @@ impl Default for TargetsOptions {
 /// One strip's view of a target.
 struct View {
     strip: usize,
-    points: Vec<Vec3>,
+    points: Vec<Vector3<f64>>,
     /// Scanner position at the view's middle pulse.
-    scanner_m: Vec3,
+    scanner_m: Vector3<f64>,
     forward: [f64; 2],
     right: [f64; 2],
 }
@@ -126,11 +126,16 @@ fn distance_outside(ring: &[[f64; 2]], x: f64, y: f64) -> f64 {
 
 /// Points of `pts` above the ground plane of the window by more than `min_height_m`, the
 /// connected cluster (cells of `link_m`) nearest `center`.
-fn object_cluster(pts: &[Vec3], center: [f64; 2], min_height_m: f64, link_m: f64) -> Vec<Vec3> {
+fn object_cluster(
+    pts: &[Vector3<f64>],
+    center: [f64; 2],
+    min_height_m: f64,
+    link_m: f64,
+) -> Vec<Vector3<f64>> {
     let Some((ground, _)) = ransac_plane(pts, 0.5, 300, 11) else {
         return Vec::new();
     };
-    let above: Vec<Vec3> = pts
+    let above: Vec<Vector3<f64>> = pts
         .iter()
         .filter(|p| ground.distance_m(**p) > min_height_m)
         .copied()
@@ -140,7 +145,7 @@ fn object_cluster(pts: &[Vec3], center: [f64; 2], min_height_m: f64, link_m: f64
     }
     // connected components on a grid
     use std::collections::HashMap;
-    let key = |p: &Vec3| ((p.x / link_m).floor() as i64, (p.y / link_m).floor() as i64);
+    let key = |p: &Vector3<f64>| ((p.x / link_m).floor() as i64, (p.y / link_m).floor() as i64);
     let mut cells: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
     for (i, p) in above.iter().enumerate() {
         cells.entry(key(p)).or_default().push(i);
@@ -197,8 +202,13 @@ fn object_cluster(pts: &[Vec3], center: [f64; 2], min_height_m: f64, link_m: f64
 }
 
 /// Sequential RANSAC: up to `count` sloped planes with at least `min_points` inliers each.
-fn sloped_planes(pts: &[Vec3], count: usize, tolerance_m: f64, min_points: usize) -> Vec<Plane> {
-    let mut rest: Vec<Vec3> = pts.to_vec();
+fn sloped_planes(
+    pts: &[Vector3<f64>],
+    count: usize,
+    tolerance_m: f64,
+    min_points: usize,
+) -> Vec<Plane> {
+    let mut rest: Vec<Vector3<f64>> = pts.to_vec();
     let mut planes = Vec::new();
     let flat_cos = 10f64.to_radians().cos();
     for k in 0..count * 2 {
@@ -228,7 +238,7 @@ fn sloped_planes(pts: &[Vec3], count: usize, tolerance_m: f64, min_points: usize
 /// The apex of a pyramid from its points: the least-squares intersection of its faces (at
 /// least 3 sloped planes found by RANSAC, 0.3 m tolerance), with the faces' RMS residual (m).
 /// The points may be in any Cartesian or projected frame with height as the third axis.
-pub fn pyramid_apex(points: &[Vec3]) -> Result<(Vec3, f64), String> {
+pub fn pyramid_apex(points: &[Vector3<f64>]) -> Result<(Vector3<f64>, f64), String> {
     let faces = sloped_planes(points, 4, 0.3, 8);
     if faces.len() < 3 {
         return Err(format!("{} faces found, 3 needed", faces.len()));
@@ -320,7 +330,7 @@ pub fn calibrate_targets(
     let mut axes_sum = vec![[0.0f64; 2]; strips];
     for m in ms.iter().step_by(1000) {
         if let Some(p) = poses.pose(m.time_s, false) {
-            let x = p.body_to_local.col(0);
+            let x = p.body_to_local.matrix().column(0).into_owned();
             let s = &mut axes_sum[m.strip as usize];
             s[0] += x.x;
             s[1] += x.y;
@@ -366,7 +376,7 @@ pub fn calibrate_targets(
             for (t, idx) in targets.iter().zip(&near).filter(|(t, _)| t.kind == step) {
                 let clock = Instant::now();
                 // views per strip
-                let mut by_strip: Vec<Vec<(Vec3, f64)>> = vec![Vec::new(); strips];
+                let mut by_strip: Vec<Vec<(Vector3<f64>, f64)>> = vec![Vec::new(); strips];
                 let dt = cal.time_offset_s;
                 for &i in idx {
                     let m = &ms[i as usize];
@@ -380,7 +390,7 @@ pub fn calibrate_targets(
                 let c = centroid(&t.ring_enu_m);
                 let mut views: Vec<View> = Vec::new();
                 for (s, pts) in by_strip.iter().enumerate() {
-                    let window: Vec<(Vec3, f64)> = pts
+                    let window: Vec<(Vector3<f64>, f64)> = pts
                         .iter()
                         .filter(|(p, _)| distance_outside(&t.ring_enu_m, p.x, p.y) <= window_m)
                         .copied()
@@ -388,8 +398,8 @@ pub fn calibrate_targets(
                     if window.len() < options.min_points {
                         continue;
                     }
-                    let pts_only: Vec<Vec3> = window.iter().map(|w| w.0).collect();
-                    let object: Vec<Vec3> = match step {
+                    let pts_only: Vec<Vector3<f64>> = window.iter().map(|w| w.0).collect();
+                    let object: Vec<Vector3<f64>> = match step {
                         TargetKind::FlatSurface => {
                             if sweep == 1 {
                                 pts_only
@@ -671,7 +681,7 @@ fn blank(quantity: &'static str) -> TargetMeasurement {
 }
 
 /// The ridge of a roof's two planes in one view: a point, its direction, the fit RMS.
-fn ridge(v: &View, min_points: usize) -> Result<(Vec3, Vec3, f64), String> {
+fn ridge(v: &View, min_points: usize) -> Result<(Vector3<f64>, Vector3<f64>, f64), String> {
     let planes = sloped_planes(&v.points, 2, 0.3, min_points.min(v.points.len() / 4).max(6));
     if planes.len() < 2 {
         return Err(format!(
@@ -730,7 +740,7 @@ fn tilt_difference(a: &View, b: &View) -> Result<Measured, String> {
     let fit = |v: &View| -> Result<Plane, String> {
         let (_, mask) = ransac_plane(&v.points, 0.15, 300, 7)
             .ok_or_else(|| format!("strip {}: no plane", v.strip + 1))?;
-        let inliers: Vec<Vec3> = v
+        let inliers: Vec<Vector3<f64>> = v
             .points
             .iter()
             .zip(&mask)
@@ -773,24 +783,24 @@ mod tests {
         assert!((distance_outside(&ring, 13.0, 2.0) - 3.0).abs() < 1e-12);
     }
 
-    fn view(strip: usize, points: Vec<Vec3>, forward: [f64; 2]) -> View {
+    fn view(strip: usize, points: Vec<Vector3<f64>>, forward: [f64; 2]) -> View {
         View {
             strip,
             points,
-            scanner_m: Vec3::new(0.0, 0.0, 3000.0),
+            scanner_m: Vector3::new(0.0, 0.0, 3000.0),
             forward,
             right: [forward[1], -forward[0]],
         }
     }
 
     /// A gable roof with its ridge along x at height 16 m, shifted by `dy` north.
-    fn roof(dy: f64) -> Vec<Vec3> {
+    fn roof(dy: f64) -> Vec<Vector3<f64>> {
         let mut pts = Vec::new();
         for i in 0..30 {
             for j in 0..20 {
                 let x = -25.0 + 50.0 * i as f64 / 29.0;
                 let y = -15.0 + 30.0 * j as f64 / 19.0;
-                pts.push(Vec3::new(x, y + dy, 16.0 - 8.0 * y.abs() / 15.0));
+                pts.push(Vector3::new(x, y + dy, 16.0 - 8.0 * y.abs() / 15.0));
             }
         }
         pts

@@ -162,8 +162,8 @@ use std::path::Path;
 use super::lmr::{Pulse, TIME_BACKWARDS_TOLERANCE_S};
 use super::{BlockReader, FormatError, Place, display_name, invalid, io_error, read_full};
 use crate::georef::Calibration;
-use crate::linalg::Vec3;
 use crate::trajectory::TrajectorySample;
+use nalgebra::Vector3;
 
 /// The header's first four bytes.
 pub const CSD_SIGNATURE: [u8; 4] = *b"CSD\0";
@@ -366,7 +366,7 @@ impl CsdHeader {
             boresight_roll_rad: roll_rad,
             boresight_pitch_rad: pitch_rad,
             boresight_heading_rad: heading_rad,
-            lever_arm_body_m: Vec3::ZERO,
+            lever_arm_body_m: Vector3::zeros(),
             ..Calibration::default()
         }
     }
@@ -870,8 +870,9 @@ mod tests {
     use crate::geodesy::crs::Crs;
     use crate::geodesy::{Ecef, Geodetic, NED_TO_ENU, WGS84, ned_to_ecef};
     use crate::georef::Georeferencer;
-    use crate::linalg::Mat3;
+    use crate::linalg::{rot_x, rot_y, rot_z};
     use crate::trajectory::Trajectory;
+    use nalgebra::Rotation3;
 
     /// PDAL's point 0 of the sample (EPSG:4326), from its reader's test, written as the shortest
     /// literals of the published `f64`s (-82.554028877408555, 36.534611447321907).
@@ -929,7 +930,7 @@ mod tests {
 
     /// PDAL's flat-earth step: a NED offset (m) added to a geodetic position through the radii
     /// of curvature at the position's latitude on the ellipsoid.
-    fn flat_earth_step(origin: Geodetic, ned_m: Vec3) -> Geodetic {
+    fn flat_earth_step(origin: Geodetic, ned_m: Vector3<f64>) -> Geodetic {
         let (meridian_m, prime_vertical_m) = radii_m(origin.lat_rad);
         Geodetic {
             lat_rad: origin.lat_rad + ned_m.x / meridian_m,
@@ -939,9 +940,9 @@ mod tests {
     }
 
     /// The NED offset (m) that [`flat_earth_step`] turns into `point` from `origin`.
-    fn flat_earth_step_undone(origin: Geodetic, point: Geodetic) -> Vec3 {
+    fn flat_earth_step_undone(origin: Geodetic, point: Geodetic) -> Vector3<f64> {
         let (meridian_m, prime_vertical_m) = radii_m(origin.lat_rad);
-        Vec3::new(
+        Vector3::new(
             (point.lat_rad - origin.lat_rad) * meridian_m,
             (point.lon_rad - origin.lon_rad) * prime_vertical_m * origin.lat_rad.cos(),
             origin.h_m - point.h_m,
@@ -987,7 +988,7 @@ mod tests {
         assert_eq!(c.boresight_roll_rad, 0.028 + 0.002250602070446688);
         assert_eq!(c.boresight_pitch_rad, 0.014 - 0.0021128955924643355);
         assert_eq!(c.boresight_heading_rad, 0.002 + 0.005485220773167779);
-        assert_eq!(c.lever_arm_body_m, Vec3::ZERO);
+        assert_eq!(c.lever_arm_body_m, Vector3::zeros());
         assert_eq!(c.range_offset_m, 0.0);
         assert_eq!(c.scan_angle_scale, 1.0);
         assert_eq!(c.scan_angle_offset_rad, 0.0);
@@ -1127,13 +1128,12 @@ mod tests {
     fn csd_attitude_and_beam_are_lidarmills_after_the_axis_swap() {
         // The CSD frames: body x right, y forward, z up; local level east, north, up.
         // M(r, p, h) = Rz(-h) Rx(p) Ry(r) there.
-        let csd_body_to_enu =
-            |r: f64, p: f64, h: f64| Mat3::rot_z(-h) * Mat3::rot_x(p) * Mat3::rot_y(r);
-        let forward = Vec3::new(0.0, 1.0, 0.0);
-        let starboard = Vec3::new(1.0, 0.0, 0.0);
+        let csd_body_to_enu = |r: f64, p: f64, h: f64| rot_z(-h) * rot_x(p) * rot_y(r);
+        let forward = Vector3::new(0.0, 1.0, 0.0);
+        let starboard = Vector3::new(1.0, 0.0, 0.0);
         // Heading clockwise from north, pitch nose up, roll starboard wing down.
         let h_enu = csd_body_to_enu(0.0, 0.0, 0.5) * forward;
-        assert!((h_enu - Vec3::new(0.5f64.sin(), 0.5f64.cos(), 0.0)).norm() < 1e-15);
+        assert!((h_enu - Vector3::new(0.5f64.sin(), 0.5f64.cos(), 0.0)).norm() < 1e-15);
         assert!((csd_body_to_enu(0.0, 0.1, 0.0) * forward).z > 0.09);
         assert!((csd_body_to_enu(0.1, 0.0, 0.0) * starboard).z < -0.09);
         let swap = NED_TO_ENU;
@@ -1142,15 +1142,13 @@ mod tests {
             (-0.0087, 0.0164, -0.7388),
             (0.5, 0.3, -3.0),
         ] {
-            let lidarmill = Mat3::from_euler_zyx(r, p, h);
+            let lidarmill = Rotation3::from_euler_angles(r, p, h);
             let swapped = swap * csd_body_to_enu(r, p, h) * swap;
-            for i in 0..3 {
-                assert!((swapped.row(i) - lidarmill.row(i)).norm() < 1e-15);
-            }
+            assert!((swapped.matrix() - lidarmill.matrix()).amax() < 1e-15);
         }
         let scan_rad: f64 = -0.254;
-        let beam_csd = Vec3::new(scan_rad.sin(), 0.0, -scan_rad.cos());
-        let beam_lidarmill = Vec3::new(0.0, scan_rad.sin(), scan_rad.cos());
+        let beam_csd = Vector3::new(scan_rad.sin(), 0.0, -scan_rad.cos());
+        let beam_lidarmill = Vector3::new(0.0, scan_rad.sin(), scan_rad.cos());
         assert!((swap * beam_csd - beam_lidarmill).norm() < 1e-16);
     }
 
@@ -1218,7 +1216,7 @@ mod tests {
             boresight_pitch_rad: pitch_rad,
             boresight_heading_rad: heading_rad,
             // The IMU offsets as metres, right-forward-up swapped to forward-right-down.
-            lever_arm_body_m: NED_TO_ENU * Vec3::from_array(header.imu_offsets_rad),
+            lever_arm_body_m: NED_TO_ENU * Vector3::from(header.imu_offsets_rad),
             ..Calibration::default()
         };
         let georef = Georeferencer::new(&trajectory, lever_arm, &crs);
@@ -1256,7 +1254,7 @@ mod tests {
                 .0;
             for p in &pulses {
                 let point = georef.georeference_ecef(p).unwrap();
-                assert!(point.0.is_finite());
+                assert!(point.0.iter().all(|c| c.is_finite()));
                 let distance_m = (point.0 - scanner_m).norm();
                 assert_close(distance_m, p.range_m, 1e-6, "distance to the scanner");
                 // Off nadir by at most the scan angle (<= 0.26 rad), roll, pitch and boresight.

@@ -479,7 +479,7 @@ impl Crs {
                 tm.project_block(block, &mut ok[..n]);
                 for i in (0..n).filter(|&i| !ok[i]) {
                     let (x, y, z) = saved[i];
-                    let p = crate::linalg::Vec3::new(x, y, z);
+                    let p = nalgebra::Vector3::new(x, y, z);
                     match tm
                         .from_ecef(p)
                         .or_else(|| self.project_ecef_general(Ecef(p)))
@@ -497,7 +497,7 @@ impl Crs {
         for p in points.iter_mut() {
             let g = self
                 .ellipsoid
-                .to_geodetic(Ecef(crate::linalg::Vec3::new(p.0, p.1, p.2)));
+                .to_geodetic(Ecef(nalgebra::Vector3::new(p.0, p.1, p.2)));
             *p = (g.lon_rad, g.lat_rad, g.h_m);
         }
         if self.project_in_place(points).is_err() {

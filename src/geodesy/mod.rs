@@ -23,7 +23,7 @@ pub mod crs;
 pub mod geoid;
 pub mod tmerc;
 
-use crate::linalg::{Mat3, Vec3};
+use nalgebra::{ArrayStorage, Matrix3, Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// A reference ellipsoid: semi-major axis `a_m` (metres) and flattening `f`.
@@ -71,7 +71,7 @@ impl Ellipsoid {
         let (sin_lon, cos_lon) = g.lon_rad.sin_cos();
         let e2 = self.e2();
         let n_m = self.a_m / (1.0 - e2 * sin_lat * sin_lat).sqrt();
-        Ecef(Vec3::new(
+        Ecef(Vector3::new(
             (n_m + g.h_m) * cos_lat * cos_lon,
             (n_m + g.h_m) * cos_lat * sin_lon,
             (n_m * (1.0 - e2) + g.h_m) * sin_lat,
@@ -81,7 +81,7 @@ impl Ellipsoid {
     /// ECEF to geodetic by Bowring's method (see [`Ellipsoid::sin_cos_latitude`]).
     /// Valid everywhere but within a few kilometres of the earth's centre.
     pub fn to_geodetic(&self, p: Ecef) -> Geodetic {
-        let Vec3 { x, y, z } = p.0;
+        let (x, y, z) = (p.0.x, p.0.y, p.0.z);
         let r = (x * x + y * y).sqrt();
         let (sin_lat, cos_lat) = self.sin_cos_latitude(r, z);
         let h_m =
@@ -136,26 +136,31 @@ impl Geodetic {
 
 /// Earth-centred, earth-fixed Cartesian coordinates (m).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Ecef(pub Vec3);
+pub struct Ecef(pub Vector3<f64>);
 
 /// The rotation whose columns are the north, east and down unit vectors at `(lat, lon)` in
 /// ECEF: `R_e_n` of FORMATS.md section 1, taking NED components to ECEF components.
-pub fn ned_to_ecef(lat_rad: f64, lon_rad: f64) -> Mat3 {
+pub fn ned_to_ecef(lat_rad: f64, lon_rad: f64) -> Rotation3<f64> {
     let (sin_lat, cos_lat) = lat_rad.sin_cos();
     let (sin_lon, cos_lon) = lon_rad.sin_cos();
-    let north = Vec3::new(-sin_lat * cos_lon, -sin_lat * sin_lon, cos_lat);
-    let east = Vec3::new(-sin_lon, cos_lon, 0.0);
-    let down = Vec3::new(-cos_lat * cos_lon, -cos_lat * sin_lon, -sin_lat);
-    Mat3::from_cols(north, east, down)
+    let north = Vector3::new(-sin_lat * cos_lon, -sin_lat * sin_lon, cos_lat);
+    let east = Vector3::new(-sin_lon, cos_lon, 0.0);
+    let down = Vector3::new(-cos_lat * cos_lon, -cos_lat * sin_lon, -sin_lat);
+    Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[north, east, down]))
 }
 
 /// NED components to ENU components (and back: the matrix is its own inverse).
-pub const NED_TO_ENU: Mat3 = Mat3 {
-    m: [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]],
-};
+pub const NED_TO_ENU: Rotation3<f64> = Rotation3::from_matrix_unchecked(
+    // column-major storage: the columns are ENU's north, east and down
+    Matrix3::from_array_storage(ArrayStorage([
+        [0.0, 1.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.0, 0.0, -1.0],
+    ])),
+);
 
 /// The rotation whose columns are the east, north and up unit vectors at `(lat, lon)` in ECEF.
-pub fn enu_to_ecef(lat_rad: f64, lon_rad: f64) -> Mat3 {
+pub fn enu_to_ecef(lat_rad: f64, lon_rad: f64) -> Rotation3<f64> {
     ned_to_ecef(lat_rad, lon_rad) * NED_TO_ENU
 }
 
@@ -165,7 +170,7 @@ pub fn enu_to_ecef(lat_rad: f64, lon_rad: f64) -> Mat3 {
 pub struct LocalEnu {
     pub origin: Geodetic,
     pub origin_ecef: Ecef,
-    pub enu_to_ecef: Mat3,
+    pub enu_to_ecef: Rotation3<f64>,
     pub ellipsoid: Ellipsoid,
 }
 
@@ -179,15 +184,15 @@ impl LocalEnu {
         }
     }
     /// ENU coordinates (m) to ECEF.
-    pub fn to_ecef(&self, enu_m: Vec3) -> Ecef {
+    pub fn to_ecef(&self, enu_m: Vector3<f64>) -> Ecef {
         Ecef(self.origin_ecef.0 + self.enu_to_ecef * enu_m)
     }
     /// ECEF to ENU coordinates (m).
-    pub fn from_ecef(&self, p: Ecef) -> Vec3 {
+    pub fn from_ecef(&self, p: Ecef) -> Vector3<f64> {
         self.enu_to_ecef.transpose() * (p.0 - self.origin_ecef.0)
     }
     /// An ECEF direction to ENU components.
-    pub fn dir_from_ecef(&self, d: Vec3) -> Vec3 {
+    pub fn dir_from_ecef(&self, d: Vector3<f64>) -> Vector3<f64> {
         self.enu_to_ecef.transpose() * d
     }
 }
@@ -195,6 +200,10 @@ impl LocalEnu {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn col(r: &Rotation3<f64>, j: usize) -> Vector3<f64> {
+        r.matrix().column(j).into_owned()
+    }
 
     #[test]
     fn geodetic_to_ecef_and_back_stays_below_a_tenth_of_a_millimetre_everywhere() {
@@ -221,28 +230,28 @@ mod tests {
     #[test]
     fn ned_basis_at_the_equator_and_prime_meridian_points_north_east_down() {
         let r = ned_to_ecef(0.0, 0.0);
-        assert!((r.col(0) - Vec3::new(0.0, 0.0, 1.0)).norm() < 1e-15);
-        assert!((r.col(1) - Vec3::new(0.0, 1.0, 0.0)).norm() < 1e-15);
-        assert!((r.col(2) - Vec3::new(-1.0, 0.0, 0.0)).norm() < 1e-15);
+        assert!((col(&r, 0) - Vector3::new(0.0, 0.0, 1.0)).norm() < 1e-15);
+        assert!((col(&r, 1) - Vector3::new(0.0, 1.0, 0.0)).norm() < 1e-15);
+        assert!((col(&r, 2) - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-15);
     }
 
     #[test]
     fn enu_up_is_ned_down_reversed() {
         let ned = ned_to_ecef(0.7, -2.1);
         let enu = enu_to_ecef(0.7, -2.1);
-        assert!((enu.col(0) - ned.col(1)).norm() < 1e-15);
-        assert!((enu.col(1) - ned.col(0)).norm() < 1e-15);
-        assert!((enu.col(2) + ned.col(2)).norm() < 1e-15);
+        assert!((col(&enu, 0) - col(&ned, 1)).norm() < 1e-15);
+        assert!((col(&enu, 1) - col(&ned, 0)).norm() < 1e-15);
+        assert!((col(&enu, 2) + col(&ned, 2)).norm() < 1e-15);
     }
 
     #[test]
     fn local_enu_round_trips_a_point_to_the_micrometre() {
         let frame = LocalEnu::new(WGS84, Geodetic::from_degrees(30.5, 114.3, 25.0));
-        let p = Vec3::new(1234.5, -2345.6, 3456.7);
+        let p = Vector3::new(1234.5, -2345.6, 3456.7);
         let back = frame.from_ecef(frame.to_ecef(p));
         assert!((back - p).norm() < 1e-6);
         // the up axis is the ellipsoid normal: a point straight up has the origin's lat/lon
-        let up = WGS84.to_geodetic(frame.to_ecef(Vec3::new(0.0, 0.0, 1000.0)));
+        let up = WGS84.to_geodetic(frame.to_ecef(Vector3::new(0.0, 0.0, 1000.0)));
         assert!((up.h_m - 1025.0).abs() < 1e-6);
         assert!((up.lat_rad - 30.5f64.to_radians()).abs() < 1e-12);
     }

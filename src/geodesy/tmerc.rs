@@ -46,7 +46,7 @@
 //! forward's Bowring latitude adds up to 3.5 micrometres at 20 km height; tested).
 
 use super::Ellipsoid;
-use crate::linalg::Vec3;
+use nalgebra::Vector3;
 
 /// A transverse Mercator projection with latitude of origin 0, from ECEF.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -137,7 +137,7 @@ impl TransverseMercator {
     /// ECEF (m) to `(easting_m, northing_m, h_m)`; `None` within 10 km of the polar axis or
     /// more than 90 degrees from the central meridian, where the caller falls back to proj4rs.
     #[inline]
-    pub fn from_ecef(&self, p: Vec3) -> Option<(f64, f64, f64)> {
+    pub fn from_ecef(&self, p: Vector3<f64>) -> Option<(f64, f64, f64)> {
         self.from_ecef_near(p, &mut None)
     }
 
@@ -152,7 +152,7 @@ impl TransverseMercator {
     #[inline]
     pub fn from_ecef_near(
         &self,
-        p: Vec3,
+        p: Vector3<f64>,
         reference: &mut Option<TmReference>,
     ) -> Option<(f64, f64, f64)> {
         let g = self.gauss_schreiber_inputs(p.x, p.y, p.z);
@@ -330,7 +330,7 @@ impl TransverseMercator {
     /// assert!(tm.to_ecef(f64::NAN, 0.0, 0.0).is_none());
     /// ```
     #[inline]
-    pub fn to_ecef(&self, easting_m: f64, northing_m: f64, h_m: f64) -> Option<Vec3> {
+    pub fn to_ecef(&self, easting_m: f64, northing_m: f64, h_m: f64) -> Option<Vector3<f64>> {
         let xi = (northing_m - self.false_northing_m) * self.inv_k0_a_m;
         let eta = (easting_m - self.false_easting_m) * self.inv_k0_a_m;
         if !(in_inverse_domain(xi, eta) && h_m.is_finite()) {
@@ -622,14 +622,21 @@ impl TransverseMercator {
     /// `N cos phi = a / sqrt(1 + (1 - e^2) tau^2)` and `cos phi = 1 / sqrt(1 + tau^2)` (one
     /// division for both reciprocals).
     #[inline(always)]
-    fn geodetic_to_ecef(&self, tau: f64, sec: f64, sin_lon: f64, cos_lon: f64, h_m: f64) -> Vec3 {
+    fn geodetic_to_ecef(
+        &self,
+        tau: f64,
+        sec: f64,
+        sin_lon: f64,
+        cos_lon: f64,
+        h_m: f64,
+    ) -> Vector3<f64> {
         let tau2 = tau * tau;
         let w = (1.0 + (1.0 - self.e2) * tau2).sqrt(); // sqrt(1 - e^2 sin^2 phi) / cos phi
         let inv_sec_w = 1.0 / (sec * w);
         let cos_phi = w * inv_sec_w;
         let n_cos_phi_m = self.a_m * sec * inv_sec_w;
         let r_m = n_cos_phi_m + h_m * cos_phi; // (N + h) cos phi
-        Vec3::new(
+        Vector3::new(
             r_m * cos_lon,
             r_m * sin_lon,
             ((1.0 - self.e2) * n_cos_phi_m + h_m * cos_phi) * tau,
@@ -646,7 +653,7 @@ impl TransverseMercator {
         sinh_etap: f64,
         cosh_etap: f64,
         h_m: f64,
-    ) -> (Vec3, bool) {
+    ) -> (Vector3<f64>, bool) {
         let c = self.conformal_of_gauss_schreiber(sin_xip, cos_xip, sinh_etap, cosh_etap);
         let mut tau = c.taup * self.inv_e2m;
         for _ in 0..NEWTON_STEPS {
@@ -985,7 +992,7 @@ mod tests {
         (crs, tm)
     }
 
-    fn distance_m(a: (f64, f64, f64), b: Vec3) -> f64 {
+    fn distance_m(a: (f64, f64, f64), b: Vector3<f64>) -> f64 {
         ((a.0 - b.x).powi(2) + (a.1 - b.y).powi(2) + (a.2 - b.z).powi(2)).sqrt()
     }
 
@@ -1086,12 +1093,12 @@ mod tests {
             // The whole round trip from ECEF at every height, in blocks and one by one: here
             // the forward's Bowring latitude adds its error, which grows as h^2 to 5.5e-13 rad
             // (3.5 micrometres) at 20 km and stays below 1e-6 m up to 8 km.
-            let points: Vec<Vec3> = zone.iter().map(|&g| ell.to_ecef(g).0).collect();
+            let points: Vec<Vector3<f64>> = zone.iter().map(|&g| ell.to_ecef(g).0).collect();
             let mut enh: Vec<(f64, f64, f64)> = points
                 .iter()
                 .map(|&p| tm.from_ecef(p).unwrap_or_else(|| panic!("{p:?}")))
                 .collect();
-            let one_by_one: Vec<Vec3> = enh
+            let one_by_one: Vec<Vector3<f64>> = enh
                 .iter()
                 .map(|&(e, n, h)| tm.to_ecef(e, n, h).unwrap_or_else(|| panic!("{e} {n}")))
                 .collect();

@@ -33,15 +33,15 @@
 
 use super::Georeferencer;
 use crate::formats::lmr::Pulse;
-use crate::linalg::Vec3;
 use crate::trajectory::{Cursor, Lookup};
+use nalgebra::Vector3;
 use rayon::prelude::*;
 
 /// A delivered point: ECEF position (m) and attributes, its time the corrected time in the
 /// trajectory's time base (GPS seconds of week).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct DeliveredPoint {
-    pub ecef_m: Vec3,
+    pub ecef_m: Vector3<f64>,
     pub time_s: f64,
     pub intensity: u16,
     pub return_number: u8,
@@ -217,7 +217,7 @@ impl Georeferencer<'_> {
                 intensity: p.intensity,
                 return_number: p.return_number,
                 number_of_returns: p.number_of_returns,
-                scan_angle_deg: super::atan2_approx(beam_body.y, beam_body.dot(down_body))
+                scan_angle_deg: super::atan2_approx(beam_body.y, beam_body.dot(&down_body))
                     .to_degrees() as f32,
                 ..Default::default()
             };
@@ -267,7 +267,7 @@ mod tests {
             boresight_roll_rad: roll_deg.to_radians(),
             boresight_pitch_rad: pitch_deg.to_radians(),
             boresight_heading_rad: heading_deg.to_radians(),
-            lever_arm_body_m: Vec3::new(0.12, -0.35, 0.21),
+            lever_arm_body_m: Vector3::new(0.12, -0.35, 0.21),
             range_offset_m: 0.04,
             scan_angle_scale: 1.0002,
             scan_angle_offset_rad: 0.0003,
@@ -373,7 +373,7 @@ mod tests {
         let crs = Crs::from_epsg(EpsgCode(32650)).unwrap_or_else(|e| panic!("{e}"));
         let truth = Georeferencer::new(&traj, calibration(-2.4, 2.205, 3.2), &crs);
         let mut wrong = calibration(0.0, 0.0, 0.0);
-        wrong.lever_arm_body_m = Vec3::new(0.3, 0.1, -0.2);
+        wrong.lever_arm_body_m = Vector3::new(0.3, 0.1, -0.2);
         wrong.range_offset_m = -0.07;
         let operator = Georeferencer::new(&traj, wrong, &crs);
         assert!(operator.fuses_with(&truth));

@@ -30,8 +30,8 @@ pub mod invert;
 use crate::formats::lmr::{FLAG_NO_RETURN, Pulse};
 use crate::geodesy::Ecef;
 use crate::geodesy::crs::Crs;
-use crate::linalg::{Mat3, Vec3};
 use crate::trajectory::{Lookup, Pose, Trajectory};
+use nalgebra::{Rotation3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::ops::AddAssign;
@@ -42,7 +42,8 @@ pub struct Calibration {
     pub boresight_roll_rad: f64,
     pub boresight_pitch_rad: f64,
     pub boresight_heading_rad: f64,
-    pub lever_arm_body_m: Vec3,
+    #[serde(with = "crate::linalg::xyz")]
+    pub lever_arm_body_m: Vector3<f64>,
     pub range_offset_m: f64,
     pub scan_angle_scale: f64,
     pub scan_angle_offset_rad: f64,
@@ -55,7 +56,7 @@ impl Default for Calibration {
             boresight_roll_rad: 0.0,
             boresight_pitch_rad: 0.0,
             boresight_heading_rad: 0.0,
-            lever_arm_body_m: Vec3::ZERO,
+            lever_arm_body_m: Vector3::zeros(),
             range_offset_m: 0.0,
             scan_angle_scale: 1.0,
             scan_angle_offset_rad: 0.0,
@@ -66,8 +67,8 @@ impl Default for Calibration {
 
 impl Calibration {
     /// `R_b_s = Rz(d_heading) Ry(d_pitch) Rx(d_roll)`.
-    pub fn scanner_to_body(&self) -> Mat3 {
-        Mat3::from_euler_zyx(
+    pub fn scanner_to_body(&self) -> Rotation3<f64> {
+        Rotation3::from_euler_angles(
             self.boresight_roll_rad,
             self.boresight_pitch_rad,
             self.boresight_heading_rad,
@@ -160,7 +161,7 @@ pub struct Georeferencer<'a> {
     trajectory: &'a Trajectory,
     crs: &'a Crs,
     calibration: Calibration,
-    scanner_to_body: Mat3,
+    scanner_to_body: Rotation3<f64>,
 }
 
 impl<'a> Georeferencer<'a> {
@@ -179,23 +180,23 @@ impl<'a> Georeferencer<'a> {
 
     /// The beam direction in the scanner frame after the scan-angle terms.
     #[inline]
-    fn beam_scanner(&self, scan_angle_rad: f64, along_angle_rad: f64) -> Vec3 {
+    fn beam_scanner(&self, scan_angle_rad: f64, along_angle_rad: f64) -> Vector3<f64> {
         let c = &self.calibration;
         let theta = c.scan_angle_scale * scan_angle_rad + c.scan_angle_offset_rad;
         let psi = along_angle_rad;
         let (sin_theta, cos_theta) = theta.sin_cos();
         if psi == 0.0 {
-            Vec3::new(0.0, sin_theta, cos_theta)
+            Vector3::new(0.0, sin_theta, cos_theta)
         } else {
             let (sin_psi, cos_psi) = psi.sin_cos();
-            Vec3::new(sin_psi, cos_psi * sin_theta, cos_psi * cos_theta)
+            Vector3::new(sin_psi, cos_psi * sin_theta, cos_psi * cos_theta)
         }
     }
 
     /// The lidar equation for one pulse at a known pose: ECEF point (m), and the beam direction
     /// in ECEF.
     #[inline]
-    pub fn pulse_to_ecef(&self, pose: &Pose, pulse: &Pulse) -> (Ecef, Vec3) {
+    pub fn pulse_to_ecef(&self, pose: &Pose, pulse: &Pulse) -> (Ecef, Vector3<f64>) {
         self.measurement_to_ecef(
             pose,
             pulse.range_m,
@@ -213,7 +214,7 @@ impl<'a> Georeferencer<'a> {
         range_m: f64,
         scan_angle_rad: f64,
         along_angle_rad: f64,
-    ) -> (Ecef, Vec3) {
+    ) -> (Ecef, Vector3<f64>) {
         let (beam_body, imu_to_point_body) =
             self.body_vectors(range_m, scan_angle_rad, along_angle_rad);
         let point = pose.position_ecef_m + pose.body_to_ecef * imu_to_point_body;
@@ -229,7 +230,7 @@ impl<'a> Georeferencer<'a> {
         range_m: f64,
         scan_angle_rad: f64,
         along_angle_rad: f64,
-    ) -> (Vec3, Vec3) {
+    ) -> (Vector3<f64>, Vector3<f64>) {
         let c = &self.calibration;
         let beam_body = self.scanner_to_body * self.beam_scanner(scan_angle_rad, along_angle_rad);
         (
@@ -312,7 +313,7 @@ impl<'a> Georeferencer<'a> {
             // frame (the beam's component along body y is its y, rotations keep dot products)
             let down_body = step.apply_transpose(self.trajectory.down_body(index));
             let scan_angle_deg =
-                atan2_approx(beam_body.y, beam_body.dot(down_body)).to_degrees() as f32;
+                atan2_approx(beam_body.y, beam_body.dot(&down_body)).to_degrees() as f32;
             let theta = pulse.scan_angle_rad;
             let prev_theta = if k > 0 {
                 Some(pulses[k - 1].scan_angle_rad)

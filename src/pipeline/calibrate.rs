@@ -340,7 +340,7 @@ pub fn calibration_file(sensor: &SensorConfig, r: &CalibResult) -> CalibrationFi
             heading: bs(Unknown::BoresightHeading),
         }),
         correlation: (r.correlation.len() >= 3).then(|| r.correlation.clone()),
-        lever_arm_m: Some(c.lever_arm_body_m.to_array()),
+        lever_arm_m: Some(c.lever_arm_body_m.into()),
         lever_arm_sigma_m,
         range_offset_m: Some(c.range_offset_m),
         range_offset_sigma_m: sigma(Unknown::RangeOffset),

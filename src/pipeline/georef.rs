@@ -117,7 +117,7 @@ impl From<&SensorConfig> for Calibration {
             boresight_roll_rad: s.boresight_deg.roll.to_radians(),
             boresight_pitch_rad: s.boresight_deg.pitch.to_radians(),
             boresight_heading_rad: s.boresight_deg.heading.to_radians(),
-            lever_arm_body_m: crate::linalg::Vec3::from_array(s.lever_arm_m),
+            lever_arm_body_m: nalgebra::Vector3::from(s.lever_arm_m),
             range_offset_m: s.range_offset_m,
             scan_angle_scale: s.scan_angle_scale,
             scan_angle_offset_rad: s.scan_angle_offset_deg.to_radians(),

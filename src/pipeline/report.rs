@@ -459,9 +459,9 @@ fn target_measure(t: &TargetPolygon, a: &[[f64; 3]], b: &[[f64; 3]]) -> TargetMe
         };
         if let (Some(fa), Some(fb)) = (fit(a), fit(b)) {
             // the angle between the planes' normals (-gx, -gy, 1)
-            let na = crate::linalg::Vec3::new(-fa.gradient[0], -fa.gradient[1], 1.0).normalized();
-            let nb = crate::linalg::Vec3::new(-fb.gradient[0], -fb.gradient[1], 1.0).normalized();
-            m.tilt_difference_deg = Some(na.cross(nb).norm().atan2(na.dot(nb)).to_degrees());
+            let na = nalgebra::Vector3::new(-fa.gradient[0], -fa.gradient[1], 1.0).normalize();
+            let nb = nalgebra::Vector3::new(-fb.gradient[0], -fb.gradient[1], 1.0).normalize();
+            m.tilt_difference_deg = Some(na.cross(&nb).norm().atan2(na.dot(&nb)).to_degrees());
             m.height_offset_m = Some(fa.z0_m - fb.z0_m);
         }
     } else if t.kind == "gable_roof" {
@@ -1123,7 +1123,7 @@ pub fn run_report(
                 .file_span_s
                 .unwrap_or([flight.trajectory.start_s(), flight.trajectory.end_s()]);
             let max_distance = qc.header.approx_position_ecef_m.map(|xyz| {
-                let base = crate::linalg::Vec3::from_array(xyz);
+                let base = nalgebra::Vector3::from(xyz);
                 flight
                     .trajectory
                     .samples()

@@ -30,9 +30,9 @@ use crate::geodesy::crs::EpsgCode;
 use crate::geodesy::geoid::Geoid;
 use crate::georef::invert::{DeliveredPoint, InvertFailure};
 use crate::georef::{Calibration, Georeferencer};
-use crate::linalg::Vec3;
 use crate::trajectory::Trajectory;
 use las::PointData;
+use nalgebra::Vector3;
 use rayon::prelude::*;
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -668,7 +668,7 @@ fn decode_block(
         }
         let (return_number, number_of_returns) = layout.returns(rec);
         *slot = DeliveredPoint {
-            ecef_m: Vec3::new(p.0, p.1, p.2),
+            ecef_m: Vector3::new(p.0, p.1, p.2),
             time_s: t + shift_s,
             intensity: layout.intensity(rec),
             return_number,
@@ -730,7 +730,7 @@ pub fn csd_sensor(path: &Path) -> Result<crate::formats::sensor::SensorConfig, P
     let c = reader.header().calibration();
     let json = serde_json::json!({
         "name": format!("Optech CSD {}", stem(path)),
-        "lever_arm_m": c.lever_arm_body_m.to_array(),
+        "lever_arm_m": <[f64; 3]>::from(c.lever_arm_body_m),
         "boresight_deg": {
             "roll": c.boresight_roll_rad.to_degrees(),
             "pitch": c.boresight_pitch_rad.to_degrees(),

@@ -40,9 +40,9 @@ use crate::formats::sensor::{BoresightDeg, ErrorBudget, ScanPattern, ScannerConf
 use crate::formats::smrmsg::SmrmsgWriter;
 use crate::geodesy::LocalEnu;
 use crate::geodesy::crs::Crs;
-use crate::linalg::Vec3;
 use crate::sim::scene::SceneObject;
 use crate::sim::{CalibrationSpec, Scenario, ScenarioError, SimModelError, Simulation, TruthPoint};
+use nalgebra::Vector3;
 use serde::Serialize;
 use serde_json::{Map, Value, json};
 use std::fs::File;
@@ -222,7 +222,7 @@ fn compass(azimuth_deg: f64) -> &'static str {
 }
 
 /// An ENU point as `{enu_m, easting_m, northing_m, h_m}` in the output CRS.
-fn key_point(frame: &LocalEnu, crs: &Crs, p: Vec3) -> Result<Value, SimError> {
+fn key_point(frame: &LocalEnu, crs: &Crs, p: Vector3<f64>) -> Result<Value, SimError> {
     let g = crs.ellipsoid().to_geodetic(frame.to_ecef(p));
     let (e, n) = crs
         .project(g.lat_rad, g.lon_rad)
@@ -243,7 +243,7 @@ fn objects_json(sim: &Simulation) -> Result<Vec<Value>, SimError> {
         let [cx, cy] = object.center_enu_m();
         let (sa, ca) = object.azimuth_deg().to_radians().sin_cos();
         let ground_m = scene.terrain.height_m(cx, cy);
-        let points: Vec<(&str, Vec3)> = match object {
+        let points: Vec<(&str, Vector3<f64>)> = match object {
             SceneObject::GableRoof {
                 length_m,
                 ridge_height_m,
@@ -252,16 +252,16 @@ fn objects_json(sim: &Simulation) -> Result<Vec<Value>, SimError> {
                 let h = 0.5 * length_m;
                 let z = ground_m + ridge_height_m;
                 vec![
-                    ("ridge_start", Vec3::new(cx - h * sa, cy - h * ca, z)),
-                    ("ridge_end", Vec3::new(cx + h * sa, cy + h * ca, z)),
+                    ("ridge_start", Vector3::new(cx - h * sa, cy - h * ca, z)),
+                    ("ridge_end", Vector3::new(cx + h * sa, cy + h * ca, z)),
                 ]
             }
             SceneObject::FlatSurface { .. } => vec![(
                 "top_center",
-                Vec3::new(cx, cy, scene.surface_height_m(cx, cy)),
+                Vector3::new(cx, cy, scene.surface_height_m(cx, cy)),
             )],
             SceneObject::Pyramid { .. } => {
-                vec![("apex", Vec3::new(cx, cy, scene.surface_height_m(cx, cy)))]
+                vec![("apex", Vector3::new(cx, cy, scene.surface_height_m(cx, cy)))]
             }
         };
         let mut key = Map::new();
@@ -627,9 +627,9 @@ mod tests {
     use crate::formats::sbet::read_sbet;
     use crate::formats::smrmsg::read_smrmsg;
     use crate::geodesy::{Geodetic, WGS84, ned_to_ecef};
-    use crate::linalg::Mat3;
     use crate::sim::flight::wrap_pi;
     use crate::sim::scanner::beam_scanner;
+    use nalgebra::Rotation3;
 
     fn temp_dir(name: &str) -> PathBuf {
         let nanos = std::time::SystemTime::now()
@@ -743,8 +743,8 @@ mod tests {
         let crs = Crs::utm_for(scenario.origin.lat_deg, scenario.origin.lon_deg)
             .unwrap_or_else(|e| panic!("{e}"));
         let [dr, dp, dh] = sensor.boresight_deg.to_rad();
-        let scanner_to_body = Mat3::from_euler_zyx(dr, dp, dh);
-        let lever = Vec3::from_array(sensor.lever_arm_m);
+        let scanner_to_body = Rotation3::from_euler_angles(dr, dp, dh);
+        let lever = Vector3::from(sensor.lever_arm_m);
         let mut worst_m: f64 = 0.0;
         for s in &summary.strips {
             let (_, pulses) = read_lmr(&dir.join(&s.lmr_file)).unwrap_or_else(|e| panic!("{e}"));
@@ -770,7 +770,7 @@ mod tests {
                     a.platform_heading_rad - a.wander_rad,
                     b.platform_heading_rad - b.wander_rad,
                 );
-                let body_to_ned = Mat3::from_euler_zyx(
+                let body_to_ned = Rotation3::from_euler_angles(
                     ang(a.roll_rad, b.roll_rad),
                     ang(a.pitch_rad, b.pitch_rad),
                     heading,
@@ -791,8 +791,8 @@ mod tests {
                 let (e, n) = crs
                     .project(g.lat_rad, g.lon_rad)
                     .unwrap_or_else(|e| panic!("{e}"));
-                worst_m =
-                    worst_m.max(Vec3::new(e - t.easting_m, n - t.northing_m, g.h_m - t.h_m).norm());
+                worst_m = worst_m
+                    .max(Vector3::new(e - t.easting_m, n - t.northing_m, g.h_m - t.h_m).norm());
             }
         }
         assert!(worst_m < 1e-4, "worst {worst_m} m");

@@ -155,12 +155,10 @@ pub fn apex_of_points(points: &[[f64; 3]]) -> Option<[f64; 3]> {
     if points.len() < 3 {
         return None;
     }
-    let v: Vec<crate::linalg::Vec3> = points
-        .iter()
-        .map(|p| crate::linalg::Vec3::from_array(*p))
-        .collect();
+    let v: Vec<nalgebra::Vector3<f64>> =
+        points.iter().map(|p| nalgebra::Vector3::from(*p)).collect();
     if let Ok((apex, _)) = crate::calib::targets::pyramid_apex(&v) {
-        return Some(apex.to_array());
+        return Some(apex.into());
     }
     let mut sorted: Vec<[f64; 3]> = points.to_vec();
     sorted.sort_by(|a, b| b[2].total_cmp(&a[2]));

@@ -34,7 +34,8 @@
 use crate::formats::sensor::ErrorBudget;
 use crate::formats::smrmsg::SmrmsgRecord;
 use crate::georef::Calibration;
-use crate::linalg::{Mat3, Vec3};
+use crate::linalg::{rot_x, rot_y, rot_z};
+use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
 const ARCMIN_RAD: f64 = std::f64::consts::PI / (180.0 * 60.0);
@@ -125,59 +126,51 @@ impl SmrmsgTable {
     }
 }
 
-/// Roll, pitch, heading (rad) of `R_n_b = Rz(h) Ry(p) Rx(r)`.
-pub fn euler_zyx(body_to_ned: &Mat3) -> (f64, f64, f64) {
-    let m = &body_to_ned.m;
-    let roll = m[2][1].atan2(m[2][2]);
-    let pitch = (-m[2][0]).clamp(-1.0, 1.0).asin();
-    let heading = m[1][0].atan2(m[0][0]);
-    (roll, pitch, heading)
-}
-
 /// The Jacobian columns of one measurement (see the module docs), NED (m per input unit), in the
 /// order N, E, D, roll, pitch, heading, boresight roll, pitch, heading, range, scan angle,
 /// divergence across, divergence along.
 pub fn jacobian_ned(
-    body_to_ned: &Mat3,
+    body_to_ned: &Rotation3<f64>,
     calibration: &Calibration,
     range_m: f64,
     scan_angle_rad: f64,
     along_angle_rad: f64,
-) -> [Vec3; 13] {
-    let (r, p, h) = euler_zyx(body_to_ned);
-    let (rx, ry, rz) = (Mat3::rot_x(r), Mat3::rot_y(p), Mat3::rot_z(h));
+) -> [Vector3<f64>; 13] {
+    // roll, pitch, heading of R_n_b = Rz(h) Ry(p) Rx(r)
+    let (r, p, h) = body_to_ned.euler_angles();
+    let (rx, ry, rz) = (rot_x(r), rot_y(p), rot_z(h));
     let c = calibration;
     let (bx, by, bz) = (
-        Mat3::rot_x(c.boresight_roll_rad),
-        Mat3::rot_y(c.boresight_pitch_rad),
-        Mat3::rot_z(c.boresight_heading_rad),
+        rot_x(c.boresight_roll_rad),
+        rot_y(c.boresight_pitch_rad),
+        rot_z(c.boresight_heading_rad),
     );
     let scanner_to_body = bz * by * bx;
     let theta = c.scan_angle_scale * scan_angle_rad + c.scan_angle_offset_rad;
     let psi = along_angle_rad;
     let (st, ct) = theta.sin_cos();
     let (sp, cp) = psi.sin_cos();
-    let u = Vec3::new(sp, cp * st, cp * ct);
-    let du_dtheta = Vec3::new(0.0, cp * ct, -cp * st);
-    let du_dpsi = Vec3::new(cp, -sp * st, -sp * ct);
+    let u = Vector3::new(sp, cp * st, cp * ct);
+    let du_dtheta = Vector3::new(0.0, cp * ct, -cp * st);
+    let du_dpsi = Vector3::new(cp, -sp * st, -sp * ct);
     let rho = range_m + c.range_offset_m;
     let q = u * rho;
     let s_b = c.lever_arm_body_m + scanner_to_body * q;
-    let ex = Vec3::new(1.0, 0.0, 0.0);
-    let ey = Vec3::new(0.0, 1.0, 0.0);
-    let ez = Vec3::new(0.0, 0.0, 1.0);
+    let ex = Vector3::new(1.0, 0.0, 0.0);
+    let ey = Vector3::new(0.0, 1.0, 0.0);
+    let ez = Vector3::new(0.0, 0.0, 1.0);
     let b2n = *body_to_ned;
     let s2n = b2n * scanner_to_body;
     [
         ex,
         ey,
         ez,
-        b2n * ex.cross(s_b),
-        rz * ry * ey.cross(rx * s_b),
-        ez.cross(b2n * s_b),
-        s2n * ex.cross(q),
-        b2n * bz * by * ey.cross(bx * q),
-        b2n * ez.cross(scanner_to_body * q),
+        b2n * ex.cross(&s_b),
+        rz * ry * ey.cross(&(rx * s_b)),
+        ez.cross(&(b2n * s_b)),
+        s2n * ex.cross(&q),
+        b2n * bz * by * ey.cross(&(bx * q)),
+        b2n * ez.cross(&(scanner_to_body * q)),
         s2n * u,
         s2n * du_dtheta * (rho * c.scan_angle_scale),
         s2n * du_dtheta * rho,
@@ -186,7 +179,7 @@ pub fn jacobian_ned(
 }
 
 /// The covariance of the point (NED, m^2).
-pub fn covariance_ned(jacobian: &[Vec3; 13], s: &TpuSigmas) -> [[f64; 3]; 3] {
+pub fn covariance_ned(jacobian: &[Vector3<f64>; 13], s: &TpuSigmas) -> [[f64; 3]; 3] {
     let sig = [
         s.north_m,
         s.east_m,
@@ -204,7 +197,7 @@ pub fn covariance_ned(jacobian: &[Vec3; 13], s: &TpuSigmas) -> [[f64; 3]; 3] {
     ];
     let mut c = [[0.0; 3]; 3];
     for (j, sg) in jacobian.iter().zip(sig) {
-        let v = j.to_array();
+        let v = j;
         let w = sg * sg;
         for a in 0..3 {
             for b in 0..3 {
@@ -222,7 +215,7 @@ pub fn horizontal_vertical_sigma_m(c: &[[f64; 3]; 3]) -> (f64, f64) {
 
 /// Sigmas of one measurement (m): horizontal and vertical.
 pub fn point_sigma_m(
-    body_to_ned: &Mat3,
+    body_to_ned: &Rotation3<f64>,
     calibration: &Calibration,
     range_m: f64,
     scan_angle_rad: f64,
@@ -306,9 +299,9 @@ mod tests {
     use super::*;
 
     /// The lidar equation in NED, written out from the inputs, for finite differences.
-    fn point_ned(x: &[f64; 13], cal: &Calibration, att: (f64, f64, f64)) -> Vec3 {
-        let b2n = Mat3::from_euler_zyx(att.0 + x[3], att.1 + x[4], att.2 + x[5]);
-        let s2b = Mat3::from_euler_zyx(
+    fn point_ned(x: &[f64; 13], cal: &Calibration, att: (f64, f64, f64)) -> Vector3<f64> {
+        let b2n = Rotation3::from_euler_angles(att.0 + x[3], att.1 + x[4], att.2 + x[5]);
+        let s2b = Rotation3::from_euler_angles(
             cal.boresight_roll_rad + x[6],
             cal.boresight_pitch_rad + x[7],
             cal.boresight_heading_rad + x[8],
@@ -316,8 +309,8 @@ mod tests {
         let rho = 100.0 + x[9] + cal.range_offset_m;
         let theta = cal.scan_angle_scale * (0.4 + x[10]) + cal.scan_angle_offset_rad + x[11];
         let psi = 0.02 + x[12];
-        let u = Vec3::new(psi.sin(), psi.cos() * theta.sin(), psi.cos() * theta.cos());
-        Vec3::new(x[0], x[1], x[2]) + b2n * (cal.lever_arm_body_m + s2b * u * rho)
+        let u = Vector3::new(psi.sin(), psi.cos() * theta.sin(), psi.cos() * theta.cos());
+        Vector3::new(x[0], x[1], x[2]) + b2n * (cal.lever_arm_body_m + s2b * u * rho)
     }
 
     #[test]
@@ -326,14 +319,14 @@ mod tests {
             boresight_roll_rad: 0.02,
             boresight_pitch_rad: -0.03,
             boresight_heading_rad: 0.05,
-            lever_arm_body_m: Vec3::new(0.1, -0.3, 0.2),
+            lever_arm_body_m: Vector3::new(0.1, -0.3, 0.2),
             range_offset_m: 0.05,
             scan_angle_scale: 1.01,
             scan_angle_offset_rad: 0.001,
             time_offset_s: 0.0,
         };
         let att = (0.05, -0.04, 2.5);
-        let b2n = Mat3::from_euler_zyx(att.0, att.1, att.2);
+        let b2n = Rotation3::from_euler_angles(att.0, att.1, att.2);
         let j = jacobian_ned(&b2n, &cal, 100.0, 0.4, 0.02);
         let h = 1e-6;
         for k in 0..13 {
@@ -366,7 +359,7 @@ mod tests {
         };
         let s = TpuSigmas::from_budget(&b, None);
         let (h, v) = point_sigma_m(
-            &Mat3::IDENTITY,
+            &Rotation3::identity(),
             &Calibration::default(),
             500.0,
             0.0,
@@ -378,8 +371,8 @@ mod tests {
 
     #[test]
     fn euler_angles_round_trip() {
-        let m = Mat3::from_euler_zyx(0.1, -0.2, 3.0);
-        let (r, p, h) = euler_zyx(&m);
+        let m = Rotation3::<f64>::from_euler_angles(0.1, -0.2, 3.0);
+        let (r, p, h) = m.euler_angles();
         assert!((r - 0.1).abs() < 1e-12 && (p + 0.2).abs() < 1e-12 && (h - 3.0).abs() < 1e-12);
     }
 

@@ -65,7 +65,8 @@
 use crate::formats::sbet::SbetRecord;
 use crate::formats::smrmsg::SmrmsgRecord;
 use crate::geodesy::{Ecef, Geodetic, LocalEnu, NED_TO_ENU, WGS84, ned_to_ecef};
-use crate::linalg::{Mat3, Vec3};
+use crate::linalg::log_rotation;
+use nalgebra::{Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 use std::sync::OnceLock;
@@ -417,9 +418,9 @@ impl Leg {
 /// The kinematic state at one instant, in scene ENU.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct KinematicState {
-    pub position_enu_m: Vec3,
-    pub velocity_enu_mps: Vec3,
-    pub acceleration_enu_mps2: Vec3,
+    pub position_enu_m: Vector3<f64>,
+    pub velocity_enu_mps: Vector3<f64>,
+    pub acceleration_enu_mps2: Vector3<f64>,
     /// Course over ground (clockwise from north at the scene origin, rad).
     pub course_rad: f64,
     /// Horizontal path curvature (1/m, positive turning right).
@@ -431,7 +432,7 @@ pub struct KinematicState {
 pub struct Pose {
     pub position_ecef: Ecef,
     /// Body (x forward, y right, z down) to ECEF: `R_e_n(lat, lon) * R_n_b`.
-    pub body_to_ecef: Mat3,
+    pub body_to_ecef: Rotation3<f64>,
 }
 
 /// A strip's scanned time window (true time, GPS seconds of week) and geometry.
@@ -454,7 +455,7 @@ pub struct Trajectory {
     strips: Vec<StripWindow>,
     t0_s: f64,
     duration_s: f64,
-    wind_enu_mps: Vec3,
+    wind_enu_mps: Vector3<f64>,
     motion: MotionSpec,
     wander0_rad: f64,
 }
@@ -846,7 +847,7 @@ impl Trajectory {
             .collect();
         let (ws, wc) = flight.wind.from_deg.to_radians().sin_cos();
         // the air moves towards from_deg + 180
-        let wind_enu_mps = Vec3::new(-ws, -wc, 0.0) * flight.wind.speed_mps;
+        let wind_enu_mps = Vector3::new(-ws, -wc, 0.0) * flight.wind.speed_mps;
         for (i, &(_, _, speed)) in lines.iter().enumerate() {
             if flight.wind.speed_mps >= 0.5 * speed {
                 return Err(invalid(
@@ -902,14 +903,14 @@ impl Trajectory {
         let h = leg.horizontal(s_m);
         let (z_m, dz_ds, d2z_ds2) = leg.vertical(s_m);
         let d = heading_dir(h.chi_rad);
-        let tangent = Vec3::new(d[0], d[1], 0.0);
-        let right = Vec3::new(d[1], -d[0], 0.0);
-        let velocity = Vec3::new(d[0] * v_mps, d[1] * v_mps, dz_ds * v_mps);
+        let tangent = Vector3::new(d[0], d[1], 0.0);
+        let right = Vector3::new(d[1], -d[0], 0.0);
+        let velocity = Vector3::new(d[0] * v_mps, d[1] * v_mps, dz_ds * v_mps);
         let acceleration = tangent * a_mps2
             + right * (v_mps * v_mps * h.curvature_per_m)
-            + Vec3::new(0.0, 0.0, a_mps2 * dz_ds + v_mps * v_mps * d2z_ds2);
+            + Vector3::new(0.0, 0.0, a_mps2 * dz_ds + v_mps * v_mps * d2z_ds2);
         KinematicState {
-            position_enu_m: Vec3::new(h.xy[0], h.xy[1], z_m),
+            position_enu_m: Vector3::new(h.xy[0], h.xy[1], z_m),
             velocity_enu_mps: velocity,
             acceleration_enu_mps2: acceleration,
             course_rad: h.chi_rad,
@@ -942,7 +943,7 @@ impl Trajectory {
     pub fn pose(&self, t_s: f64) -> Pose {
         let k = self.kinematics(t_s);
         let (roll, pitch, heading) = self.design_attitude(t_s, &k);
-        let body_to_ned0 = Mat3::from_euler_zyx(roll, pitch, heading);
+        let body_to_ned0 = Rotation3::from_euler_angles(roll, pitch, heading);
         Pose {
             position_ecef: self.frame.to_ecef(k.position_enu_m),
             body_to_ecef: self.frame.enu_to_ecef * NED_TO_ENU * body_to_ned0,
@@ -950,7 +951,7 @@ impl Trajectory {
     }
 
     /// Geodetic position (WGS84) and `R_n_b` against the local NED frame at `t_s`.
-    pub fn local_attitude(&self, t_s: f64) -> (Geodetic, Mat3) {
+    pub fn local_attitude(&self, t_s: f64) -> (Geodetic, Rotation3<f64>) {
         let pose = self.pose(t_s);
         let g = WGS84.to_geodetic(pose.position_ecef);
         let body_to_ned = ned_to_ecef(g.lat_rad, g.lon_rad).transpose() * pose.body_to_ecef;
@@ -967,7 +968,8 @@ impl Trajectory {
     pub fn sbet_record(&self, t_s: f64) -> SbetRecord {
         let k = self.kinematics(t_s);
         let (g, body_to_ned) = self.local_attitude(t_s);
-        let (roll, pitch, heading) = euler_zyx(&body_to_ned);
+        // R_n_b = Rz(heading) Ry(pitch) Rx(roll), pitch in [-pi/2, pi/2]
+        let (roll, pitch, heading) = body_to_ned.euler_angles();
         let wander = self.wander_rad(g.lon_rad);
         let ned_to_ecef_m = ned_to_ecef(g.lat_rad, g.lon_rad);
         let v_ned = ned_to_ecef_m.transpose() * (self.frame.enu_to_ecef * k.velocity_enu_mps);
@@ -978,7 +980,7 @@ impl Trajectory {
         let dt = 1e-3;
         let r_minus = self.local_attitude(t_s - dt).1;
         let r_plus = self.local_attitude(t_s + dt).1;
-        let rate = (r_minus.transpose() * r_plus).log_rotation() * (0.5 / dt);
+        let rate = log_rotation(&(r_minus.transpose() * r_plus)) * (0.5 / dt);
         SbetRecord {
             time_s: t_s,
             lat_rad: g.lat_rad,
@@ -1046,15 +1048,6 @@ impl Trajectory {
             })
             .collect()
     }
-}
-
-/// `(roll, pitch, heading)` of `R = Rz(heading) Ry(pitch) Rx(roll)`, pitch in `[-pi/2, pi/2]`.
-pub fn euler_zyx(r: &Mat3) -> (f64, f64, f64) {
-    let m = &r.m;
-    let pitch = (-m[2][0]).clamp(-1.0, 1.0).asin();
-    let roll = m[2][1].atan2(m[2][2]);
-    let heading = m[1][0].atan2(m[0][0]);
-    (roll, pitch, heading)
 }
 
 #[cfg(test)]
@@ -1240,12 +1233,12 @@ mod tests {
             let w = t.strips()[i];
             let a = t.kinematics(w.t_start_s).position_enu_m;
             assert!(
-                (a - Vec3::new(s.start_enu_m[0], s.start_enu_m[1], s.altitude_m)).norm() < 1e-6,
+                (a - Vector3::new(s.start_enu_m[0], s.start_enu_m[1], s.altitude_m)).norm() < 1e-6,
                 "strip {i}: {a:?}"
             );
             let d = heading_dir(s.azimuth_deg.to_radians());
             let b = t.kinematics(w.t_end_s).position_enu_m;
-            let end = Vec3::new(
+            let end = Vector3::new(
                 s.start_enu_m[0] + 2000.0 * d[0],
                 s.start_enu_m[1] + 2000.0 * d[1],
                 s.altitude_m,
@@ -1292,15 +1285,10 @@ mod tests {
             let r = t.sbet_record(ts);
             let heading = r.platform_heading_rad - r.wander_rad;
             let rebuilt = ned_to_ecef(r.lat_rad, r.lon_rad)
-                * Mat3::from_euler_zyx(r.roll_rad, r.pitch_rad, heading);
+                * Rotation3::from_euler_angles(r.roll_rad, r.pitch_rad, heading);
             let pose = t.pose(ts);
-            let diff = rebuilt
-                .m
-                .iter()
-                .flatten()
-                .zip(pose.body_to_ecef.m.iter().flatten())
-                .map(|(a, b)| (a - b).abs());
-            assert!(diff.fold(0.0, f64::max) < 1e-14);
+            let diff = (rebuilt.matrix() - pose.body_to_ecef.matrix()).amax();
+            assert!(diff < 1e-14);
         }
     }
 

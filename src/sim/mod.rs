@@ -274,7 +274,7 @@ impl Simulation {
         };
         // the scanned area must project in the output CRS
         for (i, s) in scenario.flight.strips.iter().enumerate() {
-            let g = WGS84.to_geodetic(sim.frame.to_ecef(crate::linalg::Vec3::new(
+            let g = WGS84.to_geodetic(sim.frame.to_ecef(nalgebra::Vector3::new(
                 s.start_enu_m[0],
                 s.start_enu_m[1],
                 0.0,

@@ -65,7 +65,7 @@ use super::scene::{Hit, Scene};
 use crate::formats::lmr::{FLAG_NO_RETURN, Pulse};
 use crate::geodesy::crs::Crs;
 use crate::geodesy::{Ecef, LocalEnu};
-use crate::linalg::Vec3;
+use nalgebra::Vector3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -98,10 +98,10 @@ pub struct TruthPoint {
 }
 
 /// The beam direction in the scanner frame, `u_s = [sin psi, cos psi sin theta, cos psi cos theta]`.
-pub fn beam_scanner(theta_rad: f64, psi_rad: f64) -> Vec3 {
+pub fn beam_scanner(theta_rad: f64, psi_rad: f64) -> Vector3<f64> {
     let (st, ct) = theta_rad.sin_cos();
     let (sp, cp) = psi_rad.sin_cos();
-    Vec3::new(sp, cp * st, cp * ct)
+    Vector3::new(sp, cp * st, cp * ct)
 }
 
 /// The scanner origin and the beam's unit direction in ECEF for a pose, calibration and angles.
@@ -110,7 +110,7 @@ pub fn beam_ecef(
     calibration: &Calibration,
     theta_rad: f64,
     psi_rad: f64,
-) -> (Ecef, Vec3) {
+) -> (Ecef, Vector3<f64>) {
     let scanner_to_ecef = pose.body_to_ecef * calibration.scanner_to_body();
     let origin = Ecef(pose.position_ecef.0 + pose.body_to_ecef * calibration.lever_arm_body_m);
     (origin, scanner_to_ecef * beam_scanner(theta_rad, psi_rad))
@@ -131,8 +131,8 @@ pub struct PulseDetail {
     pub true_time_s: f64,
     /// The scan angle that was cast (rad): `scale * f64(pulse.scan_angle_rad) + offset`.
     pub true_scan_angle_rad: f64,
-    pub origin_enu_m: Vec3,
-    pub direction_enu: Vec3,
+    pub origin_enu_m: Vector3<f64>,
+    pub direction_enu: Vector3<f64>,
     pub hit: Option<Hit>,
 }
 
@@ -169,7 +169,7 @@ impl PulseModel<'_> {
         let time_s = true_time_s - cal.time_offset_s;
         let pulse = match hit {
             Some(h) => {
-                let cos_incidence = h.normal_enu.dot(direction_enu).abs();
+                let cos_incidence = h.normal_enu.dot(&direction_enu).abs();
                 let falloff = (self.reference_range_m / h.distance_m).powi(2);
                 let level =
                     h.material.reflectance() * cos_incidence * falloff * (1.0 + 0.05 * speckle);
@@ -276,9 +276,9 @@ mod tests {
     use super::*;
     use crate::formats::sbet::SbetRecord;
     use crate::geodesy::ned_to_ecef;
-    use crate::linalg::Mat3;
     use crate::sim::flight::wrap_pi;
     use crate::sim::{Scenario, Simulation};
+    use nalgebra::Rotation3;
 
     fn sim(name: &str) -> Simulation {
         let s = Scenario::builtin(name).unwrap_or_else(|e| panic!("{e}"));
@@ -313,7 +313,7 @@ mod tests {
         let s = sim("tiny");
         let frame = *s.frame();
         // a level pose at 100 m above the origin, heading north
-        let p_enu = Vec3::new(3.0, -4.0, 100.0);
+        let p_enu = Vector3::new(3.0, -4.0, 100.0);
         let pose = Pose {
             position_ecef: frame.to_ecef(p_enu),
             body_to_ecef: ned_to_ecef(frame.origin.lat_rad, frame.origin.lon_rad),
@@ -322,7 +322,7 @@ mod tests {
             boresight_roll_rad: 0.0,
             boresight_pitch_rad: 0.0,
             boresight_heading_rad: 0.0,
-            lever_arm_body_m: Vec3::ZERO,
+            lever_arm_body_m: Vector3::zeros(),
             range_offset_m: 0.0,
             scan_angle_scale: 1.0,
             scan_angle_offset_rad: 0.0,
@@ -333,7 +333,7 @@ mod tests {
             .scene()
             .cast(frame.from_ecef(o), frame.dir_from_ecef(u), 1e4)
             .unwrap_or_else(|| panic!("no hit"));
-        let below = Vec3::new(3.0, -4.0, s.scene().surface_height_m(3.0, -4.0));
+        let below = Vector3::new(3.0, -4.0, s.scene().surface_height_m(3.0, -4.0));
         assert!(
             (hit.point_enu_m - below).norm() < 1e-9,
             "{:?} vs {below:?}",
@@ -407,7 +407,7 @@ mod tests {
             h_m: r.alt_m,
         });
         let r_e_n = ned_to_ecef(r.lat_rad, r.lon_rad);
-        let r_n_b = Mat3::from_euler_zyx(
+        let r_n_b = Rotation3::from_euler_angles(
             r.roll_rad,
             r.pitch_rad,
             r.platform_heading_rad - r.wander_rad,
@@ -463,7 +463,7 @@ mod tests {
                     .crs()
                     .project(g.lat_rad, g.lon_rad)
                     .unwrap_or_else(|e| panic!("{e}"));
-                let d = Vec3::new(e - t.easting_m, n - t.northing_m, g.h_m - t.h_m).norm();
+                let d = Vector3::new(e - t.easting_m, n - t.northing_m, g.h_m - t.h_m).norm();
                 worst_m = worst_m.max(d);
             }
         }

@@ -20,7 +20,7 @@
 use super::flight::{AccuracySpec, FlightSpec, MotionSpec, StripSpec, WindSpec};
 use super::scanner::{Calibration, ScannerSpec};
 use super::scene::{SceneObject, TerrainSpec};
-use crate::linalg::Vec3;
+use nalgebra::Vector3;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -106,7 +106,7 @@ impl CalibrationSpec {
             boresight_roll_rad: self.boresight_deg.roll.to_radians(),
             boresight_pitch_rad: self.boresight_deg.pitch.to_radians(),
             boresight_heading_rad: self.boresight_deg.heading.to_radians(),
-            lever_arm_body_m: Vec3::from_array(self.lever_arm_m),
+            lever_arm_body_m: Vector3::from(self.lever_arm_m),
             range_offset_m: self.range_offset_m,
             scan_angle_scale: self.scan_angle_scale,
             scan_angle_offset_rad: self.scan_angle_offset_deg.to_radians(),

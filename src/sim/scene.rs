@@ -27,7 +27,7 @@
 //! (gable roofs), or above the highest terrain under the footprint (flat slabs and pads, which
 //! are horizontal and so stand a little proud of the sloping ground on its low side).
 
-use crate::linalg::Vec3;
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 /// The terrain plane `z = z0_m + slope_east * x + slope_north * y` (ENU, metres).
@@ -148,9 +148,9 @@ impl SceneObject {
 }
 
 /// Unit vectors along an azimuth (clockwise from north) and 90 degrees to its right, in ENU.
-fn azimuth_axes(azimuth_deg: f64) -> (Vec3, Vec3) {
+fn azimuth_axes(azimuth_deg: f64) -> (Vector3<f64>, Vector3<f64>) {
     let (s, c) = azimuth_deg.to_radians().sin_cos();
-    (Vec3::new(s, c, 0.0), Vec3::new(c, -s, 0.0))
+    (Vector3::new(s, c, 0.0), Vector3::new(c, -s, 0.0))
 }
 
 /// Corners of a rectangle centred at `center`, `length_m` along the azimuth and `width_m`
@@ -181,23 +181,23 @@ fn rectangle_corners(
 /// A bounding half-space `normal . p <= offset_m` with an outward unit normal.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct HalfSpace {
-    pub normal: Vec3,
+    pub normal: Vector3<f64>,
     pub offset_m: f64,
 }
 
 impl HalfSpace {
     /// The half-space with outward normal along `normal` (normalized here) whose boundary plane
     /// passes through `point_m`.
-    pub fn through(normal: Vec3, point_m: Vec3) -> HalfSpace {
-        let n = normal.normalized();
+    pub fn through(normal: Vector3<f64>, point_m: Vector3<f64>) -> HalfSpace {
+        let n = normal.normalize();
         HalfSpace {
             normal: n,
-            offset_m: n.dot(point_m),
+            offset_m: n.dot(&point_m),
         }
     }
     /// Signed distance (m) of `p` from the boundary plane, positive outside.
-    pub fn signed_distance_m(&self, p: Vec3) -> f64 {
-        self.normal.dot(p) - self.offset_m
+    pub fn signed_distance_m(&self, p: Vector3<f64>) -> f64 {
+        self.normal.dot(&p) - self.offset_m
     }
 }
 
@@ -235,14 +235,14 @@ pub struct Solid {
     pub faces: Vec<HalfSpace>,
     /// Material of each face (same order as `faces`).
     pub materials: Vec<Material>,
-    pub bound_center_m: Vec3,
+    pub bound_center_m: Vector3<f64>,
     pub bound_radius_m: f64,
 }
 
 impl Solid {
-    fn new(object: usize, faces: Vec<(HalfSpace, Material)>, vertices: &[Vec3]) -> Solid {
+    fn new(object: usize, faces: Vec<(HalfSpace, Material)>, vertices: &[Vector3<f64>]) -> Solid {
         let n = vertices.len().max(1) as f64;
-        let center = vertices.iter().fold(Vec3::ZERO, |acc, v| acc + *v) * (1.0 / n);
+        let center = vertices.iter().fold(Vector3::zeros(), |acc, v| acc + *v) * (1.0 / n);
         let radius = vertices
             .iter()
             .map(|v| (*v - center).norm())
@@ -259,7 +259,7 @@ impl Solid {
     }
 
     /// The largest signed face distance: negative inside, zero on the surface.
-    pub fn implicit_m(&self, p: Vec3) -> f64 {
+    pub fn implicit_m(&self, p: Vector3<f64>) -> f64 {
         self.faces
             .iter()
             .map(|f| f.signed_distance_m(p))
@@ -268,13 +268,13 @@ impl Solid {
 
     /// Cyrus-Beck clipping: the entry distance and face of the ray `o + t u` (`u` unit), if the
     /// ray enters the solid at `t > 0`.
-    pub fn entry(&self, o: Vec3, u: Vec3) -> Option<(f64, usize)> {
+    pub fn entry(&self, o: Vector3<f64>, u: Vector3<f64>) -> Option<(f64, usize)> {
         let mut t_enter = f64::NEG_INFINITY;
         let mut t_exit = f64::INFINITY;
         let mut face = usize::MAX;
         for (i, f) in self.faces.iter().enumerate() {
-            let a = f.normal.dot(u);
-            let b = f.offset_m - f.normal.dot(o);
+            let a = f.normal.dot(&u);
+            let b = f.offset_m - f.normal.dot(&o);
             if a == 0.0 {
                 if b < 0.0 {
                     return None;
@@ -314,9 +314,9 @@ pub enum Surface {
 pub struct Hit {
     /// Distance from the ray origin (m).
     pub distance_m: f64,
-    pub point_enu_m: Vec3,
+    pub point_enu_m: Vector3<f64>,
     /// Outward unit normal of the surface hit (ENU).
-    pub normal_enu: Vec3,
+    pub normal_enu: Vector3<f64>,
     pub surface: Surface,
     pub material: Material,
 }
@@ -349,9 +349,9 @@ impl Scene {
     /// Builds the solids of the objects; every size must be finite and positive, a ridge higher
     /// than the eaves.
     pub fn new(terrain: TerrainSpec, objects: &[SceneObject]) -> Result<Scene, SceneError> {
-        let terrain_normal = Vec3::new(-terrain.slope_east, -terrain.slope_north, 1.0);
+        let terrain_normal = Vector3::new(-terrain.slope_east, -terrain.slope_north, 1.0);
         let terrain_half_space =
-            HalfSpace::through(terrain_normal, Vec3::new(0.0, 0.0, terrain.z0_m));
+            HalfSpace::through(terrain_normal, Vector3::new(0.0, 0.0, terrain.z0_m));
         let mut solids = Vec::new();
         for (index, object) in objects.iter().enumerate() {
             validate_object(index, object)?;
@@ -367,14 +367,19 @@ impl Scene {
 
     /// The nearest hit of the ray from `origin_enu_m` along `direction_enu` (normalized here)
     /// within `max_range_m`, or `None`.
-    pub fn cast(&self, origin_enu_m: Vec3, direction_enu: Vec3, max_range_m: f64) -> Option<Hit> {
-        let u = direction_enu.normalized();
+    pub fn cast(
+        &self,
+        origin_enu_m: Vector3<f64>,
+        direction_enu: Vector3<f64>,
+        max_range_m: f64,
+    ) -> Option<Hit> {
+        let u = direction_enu.normalize();
         let mut best: Option<(f64, Surface)> = None;
         let mut best_t = max_range_m;
         // terrain
         let ths = &self.terrain_half_space;
-        let a = ths.normal.dot(u);
-        let b = ths.offset_m - ths.normal.dot(origin_enu_m);
+        let a = ths.normal.dot(&u);
+        let b = ths.offset_m - ths.normal.dot(&origin_enu_m);
         if a < 0.0 && b < 0.0 {
             let t = b / a;
             if t <= best_t {
@@ -385,9 +390,9 @@ impl Scene {
         for (k, solid) in self.solids.iter().enumerate() {
             // bounding sphere: closest approach of the ray to the centre
             let oc = solid.bound_center_m - origin_enu_m;
-            let t_closest = oc.dot(u);
+            let t_closest = oc.dot(&u);
             let r = solid.bound_radius_m;
-            let d2 = oc.dot(oc) - t_closest * t_closest;
+            let d2 = oc.dot(&oc) - t_closest * t_closest;
             if d2 > r * r || t_closest + r < 0.0 || t_closest - r > best_t {
                 continue;
             }
@@ -416,7 +421,7 @@ impl Scene {
     }
 
     /// The union's implicit function (m): negative inside, zero on the surface, positive in air.
-    pub fn implicit_m(&self, p_enu_m: Vec3) -> f64 {
+    pub fn implicit_m(&self, p_enu_m: Vector3<f64>) -> f64 {
         self.solids
             .iter()
             .map(|s| s.implicit_m(p_enu_m))
@@ -427,8 +432,8 @@ impl Scene {
     pub fn surface_height_m(&self, x_m: f64, y_m: f64) -> f64 {
         let top = self.max_object_top_m().max(self.terrain.height_m(x_m, y_m)) + 100.0;
         match self.cast(
-            Vec3::new(x_m, y_m, top),
-            Vec3::new(0.0, 0.0, -1.0),
+            Vector3::new(x_m, y_m, top),
+            Vector3::new(0.0, 0.0, -1.0),
             f64::INFINITY,
         ) {
             Some(hit) => hit.point_enu_m.z,
@@ -456,10 +461,10 @@ impl Scene {
 fn distance_to_footprint_m(object: &SceneObject, x_m: f64, y_m: f64) -> f64 {
     let (along, right) = azimuth_axes(object.azimuth_deg());
     let c = object.center_enu_m();
-    let d = Vec3::new(x_m - c[0], y_m - c[1], 0.0);
+    let d = Vector3::new(x_m - c[0], y_m - c[1], 0.0);
     let (length_m, width_m) = object.footprint_m();
-    let da = (d.dot(along).abs() - 0.5 * length_m).max(0.0);
-    let dr = (d.dot(right).abs() - 0.5 * width_m).max(0.0);
+    let da = (d.dot(&along).abs() - 0.5 * length_m).max(0.0);
+    let dr = (d.dot(&right).abs() - 0.5 * width_m).max(0.0);
     da.hypot(dr)
 }
 
@@ -559,30 +564,30 @@ fn terrain_range_m(terrain: &TerrainSpec, corners: &[[f64; 2]; 4]) -> (f64, f64)
 
 /// A box-like prism: four vertical sides of a rectangle, a bottom, and the given top faces.
 fn rectangle_sides(
-    center: Vec3,
-    along: Vec3,
-    right: Vec3,
+    center: Vector3<f64>,
+    along: Vector3<f64>,
+    right: Vector3<f64>,
     length_m: f64,
     width_m: f64,
     bottom_m: f64,
 ) -> Vec<HalfSpace> {
-    let down = Vec3::new(0.0, 0.0, -1.0);
+    let down = Vector3::new(0.0, 0.0, -1.0);
     vec![
         HalfSpace::through(along, center + along * (0.5 * length_m)),
         HalfSpace::through(-along, center - along * (0.5 * length_m)),
         HalfSpace::through(right, center + right * (0.5 * width_m)),
         HalfSpace::through(-right, center - right * (0.5 * width_m)),
-        HalfSpace::through(down, Vec3::new(center.x, center.y, bottom_m)),
+        HalfSpace::through(down, Vector3::new(center.x, center.y, bottom_m)),
     ]
 }
 
-fn prism_vertices(corners: &[[f64; 2]; 4], bottom_m: f64, top_m: f64) -> Vec<Vec3> {
+fn prism_vertices(corners: &[[f64; 2]; 4], bottom_m: f64, top_m: f64) -> Vec<Vector3<f64>> {
     corners
         .iter()
         .flat_map(|c| {
             [
-                Vec3::new(c[0], c[1], bottom_m),
-                Vec3::new(c[0], c[1], top_m),
+                Vector3::new(c[0], c[1], bottom_m),
+                Vector3::new(c[0], c[1], top_m),
             ]
         })
         .collect()
@@ -596,7 +601,7 @@ fn build_solids(
 ) {
     let (along, right) = azimuth_axes(object.azimuth_deg());
     let c2 = object.center_enu_m();
-    let up = Vec3::new(0.0, 0.0, 1.0);
+    let up = Vector3::new(0.0, 0.0, 1.0);
     match object {
         SceneObject::GableRoof {
             length_m,
@@ -611,8 +616,8 @@ fn build_solids(
             let bottom_m = low_m - FOUNDATION_DEPTH_M;
             let eave_m = ground_m + eave_height_m;
             let ridge_m = ground_m + ridge_height_m;
-            let center = Vec3::new(c2[0], c2[1], ground_m);
-            let ridge_point = Vec3::new(c2[0], c2[1], ridge_m);
+            let center = Vector3::new(c2[0], c2[1], ground_m);
+            let ridge_point = Vector3::new(c2[0], c2[1], ridge_m);
             let rise_per_m = (ridge_m - eave_m) / (0.5 * width_m);
             // roof plane on the right side: z = ridge - rise * (right . (p - c)), outward normal
             // (rise*right + up) normalized; likewise on the left with -right
@@ -643,7 +648,7 @@ fn build_solids(
             let (low_m, high_m) = terrain_range_m(terrain, &corners);
             let top_m = high_m + height_m;
             let bottom_m = low_m - FOUNDATION_DEPTH_M;
-            let center = Vec3::new(c2[0], c2[1], top_m);
+            let center = Vector3::new(c2[0], c2[1], top_m);
             let mut faces: Vec<(HalfSpace, Material)> =
                 rectangle_sides(center, along, right, *length_m, *width_m, bottom_m)
                     .into_iter()
@@ -667,7 +672,7 @@ fn build_solids(
             let (low_m, high_m) = terrain_range_m(terrain, &pad_corners);
             let pad_top_m = high_m + pad_height_m;
             let bottom_m = low_m - FOUNDATION_DEPTH_M;
-            let pad_center = Vec3::new(c2[0], c2[1], pad_top_m);
+            let pad_center = Vector3::new(c2[0], c2[1], pad_top_m);
             let mut pad_faces: Vec<(HalfSpace, Material)> =
                 rectangle_sides(pad_center, along, right, *pad_m, *pad_m, bottom_m)
                     .into_iter()
@@ -695,9 +700,9 @@ fn build_solids(
                 Material::CalibratorPanel,
             ));
             let base_corners = rectangle_corners(c2, object.azimuth_deg(), *base_m, *base_m);
-            let mut vertices: Vec<Vec3> = base_corners
+            let mut vertices: Vec<Vector3<f64>> = base_corners
                 .iter()
-                .map(|c| Vec3::new(c[0], c[1], pad_top_m))
+                .map(|c| Vector3::new(c[0], c[1], pad_top_m))
                 .collect();
             vertices.push(apex);
             solids.push(Solid::new(index, faces, &vertices));
@@ -756,20 +761,20 @@ mod tests {
         Scene::new(terrain(), &[house(), pyramid(), lot()]).unwrap_or_else(|e| panic!("{e}"))
     }
 
-    const DOWN: Vec3 = Vec3::new(0.0, 0.0, -1.0);
+    const DOWN: Vector3<f64> = Vector3::new(0.0, 0.0, -1.0);
 
     #[test]
     fn a_vertical_ray_hits_the_terrain_at_the_analytic_height() {
         let s = scene();
         let (x, y) = (-500.0, 400.0);
         let hit = s
-            .cast(Vec3::new(x, y, 3000.0), DOWN, 1e4)
+            .cast(Vector3::new(x, y, 3000.0), DOWN, 1e4)
             .unwrap_or_else(|| panic!("no hit"));
         let z = 10.0 + 0.008 * x - 0.006 * y;
         assert!((hit.point_enu_m.z - z).abs() < 1e-9);
         assert!((hit.distance_m - (3000.0 - z)).abs() < 1e-9);
         assert_eq!(hit.surface, Surface::Terrain);
-        let n = Vec3::new(-0.008, 0.006, 1.0).normalized();
+        let n = Vector3::new(-0.008, 0.006, 1.0).normalize();
         assert!((hit.normal_enu - n).norm() < 1e-15);
     }
 
@@ -779,20 +784,20 @@ mod tests {
         // 5 m to the right of the ridge (azimuth 30: right = (cos 30, -sin 30)), 7 m along it
         let (along, right) = azimuth_axes(30.0);
         let ground = terrain().height_m(100.0, 50.0);
-        let p = Vec3::new(100.0, 50.0, 0.0) + right * 5.0 + along * 7.0;
+        let p = Vector3::new(100.0, 50.0, 0.0) + right * 5.0 + along * 7.0;
         // roof: ridge 11 m, eaves 6 m at 10 m: z = ground + 11 - 0.5 * 5
         let z_roof = ground + 11.0 - 0.5 * 5.0;
         // a slanted ray aimed at that point
-        let dir = Vec3::new(0.1, -0.2, -1.0).normalized();
-        let origin = Vec3::new(p.x, p.y, z_roof) - dir * 2500.0;
+        let dir = Vector3::new(0.1, -0.2, -1.0).normalize();
+        let origin = Vector3::new(p.x, p.y, z_roof) - dir * 2500.0;
         let hit = s.cast(origin, dir, 1e4).unwrap_or_else(|| panic!("no hit"));
         assert!(
-            (hit.point_enu_m - Vec3::new(p.x, p.y, z_roof)).norm() < 1e-9,
+            (hit.point_enu_m - Vector3::new(p.x, p.y, z_roof)).norm() < 1e-9,
             "{:?}",
             hit.point_enu_m
         );
         assert!((hit.distance_m - 2500.0).abs() < 1e-9);
-        let n = (right * 0.5 + Vec3::new(0.0, 0.0, 1.0)).normalized();
+        let n = (right * 0.5 + Vector3::new(0.0, 0.0, 1.0)).normalize();
         assert!((hit.normal_enu - n).norm() < 1e-12);
         assert_eq!(hit.material, Material::Roof);
         assert!(s.implicit_m(hit.point_enu_m).abs() < 1e-9);
@@ -803,16 +808,16 @@ mod tests {
         let s = scene();
         let (_, right) = azimuth_axes(30.0);
         // 10.5 m from the ridge line: half a metre outside the wall
-        let p = Vec3::new(100.0, 50.0, 0.0) + right * 10.5;
+        let p = Vector3::new(100.0, 50.0, 0.0) + right * 10.5;
         let hit = s
-            .cast(Vec3::new(p.x, p.y, 500.0), DOWN, 1e4)
+            .cast(Vector3::new(p.x, p.y, 500.0), DOWN, 1e4)
             .unwrap_or_else(|| panic!("no hit"));
         assert_eq!(hit.surface, Surface::Terrain);
         assert!((hit.point_enu_m.z - terrain().height_m(p.x, p.y)).abs() < 1e-9);
         // and half a metre inside, the eave
-        let q = Vec3::new(100.0, 50.0, 0.0) + right * 9.5;
+        let q = Vector3::new(100.0, 50.0, 0.0) + right * 9.5;
         let hit = s
-            .cast(Vec3::new(q.x, q.y, 500.0), DOWN, 1e4)
+            .cast(Vector3::new(q.x, q.y, 500.0), DOWN, 1e4)
             .unwrap_or_else(|| panic!("no hit"));
         assert_eq!(hit.material, Material::Roof);
         assert!((hit.point_enu_m.z - (terrain().height_m(100.0, 50.0) + 6.0 + 0.25)).abs() < 1e-9);
@@ -824,7 +829,7 @@ mod tests {
         let (along, right) = azimuth_axes(30.0);
         let ground = terrain().height_m(100.0, 50.0);
         // from 50 m to the right of the house, 3 m above ground, towards its centre line
-        let origin = Vec3::new(100.0, 50.0, ground + 3.0) + right * 50.0 + along * 4.0;
+        let origin = Vector3::new(100.0, 50.0, ground + 3.0) + right * 50.0 + along * 4.0;
         let hit = s
             .cast(origin, -right, 1e4)
             .unwrap_or_else(|| panic!("no hit"));
@@ -840,18 +845,18 @@ mod tests {
         let (_, high) = terrain_range_m(&terrain(), &pad_corners);
         let apex_z = high + 0.2 + 8.0;
         let hit = s
-            .cast(Vec3::new(-200.0, -100.0, 1000.0), DOWN, 1e4)
+            .cast(Vector3::new(-200.0, -100.0, 1000.0), DOWN, 1e4)
             .unwrap_or_else(|| panic!("no hit"));
         assert!((hit.point_enu_m.z - apex_z).abs() < 1e-9);
         assert_eq!(hit.material, Material::CalibratorPanel);
         // half-way down a face: 5 m east of the apex the face is 4 m lower
         let hit = s
-            .cast(Vec3::new(-195.0, -100.0, 1000.0), DOWN, 1e4)
+            .cast(Vector3::new(-195.0, -100.0, 1000.0), DOWN, 1e4)
             .unwrap_or_else(|| panic!("no hit"));
         assert!((hit.point_enu_m.z - (apex_z - 4.0)).abs() < 1e-9);
         // on the pad, outside the base
         let hit = s
-            .cast(Vec3::new(-188.0, -100.0, 1000.0), DOWN, 1e4)
+            .cast(Vector3::new(-188.0, -100.0, 1000.0), DOWN, 1e4)
             .unwrap_or_else(|| panic!("no hit"));
         assert!((hit.point_enu_m.z - (high + 0.2)).abs() < 1e-9);
     }
@@ -863,7 +868,11 @@ mod tests {
         let (_, high) = terrain_range_m(&terrain(), &corners);
         for (x, y) in [(-45.0, 280.0), (40.0, 320.0), (0.0, 300.0)] {
             let hit = s
-                .cast(Vec3::new(x, y, 900.0), Vec3::new(0.01, 0.0, -1.0), 1e4)
+                .cast(
+                    Vector3::new(x, y, 900.0),
+                    Vector3::new(0.01, 0.0, -1.0),
+                    1e4,
+                )
                 .unwrap_or_else(|| panic!("no hit"));
             assert!((hit.point_enu_m.z - (high + 0.15)).abs() < 1e-9);
             assert_eq!(hit.material, Material::Asphalt);
@@ -874,10 +883,17 @@ mod tests {
     fn rays_pointing_up_or_beyond_range_miss() {
         let s = scene();
         assert!(
-            s.cast(Vec3::new(0.0, 0.0, 100.0), Vec3::new(0.0, 0.3, 1.0), 1e4)
+            s.cast(
+                Vector3::new(0.0, 0.0, 100.0),
+                Vector3::new(0.0, 0.3, 1.0),
+                1e4
+            )
+            .is_none()
+        );
+        assert!(
+            s.cast(Vector3::new(0.0, 0.0, 3000.0), DOWN, 1000.0)
                 .is_none()
         );
-        assert!(s.cast(Vec3::new(0.0, 0.0, 3000.0), DOWN, 1000.0).is_none());
     }
 
     #[test]

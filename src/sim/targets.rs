@@ -18,7 +18,7 @@ use super::flight::StripWindow;
 use super::scene::{Scene, SceneObject};
 use crate::geodesy::crs::Crs;
 use crate::geodesy::{LocalEnu, WGS84};
-use crate::linalg::Vec3;
+use nalgebra::Vector3;
 use serde::Serialize;
 
 /// A calibration target polygon.
@@ -49,7 +49,7 @@ pub struct CheckPoint {
     pub enu_m: [f64; 3],
 }
 
-fn lon_lat_deg(frame: &LocalEnu, enu_m: Vec3) -> [f64; 2] {
+fn lon_lat_deg(frame: &LocalEnu, enu_m: Vector3<f64>) -> [f64; 2] {
     let g = WGS84.to_geodetic(frame.to_ecef(enu_m));
     [g.lon_rad.to_degrees(), g.lat_rad.to_degrees()]
 }
@@ -68,7 +68,7 @@ pub fn targets(scene: &Scene, frame: &LocalEnu) -> Vec<Target> {
                 .map(|c| {
                     lon_lat_deg(
                         frame,
-                        Vec3::new(c[0], c[1], scene.terrain.height_m(c[0], c[1])),
+                        Vector3::new(c[0], c[1], scene.terrain.height_m(c[0], c[1])),
                     )
                 })
                 .collect();
@@ -200,7 +200,7 @@ pub fn check_points(
     (0..take)
         .map(|k| {
             let (x, y) = candidates[k * candidates.len() / take];
-            let enu = Vec3::new(x, y, scene.terrain.height_m(x, y));
+            let enu = Vector3::new(x, y, scene.terrain.height_m(x, y));
             let g = ellipsoid.to_geodetic(frame.to_ecef(enu));
             let (easting_m, northing_m) =
                 crs.project(g.lat_rad, g.lon_rad)
@@ -213,7 +213,7 @@ pub fn check_points(
                 easting_m,
                 northing_m,
                 h_m: g.h_m,
-                enu_m: enu.to_array(),
+                enu_m: enu.into(),
             })
         })
         .collect()
@@ -221,8 +221,8 @@ pub fn check_points(
 
 #[cfg(test)]
 mod tests {
-    use crate::linalg::Vec3;
     use crate::sim::{Scenario, Simulation};
+    use nalgebra::Vector3;
 
     fn sim(name: &str) -> Simulation {
         Simulation::new(&Scenario::builtin(name).unwrap_or_else(|e| panic!("{e}")))
@@ -277,7 +277,7 @@ mod tests {
                 };
                 let back = s.frame().from_ecef(s.crs().ellipsoid().to_ecef(g));
                 assert!(
-                    (back - Vec3::new(x, y, z)).norm() < 1e-4,
+                    (back - Vector3::new(x, y, z)).norm() < 1e-4,
                     "{name} {}: {back:?}",
                     cp.id
                 );

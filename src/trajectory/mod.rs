@@ -26,7 +26,8 @@
 //! which of these applies, so that the caller counts the pulse instead of extrapolating.
 
 use crate::geodesy::{Ecef, Geodetic, WGS84, ned_to_ecef};
-use crate::linalg::{Mat3, Vec3};
+use crate::linalg::log_rotation;
+use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde::Serialize;
 
 /// Records further apart than this (s) bound a gap.
@@ -106,21 +107,21 @@ pub enum Lookup {
 /// Interpolated pose: ECEF position of the IMU and the body-to-ECEF rotation.
 #[derive(Clone, Copy, Debug)]
 pub struct Pose {
-    pub position_ecef_m: Vec3,
-    pub body_to_ecef: Mat3,
+    pub position_ecef_m: Vector3<f64>,
+    pub body_to_ecef: Rotation3<f64>,
 }
 
 /// A time-indexed trajectory with precomputed ECEF poses.
 #[derive(Clone, Debug)]
 pub struct Trajectory {
     samples: Vec<TrajectorySample>,
-    position_ecef_m: Vec<Vec3>,
-    body_to_ecef: Vec<Mat3>,
+    position_ecef_m: Vec<Vector3<f64>>,
+    body_to_ecef: Vec<Rotation3<f64>>,
     /// Local down (the inward ellipsoid normal) at each record in that record's body frame
     /// (x forward, y right, z down): `R_i^T down_i`.
-    down_body: Vec<Vec3>,
+    down_body: Vec<Vector3<f64>>,
     /// The rotation vector `w_i` of each interval (body frame, rad) and `|w_i|^2` (rad^2).
-    interval_rotation: Vec<(Vec3, f64)>,
+    interval_rotation: Vec<(Vector3<f64>, f64)>,
     gaps: Vec<Gap>,
 }
 
@@ -161,17 +162,17 @@ impl Trajectory {
                 h_m: s.h_m,
             });
             position_ecef_m.push(p);
-            let body_to_ned = Mat3::from_euler_zyx(s.roll_rad, s.pitch_rad, s.heading_rad);
+            let body_to_ned = Rotation3::from_euler_angles(s.roll_rad, s.pitch_rad, s.heading_rad);
             let ned = ned_to_ecef(s.lat_rad, s.lon_rad);
-            down_body.push(body_to_ned.transpose() * Vec3::new(0.0, 0.0, 1.0));
+            down_body.push(body_to_ned.transpose() * Vector3::new(0.0, 0.0, 1.0));
             body_to_ecef.push(ned * body_to_ned);
         }
         let mut interval_rotation = Vec::with_capacity(samples.len() - 1);
         let mut gaps = Vec::new();
         for i in 0..samples.len() - 1 {
             let relative = body_to_ecef[i].transpose() * body_to_ecef[i + 1];
-            let w = relative.log_rotation();
-            interval_rotation.push((w, w.dot(w)));
+            let w = log_rotation(&relative);
+            interval_rotation.push((w, w.dot(&w)));
             if samples[i + 1].time_s - samples[i].time_s > MAX_GAP_S {
                 gaps.push(Gap {
                     start_s: samples[i].time_s,
@@ -284,20 +285,20 @@ impl Trajectory {
 
     /// ECEF position (m) at record `index`, `fraction` of the way to the next.
     #[inline]
-    pub fn position_at(&self, index: usize, fraction: f64) -> Vec3 {
+    pub fn position_at(&self, index: usize, fraction: f64) -> Vector3<f64> {
         let p0 = self.position_ecef_m[index];
         p0 + (self.position_ecef_m[index + 1] - p0) * fraction
     }
 
     /// Body-to-ECEF rotation of record `index`.
     #[inline]
-    pub fn record_body_to_ecef(&self, index: usize) -> &Mat3 {
+    pub fn record_body_to_ecef(&self, index: usize) -> &Rotation3<f64> {
         &self.body_to_ecef[index]
     }
 
     /// The local down direction at record `index` in that record's body frame.
     #[inline]
-    pub fn down_body(&self, index: usize) -> Vec3 {
+    pub fn down_body(&self, index: usize) -> Vector3<f64> {
         self.down_body[index]
     }
 
@@ -322,7 +323,7 @@ impl Trajectory {
 /// cross products instead of a matrix.
 #[derive(Clone, Copy, Debug)]
 pub struct SmallRotation {
-    w: Vec3,
+    w: Vector3<f64>,
     a: f64,
     b: f64,
 }
@@ -330,20 +331,20 @@ pub struct SmallRotation {
 impl SmallRotation {
     /// `E v`.
     #[inline]
-    pub fn apply(&self, v: Vec3) -> Vec3 {
-        let wv = self.w.cross(v);
-        v + wv * self.a + self.w.cross(wv) * self.b
+    pub fn apply(&self, v: Vector3<f64>) -> Vector3<f64> {
+        let wv = self.w.cross(&v);
+        v + wv * self.a + self.w.cross(&wv) * self.b
     }
     /// `E` as a matrix, `I + a [w]x + b [w]x^2`.
-    pub fn to_matrix(&self) -> Mat3 {
-        let k = Mat3::skew(self.w);
-        Mat3::IDENTITY + k.scale(self.a) + (k * k).scale(self.b)
+    pub fn to_matrix(&self) -> Rotation3<f64> {
+        let k = self.w.cross_matrix();
+        Rotation3::from_matrix_unchecked(Matrix3::identity() + k * self.a + (k * k) * self.b)
     }
     /// `E^T v` (the inverse rotation: `[w]x` is antisymmetric, `[w]x^2` symmetric).
     #[inline]
-    pub fn apply_transpose(&self, v: Vec3) -> Vec3 {
-        let wv = self.w.cross(v);
-        v - wv * self.a + self.w.cross(wv) * self.b
+    pub fn apply_transpose(&self, v: Vector3<f64>) -> Vector3<f64> {
+        let wv = self.w.cross(&v);
+        v - wv * self.a + self.w.cross(&wv) * self.b
     }
 }
 
@@ -402,7 +403,7 @@ mod tests {
             .unwrap_or_else(|l| panic!("no pose at {time_s}: {l:?}"));
         let s = t.samples()[0];
         let body_to_ned = ned_to_ecef(s.lat_rad, s.lon_rad).transpose() * pose.body_to_ecef;
-        body_to_ned.m[1][0].atan2(body_to_ned.m[0][0]).to_degrees()
+        body_to_ned[(1, 0)].atan2(body_to_ned[(0, 0)]).to_degrees()
     }
 
     #[test]
@@ -433,15 +434,8 @@ mod tests {
         let t = Trajectory::new(vec![a, b]).unwrap_or_else(|e| panic!("{e}"));
         let pose = t.pose(10.002).unwrap_or_else(|l| panic!("{l:?}"));
         let expect = ned_to_ecef(a.lat_rad, a.lon_rad)
-            * Mat3::from_euler_zyx(0.014, 0.0, 30f64.to_radians());
-        let worst = pose
-            .body_to_ecef
-            .m
-            .iter()
-            .flatten()
-            .zip(expect.m.iter().flatten())
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f64::max);
+            * Rotation3::from_euler_angles(0.014, 0.0, 30f64.to_radians());
+        let worst = (pose.body_to_ecef.matrix() - expect.matrix()).amax();
         assert!(worst < 1e-12, "worst {worst}");
     }
 
@@ -453,7 +447,7 @@ mod tests {
         b.roll_rad = 0.03;
         b.pitch_rad = -0.02;
         let t = Trajectory::new(vec![a, b]).unwrap_or_else(|e| panic!("{e}"));
-        let v = Vec3::new(3.0, -40.0, 2900.0);
+        let v = Vector3::new(3.0, -40.0, 2900.0);
         for f in [0.0, 0.3, 0.77, 1.0] {
             let pose = t.pose_at(0, f);
             let e = t.interval_step(0, f);
@@ -465,7 +459,10 @@ mod tests {
             assert!((back - v).norm() < 1e-6);
             assert!((t.position_at(0, f) - pose.position_ecef_m).norm() < 1e-9);
             // the body-frame down of the interpolated pose
-            let down_e = ned_to_ecef(a.lat_rad, a.lon_rad).col(2);
+            let down_e = ned_to_ecef(a.lat_rad, a.lon_rad)
+                .matrix()
+                .column(2)
+                .into_owned();
             let down_b = e.apply_transpose(t.down_body(0));
             assert!((down_b - pose.body_to_ecef.transpose() * down_e).norm() < 1e-12);
         }

@@ -15,9 +15,7 @@ fn geodetic_to_ecef_agrees_with_proj_to_a_tenth_of_a_millimetre() {
         let err = ((p.x - x).powi(2) + (p.y - y).powi(2) + (p.z - z).powi(2)).sqrt();
         assert!(err < 1e-4, "{row:?}: {err} m");
         // and back: the inverse reproduces the geodetic coordinates
-        let back = WGS84.to_geodetic(lidarmill::geodesy::Ecef(lidarmill::linalg::Vec3::new(
-            x, y, z,
-        )));
+        let back = WGS84.to_geodetic(lidarmill::geodesy::Ecef(nalgebra::Vector3::new(x, y, z)));
         assert!((back.h_m - g.h_m).abs() < 1e-4, "{row:?}: h {}", back.h_m);
         // the inverse's latitude and longitude, as distances on the ground (the table's ECEF is
         // rounded to 0.01 mm, so compare in metres, not radians)

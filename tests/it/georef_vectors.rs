@@ -4,8 +4,8 @@
 use crate::test_data;
 use lidarmill::geodesy::crs::{Crs, EpsgCode};
 use lidarmill::georef::{Calibration, Georeferencer};
-use lidarmill::linalg::Vec3;
 use lidarmill::trajectory::{Trajectory, TrajectorySample};
+use nalgebra::Vector3;
 use serde_json::Value;
 
 fn f(v: &Value, path: &[&str]) -> f64 {
@@ -51,7 +51,7 @@ fn single_pulses_agree_with_the_independent_vectors_to_a_tenth_of_a_millimetre()
             boresight_roll_rad: f(c, &["boresight_deg", "roll"]).to_radians(),
             boresight_pitch_rad: f(c, &["boresight_deg", "pitch"]).to_radians(),
             boresight_heading_rad: f(c, &["boresight_deg", "heading"]).to_radians(),
-            lever_arm_body_m: Vec3::new(lever[0], lever[1], lever[2]),
+            lever_arm_body_m: Vector3::new(lever[0], lever[1], lever[2]),
             range_offset_m: f(c, &["range_offset_m"]),
             ..Calibration::default()
         };
@@ -65,7 +65,7 @@ fn single_pulses_agree_with_the_independent_vectors_to_a_tenth_of_a_millimetre()
             f(p, &["along_angle_rad"]),
         );
         let e = &v["expected"]["ecef_m"];
-        let expected = Vec3::new(
+        let expected = Vector3::new(
             e[0].as_f64().unwrap_or(f64::NAN),
             e[1].as_f64().unwrap_or(f64::NAN),
             e[2].as_f64().unwrap_or(f64::NAN),

@@ -6,15 +6,15 @@ use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::geodesy::crs::CrsSpec;
 use lidarmill::geodesy::{Ecef, WGS84, ned_to_ecef};
 use lidarmill::georef::{Calibration, Georeferencer};
-use lidarmill::linalg::{Mat3, Vec3};
 use lidarmill::pipeline::NoProgress;
 use lidarmill::pipeline::report::{ReportOptions, ReportRequest, run_report};
 use lidarmill::pipeline::simulate::{sensor_config, simulate};
 use lidarmill::report::Report;
-use lidarmill::report::tpu::{TpuSigmas, euler_zyx, point_sigma_m};
+use lidarmill::report::tpu::{TpuSigmas, point_sigma_m};
 use lidarmill::sim::rng::Rng;
 use lidarmill::sim::{Scenario, Simulation};
 use lidarmill::trajectory::{Trajectory, TrajectorySample};
+use nalgebra::{Rotation3, Vector3};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -123,7 +123,7 @@ fn strip_line(sim: &Simulation, strip: usize) -> ([f64; 2], [f64; 2]) {
     let a = s.start_enu_m;
     let b = [a[0] + s.length_m * sa, a[1] + s.length_m * ca];
     let project = |p: [f64; 2]| {
-        let e = sim.frame().to_ecef(Vec3::new(p[0], p[1], s.altitude_m));
+        let e = sim.frame().to_ecef(Vector3::new(p[0], p[1], s.altitude_m));
         let (x, y, _) = sim
             .crs()
             .project_ecef_general(e)
@@ -357,8 +357,8 @@ fn tpu_sigmas_agree_with_a_monte_carlo_run_of_the_simulator_within_10_percent() 
             );
             // perturb every input by its budget
             let mut rng = Rng::for_pulse(99, strip, first + k as u64);
-            let (r, pi, h) = euler_zyx(&body_to_ned);
-            let perturbed_b2n = Mat3::from_euler_zyx(
+            let (r, pi, h) = body_to_ned.euler_angles();
+            let perturbed_b2n = Rotation3::from_euler_angles(
                 r + rng.normal() * sigmas.roll_rad,
                 pi + rng.normal() * sigmas.pitch_rad,
                 h + rng.normal() * sigmas.heading_rad,
@@ -366,7 +366,7 @@ fn tpu_sigmas_agree_with_a_monte_carlo_run_of_the_simulator_within_10_percent() 
             let mut pose2 = pose;
             pose2.body_to_ecef = g * perturbed_b2n;
             pose2.position_ecef_m = pose.position_ecef_m
-                + g * Vec3::new(
+                + g * Vector3::new(
                     rng.normal() * sigmas.north_m,
                     rng.normal() * sigmas.east_m,
                     rng.normal() * sigmas.down_m,

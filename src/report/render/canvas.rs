@@ -131,7 +131,9 @@ pub struct Canvas {
 }
 
 impl Canvas {
+    /// A canvas filled with `background`, at least one pixel wide and high.
     pub fn new(width: u32, height: u32, background: Rgb) -> Canvas {
+        let (width, height) = (width.max(1), height.max(1));
         let mut rgb = Vec::with_capacity(width as usize * height as usize * 3);
         for _ in 0..width as usize * height as usize {
             rgb.extend_from_slice(&background);
@@ -254,8 +256,11 @@ impl Canvas {
         }
     }
 
+    /// The canvas as a PNG file.
     pub fn to_png(&self) -> Vec<u8> {
-        super::png::encode_rgb(self.width, self.height, &self.rgb)
+        // cannot fail: the canvas is at least 1x1 and holds its `width * height * 3` bytes, and
+        // writing into a Vec does not fail
+        super::png::encode_rgb(self.width, self.height, &self.rgb).unwrap_or_default()
     }
 }
 

@@ -1,54 +1,31 @@
-//! A minimal PNG encoder: 8-bit RGB, one IDAT chunk compressed with zlib (flate2), CRC-32 of each
-//! chunk (ISO 3309, flate2's implementation), filter type 0 on every scanline (PNG spec, ISO/IEC
-//! 15948).
+//! PNG files of the plots, written by the `png` crate (image-rs): 8-bit RGB, no interlace,
+//! fast deflate (plots are large flat areas, so the fast level costs little size). Base64 for
+//! embedding them in the HTML page.
 
-use flate2::Compression;
-use flate2::write::ZlibEncoder;
-use std::io::Write;
-
-const SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
-
-fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
-    out.extend_from_slice(&(data.len() as u32).to_be_bytes());
-    out.extend_from_slice(kind);
-    out.extend_from_slice(data);
-    let mut crc = flate2::Crc::new();
-    crc.update(kind);
-    crc.update(data);
-    out.extend_from_slice(&crc.sum().to_be_bytes());
-}
-
-/// Encodes `rgb` (`width * height * 3` bytes, rows top to bottom) as a PNG file.
+/// Encodes `rgb` (`width * height * 3` bytes, rows top to bottom; missing bytes are black,
+/// extra ones ignored) as a PNG file. Errors: a zero width or height.
 ///
 /// ```
-/// let png = lidarmill::report::render::png::encode_rgb(1, 1, &[255, 0, 0]);
+/// let png = lidarmill::report::render::png::encode_rgb(1, 1, &[255, 0, 0]).unwrap_or_default();
 /// assert_eq!(&png[1..4], b"PNG");
 /// ```
-pub fn encode_rgb(width: u32, height: u32, rgb: &[u8]) -> Vec<u8> {
-    let row = width as usize * 3;
-    let mut raw = Vec::with_capacity((row + 1) * height as usize);
-    for y in 0..height as usize {
-        raw.push(0);
-        let start = y * row;
-        match rgb.get(start..start + row) {
-            Some(r) => raw.extend_from_slice(r),
-            None => raw.extend(std::iter::repeat_n(0u8, row)),
-        }
+pub fn encode_rgb(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, png::EncodingError> {
+    let len = width as usize * height as usize * 3;
+    let mut pixels = std::borrow::Cow::Borrowed(rgb);
+    if rgb.len() != len {
+        let mut fitted = rgb[..rgb.len().min(len)].to_vec();
+        fitted.resize(len, 0);
+        pixels = std::borrow::Cow::Owned(fitted);
     }
-    let mut z = ZlibEncoder::new(Vec::new(), Compression::fast());
-    // writing into a Vec cannot fail
-    let _ = z.write_all(&raw);
-    let compressed = z.finish().unwrap_or_default();
-    let mut out = Vec::with_capacity(compressed.len() + 64);
-    out.extend_from_slice(&SIGNATURE);
-    let mut ihdr = Vec::with_capacity(13);
-    ihdr.extend_from_slice(&width.to_be_bytes());
-    ihdr.extend_from_slice(&height.to_be_bytes());
-    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]); // 8 bits, RGB, deflate, filter 0, no interlace
-    chunk(&mut out, b"IHDR", &ihdr);
-    chunk(&mut out, b"IDAT", &compressed);
-    chunk(&mut out, b"IEND", &[]);
-    out
+    let mut out = Vec::with_capacity(len / 8 + 64);
+    let mut encoder = png::Encoder::new(&mut out, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Fast);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(&pixels)?;
+    writer.finish()?;
+    Ok(out)
 }
 
 /// Base64 (RFC 4648, with padding), for embedding images in HTML.
@@ -87,21 +64,34 @@ mod tests {
     }
 
     #[test]
-    fn the_png_holds_its_pixels_and_valid_crcs() {
+    fn the_png_decodes_to_its_pixels() {
         let rgb: Vec<u8> = (0..2 * 3 * 3).map(|i| i as u8 * 10).collect();
-        let png = encode_rgb(3, 2, &rgb);
-        assert_eq!(&png[..8], &SIGNATURE);
-        // IHDR's CRC as the spec computes it
-        let mut crc = flate2::Crc::new();
-        crc.update(&png[12..29]);
-        assert_eq!(&png[29..33], &crc.sum().to_be_bytes());
-        // the IDAT inflates to the filtered scanlines
-        let len = u32::from_be_bytes([png[33], png[34], png[35], png[36]]) as usize;
-        let idat = &png[41..41 + len];
-        let mut d = flate2::read::ZlibDecoder::new(idat);
-        let mut raw = Vec::new();
-        std::io::Read::read_to_end(&mut d, &mut raw).unwrap_or_default();
-        assert_eq!(raw.len(), 2 * (1 + 9));
-        assert_eq!(&raw[1..10], &rgb[..9]);
+        let png = encode_rgb(3, 2, &rgb).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        let decoder = png::Decoder::new(std::io::Cursor::new(&png));
+        let mut reader = decoder.read_info().unwrap_or_else(|e| panic!("{e}"));
+        let info = reader.info();
+        assert_eq!((info.width, info.height), (3, 2));
+        assert_eq!(info.color_type, png::ColorType::Rgb);
+        assert_eq!(info.bit_depth, png::BitDepth::Eight);
+        let mut out = vec![0; reader.output_buffer_size().unwrap_or(0)];
+        reader
+            .next_frame(&mut out)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(out, rgb);
+    }
+
+    #[test]
+    fn short_pixel_data_is_padded_black_and_a_zero_size_is_an_error() {
+        let png = encode_rgb(2, 1, &[255, 255, 255]).unwrap_or_else(|e| panic!("{e}"));
+        let mut reader = png::Decoder::new(std::io::Cursor::new(&png))
+            .read_info()
+            .unwrap_or_else(|e| panic!("{e}"));
+        let mut out = vec![0; 6];
+        reader
+            .next_frame(&mut out)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(out, [255, 255, 255, 0, 0, 0]);
+        assert!(encode_rgb(0, 5, &[]).is_err());
     }
 }
