@@ -77,7 +77,7 @@ pub fn fit_plane(points: &[Vector3<f64>], weights: Option<&[f64]>) -> Option<Pla
     if sw <= 0.0 {
         return None;
     }
-    mean = mean * (1.0 / sw);
+    mean /= sw;
     let mut c = Matrix3::zeros();
     for (i, p) in points.iter().enumerate() {
         let d = *p - origin - mean;

@@ -429,6 +429,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_calibration_serialises_as_report_json_has_always_held_it() {
+        let c = Calibration {
+            boresight_roll_rad: 0.008719645817877241,
+            lever_arm_body_m: Vector3::new(0.12, -0.35, 0.21),
+            range_offset_m: 0.05,
+            ..Calibration::default()
+        };
+        let json = serde_json::to_string(&c).unwrap_or_default();
+        assert_eq!(
+            json,
+            concat!(
+                r#"{"boresight_roll_rad":0.008719645817877241,"boresight_pitch_rad":0.0,"#,
+                r#""boresight_heading_rad":0.0,"lever_arm_body_m":{"x":0.12,"y":-0.35,"z":0.21},"#,
+                r#""range_offset_m":0.05,"scan_angle_scale":1.0,"scan_angle_offset_rad":0.0,"#,
+                r#""time_offset_s":0.0}"#
+            )
+        );
+        let back: Calibration = serde_json::from_str(&json).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(back, c);
+    }
+
+    #[test]
     fn the_approximate_atan2_stays_within_1e_5_rad_all_round() {
         let mut worst: f64 = 0.0;
         for k in 0..100_000 {

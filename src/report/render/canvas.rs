@@ -1,5 +1,16 @@
 //! A small RGB raster with lines, rectangles, dots and text in an embedded 5x7 bitmap font
 //! (the classic public-domain HD44780-style glyphs, printable ASCII).
+//!
+//! Why not `plotters`: every plot carries text (title, axis labels, tick values, legend), and
+//! plotters draws text on a bitmap only through a font library. Its `ttf` feature loads system
+//! fonts through font-kit (fontconfig and FreeType, which the target machines do not have); its
+//! `ab_glyph` feature draws only fonts registered from bytes, so the crate would have to ship a
+//! TTF file (without one, drawing a caption fails with `FontUnavailable`); with neither, its
+//! fallback font panics on the first label ("The font implementation is unable to draw text").
+//! Measured with plotters 0.3.7, default features off, `bitmap_backend`, `line_series`,
+//! `point_series` and `ab_glyph`: 13 crates, a clean build of 44 s on the 2-core machine under the
+//! load of other builds (18 s CPU), ttf-parser alone 40 s of it; this canvas is some 270 lines,
+//! no dependency, and draws every element the plots show.
 
 /// An RGB colour.
 pub type Rgb = [u8; 3];
