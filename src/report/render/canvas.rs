@@ -1,5 +1,16 @@
 //! A small RGB raster with lines, rectangles, dots and text in an embedded 5x7 bitmap font
 //! (the classic public-domain HD44780-style glyphs, printable ASCII).
+//!
+//! Why not `plotters`: every plot carries text (title, axis labels, tick values, legend), and
+//! plotters draws text on a bitmap only through a font library. Its `ttf` feature loads system
+//! fonts through font-kit (fontconfig and FreeType, which the target machines do not have); its
+//! `ab_glyph` feature draws only fonts registered from bytes, so the crate would have to ship a
+//! TTF file (without one, drawing a caption fails with `FontUnavailable`); with neither, its
+//! fallback font panics on the first label ("The font implementation is unable to draw text").
+//! Measured with plotters 0.3.7, default features off, `bitmap_backend`, `line_series`,
+//! `point_series` and `ab_glyph`: 13 crates, a clean build of 44 s on the 2-core machine under the
+//! load of other builds (18 s CPU), ttf-parser alone 40 s of it; this canvas is some 270 lines,
+//! no dependency, and draws every element the plots show.
 
 /// An RGB colour.
 pub type Rgb = [u8; 3];
@@ -131,7 +142,9 @@ pub struct Canvas {
 }
 
 impl Canvas {
+    /// A canvas filled with `background`, at least one pixel wide and high.
     pub fn new(width: u32, height: u32, background: Rgb) -> Canvas {
+        let (width, height) = (width.max(1), height.max(1));
         let mut rgb = Vec::with_capacity(width as usize * height as usize * 3);
         for _ in 0..width as usize * height as usize {
             rgb.extend_from_slice(&background);
@@ -254,8 +267,11 @@ impl Canvas {
         }
     }
 
+    /// The canvas as a PNG file.
     pub fn to_png(&self) -> Vec<u8> {
-        super::png::encode_rgb(self.width, self.height, &self.rgb)
+        // cannot fail: the canvas is at least 1x1 and holds its `width * height * 3` bytes, and
+        // writing into a Vec does not fail
+        super::png::encode_rgb(self.width, self.height, &self.rgb).unwrap_or_default()
     }
 }
 
