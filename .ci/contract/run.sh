@@ -42,7 +42,7 @@ web_port="$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)
 api="http://127.0.0.1:$port"
 "$bin" serve --bind "127.0.0.1:$port" --data "$data" --workers 1 \
     --rate-limit-per-s 1000 --rate-burst 5000 --cors-origin "http://127.0.0.1:$web_port" \
-    $LIDARMILL_CONTRACT_SERVE_FLAGS > "$work/serve.log" 2>&1 &
+    --callback-allow-private > "$work/serve.log" 2>&1 &
 serve_pid=$!
 for _ in $(seq 100); do
     curl -fs "$api/readyz" > /dev/null 2>&1 && break
@@ -74,3 +74,18 @@ if [ "$status" -ne 0 ]; then
     echo "schemathesis found failures (whole log: target/contract-schemathesis.log)" >&2
     exit 1
 fi
+
+echo "== a generated client runs the README's flow"
+"$venv/bin/openapi-python-client" generate --path "$root/openapi/openapi.json" --meta none \
+    --config "$here/client-config.yaml" \
+    --output-path "$work/client/lidarmill_client" > "$work/generate.log" 2>&1 || {
+    cat "$work/generate.log" >&2
+    exit 1
+}
+# a warning names an operation or a model the generator could not make
+if grep -qi "warning" "$work/generate.log"; then
+    cat "$work/generate.log" >&2
+    echo "openapi-python-client could not generate the whole document" >&2
+    exit 1
+fi
+PYTHONPATH="$work/client" "$venv/bin/python" "$here/client_flow.py" "$api" "$key_a" "$key_b" "$work/flight"

@@ -219,6 +219,33 @@ fn finish_schemas(doc: &mut Value) {
     }
 }
 
+/// A parameter is in the path only if the template names it, and a header or query value is a
+/// string or absent, never `null` (which no client can send): the schemas utoipa derives from
+/// `Option<String>` say `["string", "null"]`.
+fn plain_parameters(path: &str, op: &mut Map<String, Value>) {
+    let Some(params) = op.get_mut("parameters").and_then(Value::as_array_mut) else {
+        return;
+    };
+    for p in params.iter_mut() {
+        let name = p.get("name").and_then(Value::as_str).unwrap_or("").to_string();
+        if p.get("in").and_then(Value::as_str) == Some("path")
+            && !path.contains(&format!("{{{name}}}"))
+        {
+            p["in"] = json!("query");
+            p["required"] = json!(false);
+        }
+        if p.get("in").and_then(Value::as_str) != Some("path")
+            && let Some(types) = p.pointer_mut("/schema/type").and_then(Value::as_array_mut)
+        {
+            types.retain(|t| t != "null");
+            if types.len() == 1 {
+                let t = types[0].clone();
+                p["schema"]["type"] = t;
+            }
+        }
+    }
+}
+
 /// The document as served and committed.
 pub fn finish(mut doc: Value) -> Value {
     finish_schemas(&mut doc);
@@ -234,6 +261,14 @@ pub fn finish(mut doc: Value) -> Value {
             let Some(op) = item.get_mut(method).and_then(Value::as_object_mut) else {
                 continue;
             };
+            plain_parameters(path, op);
+            if let Some(body) = op
+                .get_mut("requestBody")
+                .and_then(|b| b.pointer_mut("/content/application~1octet-stream"))
+            {
+                // bytes as generators know them (a file), not an array of integers
+                body["schema"] = json!({"type": "string", "format": "binary"});
+            }
             let public = op
                 .get("security")
                 .and_then(Value::as_array)
@@ -305,6 +340,20 @@ pub fn finish(mut doc: Value) -> Value {
                 "the database does not answer, the request took longer than allowed, or the service is at its limit of concurrent requests; `Retry-After` says when to try again",
             );
             for (status, resp) in responses.iter_mut() {
+                // OpenAPI requires a description of every response
+                let described = resp
+                    .get("description")
+                    .and_then(Value::as_str)
+                    .is_some_and(|d| !d.is_empty());
+                if !described {
+                    let reason = status
+                        .parse::<u16>()
+                        .ok()
+                        .and_then(|s| axum::http::StatusCode::from_u16(s).ok())
+                        .and_then(|s| s.canonical_reason())
+                        .unwrap_or("answer");
+                    resp["description"] = json!(reason);
+                }
                 let error = status.starts_with('4') || status.starts_with('5');
                 if error && (resp.get("content").is_none() || is_problem(resp)) {
                     resp["content"] = problem_content();
@@ -344,6 +393,38 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn parameters_are_where_the_handlers_read_them_and_never_null() {
+        let doc = finish(serde_json::from_str(&crate::api::openapi_json()).unwrap());
+        let mut kinds = 0;
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            for (method, op) in item.as_object().unwrap() {
+                for p in op["parameters"].as_array().into_iter().flatten() {
+                    let name = p["name"].as_str().unwrap();
+                    let is_path = p["in"] == "path";
+                    assert_eq!(
+                        is_path,
+                        path.contains(&format!("{{{name}}}")),
+                        "{method} {path} {name}"
+                    );
+                    assert!(!p["schema"]["type"].to_string().contains("null"), "{method} {path} {name}");
+                    if name == "kind" {
+                        assert_eq!(p["in"], "query");
+                        kinds += 1;
+                    }
+                }
+            }
+        }
+        assert_eq!(kinds, 1, "PUT /v1/flights/{{id}}/files/{{name}} takes ?kind=");
+        for (path, method) in [("/v1/flights/{id}/files/{name}", "put"), ("/v1/uploads/{id}", "patch")] {
+            assert_eq!(
+                doc["paths"][path][method]["requestBody"]["content"]["application/octet-stream"]["schema"],
+                json!({"type": "string", "format": "binary"}),
+                "{method} {path}"
+            );
         }
     }
 }

@@ -53,6 +53,7 @@ const CHANNEL_CHUNKS: usize = 16;
 const WRITE_BUFFER_BYTES: usize = 1 << 20;
 
 #[derive(Deserialize, ToSchema, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct KindQuery {
     /// scan (.lmr binary or CSV, Optech CSD, LAS, LAZ), trajectory (SBET or a text export),
     /// trajectory_accuracy (SMRMSG or POQ), gnss_base, checkpoints, targets

@@ -348,7 +348,7 @@ async fn drive(
         200,
         "the calibration history",
     )?;
-    let sets = sets.as_array().cloned().unwrap_or_default();
+    let sets = sets["items"].as_array().cloned().unwrap_or_default();
     let Some(estimated) = sets.last().filter(|s| s["source"] == "job") else {
         bail!("the process job left no calibration set on the sensor");
     };

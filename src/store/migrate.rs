@@ -265,15 +265,23 @@ mod tests {
         let second = m.iter().nth(1).unwrap_or_else(|| panic!("one migration"));
         assert_eq!(second.description, "trajectory columns");
         // sqlx's checksum is the SHA-384 of the text: its FIPS 180-2 vector for "abc"
+        let abc = Migration::new(
+            1,
+            "abc".into(),
+            MigrationType::Simple,
+            "abc".into_sql_str(),
+            false,
+        );
         assert_eq!(
-            super::super::hex(&sqlx::migrate::checksum("abc")),
+            super::super::hex(&abc.checksum),
             "cb00753f45a35e8bb5a03d699ac65007272c32ab0eded1631a8b605a43ff5bed\
              8086072ba1e7cc2358baeca134c825a7"
         );
-        assert_eq!(
-            *first.checksum,
-            *sqlx::migrate::checksum(MIGRATIONS[0].sqlite)
-        );
+        {
+            use sha2::Digest;
+            let own = sha2::Sha384::digest(MIGRATIONS[0].sqlite.as_bytes());
+            assert_eq!(*first.checksum, own[..]);
+        }
         let pg = migrator(true);
         assert_ne!(
             pg.iter().next().map(|m| m.checksum.clone()),

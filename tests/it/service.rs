@@ -412,7 +412,7 @@ async fn whole_flow(db: &TestDb) {
         200,
         "calibrations",
     );
-    let sets = sets.as_array().cloned().unwrap_or_default();
+    let sets = sets["items"].as_array().cloned().unwrap_or_default();
     assert_eq!(sets.len(), 2, "{sets:?}");
     assert_eq!(sets[0]["source"], "sensor");
     assert_eq!(sets[1]["source"], "job");
@@ -447,7 +447,7 @@ async fn whole_flow(db: &TestDb) {
         200,
         "artifacts",
     );
-    let arts = arts.as_array().cloned().unwrap_or_default();
+    let arts = arts["items"].as_array().cloned().unwrap_or_default();
     let names: Vec<&str> = arts.iter().filter_map(|a| a["name"].as_str()).collect();
     assert!(names.contains(&"report.html"), "{names:?}");
     assert!(names.contains(&"calibration.json"), "{names:?}");
@@ -659,7 +659,7 @@ async fn health_and_errors(db: &TestDb) {
         )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(r.status, 422);
+    assert_eq!(r.status, 404, "an unknown sensor is not found");
     assert!(
         r.json()["detail"]
             .as_str()
@@ -1121,18 +1121,21 @@ async fn cross_org(db: &TestDb) {
     // lists show only one's own
     assert_eq!(
         ok(b.get("/v1/sensors").await, 200, "b sensors")
+            ["items"]
             .as_array()
             .map(Vec::len),
         Some(0)
     );
     assert_eq!(
         ok(b.get("/v1/flights").await, 200, "b flights")
+            ["items"]
             .as_array()
             .map(Vec::len),
         Some(0)
     );
     assert_eq!(
         ok(a.get("/v1/sensors").await, 200, "a sensors")
+            ["items"]
             .as_array()
             .map(Vec::len),
         Some(1)
@@ -1145,7 +1148,7 @@ async fn cross_org(db: &TestDb) {
         )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(r.status, 422);
+    assert_eq!(r.status, 404, "a sensor of another organisation is not found");
     // and a's things are untouched
     let j = ok(a.get(&format!("/v1/jobs/{job_id}")).await, 200, "a's job");
     assert_eq!(j["state"], "queued");
@@ -1288,7 +1291,7 @@ async fn idempotency_and_cancel(db: &TestDb) {
             "artifacts",
         );
         assert_eq!(
-            arts.as_array().map(Vec::len),
+            arts["items"].as_array().map(Vec::len),
             Some(0),
             "a canceled job leaves no artifacts"
         );
@@ -1318,7 +1321,7 @@ pub fn lidarmill_worker(db: &TestDb, lease_secs: f64) -> std::process::Child {
 }
 
 fn artifact_sha(store_arts: &Value, suffix: &str) -> Vec<(String, String)> {
-    let mut v: Vec<(String, String)> = store_arts
+    let mut v: Vec<(String, String)> = store_arts["items"]
         .as_array()
         .map(Vec::as_slice)
         .unwrap_or(&[])

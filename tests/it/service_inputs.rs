@@ -487,7 +487,7 @@ async fn delivered_flight(db: &TestDb) {
         200,
         "artifacts",
     );
-    let arts = arts.as_array().cloned().unwrap_or_default();
+    let arts = arts["items"].as_array().cloned().unwrap_or_default();
     let clouds: Vec<&str> = arts
         .iter()
         .filter(|a| a["kind"] == "point_cloud")

@@ -659,7 +659,7 @@ async fn calibration_sets(db: &TestDb) {
 
     // the history, oldest first
     let list = ok(c.get(&cals).await, 200, "calibrations");
-    let list = list.as_array().cloned().unwrap_or_default();
+    let list = list["items"].as_array().cloned().unwrap_or_default();
     let versions: Vec<i64> = list.iter().filter_map(|s| s["version"].as_i64()).collect();
     assert_eq!(versions, vec![1, 2, 3]);
     let valid_from: Vec<&str> = list
@@ -771,7 +771,7 @@ async fn calibration_sets(db: &TestDb) {
     }
     assert_eq!(ok(c.get(&format!("{cals}/2")).await, 200, "set 2"), set2);
     let after = ok(c.get(&cals).await, 200, "calibrations");
-    assert_eq!(after.as_array().map(Vec::len), Some(3), "{after}");
+    assert_eq!(after["items"].as_array().map(Vec::len), Some(3), "{after}");
     svc.running.shutdown().await;
     svc.store.close().await;
 }
@@ -809,7 +809,7 @@ async fn flight_deletion(db: &TestDb) {
         200,
         "artifacts",
     );
-    assert!(arts.as_array().is_some_and(|a| !a.is_empty()), "{arts}");
+    assert!(arts["items"].as_array().is_some_and(|a| !a.is_empty()), "{arts}");
     // an upload in progress
     let upload = id_of(&ok(
         c.post(
@@ -874,7 +874,7 @@ async fn flight_deletion(db: &TestDb) {
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 404, "deleting again: {}", r.text());
     let flights = ok(c.get("/v1/flights").await, 200, "flights");
-    let ids: Vec<&str> = flights
+    let ids: Vec<&str> = flights["items"]
         .as_array()
         .map(|a| a.iter().filter_map(|f| f["id"].as_str()).collect())
         .unwrap_or_default();

@@ -1,0 +1,2 @@
+# openapi-python-client settings for the contract run: no formatter hooks (ruff is not installed)
+post_hooks: []
