@@ -412,9 +412,7 @@ impl ApiArgs {
     fn config(&self) -> Result<lidarmill::api::ApiConfig> {
         for o in &self.cors_origins {
             let ok = (o.starts_with("http://") || o.starts_with("https://"))
-                && !o
-                    .trim_end_matches('/')
-                    .contains(['?', '#'])
+                && !o.trim_end_matches('/').contains(['?', '#'])
                 && o.split("://")
                     .nth(1)
                     .is_some_and(|h| !h.is_empty() && !h.trim_end_matches('/').contains('/'));

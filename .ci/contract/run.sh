@@ -4,9 +4,11 @@
 #      phase and two organisations (object-level authorisation), for SECONDS (default 240);
 #   2. a Python client generated from the document (openapi-python-client) running the
 #      README's flow: sensor, flight, uploads, a process job followed to its end, artifacts;
-#   3. a page on another origin in headless Chromium (when /usr/bin/chromium is there, or
-#      LIDARMILL_BROWSER=required) listing flights and following a job's events over CORS.
+#   3. a page on another origin in headless Chromium (Debian's chromium, or LIDARMILL_CHROMIUM)
+#      listing flights and following a job's events over CORS (browser.py).
 # Usage: .ci/contract/run.sh BIN [SECONDS]     (BIN: the lidarmill binary to try)
+# The tools go into a venv of their own (target/contract-venv, or LIDARMILL_CONTRACT_VENV);
+# LIDARMILL_CONTRACT_KEEP=1 keeps the work folder (logs, the generated client).
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
@@ -89,3 +91,11 @@ if grep -qi "warning" "$work/generate.log"; then
     exit 1
 fi
 PYTHONPATH="$work/client" "$venv/bin/python" "$here/client_flow.py" "$api" "$key_a" "$key_b" "$work/flight"
+
+echo "== a browser on another origin lists flights and follows a job's events"
+chromium="${LIDARMILL_CHROMIUM:-$(command -v chromium || true)}"
+if [ -z "$chromium" ]; then
+    echo "no chromium (Debian's chromium package; .ci/run installs it)" >&2
+    exit 1
+fi
+"$venv/bin/python" "$here/browser.py" "$web_port" "$api" "$key_a" "$chromium" "$work/chromium" 180

@@ -227,7 +227,11 @@ fn plain_parameters(path: &str, op: &mut Map<String, Value>) {
         return;
     };
     for p in params.iter_mut() {
-        let name = p.get("name").and_then(Value::as_str).unwrap_or("").to_string();
+        let name = p
+            .get("name")
+            .and_then(Value::as_str)
+            .unwrap_or("")
+            .to_string();
         if p.get("in").and_then(Value::as_str) == Some("path")
             && !path.contains(&format!("{{{name}}}"))
         {
@@ -262,6 +266,14 @@ pub fn finish(mut doc: Value) -> Value {
                 continue;
             };
             plain_parameters(path, op);
+            if method == "post"
+                && let Some(made) = op.get_mut("responses").and_then(|r| r.get_mut("201"))
+            {
+                made["headers"] = json!({"Location": {
+                    "description": "the path of what was made, to read it back",
+                    "schema": {"type": "string"}
+                }});
+            }
             if let Some(body) = op
                 .get_mut("requestBody")
                 .and_then(|b| b.pointer_mut("/content/application~1octet-stream"))
@@ -410,7 +422,10 @@ mod tests {
                         path.contains(&format!("{{{name}}}")),
                         "{method} {path} {name}"
                     );
-                    assert!(!p["schema"]["type"].to_string().contains("null"), "{method} {path} {name}");
+                    assert!(
+                        !p["schema"]["type"].to_string().contains("null"),
+                        "{method} {path} {name}"
+                    );
                     if name == "kind" {
                         assert_eq!(p["in"], "query");
                         kinds += 1;
@@ -418,8 +433,14 @@ mod tests {
                 }
             }
         }
-        assert_eq!(kinds, 1, "PUT /v1/flights/{{id}}/files/{{name}} takes ?kind=");
-        for (path, method) in [("/v1/flights/{id}/files/{name}", "put"), ("/v1/uploads/{id}", "patch")] {
+        assert_eq!(
+            kinds, 1,
+            "PUT /v1/flights/{{id}}/files/{{name}} takes ?kind="
+        );
+        for (path, method) in [
+            ("/v1/flights/{id}/files/{name}", "put"),
+            ("/v1/uploads/{id}", "patch"),
+        ] {
             assert_eq!(
                 doc["paths"][path][method]["requestBody"]["content"]["application/octet-stream"]["schema"],
                 json!({"type": "string", "format": "binary"}),

@@ -77,7 +77,7 @@ pub async fn create_flight(
     state: St,
     Auth(org): Auth,
     Json(body): Json<NewFlight>,
-) -> Result<(StatusCode, Json<FlightView>), ApiError> {
+) -> Result<super::own::Created<FlightView>, ApiError> {
     let name = check_display_name("name", &body.name, 200)?;
     let sensor = match own_sensor(&state, &org.id, &body.sensor_id).await {
         Ok(s) => s,
@@ -93,7 +93,11 @@ pub async fn create_flight(
         .store
         .create_flight(&org.id, &sensor.id, name, flown_at, &crs)
         .await?;
-    Ok((StatusCode::CREATED, Json(flight_view(&flight))))
+    Ok(super::own::created(
+        StatusCode::CREATED,
+        format!("/v1/flights/{}", flight.id),
+        flight_view(&flight),
+    ))
 }
 
 /// The orders a list of flights can be in.

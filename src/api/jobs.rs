@@ -127,7 +127,7 @@ pub async fn create_job(
     Path(id): Path<String>,
     headers: HeaderMap,
     Json(body): Json<NewJobRequest>,
-) -> Result<(StatusCode, Json<JobView>), ApiError> {
+) -> Result<super::own::Created<JobView>, ApiError> {
     let flight = own_flight(&state, &org.id, &id).await?;
     let key = match headers.get("idempotency-key") {
         None => None,
@@ -164,7 +164,8 @@ pub async fn create_job(
     } else {
         StatusCode::OK
     };
-    Ok((status, Json(view)))
+    let location = format!("/v1/jobs/{}", view.id);
+    Ok(super::own::created(status, location, view))
 }
 
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path)),

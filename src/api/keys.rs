@@ -109,7 +109,7 @@ pub async fn create_key(
     state: St,
     Auth(org): Auth,
     Json(body): Json<NewKeyRequest>,
-) -> Result<(StatusCode, Json<NewKeyView>), ApiError> {
+) -> Result<super::own::Created<NewKeyView>, ApiError> {
     let name = super::own::check_display_name("name", &body.name, 200)?;
     let expires_at = match &body.expires_at {
         None => None,
@@ -130,12 +130,13 @@ pub async fn create_key(
         .await?;
     tracing::info!(target: "lidarmill::keys", org = %org.id, key = %made.key.id,
         scope = made.key.scope.as_str(), "API key made");
-    Ok((
+    Ok(super::own::created(
         StatusCode::CREATED,
-        Json(NewKeyView {
+        format!("/v1/keys/{}", made.key.id),
+        NewKeyView {
             view: key_view(&made.key),
             key: made.secret,
-        }),
+        },
     ))
 }
 

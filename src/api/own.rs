@@ -164,6 +164,22 @@ pub fn check_display_name<'a>(field: &str, text: &'a str, max: usize) -> Result<
     Ok(text.trim_matches(is_schema_space))
 }
 
+/// A made resource's answer: its status, `Location` (the path to read it back) and view.
+pub type Created<T> = (
+    axum::http::StatusCode,
+    [(axum::http::HeaderName, String); 1],
+    axum::Json<T>,
+);
+
+/// `201 Created` (or `status`) with `Location: location`.
+pub fn created<T>(status: axum::http::StatusCode, location: String, view: T) -> Created<T> {
+    (
+        status,
+        [(axum::http::header::LOCATION, location)],
+        axum::Json(view),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -227,7 +227,7 @@ pub async fn create_sensor(
     state: St,
     Auth(org): Auth,
     Json(body): Json<NewSensor>,
-) -> Result<(StatusCode, Json<SensorView>), ApiError> {
+) -> Result<super::own::Created<SensorView>, ApiError> {
     let name = check_display_name("name", &body.name, 200)?;
     if !body.config.is_object() {
         return Err(ApiError::Unprocessable(
@@ -256,9 +256,10 @@ pub async fn create_sensor(
             "the organisation already has a sensor named {name:?}"
         )));
     };
-    Ok((
+    Ok(super::own::created(
         StatusCode::CREATED,
-        Json(sensor_view(&state, &sensor).await?),
+        format!("/v1/sensors/{}", sensor.id),
+        sensor_view(&state, &sensor).await?,
     ))
 }
 
@@ -307,7 +308,7 @@ pub async fn create_calibration(
     Auth(org): Auth,
     Path(id): Path<String>,
     Json(body): Json<NewCalibrationSet>,
-) -> Result<(StatusCode, Json<CalibrationView>), ApiError> {
+) -> Result<super::own::Created<CalibrationView>, ApiError> {
     let sensor = own_sensor(&state, &org.id, &id).await?;
     if body.note.as_ref().is_some_and(|n| n.chars().count() > 2000) {
         return Err(ApiError::Unprocessable(
@@ -358,7 +359,11 @@ pub async fn create_calibration(
             },
         )
         .await?;
-    Ok((StatusCode::CREATED, Json(calibration_view(&set)?)))
+    Ok(super::own::created(
+        StatusCode::CREATED,
+        format!("/v1/sensors/{}/calibrations/{}", sensor.id, set.version),
+        calibration_view(&set)?,
+    ))
 }
 
 #[utoipa::path(get, path = "/v1/sensors/{id}/calibrations", tag = "sensors",

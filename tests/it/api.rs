@@ -80,7 +80,10 @@ async fn a_read_key_reads_everything_and_changes_nothing() {
     let admin = &svc.client;
     let sensor = ok(
         admin
-            .post("/v1/sensors", &json!({"name": "s1", "config": sensor_json()}))
+            .post(
+                "/v1/sensors",
+                &json!({"name": "s1", "config": sensor_json()}),
+            )
             .await,
         201,
         "sensor",
@@ -101,7 +104,11 @@ async fn a_read_key_reads_everything_and_changes_nothing() {
     let reader = Client::new(&svc.running.base_url(), Some(secret)).unwrap();
     let listed = ok(reader.get("/v1/flights").await, 200, "read key lists");
     assert_eq!(listed["items"][0]["id"], flight_id);
-    ok(reader.get(&format!("/v1/sensors/{sensor_id}")).await, 200, "read key reads");
+    ok(
+        reader.get(&format!("/v1/sensors/{sensor_id}")).await,
+        200,
+        "read key reads",
+    );
     ok(reader.get("/v1/jobs").await, 200, "read key lists jobs");
     // every operation that is not a read, as the document lists them (a new route is tried
     // without this test changing), is refused before anything is looked at
@@ -170,7 +177,10 @@ async fn keys_are_made_listed_and_revoked_and_fail_at_once() {
     let writer = Client::new(&svc.running.base_url(), Some(write_secret.clone())).unwrap();
     ok(
         writer
-            .post("/v1/sensors", &json!({"name": "w", "config": sensor_json()}))
+            .post(
+                "/v1/sensors",
+                &json!({"name": "w", "config": sensor_json()}),
+            )
             .await,
         201,
         "a write key writes",
@@ -184,7 +194,10 @@ async fn keys_are_made_listed_and_revoked_and_fail_at_once() {
     // listed, without secrets
     let list = ok(admin.get("/v1/keys").await, 200, "list keys");
     let text = list.to_string();
-    assert!(!text.contains(&write_secret), "a listed key shows its secret");
+    assert!(
+        !text.contains(&write_secret),
+        "a listed key shows its secret"
+    );
     assert!(text.contains(&write_id));
     // revoked: refused on its very next request
     let revoked = ok(
@@ -279,7 +292,10 @@ async fn ten_thousand_jobs_page_in_a_stable_order_while_jobs_are_added() {
     let client = &svc.client;
     let sensor = ok(
         client
-            .post("/v1/sensors", &json!({"name": "s", "config": sensor_json()}))
+            .post(
+                "/v1/sensors",
+                &json!({"name": "s", "config": sensor_json()}),
+            )
             .await,
         201,
         "sensor",
@@ -304,7 +320,11 @@ async fn ten_thousand_jobs_page_in_a_stable_order_while_jobs_are_added() {
     let org = svc.store.org_by_name("survey-co").await.unwrap().unwrap();
     let mut first = Vec::new();
     for i in 0..10_000 {
-        let t = if i % 4 == 0 { "calibrate" } else { "georeference" };
+        let t = if i % 4 == 0 {
+            "calibrate"
+        } else {
+            "georeference"
+        };
         first.push(queue_direct(&svc.store, &org.id, &flights[i % 2], t).await);
     }
     // more jobs arrive while a client pages through
@@ -329,7 +349,12 @@ async fn ten_thousand_jobs_page_in_a_stable_order_while_jobs_are_added() {
     // in creation order: (created_at, id) never goes back
     let keys: Vec<(String, &str)> = items
         .iter()
-        .map(|j| (j["created_at"].as_str().unwrap().to_string(), j["id"].as_str().unwrap()))
+        .map(|j| {
+            (
+                j["created_at"].as_str().unwrap().to_string(),
+                j["id"].as_str().unwrap(),
+            )
+        })
         .collect();
     assert!(keys.windows(2).all(|w| w[0] < w[1]), "the order went back");
     // jobs added behind the pages' end were listed when they came after the cursor: at least
@@ -346,8 +371,14 @@ async fn ten_thousand_jobs_page_in_a_stable_order_while_jobs_are_added() {
     )
     .await;
     assert_eq!(desc.len(), 2500);
-    assert!(desc.iter().all(|j| j["type"] == "calibrate" && j["flight_id"] == flights[0].as_str()));
-    let times: Vec<&str> = desc.iter().map(|j| j["created_at"].as_str().unwrap()).collect();
+    assert!(
+        desc.iter()
+            .all(|j| j["type"] == "calibrate" && j["flight_id"] == flights[0].as_str())
+    );
+    let times: Vec<&str> = desc
+        .iter()
+        .map(|j| j["created_at"].as_str().unwrap())
+        .collect();
     assert!(times.windows(2).all(|w| w[0] >= w[1]));
     // a flight's jobs, by type
     let (reports, _) = page_through(
@@ -364,7 +395,13 @@ async fn ten_thousand_jobs_page_in_a_stable_order_while_jobs_are_added() {
         .await
         .unwrap();
     assert_eq!(r.status, 400, "{}", r.text());
-    for bad in ["limit=0", "limit=1001", "state=done", "order=name", "colour=red"] {
+    for bad in [
+        "limit=0",
+        "limit=1001",
+        "state=done",
+        "order=name",
+        "colour=red",
+    ] {
         let r = client.get(&format!("/v1/jobs?{bad}")).await.unwrap();
         assert_eq!(r.status, 400, "{bad}: {}", r.text());
     }
@@ -380,7 +417,10 @@ async fn flights_filter_by_sensor_time_and_name() {
     for name in ["a", "b"] {
         let s = ok(
             client
-                .post("/v1/sensors", &json!({"name": name, "config": sensor_json()}))
+                .post(
+                    "/v1/sensors",
+                    &json!({"name": name, "config": sensor_json()}),
+                )
                 .await,
             201,
             "sensor",
@@ -419,14 +459,26 @@ async fn flights_filter_by_sensor_time_and_name() {
         names(&ok_get(client, "/v1/flights?q=block%207").await),
         ["Block 7 north", "block 7 south"]
     );
-    assert_eq!(names(&ok_get(client, "/v1/flights?q=50%25").await), ["Harbour_50%"]);
-    assert_eq!(names(&ok_get(client, "/v1/flights?q=k_7").await), Vec::<String>::new());
+    assert_eq!(
+        names(&ok_get(client, "/v1/flights?q=50%25").await),
+        ["Harbour_50%"]
+    );
+    assert_eq!(
+        names(&ok_get(client, "/v1/flights?q=k_7").await),
+        Vec::<String>::new()
+    );
     assert_eq!(
         names(&ok_get(client, &format!("/v1/flights?sensor_id={}", sensors[1])).await),
         ["block 7 south", "dam"]
     );
     assert_eq!(
-        names(&ok_get(client, "/v1/flights?flown_from=2026-04-01T10:00:00Z&flown_to=2026-06-01T10:00:00Z").await),
+        names(
+            &ok_get(
+                client,
+                "/v1/flights?flown_from=2026-04-01T10:00:00Z&flown_to=2026-06-01T10:00:00Z"
+            )
+            .await
+        ),
         ["block 7 south", "Harbour_50%"]
     );
     assert_eq!(
@@ -448,9 +500,15 @@ async fn browsers_of_configured_origins_may_call_and_read_the_headers() {
         cors_origins: vec!["https://dashboard.example.com".into()],
         ..Default::default()
     };
-    let running = start_with(store.clone(), "127.0.0.1:0", test_workers(0), CallbackPolicy::default(), api)
-        .await
-        .unwrap();
+    let running = start_with(
+        store.clone(),
+        "127.0.0.1:0",
+        test_workers(0),
+        CallbackPolicy::default(),
+        api,
+    )
+    .await
+    .unwrap();
     let client = client_for(&store, &running, "survey-co").await;
     let preflight = [
         ("origin", "https://dashboard.example.com".to_string()),
@@ -464,15 +522,26 @@ async fn browsers_of_configured_origins_may_call_and_read_the_headers() {
         .request(Method::OPTIONS, "/v1/uploads/x", &preflight, Body::empty())
         .await
         .unwrap();
-    assert!(r.status == 200 || r.status == 204, "{} {}", r.status, r.text());
+    assert!(
+        r.status == 200 || r.status == 204,
+        "{} {}",
+        r.status,
+        r.text()
+    );
     assert_eq!(
         r.header("access-control-allow-origin"),
         Some("https://dashboard.example.com")
     );
     let methods = r.header("access-control-allow-methods").unwrap_or("");
     assert!(methods.contains("PATCH"), "{methods}");
-    let allowed = r.header("access-control-allow-headers").unwrap_or("").to_lowercase();
-    assert!(allowed.contains("upload-offset") && allowed.contains("authorization"), "{allowed}");
+    let allowed = r
+        .header("access-control-allow-headers")
+        .unwrap_or("")
+        .to_lowercase();
+    assert!(
+        allowed.contains("upload-offset") && allowed.contains("authorization"),
+        "{allowed}"
+    );
     assert_eq!(r.header("access-control-allow-credentials"), None);
     // a real request from that origin: the answer names it and exposes the headers
     let r = client
@@ -485,7 +554,10 @@ async fn browsers_of_configured_origins_may_call_and_read_the_headers() {
         .await
         .unwrap();
     assert_eq!(r.status, 200);
-    let exposed = r.header("access-control-expose-headers").unwrap_or("").to_lowercase();
+    let exposed = r
+        .header("access-control-expose-headers")
+        .unwrap_or("")
+        .to_lowercase();
     for h in ["upload-offset", "etag", "location", "x-request-id"] {
         assert!(exposed.contains(h), "{h} not in {exposed}");
     }
@@ -538,9 +610,15 @@ async fn a_key_over_its_rate_and_a_body_over_its_limit_are_told_so() {
         json_limit_bytes: 2000,
         ..Default::default()
     };
-    let running = start_with(store.clone(), "127.0.0.1:0", test_workers(0), CallbackPolicy::default(), api)
-        .await
-        .unwrap();
+    let running = start_with(
+        store.clone(),
+        "127.0.0.1:0",
+        test_workers(0),
+        CallbackPolicy::default(),
+        api,
+    )
+    .await
+    .unwrap();
     let client = client_for(&store, &running, "survey-co").await;
     let big = json!({"name": "x".repeat(3000), "config": sensor_json()});
     let r = client.post("/v1/sensors", &big).await.unwrap();
@@ -557,4 +635,78 @@ async fn a_key_over_its_rate_and_a_body_over_its_limit_are_told_so() {
     let other = client_for(&store, &running, "survey-co").await;
     ok(other.get("/v1/flights").await, 200, "another key");
     running.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn what_is_made_answers_with_a_location_that_reads_it_back() {
+    let db = TestDb::sqlite("location").await;
+    let svc = service(&db, 0).await;
+    let c = &svc.client;
+    let back = |r: Reply, what: &str| {
+        assert_eq!(r.status, 201, "{what}: {}", r.text());
+        let location = r
+            .header("location")
+            .unwrap_or_else(|| panic!("{what}: no Location"))
+            .to_string();
+        (location, r.json())
+    };
+    let mut made = Vec::new();
+    let (at, sensor) = back(
+        c.post(
+            "/v1/sensors",
+            &json!({"name": "s", "config": sensor_json()}),
+        )
+        .await
+        .unwrap(),
+        "sensor",
+    );
+    let sensor_id = sensor["id"].as_str().unwrap().to_string();
+    made.push((at, sensor));
+    let (at, flight) = back(
+        c.post(
+            "/v1/flights",
+            &json!({"name": "f", "sensor_id": sensor_id, "flown_at": "2026-05-01T10:00:00Z"}),
+        )
+        .await
+        .unwrap(),
+        "flight",
+    );
+    let flight_id = flight["id"].as_str().unwrap().to_string();
+    made.push((at, flight));
+    made.push(back(
+        c.post(
+            &format!("/v1/flights/{flight_id}/jobs"),
+            &json!({"type": "georeference"}),
+        )
+        .await
+        .unwrap(),
+        "job",
+    ));
+    made.push(back(
+        c.post(
+            &format!("/v1/sensors/{sensor_id}/calibrations"),
+            &json!({"boresight_deg": {"roll": 0.1, "pitch": 0.0, "heading": 0.0},
+                    "valid_from": "2026-06-01T00:00:00Z"}),
+        )
+        .await
+        .unwrap(),
+        "calibration set",
+    ));
+    made.push(back(
+        c.post("/v1/keys", &json!({"name": "k", "scope": "read"}))
+            .await
+            .unwrap(),
+        "key",
+    ));
+    for (at, view) in made {
+        let read = ok(c.get(&at).await, 200, &at);
+        for field in ["id", "version"] {
+            assert_eq!(read[field], view[field], "{at} {field}");
+        }
+        assert!(
+            read["id"].is_string() || read["version"].is_i64(),
+            "{at}: {read}"
+        );
+    }
+    svc.running.shutdown().await;
 }

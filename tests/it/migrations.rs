@@ -133,7 +133,10 @@ async fn old_database_upgrades(db: &TestDb) {
     let store = db.store().await;
     let raw = Raw::of(&store);
     // both adopted, none run again (0001's CREATE TABLEs would have failed)
-    assert_eq!(sqlx_rows(&raw).await, ["1:adopted:ok", "2:adopted:ok", "3:ran:ok"]);
+    assert_eq!(
+        sqlx_rows(&raw).await,
+        ["1:adopted:ok", "2:adopted:ok", "3:ran:ok"]
+    );
     assert_eq!(
         raw.texts("SELECT id || ' ' || name || ' ' || callback_secret FROM organisations")
             .await,
@@ -162,7 +165,10 @@ async fn old_database_upgrades(db: &TestDb) {
     // opening again changes nothing
     let store = db.store().await;
     let raw = Raw::of(&store);
-    assert_eq!(sqlx_rows(&raw).await, ["1:adopted:ok", "2:adopted:ok", "3:ran:ok"]);
+    assert_eq!(
+        sqlx_rows(&raw).await,
+        ["1:adopted:ok", "2:adopted:ok", "3:ran:ok"]
+    );
     store.close().await;
 }
 
@@ -177,7 +183,10 @@ async fn older_database_is_migrated_on(db: &TestDb) {
     old_database(db, 1).await;
     let store = db.store().await;
     let raw = Raw::of(&store);
-    assert_eq!(sqlx_rows(&raw).await, ["1:adopted:ok", "2:ran:ok", "3:ran:ok"]);
+    assert_eq!(
+        sqlx_rows(&raw).await,
+        ["1:adopted:ok", "2:ran:ok", "3:ran:ok"]
+    );
     // 0002's column is there, and the row is still
     raw.exec("UPDATE organisations SET name = 'renamed' WHERE id = 'org-1'")
         .await;

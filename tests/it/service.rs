@@ -1120,22 +1120,19 @@ async fn cross_org(db: &TestDb) {
     assert_eq!(r.status, 404);
     // lists show only one's own
     assert_eq!(
-        ok(b.get("/v1/sensors").await, 200, "b sensors")
-            ["items"]
+        ok(b.get("/v1/sensors").await, 200, "b sensors")["items"]
             .as_array()
             .map(Vec::len),
         Some(0)
     );
     assert_eq!(
-        ok(b.get("/v1/flights").await, 200, "b flights")
-            ["items"]
+        ok(b.get("/v1/flights").await, 200, "b flights")["items"]
             .as_array()
             .map(Vec::len),
         Some(0)
     );
     assert_eq!(
-        ok(a.get("/v1/sensors").await, 200, "a sensors")
-            ["items"]
+        ok(a.get("/v1/sensors").await, 200, "a sensors")["items"]
             .as_array()
             .map(Vec::len),
         Some(1)
@@ -1148,7 +1145,10 @@ async fn cross_org(db: &TestDb) {
         )
         .await
         .unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(r.status, 404, "a sensor of another organisation is not found");
+    assert_eq!(
+        r.status, 404,
+        "a sensor of another organisation is not found"
+    );
     // and a's things are untouched
     let j = ok(a.get(&format!("/v1/jobs/{job_id}")).await, 200, "a's job");
     assert_eq!(j["state"], "queued");

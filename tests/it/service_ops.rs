@@ -809,7 +809,10 @@ async fn flight_deletion(db: &TestDb) {
         200,
         "artifacts",
     );
-    assert!(arts["items"].as_array().is_some_and(|a| !a.is_empty()), "{arts}");
+    assert!(
+        arts["items"].as_array().is_some_and(|a| !a.is_empty()),
+        "{arts}"
+    );
     // an upload in progress
     let upload = id_of(&ok(
         c.post(
