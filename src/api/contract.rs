@@ -422,10 +422,10 @@ mod tests {
                         path.contains(&format!("{{{name}}}")),
                         "{method} {path} {name}"
                     );
-                    assert!(
-                        !p["schema"]["type"].to_string().contains("null"),
-                        "{method} {path} {name}"
-                    );
+                    let ty = &p["schema"]["type"];
+                    let nullable = ty == "null"
+                        || ty.as_array().is_some_and(|t| t.iter().any(|t| t == "null"));
+                    assert!(!nullable, "{method} {path} {name}: {ty}");
                     if name == "kind" {
                         assert_eq!(p["in"], "query");
                         kinds += 1;

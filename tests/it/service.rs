@@ -1309,15 +1309,40 @@ on_both_databases!(
 // ---------------------------------------------------------------- worker processes
 
 /// A `lidarmill worker` process with one job slot on the test's database.
-pub fn lidarmill_worker(db: &TestDb, lease_secs: f64) -> std::process::Child {
-    std::process::Command::new(env!("CARGO_BIN_EXE_lidarmill"))
+/// A `lidarmill worker` process, killed when dropped, so that a test that fails does not
+/// leave it running.
+pub struct WorkerProcess(std::process::Child);
+
+impl std::ops::Deref for WorkerProcess {
+    type Target = std::process::Child;
+    fn deref(&self) -> &std::process::Child {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for WorkerProcess {
+    fn deref_mut(&mut self) -> &mut std::process::Child {
+        &mut self.0
+    }
+}
+
+impl Drop for WorkerProcess {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+pub fn lidarmill_worker(db: &TestDb, lease_secs: f64) -> WorkerProcess {
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_lidarmill"))
         .args(["worker", "--database", &db.url, "--data"])
         .arg(&db.data)
         .args(["--workers", "1", "--lease-secs", &lease_secs.to_string()])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::inherit())
         .spawn()
-        .unwrap_or_else(|e| panic!("starting the worker: {e}"))
+        .unwrap_or_else(|e| panic!("starting the worker: {e}"));
+    WorkerProcess(child)
 }
 
 fn artifact_sha(store_arts: &Value, suffix: &str) -> Vec<(String, String)> {
