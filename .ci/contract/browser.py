@@ -6,8 +6,9 @@ Serves one page at http://127.0.0.1:PORT/ (the origin `serve` was given as --cor
 opens it in headless Chromium and waits for the page's report, POSTed back to this origin.
 The page:
 
-- lists the organisation's flights (`GET /v1/flights?limit=100`, paged through `next`) and
-  reads the exposed `X-Request-Id` and `Location` headers;
+- finds the client flow's flight by name, makes a second flight (a preflighted POST), then
+  lists the organisation's flights one a page through the `next` links, reading the exposed
+  `X-Request-Id` and `Location` headers;
 - queues a process job and then a georeference job on the client flow's flight, with JSON
   bodies and `Idempotency-Key`s (both need a CORS preflight); the service's one worker runs
   the first while the page follows the second;
@@ -37,8 +38,21 @@ const report = {origin: location.origin, steps: []};
 const log = (m) => { report.steps.push(m); document.getElementById("log").textContent += m + "\\n"; };
 
 async function run() {
-  // every flight, page by page
-  let url = api + "/v1/flights?limit=100", flights = [], requestIds = [];
+  // the client flow's flight, found by name, and a second flight made from the page
+  const found = await fetch(api + "/v1/flights?q=" + encodeURIComponent("client flight"),
+                            {headers: auth});
+  const flight = (await found.json()).items[0];
+  if (!flight) throw new Error("no flight named 'client flight'");
+  const second = await fetch(api + "/v1/flights", {
+    method: "POST",
+    headers: {...auth, "Content-Type": "application/json"},
+    body: JSON.stringify({name: "browser flight", sensor_id: flight.sensor_id,
+                          flown_at: "2026-05-02T10:00:00Z"}),
+  });
+  report.flight_status = second.status;
+
+  // every flight, one a page, through the `next` links
+  let url = api + "/v1/flights?limit=1", flights = [], requestIds = [];
   while (url) {
     const r = await fetch(url, {headers: auth});
     if (r.status !== 200) throw new Error("list flights: " + r.status);
@@ -51,8 +65,6 @@ async function run() {
   report.pages = requestIds.length;
   report.request_ids = requestIds;
   log(flights.length + " flights in " + requestIds.length + " pages");
-  const flight = flights.find(f => f.name === "client flight");
-  if (!flight) throw new Error("no flight named 'client flight'");
 
   // two jobs, with JSON bodies and idempotency keys (preflighted requests): the one worker
   // runs the first while the page follows the second from its queued state to its end
@@ -174,7 +186,11 @@ def main():
             raise SystemExit(f"browser: {what}: {json.dumps(got)}")
 
     check("error" not in got, "the page failed")
-    check("client flight" in got.get("flights", []), "the flights listed, page by page")
+    check(got.get("flight_status") == 201, "a flight made from the page")
+    names = got.get("flights", [])
+    check("client flight" in names and "browser flight" in names, "both flights listed")
+    check(got.get("pages", 0) == len(names) >= 2, "one flight a page, through the next links")
+    check(len(set(got.get("request_ids", []))) == got.get("pages"), "a request id per page")
     check(all(got.get("request_ids", [None])), "X-Request-Id readable (exposed)")
     check(got.get("create_status") == 201 and got.get("location"), "job created, Location read")
     check(got.get("events_status") == 200, "event stream opened")
