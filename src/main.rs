@@ -40,8 +40,9 @@ struct Cli {
     )]
     log_format: String,
     /// What to log: a level (`info`), or targets with levels (`info,lidarmill::http=warn`).
-    #[arg(long, global = true, default_value = "info", env = "LIDARMILL_LOG")]
-    log_level: String,
+    /// By default `info`; `warn` for `demo`, whose own lines tell its progress.
+    #[arg(long, global = true, env = "LIDARMILL_LOG")]
+    log_level: Option<String>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -1063,7 +1064,14 @@ fn init_logging(format: &str, level: &str) -> Result<()> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if let Err(e) = init_logging(&cli.log_format, &cli.log_level) {
+    let level = cli.log_level.clone().unwrap_or_else(|| {
+        match cli.command {
+            Command::Demo { .. } => "warn",
+            _ => "info",
+        }
+        .to_string()
+    });
+    if let Err(e) = init_logging(&cli.log_format, &level) {
         eprintln!("error: {e}");
         return ExitCode::from(2);
     }

@@ -740,3 +740,44 @@ fn info_knows_a_simulated_flight_s_raw_pulses_sensor_targets_and_check_points() 
     assert_eq!(sbet["records"], 8021);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_demo_tells_its_own_progress_without_the_services_request_log() {
+    let dir = temp_dir("cli-demo-quiet");
+    let data = dir.join("data");
+    let quiet = Command::new(env!("CARGO_BIN_EXE_lidarmill"))
+        .args(["demo", "--scenario", "tiny", "--data", p(&data)])
+        .env_remove("LIDARMILL_LOG")
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let out = format!(
+        "{}{}",
+        String::from_utf8_lossy(&quiet.stdout),
+        stderr(&quiet)
+    );
+    assert!(quiet.status.success(), "{out}");
+    assert!(out.contains("estimate - truth"), "{out}");
+    assert!(
+        !out.contains("lidarmill::http"),
+        "request lines in the demo: {out}"
+    );
+    // asked for, the request lines are there
+    let loud = Command::new(env!("CARGO_BIN_EXE_lidarmill"))
+        .args([
+            "--log-level",
+            "info",
+            "demo",
+            "--scenario",
+            "tiny",
+            "--data",
+            p(&data),
+        ])
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert!(loud.status.success(), "{}", stderr(&loud));
+    assert!(
+        stderr(&loud).contains("lidarmill::http"),
+        "{}",
+        stderr(&loud)
+    );
+}
