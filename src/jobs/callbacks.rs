@@ -182,14 +182,28 @@ pub async fn deliver_next(http: &Http, store: &Store) -> Result<bool, crate::sto
         Ok(s) => Some(format!("the receiver answered HTTP {s}")),
         Err(e) => Some(e),
     };
+    // the URL is not logged: receivers put tokens in their paths and queries
+    let attempt = item.attempts + 1;
     match error {
-        None => store.outbox_attempted(&item.id, true, None, None).await?,
+        None => {
+            store.outbox_attempted(&item.id, true, None, None).await?;
+            tracing::info!(target: "lidarmill::callbacks", delivery = %item.id,
+                job = %item.job_id, org = %item.org_id, attempt, "callback delivered");
+        }
         Some(e) => {
-            let next =
-                (item.attempts + 1 < MAX_ATTEMPTS).then(|| now_ms() + backoff_ms(item.attempts));
+            let next = (attempt < MAX_ATTEMPTS).then(|| now_ms() + backoff_ms(item.attempts));
             store
                 .outbox_attempted(&item.id, false, next, Some(&e))
-                .await?
+                .await?;
+            match next {
+                Some(at) => tracing::warn!(target: "lidarmill::callbacks",
+                    delivery = %item.id, job = %item.job_id, org = %item.org_id, attempt,
+                    error = %e, retry_in_s = (at - now_ms()) / 1000,
+                    "callback not delivered; retried later"),
+                None => tracing::error!(target: "lidarmill::callbacks",
+                    delivery = %item.id, job = %item.job_id, org = %item.org_id, attempt,
+                    error = %e, "callback not delivered; given up"),
+            }
         }
     }
     Ok(true)
@@ -200,7 +214,8 @@ pub async fn run_dispatcher(store: Store, policy: CallbackPolicy, mut stop: watc
     let http = match policy.sender() {
         Ok(h) => h,
         Err(e) => {
-            eprintln!("lidarmill: callbacks: no delivery: {e}");
+            tracing::error!(target: "lidarmill::callbacks", error = %e,
+                "no callback will be delivered");
             return;
         }
     };
@@ -211,7 +226,8 @@ pub async fn run_dispatcher(store: Store, policy: CallbackPolicy, mut stop: watc
         let busy = match deliver_next(&http, &store).await {
             Ok(b) => b,
             Err(e) => {
-                eprintln!("lidarmill: callbacks: {e}");
+                tracing::warn!(target: "lidarmill::callbacks", error = %e,
+                    "the callback outbox could not be read");
                 false
             }
         };

@@ -168,14 +168,16 @@ impl Subscriber for Forward {
     }
 }
 
-/// The captured lines whose `job` field is `job_id`, in order.
-fn lines_of(job_id: &str) -> Vec<Line> {
+/// The captured lines whose `job` field is `job_id`, in order: the job's own (`callbacks`
+/// false) or its callback's deliveries (which carry a `delivery` id).
+fn lines_of(job_id: &str, callbacks: bool) -> Vec<Line> {
     capture()
         .lines
         .lock()
         .map(|l| {
             l.iter()
                 .filter(|x| x.get("job") == Some(job_id))
+                .filter(|x| x.get("delivery").is_some() == callbacks)
                 .cloned()
                 .collect()
         })
@@ -214,7 +216,7 @@ async fn job_run_to_success_is_logged(db: &TestDb) {
         }
     );
 
-    let lines = lines_of(&job_id);
+    let lines = lines_of(&job_id, false);
     let messages: Vec<&str> = lines.iter().map(|l| l.message.as_str()).collect();
     let at = |m: &str| {
         messages
@@ -252,6 +254,28 @@ async fn job_run_to_success_is_logged(db: &TestDb) {
         assert_eq!(l.get("kind"), Some("georeference"), "{l:?}");
         assert!(l.get("stage").is_some(), "{l:?}");
     }
+    // the callback's delivery to a closed port: a line with its delivery id and attempt
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    let delivery = loop {
+        if let Some(l) = lines_of(&job_id, true).into_iter().next() {
+            break l;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no callback line for {job_id}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    };
+    assert_eq!(
+        delivery.message, "callback not delivered; retried later",
+        "{delivery:?}"
+    );
+    assert_eq!(delivery.get("attempt"), Some("1"), "{delivery:?}");
+    assert_eq!(delivery.get("org"), Some(org.id.as_str()), "{delivery:?}");
+    assert!(
+        delivery.get("error").is_some_and(|e| !e.is_empty()),
+        "{delivery:?}"
+    );
     // no secret, wherever it is
     let all = cap.lines.lock().map(|l| l.clone()).unwrap_or_default();
     for l in &all {
