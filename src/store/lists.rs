@@ -108,6 +108,14 @@ impl Sql {
         }
     }
 
+    /// `SELECT * FROM table WHERE column = $1`, bound to `value`: the start of every list.
+    fn rows_where(table: &str, column: &str, value: &str) -> Sql {
+        let mut sql = Sql::new(&format!("SELECT * FROM {table} WHERE {column} = "));
+        let p = sql.bind_text(value);
+        sql.text.push_str(&p);
+        sql
+    }
+
     /// `$n` for a new text parameter.
     fn bind_text(&mut self, v: &str) -> String {
         self.binds.push(Bind::Text(v.to_string()));
@@ -206,9 +214,7 @@ impl Store {
         filter: &JobFilter,
         page: &PageRequest,
     ) -> Result<Page<Job>> {
-        let mut sql = Sql::new("SELECT * FROM jobs WHERE org_id = ");
-        let o = sql.bind_text(org_id);
-        sql.text.push_str(&o);
+        let mut sql = Sql::rows_where("jobs", "org_id", org_id);
         sql.any_of("state", &filter.states);
         sql.any_of("type", &filter.types);
         if let Some(f) = &filter.flight_id {
@@ -250,9 +256,7 @@ impl Store {
         order: FlightOrder,
         page: &PageRequest,
     ) -> Result<Page<Flight>> {
-        let mut sql = Sql::new("SELECT * FROM flights WHERE org_id = ");
-        let o = sql.bind_text(org_id);
-        sql.text.push_str(&o);
+        let mut sql = Sql::rows_where("flights", "org_id", org_id);
         if let Some(s) = &filter.sensor_id {
             let p = sql.bind_text(s);
             sql.and(&format!("sensor_id = {p}"));
@@ -291,9 +295,7 @@ impl Store {
 
     /// The organisation's sensors, a page at a time by `created_at`.
     pub async fn list_sensors(&self, org_id: &str, page: &PageRequest) -> Result<Page<Sensor>> {
-        let mut sql = Sql::new("SELECT * FROM sensors WHERE org_id = ");
-        let o = sql.bind_text(org_id);
-        sql.text.push_str(&o);
+        let mut sql = Sql::rows_where("sensors", "org_id", org_id);
         sql.page("created_at", "id", page);
         self.page_of(
             sql,
@@ -313,9 +315,7 @@ impl Store {
         sensor_id: &str,
         page: &PageRequest,
     ) -> Result<Page<CalibrationSet>> {
-        let mut sql = Sql::new("SELECT * FROM calibration_sets WHERE sensor_id = ");
-        let s = sql.bind_text(sensor_id);
-        sql.text.push_str(&s);
+        let mut sql = Sql::rows_where("calibration_sets", "sensor_id", sensor_id);
         sql.page("version", "sensor_id", page);
         self.page_of(
             sql,
@@ -331,9 +331,7 @@ impl Store {
 
     /// A job's artifacts, a page at a time by (`created_at`, name).
     pub async fn list_artifacts(&self, job_id: &str, page: &PageRequest) -> Result<Page<Artifact>> {
-        let mut sql = Sql::new("SELECT * FROM artifacts WHERE job_id = ");
-        let j = sql.bind_text(job_id);
-        sql.text.push_str(&j);
+        let mut sql = Sql::rows_where("artifacts", "job_id", job_id);
         // one commit makes a job's artifacts: in effect by name
         sql.page("created_at", "name", page);
         self.page_of(
@@ -350,9 +348,7 @@ impl Store {
 
     /// The organisation's API keys, a page at a time by `created_at`.
     pub async fn list_api_keys(&self, org_id: &str, page: &PageRequest) -> Result<Page<ApiKey>> {
-        let mut sql = Sql::new("SELECT * FROM api_keys WHERE org_id = ");
-        let o = sql.bind_text(org_id);
-        sql.text.push_str(&o);
+        let mut sql = Sql::rows_where("api_keys", "org_id", org_id);
         sql.page("created_at", "id", page);
         self.page_of(
             sql,
