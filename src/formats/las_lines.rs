@@ -24,11 +24,11 @@
 //! Errors name the file and the point (`point 1234`, 0-based, in file order) or the header field.
 
 use super::las::{BackgroundFile, LasError, LasSummary};
-use super::{FormatError, Place};
+use super::{FormatError, Place, invalid, io_error, read_full};
 use las::{PointData, PointDataBuilder, Reader};
 use serde::Serialize;
 use std::fs::File;
-use std::io::BufReader;
+use std::io::{BufReader, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 /// The time base of a LAS file's GPS time field (global encoding bit 0).
@@ -235,6 +235,11 @@ pub fn line_header(
     Ok((summary, layout))
 }
 
+/// Most bytes of records one [`LasLineReader::read_chunk`] reads: the buffer is sized before
+/// the points are read, and a LAZ file's point count and record length are not bounded by its
+/// size (a corrupt header would ask for gigabytes).
+pub const CHUNK_MAX_BYTES: usize = 64 << 20;
+
 /// Reads a LAS/LAZ line's records in chunks.
 pub struct LasLineReader {
     file: String,
@@ -294,10 +299,14 @@ impl LasLineReader {
     }
 
     /// Opens an already opened file, named `file` in errors.
-    pub fn from_file(file: &str, f: File) -> Result<LasLineReader, FormatError> {
+    pub fn from_file(file: &str, mut f: File) -> Result<LasLineReader, FormatError> {
+        check_extents(file, &mut f)?;
         let reader = Reader::new(BufReader::with_capacity(4 << 20, f))
             .map_err(|e| las_error(file, Place::field("header"), e))?;
         let header = reader.header().clone();
+        if header.point_format().is_compressed {
+            check_laz_items(file, &header)?;
+        }
         let (summary, layout) = line_header(file, &header)?;
         Ok(LasLineReader {
             file: file.to_string(),
@@ -335,16 +344,18 @@ impl LasLineReader {
         PointDataBuilder::new().for_header(&self.header).build()
     }
 
-    /// Reads up to `max` records into `out` (its contents replaced); returns how many, 0 at the
-    /// end. A file that ends before the header's point count, or a LAZ chunk that does not
-    /// decompress, is an error naming the first point not read.
+    /// Reads up to `max` records into `out` (its contents replaced), fewer where `max` records
+    /// would take more than [`CHUNK_MAX_BYTES`]; returns how many, 0 at the end. A file that
+    /// ends before the header's point count, or a LAZ chunk that does not decompress, is an
+    /// error naming the first point not read.
     pub fn read_chunk(&mut self, out: &mut PointData, max: usize) -> Result<usize, FormatError> {
         let left = self.summary.points - self.points_read;
         if left == 0 {
             out.resize_for(0);
             return Ok(0);
         }
-        let want = left.min(max.max(1) as u64);
+        let fit = (CHUNK_MAX_BYTES / self.summary.record_bytes.max(1)).max(1);
+        let want = left.min(max.clamp(1, fit) as u64);
         let place = Place::field(&format!("point {}", self.points_read));
         let n = self.reader.fill_points(want, out).map_err(|e| {
             let message = match &e {
@@ -427,6 +438,184 @@ impl LasLineReader {
             points: self.points_read,
         })
     }
+}
+
+/// Checks, before the `las` crate reads a file, the sizes it takes on trust from the header:
+/// the points' extent (offset to point data plus count times record length) must be a file
+/// offset, the first EVLR must end inside the file, and a LAZ chunk table may count no more
+/// chunks than there are bytes of compressed points before it. The crate would otherwise
+/// overflow, or allocate what a corrupt header says (ending the process). Leaves `f` at its
+/// start; a header the crate cannot read at all is left for it to name.
+fn check_extents(file: &str, f: &mut File) -> Result<(), FormatError> {
+    let size_bytes = f.metadata().map_err(io_error(file))?.len();
+    let raw = las::raw::Header::read_from(BufReader::new(&mut *f));
+    if let Ok(raw) = raw {
+        let legacy_points = u64::from(raw.number_of_point_records);
+        let (points, points_at) = match raw.large_file {
+            Some(large) if legacy_points == 0 => (large.number_of_point_records, 247),
+            _ => (legacy_points, 107),
+        };
+        let record_bytes = u64::from(raw.point_data_record_length);
+        let points_start_bytes = u64::from(raw.offset_to_point_data);
+        if points
+            .checked_mul(record_bytes)
+            .and_then(|b| b.checked_add(points_start_bytes))
+            .is_none()
+        {
+            return Err(invalid(
+                file,
+                Place::byte_field(points_at, "number of point records"),
+                format!(
+                    "{points} points of {record_bytes} bytes from byte {points_start_bytes} run past \
+                     any file's end"
+                ),
+            ));
+        }
+        if let Some(evlr) = raw.evlr {
+            check_first_evlr(file, f, evlr.start_of_first_evlr, size_bytes)?;
+        }
+        if raw.point_data_record_format & 0x80 != 0 {
+            check_laz_chunk_count(file, f, points_start_bytes, size_bytes)?;
+        }
+    }
+    f.seek(SeekFrom::Start(0)).map_err(io_error(file))?;
+    Ok(())
+}
+
+/// The `u64` at byte `at` of the file, `None` when the file ends before its 8 bytes.
+fn u64_at(file: &str, f: &mut File, at: u64) -> Result<Option<u64>, FormatError> {
+    f.seek(SeekFrom::Start(at)).map_err(io_error(file))?;
+    let mut b = [0u8; 8];
+    let n = read_full(f, &mut b).map_err(io_error(file))?;
+    Ok((n == b.len()).then(|| u64::from_le_bytes(b)))
+}
+
+/// The first EVLR's record length (`u64` at byte 20 of its 60-byte header) against the bytes
+/// the file has after that header.
+fn check_first_evlr(
+    file: &str,
+    f: &mut File,
+    start_bytes: u64,
+    size_bytes: u64,
+) -> Result<(), FormatError> {
+    let Some(length_at) = start_bytes.checked_add(20) else {
+        return Ok(());
+    };
+    let Some(length_bytes) = u64_at(file, f, length_at)? else {
+        return Ok(());
+    };
+    let left_bytes = size_bytes.saturating_sub(start_bytes.saturating_add(60));
+    if length_bytes > left_bytes {
+        return Err(invalid(
+            file,
+            Place::byte_field(length_at, "EVLR record length after header"),
+            format!(
+                "{length_bytes} bytes, but the file holds {left_bytes} bytes after the header of \
+                 the EVLR at byte {start_bytes}"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// A LAZ chunk table's count (the `u32` after its version) against the bytes of compressed
+/// points before the table, found as the LAZ reader finds it: at the offset the point data
+/// starts with, or at the one in the file's last 8 bytes when that one is not past the start.
+fn check_laz_chunk_count(
+    file: &str,
+    f: &mut File,
+    points_start_bytes: u64,
+    size_bytes: u64,
+) -> Result<(), FormatError> {
+    let past_start = |offset: u64| (offset as i64) > points_start_bytes as i64;
+    let mut table_at = u64_at(file, f, points_start_bytes)?;
+    if !table_at.is_some_and(past_start) && size_bytes >= 8 {
+        table_at = u64_at(file, f, size_bytes - 8)?;
+    }
+    let Some(table_at) = table_at.filter(|&at| past_start(at)) else {
+        return Ok(());
+    };
+    let Some(count_at) = table_at.checked_add(4) else {
+        return Ok(());
+    };
+    f.seek(SeekFrom::Start(count_at)).map_err(io_error(file))?;
+    let mut b = [0u8; 4];
+    if read_full(f, &mut b).map_err(io_error(file))? < b.len() {
+        return Ok(());
+    }
+    let chunks = u64::from(u32::from_le_bytes(b));
+    let data_bytes = table_at.saturating_sub(points_start_bytes.saturating_add(8));
+    if chunks > data_bytes {
+        return Err(invalid(
+            file,
+            Place::byte_field(count_at, "LAZ chunk table, number of chunks"),
+            format!(
+                "{chunks} chunks, but the compressed points before the chunk table at byte \
+                 {table_at} hold {data_bytes} bytes"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The point items of a LAZ file's `laszip encoded` VLR (record 22204: 34 bytes of fields, a
+/// `u16` count, then per item its `u16` type, size and version) against the point record: each
+/// item of a fixed layout its own size, and the sizes adding up to the record length. The LAZ
+/// decompressor splits every record by the items' sizes and panics where they disagree.
+fn check_laz_items(file: &str, header: &las::Header) -> Result<(), FormatError> {
+    let Some(vlr) = header
+        .vlrs()
+        .iter()
+        .find(|v| v.user_id == "laszip encoded" && v.record_id == 22204)
+    else {
+        return Ok(());
+    };
+    let place = |what: String| Place::field(&format!("laszip encoded VLR, {what}"));
+    let u16_at = |at: usize| {
+        vlr.data
+            .get(at..at + 2)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]))
+    };
+    let Some(count) = u16_at(32) else {
+        return Ok(());
+    };
+    let mut total_bytes = 0u64;
+    for k in 0..usize::from(count) {
+        let (Some(kind), Some(size)) = (u16_at(34 + 6 * k), u16_at(36 + 6 * k)) else {
+            // the LAZ reader names a VLR cut short
+            return Ok(());
+        };
+        let fixed: Option<u16> = match kind {
+            6 => Some(20),      // Point10
+            7 | 12 => Some(8),  // GpsTime, RGBNIR14
+            8 | 11 => Some(6),  // RGB12, RGB14
+            9 | 13 => Some(29), // WavePacket13, WavePacket14
+            10 => Some(30),     // Point14
+            _ => None,          // bytes (0, 14) of any size, or a type the reader refuses
+        };
+        if let Some(fixed) = fixed
+            && size != fixed
+        {
+            return Err(invalid(
+                file,
+                place(format!("item {k}")),
+                format!("an item of type {kind} is {fixed} bytes, not {size}"),
+            ));
+        }
+        total_bytes += u64::from(size);
+    }
+    let record_bytes = u64::from(header.point_format().len());
+    if total_bytes != record_bytes {
+        return Err(invalid(
+            file,
+            place("items".to_string()),
+            format!(
+                "the items add up to {total_bytes} bytes, but the point records are \
+                 {record_bytes} bytes"
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Writes a re-georeferenced line: the input's header, VLRs and EVLRs, its records as patched
@@ -543,6 +732,115 @@ mod tests {
         Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("tests/data/las")
             .join(name)
+    }
+
+    /// An input the fuzz targets found (or one made beside them), `fuzz/regressions/<name>`.
+    fn regression(name: &str) -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("fuzz/regressions")
+            .join(name)
+    }
+
+    fn open_error(path: &Path) -> String {
+        match LasLineReader::open(path) {
+            Ok(_) => panic!("{} opens", path.display()),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn a_point_count_whose_extent_overflows_is_refused_naming_the_count() {
+        // found by fuzz/fuzz_targets/info.rs: the las crate multiplied the count by the record
+        // length unchecked (a panic with overflow checks, a wrapped offset without)
+        let path = regression("point_count_5566821054878080304.las");
+        assert_eq!(
+            open_error(&path),
+            format!(
+                "{}: byte 247, number of point records: 5566821054878080304 points of 30 bytes \
+                 from byte 909 run past any file's end",
+                path.display()
+            )
+        );
+    }
+
+    #[test]
+    fn an_evlr_longer_than_the_file_is_refused_before_it_is_allocated() {
+        // found by fuzz/fuzz_targets/las_lines.rs: the las crate allocated the EVLR's stated
+        // length (8.7e18 bytes), which ends the process
+        let path = regression("evlr_length_8742366921772592745.las");
+        assert_eq!(
+            open_error(&path),
+            format!(
+                "{}: byte 1023, EVLR record length after header: 8742366921772592745 bytes, but \
+                 the file holds 157 bytes after the header of the EVLR at byte 1003",
+                path.display()
+            )
+        );
+        // the same EVLR at its true length reads
+        let r = LasLineReader::open(&data("simple1_4.las")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(r.summary().evlrs, 1);
+    }
+
+    #[test]
+    fn a_laz_header_counting_millions_of_long_records_reads_in_bounded_chunks() {
+        // found by fuzz/fuzz_targets/las_lines.rs: 4608833 points of 19484 bytes in 512 bytes of
+        // LAZ; a chunk of 2^18 of them was a 5.1 GB buffer, allocated before decompressing
+        let path = regression("laz_4608833_points_of_19484_bytes.laz");
+        let mut r = LasLineReader::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(
+            (r.summary().points, r.summary().record_bytes),
+            (4608833, 19484)
+        );
+        let mut chunk = r.new_chunk();
+        let e = loop {
+            match r.read_chunk(&mut chunk, 1 << 18) {
+                Ok(n) => assert!(n > 0 && n * 19484 <= CHUNK_MAX_BYTES, "{n} points"),
+                Err(e) => break e.to_string(),
+            }
+        };
+        assert!(e.starts_with(&format!("{}: point ", path.display())), "{e}");
+    }
+
+    #[test]
+    fn laz_items_that_do_not_fit_the_point_record_are_refused() {
+        // found by fuzz/fuzz_targets/info.rs: a Point10 item of 18 bytes (it is 20) made the
+        // LAZ decompressor panic splitting the record
+        let path = regression("laz_point10_item_of_18_bytes.laz");
+        assert_eq!(
+            open_error(&path),
+            format!(
+                "{}: laszip encoded VLR, item 0: an item of type 6 is 20 bytes, not 18",
+                path.display()
+            )
+        );
+    }
+
+    #[test]
+    fn a_laz_chunk_table_counting_more_chunks_than_bytes_is_refused() {
+        // the LAZ reader reserves memory for every chunk the table counts
+        let path = regression("chunk_count_4294967295.laz");
+        assert_eq!(
+            open_error(&path),
+            format!(
+                "{}: byte 1151, LAZ chunk table, number of chunks: 4294967295 chunks, but the \
+                 compressed points before the chunk table at byte 1147 hold 136 bytes",
+                path.display()
+            )
+        );
+        // the file it was made from, with its one chunk, reads whole
+        let mut r =
+            LasLineReader::open(&regression("six_points.laz")).unwrap_or_else(|e| panic!("{e}"));
+        assert!(r.summary().compressed);
+        let mut chunk = r.new_chunk();
+        let mut points = 0;
+        while let Some(n) = r
+            .read_chunk(&mut chunk, 4)
+            .map(|n| (n > 0).then_some(n))
+            .unwrap_or_else(|e| panic!("{e}"))
+        {
+            points += n;
+        }
+        assert_eq!(points, 6);
     }
 
     #[test]

@@ -1,0 +1,30 @@
+//! Raw pulse files, binary or CSV (`PulseReader::from_reader` tells them apart), read to the
+//! end or the first error, with the size known and as a stream.
+#![no_main]
+
+mod common;
+
+use std::io::Cursor;
+
+use libfuzzer_sys::fuzz_target;
+use lidarmill::formats::lmr::PulseReader;
+
+#[global_allocator]
+static ALLOC: common::Bounded = common::Bounded;
+
+fuzz_target!(|data: &[u8]| {
+    for total_bytes in [Some(data.len() as u64), None] {
+        let Ok(mut reader) =
+            PulseReader::from_reader("fuzz.lmr", Box::new(Cursor::new(data)), total_bytes)
+        else {
+            continue;
+        };
+        let _ = reader.header().to_json();
+        let mut chunk = Vec::new();
+        while let Ok(n) = reader.read_chunk(&mut chunk, common::CHUNK) {
+            if n == 0 {
+                break;
+            }
+        }
+    }
+});
