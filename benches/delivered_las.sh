@@ -17,9 +17,15 @@ runs="${2:-5}"
 mkdir -p "$work"
 cargo build --release --quiet
 bin="$PWD/target/release/lidarmill"
-timed() { # prints "wall_s peak_kb"
-  /usr/bin/time -f "%e %M" -o "$work/time.txt" "$@" >/dev/null
-  cat "$work/time.txt"
+# runs a command and leaves "wall_s peak_kb" in $work/time.txt; a command that fails stops
+# the bench with its status (a failed run must never be timed as a fast one: the times are
+# read from the file after the command, not through a process substitution, whose status
+# `set -e` does not see)
+timed() {
+  /usr/bin/time -f "%e %M" -o "$work/time.txt" "$@" >/dev/null || {
+    echo "failed (exit $?): $*" >&2
+    exit 1
+  }
 }
 
 for n in 20m 40m; do
@@ -35,23 +41,28 @@ done
 d="$work/20m"
 ratios=()
 for i in $(seq 1 "$runs"); do
-  read -r a_s a_kb < <(timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
-    --out "$d/from-lmr" "$d/strip_1.lmr")
-  read -r b_s b_kb < <(timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
-    --out "$d/from-las" "$d/delivered/1.las")
+  timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
+    --out "$d/from-lmr" "$d/strip_1.lmr"
+  read -r a_s a_kb < "$work/time.txt"
+  timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
+    --out "$d/from-las" "$d/delivered/1.las"
+  read -r b_s b_kb < "$work/time.txt"
   r=$(python3 -c "print(f'{$b_s/$a_s:.3f}')")
   ratios+=("$r")
   echo "run $i: .lmr -> LAS ${a_s} s (${a_kb} KB), LAS -> LAS ${b_s} s (${b_kb} KB), ratio $r"
 done
 python3 -c "import statistics,sys; print('median ratio LAS/lmr:', statistics.median(map(float, sys.argv[1:])))" "${ratios[@]}"
 
-read -r s kb < <(timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
-  --format laz --out "$d/las-to-laz" "$d/delivered/1.las")
+timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
+  --format laz --out "$d/las-to-laz" "$d/delivered/1.las"
+read -r s kb < "$work/time.txt"
 echo "LAS -> LAZ: ${s} s, peak ${kb} KB"
-read -r s kb < <(timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
-  --out "$d/laz-to-las" "$d/delivered-laz/1.laz")
+timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
+  --out "$d/laz-to-las" "$d/delivered-laz/1.laz"
+read -r s kb < "$work/time.txt"
 echo "LAZ -> LAS: ${s} s, peak ${kb} KB"
 d="$work/40m"
-read -r s kb < <(timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
-  --out "$d/from-las" "$d/delivered/1.las")
+timed "$bin" georef --sensor "$d/sensor.json" --trajectory "$d/trajectory.sbet" \
+  --out "$d/from-las" "$d/delivered/1.las"
+read -r s kb < "$work/time.txt"
 echo "40 M points LAS -> LAS: ${s} s, peak ${kb} KB"

@@ -258,8 +258,12 @@ async fn poll(data: &Path) {
         }));
     }
     let mut all = Vec::new();
-    for t in tasks {
-        all.extend(t.await.unwrap_or_default());
+    // a client that failed fails the bench: its requests are never left out of the figures
+    for (k, t) in tasks.into_iter().enumerate() {
+        all.extend(
+            t.await
+                .unwrap_or_else(|e| panic!("poll client {k} failed: {e}")),
+        );
     }
     all.sort_by(f64::total_cmp);
     let q = |p: f64| all[((all.len() as f64 - 1.0) * p).round() as usize];

@@ -8,6 +8,7 @@
 pub mod api;
 pub mod calib;
 pub mod client;
+pub mod faults;
 pub mod formats;
 pub mod geodesy;
 pub mod georef;

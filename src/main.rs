@@ -251,6 +251,11 @@ enum Command {
         #[command(subcommand)]
         command: TokenCommand,
     },
+    /// Organisations.
+    Org {
+        #[command(subcommand)]
+        command: OrgCommand,
+    },
     /// What files are and hold, one JSON object per file and line: the kind told from the
     /// bytes (scan: lmr, csv, csd, las, laz; trajectory: sbet, text; accuracy: smrmsg, poq;
     /// RINEX; check points; targets; sensor.json; calibration.json), the upload summary, the
@@ -285,6 +290,44 @@ enum TokenCommand {
         #[command(flatten)]
         store: StoreArgs,
     },
+}
+
+#[derive(Subcommand)]
+enum OrgCommand {
+    /// Set or lift an organisation's storage quota and print its use, as `GET /v1/usage`
+    /// answers it. Uploads past the quota are refused with 507.
+    Quota {
+        #[arg(long)]
+        org: String,
+        /// The quota in bytes (suffixes K, M, G, T: powers of 1024); `none` lifts it. Without
+        /// it, the use is printed and nothing is changed.
+        #[arg(long)]
+        bytes: Option<String>,
+        #[command(flatten)]
+        store: StoreArgs,
+    },
+}
+
+/// `1073741824`, `500M`, `2G`, `none`: bytes, or `None` for no quota.
+fn parse_quota(s: &str) -> anyhow::Result<Option<i64>> {
+    let t = s.trim();
+    if t.eq_ignore_ascii_case("none") {
+        return Ok(None);
+    }
+    let (digits, shift) = match t.char_indices().last() {
+        Some((i, 'K' | 'k')) => (&t[..i], 10),
+        Some((i, 'M' | 'm')) => (&t[..i], 20),
+        Some((i, 'G' | 'g')) => (&t[..i], 30),
+        Some((i, 'T' | 't')) => (&t[..i], 40),
+        _ => (t, 0),
+    };
+    let n: i64 = digits
+        .parse()
+        .map_err(|_| anyhow::anyhow!("--bytes {s:?}: a number of bytes (K, M, G, T) or none"))?;
+    n.checked_mul(1i64 << shift)
+        .filter(|b| *b >= 0)
+        .map(Some)
+        .ok_or_else(|| anyhow::anyhow!("--bytes {s:?}: out of range"))
 }
 
 /// How to read scan files that are not raw pulses.
@@ -407,6 +450,17 @@ struct ApiArgs {
     /// Requests each key may make in a burst.
     #[arg(long, default_value_t = 200.0)]
     rate_burst: f64,
+    /// Connections open at once; more wait in the listen backlog until one closes.
+    #[arg(long, default_value_t = 4096)]
+    max_connections: usize,
+    /// Time (s) a connection has to send a request's head, or to begin the next one on a
+    /// kept-alive connection; a client that trickles its headers is closed.
+    #[arg(long, default_value_t = 10.0)]
+    header_read_timeout_secs: f64,
+    /// Time (s) an upload's body may send nothing before the upload is abandoned (a
+    /// resumable upload keeps what arrived).
+    #[arg(long, default_value_t = 60.0)]
+    body_idle_timeout_secs: f64,
 }
 
 impl ApiArgs {
@@ -435,6 +489,17 @@ impl ApiArgs {
         if self.max_concurrent_requests == 0 || self.json_limit_bytes == 0 {
             bail!("--max-concurrent-requests and --json-limit-bytes must be more than 0");
         }
+        if !(1..=1_000_000).contains(&self.max_connections) {
+            bail!("--max-connections must be between 1 and 1000000");
+        }
+        for (name, v) in [
+            ("--header-read-timeout-secs", self.header_read_timeout_secs),
+            ("--body-idle-timeout-secs", self.body_idle_timeout_secs),
+        ] {
+            if !(v > 0.0 && v <= 3600.0) {
+                bail!("{name} must be more than 0 and at most 3600");
+            }
+        }
         Ok(lidarmill::api::ApiConfig {
             cors_origins: self.cors_origins.clone(),
             json_limit_bytes: self.json_limit_bytes,
@@ -442,6 +507,9 @@ impl ApiArgs {
             max_concurrent_requests: self.max_concurrent_requests,
             rate_per_key_per_s: self.rate_limit_per_s,
             rate_burst: self.rate_burst,
+            max_connections: self.max_connections,
+            header_read_timeout: std::time::Duration::from_secs_f64(self.header_read_timeout_secs),
+            body_idle_timeout: std::time::Duration::from_secs_f64(self.body_idle_timeout_secs),
         })
     }
 }
@@ -483,15 +551,32 @@ struct CallbackArgs {
     /// roots (a private CA).
     #[arg(long, value_name = "FILE")]
     callback_ca: Option<PathBuf>,
+    /// How long (s) a dispatcher holds a callback delivery it claimed: one that dies
+    /// mid-delivery leaves the delivery to another after this (more than the 10 s a delivery
+    /// may take).
+    #[arg(long, default_value_t = 60.0, value_name = "SECONDS")]
+    callback_lease_secs: f64,
+    /// Deliver no callbacks from this process; other `serve` or `worker` processes on the
+    /// database do (an API host without outbound access leaves them to the workers).
+    #[arg(long)]
+    no_callback_dispatch: bool,
 }
 
 impl CallbackArgs {
     fn policy(&self) -> Result<lidarmill::jobs::callbacks::CallbackPolicy> {
-        lidarmill::jobs::callbacks::CallbackPolicy::new(
+        use lidarmill::jobs::callbacks::DELIVERY_TIMEOUT;
+        let min = DELIVERY_TIMEOUT.as_secs_f64() + 1.0;
+        if !(self.callback_lease_secs >= min && self.callback_lease_secs <= 3600.0) {
+            bail!("--callback-lease-secs must be between {min} and 3600");
+        }
+        let mut policy = lidarmill::jobs::callbacks::CallbackPolicy::new(
             self.callback_allow_private,
             self.callback_ca.as_deref(),
         )
-        .context("--callback-ca")
+        .context("--callback-ca")?;
+        policy.claim_lease = Some(std::time::Duration::from_secs_f64(self.callback_lease_secs));
+        policy.no_dispatch = self.no_callback_dispatch;
+        Ok(policy)
     }
 }
 
@@ -1028,6 +1113,18 @@ fn run(cli: Cli) -> Result<()> {
             println!("{key}");
             Ok(())
         }
+        Command::Org {
+            command: OrgCommand::Quota { org, bytes, store },
+        } => {
+            let quota = bytes.as_deref().map(parse_quota).transpose()?;
+            let usage = runtime()?.block_on(lidarmill::service::org_quota(
+                &store.options(),
+                org.trim(),
+                quota,
+            ))?;
+            println!("{usage}");
+            Ok(())
+        }
         Command::Openapi => {
             print!("{}", lidarmill::api::openapi_json());
             Ok(())
@@ -1090,6 +1187,10 @@ fn main() -> ExitCode {
                 ExitCode::from(2)
             }
         };
+    }
+    if let Err(e) = lidarmill::faults::arm_from_env() {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
     }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

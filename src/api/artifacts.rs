@@ -120,6 +120,9 @@ pub async fn get_artifact(
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let job = own_job(&state, &org.id, &id).await?;
+    if name.chars().any(char::is_control) {
+        return Err(ApiError::not_found("artifact", &name));
+    }
     let a = state
         .store
         .artifact(&job.id, &name)

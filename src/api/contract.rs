@@ -7,7 +7,8 @@
 //! a key whose scope does not allow it, over the key's rate), `404` (a path with ids), `413`,
 //! `415` and `422` (an operation with a JSON body: too large, not JSON, JSON that does not fit
 //! or is refused), `503` (every operation: the database away, the request over its time, the
-//! service at its concurrency limit). Error answers the handlers declare themselves (`409`,
+//! service at its concurrency limit), `507` (every operation that writes: the disk is full).
+//! Error answers the handlers declare themselves (`409`,
 //! `416`, ...) keep their descriptions and get the same media type.
 
 use serde_json::{Map, Value, json};
@@ -351,6 +352,13 @@ pub fn finish(mut doc: Value) -> Value {
                 "503",
                 "the database does not answer, the request took longer than allowed, or the service is at its limit of concurrent requests; `Retry-After` says when to try again",
             );
+            if matches!(method, "put" | "post" | "patch" | "delete") {
+                add(
+                    responses,
+                    "507",
+                    "the disk of the service's data folder or of its database is full: nothing of this request was kept, and what was stored before is unchanged; try again when space has been freed",
+                );
+            }
             for (status, resp) in responses.iter_mut() {
                 // OpenAPI requires a description of every response
                 let described = resp

@@ -37,6 +37,16 @@ pub enum ApiError {
     TooManyRequests(String, u64),
     #[error("{0}")]
     Unavailable(String),
+    /// The disk of the data folder or the database is full (507).
+    #[error("{0}")]
+    InsufficientStorage(String),
+    /// Over the organisation's storage quota (507, with the bytes used and allowed).
+    #[error("{detail}")]
+    OverQuota {
+        detail: String,
+        used: i64,
+        quota: i64,
+    },
     /// Logged in full; the client sees only that it was ours.
     #[error("{0}")]
     Internal(String),
@@ -52,6 +62,12 @@ pub struct Problem {
     pub status: u16,
     /// What is wrong, naming the field, file, byte or line concerned.
     pub detail: String,
+    /// Over the storage quota: the bytes the organisation uses now.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub used_bytes: Option<i64>,
+    /// Over the storage quota: the bytes it may use.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub quota_bytes: Option<i64>,
 }
 
 impl ApiError {
@@ -69,6 +85,9 @@ impl ApiError {
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::TooManyRequests(..) => StatusCode::TOO_MANY_REQUESTS,
             ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::InsufficientStorage(_) | ApiError::OverQuota { .. } => {
+                StatusCode::INSUFFICIENT_STORAGE
+            }
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -94,6 +113,16 @@ impl IntoResponse for ApiError {
             title: status.canonical_reason().unwrap_or("Error").into(),
             status: status.as_u16(),
             detail,
+            used_bytes: None,
+            quota_bytes: None,
+        };
+        let body = match &self {
+            ApiError::OverQuota { used, quota, .. } => Problem {
+                used_bytes: Some(*used),
+                quota_bytes: Some(*quota),
+                ..body
+            },
+            _ => body,
         };
         let json = serde_json::to_vec(&body).unwrap_or_default();
         let mut resp = (status, json).into_response();
@@ -122,10 +151,33 @@ impl IntoResponse for ApiError {
     }
 }
 
+/// An error of a write that found no room: ENOSPC, or EDQUOT (a disk quota).
+pub fn is_disk_full(e: &std::io::Error) -> bool {
+    e.kind() == std::io::ErrorKind::StorageFull
+        || matches!(e.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT))
+}
+
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         match e {
             StoreError::Conflict(m) => ApiError::Conflict(m),
+            // text PostgreSQL cannot hold (a NUL character): the request's fault, not ours
+            StoreError::Db(sqlx::Error::Database(d))
+                if matches!(d.code().as_deref(), Some("22021" | "22P05")) =>
+            {
+                ApiError::BadRequest(
+                    "the request holds a NUL character or other text the database cannot store"
+                        .into(),
+                )
+            }
+            // the database is away (restarting, unreachable, out of connections): try again
+            e if e.is_disk_full() => ApiError::InsufficientStorage(format!(
+                "the database's disk is full ({e}); nothing of this request was kept: try again \
+                 when space has been freed"
+            )),
+            e if e.is_unavailable() => {
+                ApiError::Unavailable(format!("the database does not answer ({e}); try again"))
+            }
             other => ApiError::Internal(other.to_string()),
         }
     }
@@ -187,6 +239,23 @@ where
         parts: &mut axum::http::request::Parts,
         state: &S,
     ) -> Result<Self, Self::Rejection> {
+        // an id this service never makes names nothing: 404 before any lookup (and before
+        // text a database would choke on, a NUL, reaches one)
+        if let Ok(raw) = axum::extract::RawPathParams::from_request_parts(parts, state).await {
+            for (key, value) in raw.iter() {
+                let is_id = !value.is_empty()
+                    && value.len() <= 64
+                    && value
+                        .bytes()
+                        .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+                if key == "id" && !is_id {
+                    let shown: String = value.chars().take(64).collect();
+                    return Err(ApiError::NotFound(format!(
+                        "no such resource: {shown:?} is not an id"
+                    )));
+                }
+            }
+        }
         match axum::extract::Path::<T>::from_request_parts(parts, state).await {
             Ok(axum::extract::Path(v)) => Ok(Path(v)),
             Err(e) => Err(ApiError::BadRequest(format!(

@@ -233,7 +233,62 @@ pub fn check_name(name: &str) -> Result<(), ApiError> {
 }
 
 fn io_internal(what: &str, path: &std::path::Path, e: std::io::Error) -> ApiError {
-    ApiError::Internal(format!("{what} {}: {e}", path.display()))
+    disk_error(&format!("{what} {}", path.display()), e)
+}
+
+/// Refuses an upload of `adding` bytes named `name` that would take the organisation over its
+/// storage quota (`store::StorageUse`); the stored file of that name, which it would replace,
+/// counts as freed. Uploads running at the same time are each checked against what is stored,
+/// so together they may pass the quota by what they carry.
+async fn check_quota(
+    state: &AppState,
+    org: &crate::store::Org,
+    flight_id: &str,
+    name: &str,
+    adding: u64,
+) -> Result<(), ApiError> {
+    if org.quota_bytes.is_none() {
+        return Ok(());
+    }
+    let usage = state.store.storage_use(&org.id).await?;
+    let Some(quota) = usage.quota else {
+        return Ok(());
+    };
+    let replaced = state
+        .store
+        .files(flight_id)
+        .await?
+        .iter()
+        .find(|f| f.name == name)
+        .map_or(0, |f| f.bytes);
+    let used = usage.used();
+    let adding = i64::try_from(adding).unwrap_or(i64::MAX);
+    let after = used.saturating_sub(replaced).saturating_add(adding);
+    if after > quota {
+        return Err(ApiError::OverQuota {
+            detail: format!(
+                "{name}: {adding} bytes would take the organisation's storage to {after} bytes, \
+                 over its quota of {quota} bytes ({used} bytes used now); nothing was kept: \
+                 delete flights, or ask for a larger quota"
+            ),
+            used,
+            quota,
+        });
+    }
+    Ok(())
+}
+
+/// A failed write of the data folder: 507 when the disk (or the user's disk quota) is full,
+/// telling that nothing of the request was kept; otherwise ours (500, logged).
+fn disk_error(what: &str, e: std::io::Error) -> ApiError {
+    if super::error::is_disk_full(&e) {
+        ApiError::InsufficientStorage(format!(
+            "{what}: the service's disk is full ({e}); nothing of this request was kept, and \
+             what was stored before is unchanged: try again when space has been freed"
+        ))
+    } else {
+        ApiError::Internal(format!("{what}: {e}"))
+    }
 }
 
 /// Bytes between two nudges of the disk (64 MiB).
@@ -403,6 +458,14 @@ impl Sink {
         }
     }
 
+    /// The writer's name, as `/metrics` counts it.
+    fn name(&self) -> &'static str {
+        match self {
+            Sink::Direct(_) => "direct",
+            Sink::Buffered(_) => "buffered",
+        }
+    }
+
     fn finish(self) -> std::io::Result<()> {
         match self {
             Sink::Direct(d) => d.finish(),
@@ -417,7 +480,7 @@ enum StreamFault {
     /// The client's body broke off (dropped connection).
     Body(String),
     TooLarge(u64),
-    Disk(String),
+    Disk(std::io::Error),
 }
 
 /// A `Read` over body chunks that writes each chunk to `out` and hashes it as it arrives.
@@ -467,7 +530,7 @@ impl Read for Tee {
                     if let Some(out) = &mut self.out
                         && let Err(e) = out.write_all(&c)
                     {
-                        return Err(self.fail(StreamFault::Disk(e.to_string())));
+                        return Err(self.fail(StreamFault::Disk(e)));
                     }
                     self.chunk = c;
                     self.pos = 0;
@@ -485,6 +548,8 @@ impl Read for Tee {
 struct Ingested {
     bytes: u64,
     sha256: String,
+    /// Which writer wrote the file (`direct` or `buffered`), when it was written.
+    writer: Option<&'static str>,
     /// The validator's summary, or its complaint.
     validation: Result<StreamCheck, String>,
 }
@@ -495,7 +560,26 @@ async fn pump(body: Body, tx: mpsc::Sender<Result<Bytes, String>>, state: &AppSt
     let mut stream = body.into_data_stream();
     // small frames are gathered so that the writer thread wakes once a megabyte
     let mut gathered: Vec<u8> = Vec::new();
-    while let Some(item) = stream.next().await {
+    let idle = state.config.body_idle_timeout;
+    loop {
+        let item = match tokio::time::timeout(idle, stream.next()).await {
+            Ok(Some(item)) => item,
+            Ok(None) => break,
+            Err(_) => {
+                if !gathered.is_empty() {
+                    let _ = tx
+                        .send(Ok(Bytes::from(std::mem::take(&mut gathered))))
+                        .await;
+                }
+                let _ = tx
+                    .send(Err(format!(
+                        "the request body sent nothing for {} s and was abandoned",
+                        idle.as_secs_f64()
+                    )))
+                    .await;
+                return;
+            }
+        };
         match item {
             Ok(b) => {
                 state.metrics.add_upload_bytes(b.len() as u64);
@@ -548,7 +632,7 @@ fn ingest_blocking(
         pos: 0,
         out: match out.as_deref().map(Sink::create).transpose() {
             Ok(o) => o,
-            Err(e) => return Err(StreamFault::Disk(e.to_string())),
+            Err(e) => return Err(StreamFault::Disk(e)),
         },
         hasher: Sha256::new(),
         bytes: 0,
@@ -563,10 +647,12 @@ fn ingest_blocking(
     if let Err(e) = tee.drain() {
         return Err(tee.fault.take().unwrap_or(StreamFault::Body(e.to_string())));
     }
+    let writer = tee.out.as_ref().map(Sink::name);
     if let Some(out) = tee.out.take() {
-        out.finish().map_err(|e| StreamFault::Disk(e.to_string()))?;
+        out.finish().map_err(StreamFault::Disk)?;
     }
     Ok(Ingested {
+        writer,
         bytes: tee.bytes,
         sha256: hex(&tee.hasher.finalize()),
         validation,
@@ -579,7 +665,7 @@ fn fault_error(name: &str, f: StreamFault) -> ApiError {
         StreamFault::TooLarge(limit) => ApiError::PayloadTooLarge(format!(
             "{name}: larger than the {limit} bytes accepted for this kind"
         )),
-        StreamFault::Disk(e) => ApiError::Internal(format!("{name}: writing the upload: {e}")),
+        StreamFault::Disk(e) => disk_error(&format!("{name}: writing the upload"), e),
     }
 }
 
@@ -612,6 +698,12 @@ async fn keep_file(
         std::fs::create_dir_all(dir).map_err(|e| io_internal("creating", dir, e))?;
     }
     std::fs::rename(from, &dest).map_err(|e| io_internal("moving the upload to", &dest, e))?;
+    // the rename, and the folder made for it, survive a power cut before the row commits
+    state
+        .store
+        .sync_dirs(&format!("files/{flight_id}"))
+        .map_err(|e| io_internal("syncing the folder of", &dest, e))?;
+    crate::faults::point("upload.stored");
     let record = FileRecord {
         flight_id: flight_id.to_string(),
         name: name.to_string(),
@@ -623,7 +715,11 @@ async fn keep_file(
         created_at: now_ms(),
         trajectory_columns,
     };
-    match state.store.put_file(&record).await {
+    let put = state.store.put_file(&record).await;
+    if put.is_ok() {
+        crate::faults::point("upload.committed");
+    }
+    match put {
         Ok(Some(old)) => {
             let _ = std::fs::remove_file(state.store.path(&old));
         }
@@ -676,6 +772,7 @@ pub async fn put_file(
     Auth(org): Auth,
     Path((id, name)): Path<(String, String)>,
     Query(q): Query<KindParam>,
+    headers: HeaderMap,
     body: Body,
 ) -> Result<(StatusCode, Json<StoredFile>), ApiError> {
     let checked = async {
@@ -685,6 +782,20 @@ pub async fn put_file(
             ApiError::Unprocessable("kind: the ?kind= parameter is needed".into())
         })?;
         let kind = parse_kind(kind)?;
+        let announced = headers
+            .get(axum::http::header::CONTENT_LENGTH)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse::<u64>().ok());
+        if let (Some(max), Some(len)) = (kind.max_bytes(), announced)
+            && len > max
+        {
+            return Err(ApiError::PayloadTooLarge(format!(
+                "{name}: {len} bytes announced, larger than the {max} bytes accepted for this kind"
+            )));
+        }
+        if let Some(len) = announced {
+            check_quota(&state, &org, &flight.id, &name, len).await?;
+        }
         let columns = parse_columns(kind, q.columns.as_deref())?;
         let options = validate_options(&flight, columns);
         Ok::<_, ApiError>((flight, kind, options))
@@ -692,6 +803,9 @@ pub async fn put_file(
     .await;
     let (flight, kind, options) = match checked {
         Ok(v) => v,
+        // a body announced too large, or over the quota, is not read at all: the connection
+        // closes after the answer
+        Err(e @ (ApiError::PayloadTooLarge(_) | ApiError::OverQuota { .. })) => return Err(e),
         Err(e) => {
             // read a short body whole, so that the client hears the answer
             discard(body).await;
@@ -736,7 +850,15 @@ pub async fn put_file(
             return Err(e);
         }
     };
+    // a body of no announced length is counted now that its length is known
+    if let Err(e) = check_quota(&state, &org, &flight.id, &name, ingested.bytes).await {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
     let trajectory_columns = columns_to_keep(&options, &summary);
+    if let Some(writer) = ingested.writer {
+        state.metrics.count_upload_writer(writer);
+    }
     let record = keep_file(
         &state,
         &flight.id,
@@ -814,6 +936,8 @@ pub async fn create_upload(
             "sha256: must be 64 hexadecimal digits".into(),
         ));
     }
+    // the declared size is reserved from here on: an upload let start can finish
+    check_quota(&state, &org, &flight.id, &body.name, body.bytes as u64).await?;
     let upload = state
         .store
         .create_upload(
@@ -1058,10 +1182,12 @@ pub async fn patch_upload(
         .await
         .map_err(|e| ApiError::Internal(format!("upload writer: {e}")))?;
     let now_at = offset + appended.written as i64;
+    crate::faults::point("upload.chunk.written");
     state
         .store
         .update_upload(&u.id, now_at, "open", None)
         .await?;
+    crate::faults::point("upload.chunk.committed");
     if let Some(fault) = appended.fault {
         let mut resp = fault_error(&u.name, fault).into_response();
         offset_headers(&mut resp, now_at, u.bytes);
@@ -1091,7 +1217,7 @@ fn append_blocking(
         Err(e) => {
             return Appended {
                 written: 0,
-                fault: Some(StreamFault::Disk(e.to_string())),
+                fault: Some(StreamFault::Disk(e)),
             };
         }
     };
@@ -1106,7 +1232,7 @@ fn append_blocking(
             Ok(c) => {
                 let take = (c.len() as u64).min(room - written) as usize;
                 if let Err(e) = out.write_all(&c[..take]) {
-                    fault = Some(StreamFault::Disk(e.to_string()));
+                    fault = Some(StreamFault::Disk(e));
                     break;
                 }
                 written += take as u64;
@@ -1118,7 +1244,10 @@ fn append_blocking(
         }
     }
     if let Err(e) = out.finish() {
-        fault.get_or_insert(StreamFault::Disk(e.to_string()));
+        // what was written may not be on the disk: none of it is acknowledged (the next
+        // chunk's offset trims the file back)
+        written = 0;
+        fault = Some(StreamFault::Disk(e));
     }
     if let Some(StreamFault::TooLarge(_)) = fault {
         fault = Some(StreamFault::Body(format!(
@@ -1174,9 +1303,10 @@ async fn complete_upload(state: &AppState, u: Upload, part: PathBuf) -> Result<R
         .map_err(|e| ApiError::Internal(format!("upload checker: {e}")))?;
     let ingested = match outcome {
         Ok(i) => i,
-        Err(StreamFault::Body(e)) | Err(StreamFault::Disk(e)) => {
+        Err(StreamFault::Body(e)) => {
             return Err(ApiError::Internal(format!("{}: {e}", u.name)));
         }
+        Err(StreamFault::Disk(e)) => return Err(disk_error(&u.name, e)),
         Err(StreamFault::TooLarge(limit)) => {
             return fail_upload(
                 state,

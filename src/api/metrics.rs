@@ -34,9 +34,23 @@ pub struct Metrics {
     /// Files accepted and rejected by validation.
     pub uploads_accepted: AtomicU64,
     pub uploads_rejected: AtomicU64,
+    /// Whole-file uploads written with `O_DIRECT`, and through the page cache (the file
+    /// system took no direct writes).
+    pub uploads_written_direct: AtomicU64,
+    pub uploads_written_buffered: AtomicU64,
 }
 
 impl Metrics {
+    /// Counts a whole-file upload written by `writer` (`direct` or `buffered`).
+    pub fn count_upload_writer(&self, writer: &str) {
+        let c = if writer == "direct" {
+            &self.uploads_written_direct
+        } else {
+            &self.uploads_written_buffered
+        };
+        c.fetch_add(1, Ordering::Relaxed);
+    }
+
     pub fn add_upload_bytes(&self, n: u64) {
         self.upload_bytes.fetch_add(n, Ordering::Relaxed);
     }
@@ -152,6 +166,22 @@ pub async fn render(store: &Store, m: &Metrics) -> Result<String, crate::store::
         let _ = writeln!(s, "# HELP {name} {help}");
         let _ = writeln!(s, "# TYPE {name} counter");
         let _ = writeln!(s, "{name} {}", v.load(Ordering::Relaxed));
+    }
+    let name = "lidarmill_upload_files_written_total";
+    let _ = writeln!(
+        s,
+        "# HELP {name} Whole-file uploads by the writer that wrote them: direct (O_DIRECT) or buffered (the file system took no direct writes)."
+    );
+    let _ = writeln!(s, "# TYPE {name} counter");
+    for (writer, v) in [
+        ("direct", &m.uploads_written_direct),
+        ("buffered", &m.uploads_written_buffered),
+    ] {
+        let _ = writeln!(
+            s,
+            "{name}{{writer=\"{writer}\"}} {}",
+            v.load(Ordering::Relaxed)
+        );
     }
     m.write_latency(&mut s);
     Ok(s)

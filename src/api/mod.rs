@@ -20,6 +20,7 @@ pub mod ops;
 pub mod own;
 pub mod sensors;
 pub mod time;
+pub mod usage;
 
 pub use error::ApiError;
 
@@ -47,6 +48,13 @@ pub struct ApiConfig {
     /// Requests per second each key may make on average, and in a burst; 0: no limit.
     pub rate_per_key_per_s: f64,
     pub rate_burst: f64,
+    /// Connections open at once; more wait in the listen backlog until one closes.
+    pub max_connections: usize,
+    /// Time a connection has to send a request's head (line and headers) once it began one,
+    /// or to begin the next on a kept-alive connection.
+    pub header_read_timeout: Duration,
+    /// Time an upload's body may send nothing before it is abandoned.
+    pub body_idle_timeout: Duration,
 }
 
 impl Default for ApiConfig {
@@ -58,6 +66,9 @@ impl Default for ApiConfig {
             max_concurrent_requests: 1024,
             rate_per_key_per_s: 50.0,
             rate_burst: 200.0,
+            max_connections: 4096,
+            header_read_timeout: Duration::from_secs(10),
+            body_idle_timeout: Duration::from_secs(60),
         }
     }
 }
@@ -283,6 +294,7 @@ pub fn router(state: AppState) -> Router {
         .merge(files::routes())
         .merge(jobs::routes())
         .merge(artifacts::routes())
+        .merge(usage::routes())
         .fallback(|| async { ApiError::NotFound("no such route".into()) })
         .method_not_allowed_fallback(|| async {
             ApiError::MethodNotAllowed("this method is not allowed on this path".into())
@@ -354,6 +366,7 @@ Every /v1 call needs `Authorization: Bearer KEY` (`lidarmill token create --org 
         jobs::retry_job,
         artifacts::list_artifacts,
         artifacts::get_artifact,
+        usage::get_usage,
     ),
     components(schemas(
         flights::FlightOrderParam,
@@ -392,14 +405,80 @@ pub fn openapi_json() -> String {
 }
 
 /// Serves until `shutdown` resolves; requests in flight finish first.
+///
+/// Slow and stalled clients hold nothing for long: at most `max_connections` connections are
+/// open at once (more wait in the listen backlog, costing the service nothing), each has
+/// `header_read_timeout` to send a request's head (a client that trickles its headers, or keeps
+/// an idle connection, is closed), an upload body that sends nothing for `body_idle_timeout` is
+/// abandoned ([`files`]), and every other request has `request_timeout`. A stalled reader of
+/// an event stream holds its connection only: the stream is written as the socket takes it,
+/// and no job or worker waits for it.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     state: AppState,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    axum::serve(listener, router(state))
-        .with_graceful_shutdown(shutdown)
-        .await
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    use tower::ServiceExt;
+    let max = state
+        .config
+        .max_connections
+        .clamp(1, tokio::sync::Semaphore::MAX_PERMITS);
+    let header_timeout = state.config.header_read_timeout;
+    let app = router(state);
+    let slots = Arc::new(tokio::sync::Semaphore::new(max));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mut shutdown = std::pin::pin!(shutdown);
+    loop {
+        let slot = tokio::select! {
+            s = slots.clone().acquire_owned() => match s {
+                Ok(s) => s,
+                Err(_) => break,
+            },
+            _ = &mut shutdown => break,
+        };
+        let tcp = tokio::select! {
+            a = listener.accept() => match a {
+                Ok((tcp, _)) => tcp,
+                Err(e) => {
+                    // out of file descriptors, or a connection reset before it was taken
+                    tracing::warn!(target: "lidarmill::http", error = %e, "accepting a connection");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    continue;
+                }
+            },
+            _ = &mut shutdown => break,
+        };
+        let _ = tcp.set_nodelay(true);
+        let app = app.clone();
+        let mut stop = stop_rx.clone();
+        tokio::spawn(async move {
+            let _slot = slot;
+            let service =
+                hyper::service::service_fn(move |req: hyper::Request<hyper::body::Incoming>| {
+                    app.clone().oneshot(req.map(axum::body::Body::new))
+                });
+            let mut builder = hyper::server::conn::http1::Builder::new();
+            builder.timer(TokioTimer::new());
+            if !header_timeout.is_zero() {
+                builder.header_read_timeout(header_timeout);
+            }
+            let conn = builder.serve_connection(TokioIo::new(tcp), service);
+            let mut conn = std::pin::pin!(conn);
+            tokio::select! {
+                _ = conn.as_mut() => {}
+                _ = async { drop(stop.wait_for(|s| *s).await) } => {
+                    conn.as_mut().graceful_shutdown();
+                    let _ = conn.await;
+                }
+            }
+        });
+    }
+    drop(listener);
+    // the connections finish their requests in flight, then close
+    let _ = stop_tx.send(true);
+    let _ = slots.acquire_many(max as u32).await;
+    Ok(())
 }
 
 /// A handler's state and organisation, for brevity.

@@ -71,7 +71,19 @@ pub async fn observe(State(state): State<AppState>, mut req: Request, next: Next
             && Some(*r) == route.as_deref()
     });
     let timeout = state.config.request_timeout;
-    let mut resp = if streams || timeout.is_zero() {
+    // a body announced over the JSON limit is refused before a byte of it is read
+    let announced = req
+        .headers()
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    let limit = state.config.json_limit_bytes as u64;
+    let mut resp = if let Some(n) = announced.filter(|n| !streams && *n > limit) {
+        ApiError::PayloadTooLarge(format!(
+            "the body is {n} bytes, more than the {limit} accepted (--json-limit-bytes)"
+        ))
+        .into_response()
+    } else if streams || timeout.is_zero() {
         next.run(req).await
     } else {
         match tokio::time::timeout(timeout, next.run(req)).await {

@@ -34,7 +34,10 @@ pub const MAX_ATTEMPTS: i64 = 15;
 pub const DELIVERY_TIMEOUT: Duration = Duration::from_secs(10);
 /// Time a connection to the receiver may take to open, per address.
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
-const CLAIM_LEASE_MS: i64 = 60_000;
+/// How long a dispatcher holds a delivery it claimed: a dispatcher that dies mid-delivery
+/// leaves it to another after this (`--callback-lease-secs`; more than [`DELIVERY_TIMEOUT`], so
+/// that two never deliver at once).
+pub const CLAIM_LEASE: Duration = Duration::from_secs(60);
 
 /// Where callbacks may go, for the API's check at job creation and for the dispatcher.
 #[derive(Clone, Debug, Default)]
@@ -44,6 +47,11 @@ pub struct CallbackPolicy {
     pub allow_private: bool,
     /// Roots trusted besides the web PKI's, for receivers with a private CA (`--callback-ca`).
     pub extra_roots: Vec<CertificateDer<'static>>,
+    /// The dispatchers' hold on a claimed delivery; `None`: [`CLAIM_LEASE`].
+    pub claim_lease: Option<Duration>,
+    /// This process delivers no callbacks (`--no-callback-dispatch`): other processes on the
+    /// database do (an API host without outbound access leaves them to the workers).
+    pub no_dispatch: bool,
 }
 
 impl CallbackPolicy {
@@ -60,7 +68,14 @@ impl CallbackPolicy {
         Ok(CallbackPolicy {
             allow_private,
             extra_roots,
+            claim_lease: None,
+            no_dispatch: false,
         })
+    }
+
+    /// The hold on a claimed delivery (ms).
+    fn claim_lease_ms(&self) -> i64 {
+        self.claim_lease.unwrap_or(CLAIM_LEASE).as_millis() as i64
     }
 
     /// The egress rule of deliveries.
@@ -155,8 +170,12 @@ async fn deliver(http: &Http, item: &OutboxItem, secret: &str) -> Result<u16, St
 
 /// Delivers one due callback through `http` ([`CallbackPolicy::sender`]), if any. `Ok(false)`:
 /// none was due.
-pub async fn deliver_next(http: &Http, store: &Store) -> Result<bool, crate::store::StoreError> {
-    let Some(item) = store.claim_outbox(CLAIM_LEASE_MS).await? else {
+pub async fn deliver_next(
+    http: &Http,
+    store: &Store,
+    claim_lease_ms: i64,
+) -> Result<bool, crate::store::StoreError> {
+    let Some(item) = store.claim_outbox(claim_lease_ms).await? else {
         return Ok(false);
     };
     let secret = match store.org(&item.org_id).await? {
@@ -174,6 +193,7 @@ pub async fn deliver_next(http: &Http, store: &Store) -> Result<bool, crate::sto
         }
     };
     let outcome = deliver(http, &item, &secret).await;
+    crate::faults::point("callback.sent");
     let error = match outcome {
         Ok(s) if (200..300).contains(&s) => None,
         Ok(s) if (300..400).contains(&s) => Some(format!(
@@ -187,6 +207,7 @@ pub async fn deliver_next(http: &Http, store: &Store) -> Result<bool, crate::sto
     match error {
         None => {
             store.outbox_attempted(&item.id, true, None, None).await?;
+            crate::faults::point("callback.recorded");
             tracing::info!(target: "lidarmill::callbacks", delivery = %item.id,
                 job = %item.job_id, org = %item.org_id, attempt, "callback delivered");
         }
@@ -223,7 +244,7 @@ pub async fn run_dispatcher(store: Store, policy: CallbackPolicy, mut stop: watc
         if *stop.borrow() {
             return;
         }
-        let busy = match deliver_next(&http, &store).await {
+        let busy = match deliver_next(&http, &store, policy.claim_lease_ms()).await {
             Ok(b) => b,
             Err(e) => {
                 tracing::warn!(target: "lidarmill::callbacks", error = %e,

@@ -174,6 +174,7 @@ impl JobControl for Control {
             && *s != stage
         {
             *s = stage.to_string();
+            crate::faults::stage(stage);
             job_event!(
                 info,
                 &self.tag,
@@ -184,6 +185,7 @@ impl JobControl for Control {
         }
         self.progress_bits
             .store(fraction.clamp(0.0, 1.0).to_bits(), Ordering::Relaxed);
+        crate::faults::point("job.progress");
     }
     fn cancelled(&self) -> bool {
         self.stop.load(Ordering::Relaxed) != STOP_NONE
@@ -335,9 +337,11 @@ fn retry_at(claim: &ClaimedJob, retryable: bool) -> Option<i64> {
         .then(|| now_ms() + retry_backoff_ms(claim.job.attempts))
 }
 
-/// Size and SHA-256 of a file.
+/// Size and SHA-256 of a file, which is made durable on the way (its data and size on the
+/// disk when this returns).
 fn hash_file(path: &Path) -> std::io::Result<(u64, String)> {
     let mut f = std::fs::File::open(path)?;
+    f.sync_all()?;
     let mut h = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     let mut n = 0u64;
@@ -368,6 +372,7 @@ fn place_artifacts(
     for a in &out.artifacts {
         let (bytes, sha256) = hash_file(&a.path)?;
         let dest = dir.join(&a.name);
+        crate::faults::point("job.artifacts.moving");
         std::fs::rename(&a.path, &dest)?;
         list.push(Artifact {
             job_id: claim.job.id.clone(),
@@ -380,7 +385,33 @@ fn place_artifacts(
             created_at: now_ms(),
         });
     }
+    // the renames, and the folders made for them, survive a power cut before the row commits
+    store.sync_dirs(&rel_dir)?;
     Ok((rel_dir, list))
+}
+
+/// Removes what attempts of the job before this one left (a worker killed mid-job leaves its
+/// scratch folder and perhaps some artifacts moved before its commit): the job has ended with
+/// this attempt, so none of it can be committed any more (fencing), and none of it was ever
+/// visible through the API.
+fn remove_earlier_attempts(store: &Store, claim: &ClaimedJob) {
+    let id = &claim.job.id;
+    let own_art = claim.fence.to_string();
+    if let Ok(dirs) = std::fs::read_dir(store.path(&format!("artifacts/{id}"))) {
+        for d in dirs.flatten() {
+            if d.file_name().to_string_lossy() != own_art {
+                let _ = std::fs::remove_dir_all(d.path());
+            }
+        }
+    }
+    let prefix = format!("{id}-");
+    if let Ok(dirs) = std::fs::read_dir(store.path("work")) {
+        for d in dirs.flatten() {
+            if d.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_dir_all(d.path());
+            }
+        }
+    }
 }
 
 /// The event of an attempt's end, as the store recorded it (`finished`).
@@ -464,6 +495,7 @@ pub async fn run_next_job(
         max_attempts = claim.job.max_attempts,
         "job claimed"
     );
+    crate::faults::point("job.claimed");
     let Resolved {
         spec,
         inputs,
@@ -591,9 +623,18 @@ pub async fn run_next_job(
             error: e.to_string(),
         },
     };
-    let finished = store.finish_job(&claim, &finish).await;
+    if matches!(finish, JobFinish::Succeeded { .. }) {
+        crate::faults::point("job.artifacts.moved");
+    }
+    let finished = finish_while_lease_lasts(store, &claim, &finish, lease_ms, &tag, &stage).await;
+    if finished.is_ok() {
+        crate::faults::point("job.committed");
+    }
     log_end(&tag, &stage, &finish, &finished);
     let _ = std::fs::remove_dir_all(&work_dir);
+    if let Ok(Some(_)) = &finished {
+        remove_earlier_attempts(store, &claim);
+    }
     let art_dir = store.path(&format!("artifacts/{}/{}", claim.job.id, claim.fence));
     match finished {
         Ok(Some(f)) => Ok(Outcome::Ran {
@@ -607,6 +648,33 @@ pub async fn run_next_job(
         Err(e) => {
             let _ = std::fs::remove_dir_all(&art_dir);
             Err(e)
+        }
+    }
+}
+
+/// Records the attempt's end; while the database is away (restarting, unreachable), tries again
+/// every second for up to a lease's length, so that a job whose work is done is not run again for
+/// an outage shorter than its lease. After that the lease has run out and the job is another
+/// worker's to claim (the fencing token makes a late record of this attempt a no-op): the
+/// error is returned.
+async fn finish_while_lease_lasts(
+    store: &Store,
+    claim: &ClaimedJob,
+    finish: &JobFinish,
+    lease_ms: i64,
+    tag: &JobTag,
+    stage: &str,
+) -> Result<Option<FinishedJob>, StoreError> {
+    let give_up = std::time::Instant::now()
+        + Duration::from_millis(u64::try_from(lease_ms).unwrap_or(0))
+            .saturating_sub(Duration::from_secs(2));
+    loop {
+        match store.finish_job(claim, finish).await {
+            Err(e) if e.is_unavailable() && std::time::Instant::now() < give_up => {
+                job_event!(warn, tag, stage, error = %e, "job end not recorded yet: the database is away; trying again");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+            other => return other,
         }
     }
 }

@@ -38,7 +38,11 @@ pub fn intraswath(grid: &CellGrid, criteria: &CellCriteria) -> IntraswathStats {
     let mut dof = 0.0;
     let mut points = 0u64;
     let mut rms = Vec::new();
-    for m in grid.cells.values() {
+    // in the cells' order, not the map's (which differs from one map to the next): the sums,
+    // and so report.json, repeat to the last bit
+    let mut keys: Vec<&(i32, i32)> = grid.cells.keys().collect();
+    keys.sort_unstable();
+    for m in keys.into_iter().filter_map(|k| grid.cells.get(k)) {
         let Some(f) = m.fit() else { continue };
         if !criteria.accepts(&f) {
             continue;
@@ -80,6 +84,30 @@ mod tests {
         let expect = 0.01 / 3f64.sqrt();
         assert!((s.pooled_rms_m - expect).abs() < 0.03 * expect, "{s:?}");
         assert_eq!(s.cells, 125);
+    }
+
+    #[test]
+    fn the_figures_of_the_same_points_repeat_to_the_last_bit() {
+        let points: Vec<(f64, f64, f64)> = (0..4000)
+            .map(|k| {
+                let (i, j) = (k % 100, k / 100);
+                let z = 5.0 + 0.013 * ((k * 7919 % 1000) as f64 / 1000.0 - 0.5);
+                (f64::from(i) * 0.4, f64::from(j) * 0.4, z)
+            })
+            .collect();
+        let stats = || {
+            let mut g = CellGrid::new(2.0);
+            for (x, y, z) in &points {
+                g.add(*x, *y, *z);
+            }
+            intraswath(&g, &CellCriteria::default())
+        };
+        let first = stats();
+        assert!(first.cells > 100);
+        // each map hashes with keys of its own, so it walks its cells in an order of its own
+        for _ in 0..16 {
+            assert_eq!(stats().pooled_rms_m.to_bits(), first.pooled_rms_m.to_bits());
+        }
     }
 
     #[test]

@@ -20,7 +20,8 @@
 //! One object ([`Report`]); every length in metres, angle in degrees, time in seconds, as the
 //! key's suffix says. Keys:
 //!
-//! - `lidarmill_version`, `crs` (`EPSG:n`), `crs_name`, `seconds` (run time).
+//! - `lidarmill_version`, `crs` (`EPSG:n`), `crs_name`, `seconds` (run time; not in the
+//!   `report.json` of a job, whose result keeps it).
 //! - `inputs`: the files read (`sensor`, `trajectory`, `smrmsg`, `calibration`, `checkpoints`,
 //!   `targets`, `base`, `scans`).
 //! - `settings`: `cell_m` (grid cell), `cell_criteria` {`min_points`, `max_roughness_m`,

@@ -94,7 +94,10 @@ pub async fn start_with(
             rx.clone(),
         )));
     }
-    background.push(tokio::spawn(run_dispatcher(store.clone(), callbacks, rx)));
+    background.push(tokio::spawn(run_sweeper(store.clone(), rx.clone())));
+    if !callbacks.no_dispatch {
+        background.push(tokio::spawn(run_dispatcher(store.clone(), callbacks, rx)));
+    }
     Ok(Running {
         addr,
         store,
@@ -104,6 +107,32 @@ pub async fn start_with(
     })
 }
 
+/// How often a `serve` process sweeps the data folder's leftovers.
+pub const SWEEP_EVERY: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// How long ago a leftover must have been written for a sweep to remove it: far longer than a
+/// file takes from its last byte to its row (see [`Store::sweep_leftovers`]).
+pub const SWEEP_AGE: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// Sweeps the leftovers of crashes ([`Store::sweep_leftovers`]) at start and every
+/// [`SWEEP_EVERY`] until `stop` turns true.
+async fn run_sweeper(store: Store, mut stop: watch::Receiver<bool>) {
+    let mut tick = tokio::time::interval(SWEEP_EVERY);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = tick.tick() => match store.sweep_leftovers(SWEEP_AGE).await {
+                Ok(s) if s.files > 0 => {
+                    tracing::info!(files = s.files, bytes = s.bytes, "leftovers swept");
+                }
+                Ok(_) => {}
+                Err(e) => tracing::warn!(error = %e, "sweeping leftovers failed"),
+            },
+            _ = async { drop(stop.wait_for(|s| *s).await) } => return,
+        }
+    }
+}
+
 /// Starts workers (and the dispatcher) only.
 pub fn start_workers(
     store: Store,
@@ -111,10 +140,14 @@ pub fn start_workers(
     callbacks: CallbackPolicy,
 ) -> (watch::Sender<bool>, Vec<JoinHandle<()>>) {
     let (stop, rx) = watch::channel(false);
-    let handles = vec![
-        tokio::spawn(run_workers(store.clone(), workers, rx.clone())),
-        tokio::spawn(run_dispatcher(store, callbacks, rx)),
-    ];
+    let mut handles = vec![tokio::spawn(run_workers(
+        store.clone(),
+        workers,
+        rx.clone(),
+    ))];
+    if !callbacks.no_dispatch {
+        handles.push(tokio::spawn(run_dispatcher(store, callbacks, rx)));
+    }
     (stop, handles)
 }
 
@@ -155,6 +188,34 @@ pub async fn create_token(
     let key = store.create_api_key(&org.id, name, scope, None).await?;
     store.close().await;
     Ok(key.secret)
+}
+
+/// `lidarmill org quota`: sets (`Some(Some(bytes))`), lifts (`Some(None)`) or leaves (`None`) the
+/// organisation's storage quota; its use afterwards, as the JSON `GET /v1/usage` answers.
+pub async fn org_quota(
+    opts: &StoreOptions,
+    org: &str,
+    quota: Option<Option<i64>>,
+) -> Result<String, StoreError> {
+    let store = opts.open().await?;
+    let Some(o) = store.org_by_name(org).await? else {
+        store.close().await;
+        return Err(StoreError::Conflict(format!("no organisation {org:?}")));
+    };
+    if let Some(q) = quota {
+        store.set_storage_quota(&o.id, q).await?;
+    }
+    let u = store.storage_use(&o.id).await?;
+    store.close().await;
+    Ok(serde_json::json!({
+        "org": org,
+        "used_bytes": u.used(),
+        "files_bytes": u.files,
+        "artifacts_bytes": u.artifacts,
+        "uploads_bytes": u.uploads,
+        "quota_bytes": u.quota,
+    })
+    .to_string())
 }
 
 /// The data folder exists and is writable.

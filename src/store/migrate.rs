@@ -56,6 +56,7 @@ const MIGRATIONS: &[Embedded] = &[
     embedded!("0001_init"),
     embedded!("0002_trajectory_columns"),
     embedded!("0003_key_scopes"),
+    embedded!("0004_storage_quota"),
 ];
 
 /// sqlx's table of applied migrations.

@@ -16,15 +16,19 @@ mod jobs;
 mod keys;
 mod lists;
 mod migrate;
+mod quota;
 mod records;
 mod resources;
+mod sweep;
 
 pub use jobs::{ClaimedJob, FinishedJob, JobFinish};
 pub use keys::NewKey;
 pub use lists::{
     Cursor, DEFAULT_PAGE, FlightFilter, FlightOrder, JobFilter, MAX_PAGE, Page, PageRequest,
 };
+pub use quota::StorageUse;
 pub use records::*;
+pub use sweep::Swept;
 
 use sqlx::postgres::{PgConnectOptions, PgPoolOptions};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
@@ -51,6 +55,41 @@ pub enum StoreError {
     Corrupt(String),
 }
 
+/// How long a call waits for a PostgreSQL connection before it fails as unavailable.
+pub const PG_ACQUIRE_TIMEOUT: Duration = Duration::from_secs(5);
+
+impl StoreError {
+    /// Whether the write found no room: SQLite's `SQLITE_FULL` (13), PostgreSQL's
+    /// `disk_full` (53100), or a file of the store that could not be written for it.
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            StoreError::Db(sqlx::Error::Database(d)) => {
+                matches!(d.code().as_deref(), Some("13" | "53100"))
+            }
+            StoreError::Db(sqlx::Error::Io(e)) | StoreError::Io { source: e, .. } => {
+                e.kind() == std::io::ErrorKind::StorageFull
+                    || e.raw_os_error() == Some(libc::ENOSPC)
+            }
+            _ => false,
+        }
+    }
+
+    /// Whether the database is away rather than the request wrong: no connection could be had
+    /// in time, the connection broke, or the server is shutting down, starting up or refusing
+    /// connections (SQLSTATE classes 08 and 57P). Such a call may succeed when tried again.
+    pub fn is_unavailable(&self) -> bool {
+        match self {
+            StoreError::Db(
+                sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_),
+            ) => true,
+            StoreError::Db(sqlx::Error::Database(d)) => d
+                .code()
+                .is_some_and(|c| c.starts_with("08") || c.starts_with("57P")),
+            _ => false,
+        }
+    }
+}
+
 pub type Result<T, E = StoreError> = std::result::Result<T, E>;
 
 /// The pool of one of the two backends.
@@ -71,9 +110,14 @@ macro_rules! on_db {
 }
 pub(crate) use on_db;
 
-/// A transaction that will write. On SQLite it takes the write lock at its start
-/// (`BEGIN IMMEDIATE`), so that a transaction that reads first and writes after cannot fail with
-/// `SQLITE_BUSY` when another connection wrote in between; on PostgreSQL it is a plain `BEGIN`.
+/// A transaction that will write, and that runs alone among those of its kind, on both
+/// databases: a transaction that reads first and writes after (the path a file replaces, the
+/// next calibration version, the jobs that keep a flight from being deleted) then sees no other
+/// one's writes in between. On SQLite it takes the write lock at its start (`BEGIN IMMEDIATE`,
+/// which also keeps it from failing with `SQLITE_BUSY`); on PostgreSQL, where `BEGIN` alone
+/// would let two such transactions read the same rows under READ COMMITTED, it takes one
+/// transaction-level advisory lock ([`WRITE_LOCK_KEY`]) of the database. These transactions are
+/// short (no file work inside them), so one at a time costs little.
 pub(crate) trait BeginWrite {
     type Db: sqlx::Database;
     fn begin_write(
@@ -95,14 +139,18 @@ impl BeginWrite for SqlitePool {
 
 impl BeginWrite for PgPool {
     type Db = sqlx::Postgres;
-    fn begin_write(
-        &self,
-    ) -> impl std::future::Future<
-        Output = Result<sqlx::Transaction<'static, sqlx::Postgres>, sqlx::Error>,
-    > + Send {
-        self.begin()
+    async fn begin_write(&self) -> Result<sqlx::Transaction<'static, sqlx::Postgres>, sqlx::Error> {
+        let mut tx = self.begin().await?;
+        sqlx::query("SELECT pg_advisory_xact_lock($1)")
+            .bind(WRITE_LOCK_KEY)
+            .execute(&mut *tx)
+            .await?;
+        Ok(tx)
     }
 }
+
+/// The advisory lock of [`BeginWrite`] on PostgreSQL (per database): "lidarmil" in ASCII.
+pub const WRITE_LOCK_KEY: i64 = 0x6c69_6461_726d_696c;
 
 /// The database and the data folder.
 #[derive(Clone, Debug)]
@@ -130,9 +178,12 @@ impl Store {
                 url: redact(database_url),
                 message: e.to_string(),
             })?;
+            // a server that is away (restarting, unreachable) costs a request at most the
+            // acquire timeout before it answers 503; a broken connection is dropped on its
+            // next use (sqlx tests each connection as it leaves the pool)
             let pool = PgPoolOptions::new()
                 .max_connections(16)
-                .acquire_timeout(Duration::from_secs(10))
+                .acquire_timeout(PG_ACQUIRE_TIMEOUT)
                 .connect_with(opts)
                 .await?;
             Db::Postgres(pool)
@@ -144,7 +195,10 @@ impl Store {
                 })?
                 .create_if_missing(true)
                 .journal_mode(SqliteJournalMode::Wal)
-                .synchronous(SqliteSynchronous::Normal)
+                // FULL: every commit is on the disk when it returns, as an acknowledged upload
+                // or a succeeded job must be after a power cut (NORMAL in WAL mode survives a
+                // crash of the process but may lose the last commits to a power cut)
+                .synchronous(SqliteSynchronous::Full)
                 .foreign_keys(true)
                 .busy_timeout(Duration::from_secs(10));
             let pool = SqlitePoolOptions::new()
@@ -181,6 +235,19 @@ impl Store {
     /// An absolute path for a path stored relative to the data folder.
     pub fn path(&self, relative: &str) -> PathBuf {
         self.data_dir.join(relative)
+    }
+
+    /// Makes the folder `relative` and every folder up to the data folder durable: after a
+    /// file was renamed into it (or it was made), its entries survive a power cut once this
+    /// returns. A row that names the file commits after it (docs/conventions.md, "Durability").
+    pub fn sync_dirs(&self, relative: &str) -> std::io::Result<()> {
+        let mut dir = self.data_dir.join(relative);
+        loop {
+            std::fs::File::open(&dir)?.sync_all()?;
+            if dir == self.data_dir || !dir.pop() || !dir.starts_with(&self.data_dir) {
+                return Ok(());
+            }
+        }
     }
 
     /// The database answers.

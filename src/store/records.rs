@@ -59,6 +59,8 @@ pub struct Org {
     /// Key of the HMAC-SHA256 that signs its callbacks.
     pub callback_secret: String,
     pub created_at: i64,
+    /// Most bytes its files, artifacts and open uploads may take together; `None`: no quota.
+    pub quota_bytes: Option<i64>,
 }
 
 impl Org {
@@ -68,6 +70,7 @@ impl Org {
             name: r.text("name")?,
             callback_secret: r.text("callback_secret")?,
             created_at: r.int("created_at")?,
+            quota_bytes: r.opt_int("quota_bytes")?,
         })
     }
 }

@@ -55,10 +55,10 @@ fn server_cert(
 // ---------------------------------------------------------------- receivers
 
 /// One POST a receiver got.
-struct Delivery {
-    path: String,
-    headers: HeaderMap,
-    body: Bytes,
+pub(crate) struct Delivery {
+    pub(crate) path: String,
+    pub(crate) headers: HeaderMap,
+    pub(crate) body: Bytes,
 }
 
 /// A TCP listener whose connections are TLS with one certificate; counts the handshakes
@@ -94,9 +94,9 @@ impl axum::serve::Listener for TlsListener {
     }
 }
 
-struct Receiver {
-    port: u16,
-    deliveries: mpsc::UnboundedReceiver<Delivery>,
+pub(crate) struct Receiver {
+    pub(crate) port: u16,
+    pub(crate) deliveries: mpsc::UnboundedReceiver<Delivery>,
     handshakes: Arc<AtomicUsize>,
     failed: Arc<AtomicUsize>,
 }
@@ -162,7 +162,7 @@ async fn tls_receiver(cert: (CertificateDer<'static>, PrivateKeyDer<'static>)) -
 }
 
 /// A plain http receiver on loopback; `/redirect` answers 307 to `/target` of the same server.
-async fn http_receiver() -> Receiver {
+pub(crate) async fn http_receiver() -> Receiver {
     let tcp = TcpListener::bind("127.0.0.1:0")
         .await
         .unwrap_or_else(|e| panic!("binding the receiver: {e}"));
@@ -182,7 +182,7 @@ async fn http_receiver() -> Receiver {
 
 // ---------------------------------------------------------------- the service
 
-async fn service_with(db: &TestDb, workers: usize, policy: CallbackPolicy) -> Svc {
+pub(crate) async fn service_with(db: &TestDb, workers: usize, policy: CallbackPolicy) -> Svc {
     let store = db.store().await;
     let running =
         lidarmill::service::start(store.clone(), "127.0.0.1:0", test_workers(workers), policy)

@@ -1,17 +1,21 @@
 //! Integration tests: one binary, a module per area.
 
 mod api;
+mod attacks;
 mod calib;
 mod callbacks;
 mod cli;
 mod delivered;
+mod diskfull;
 mod end_to_end;
+mod faults;
 mod geodesy_reference;
 mod georef_vectors;
 mod job_logs;
 mod jobs;
 mod las_output;
 mod migrations;
+mod outage;
 mod report;
 mod service;
 mod service_inputs;

@@ -1,7 +1,7 @@
 //! Schema migrations through sqlx's migrator: a database an older lidarmill left (its
 //! migrations recorded in `schema_migrations`) upgrades with its data and runs no migration
 //! twice; a newer one is refused untouched; concurrent starters all come up. On SQLite always,
-//! on PostgreSQL when `TEST_DATABASE_URL` is set.
+//! on PostgreSQL (`TEST_DATABASE_URL`, by default the local server).
 
 use crate::service::{TestDb, on_both_databases};
 use lidarmill::store::{Db, Store, StoreError};
@@ -135,7 +135,7 @@ async fn old_database_upgrades(db: &TestDb) {
     // both adopted, none run again (0001's CREATE TABLEs would have failed)
     assert_eq!(
         sqlx_rows(&raw).await,
-        ["1:adopted:ok", "2:adopted:ok", "3:ran:ok"]
+        ["1:adopted:ok", "2:adopted:ok", "3:ran:ok", "4:ran:ok"]
     );
     assert_eq!(
         raw.texts("SELECT id || ' ' || name || ' ' || callback_secret FROM organisations")
@@ -167,7 +167,7 @@ async fn old_database_upgrades(db: &TestDb) {
     let raw = Raw::of(&store);
     assert_eq!(
         sqlx_rows(&raw).await,
-        ["1:adopted:ok", "2:adopted:ok", "3:ran:ok"]
+        ["1:adopted:ok", "2:adopted:ok", "3:ran:ok", "4:ran:ok"]
     );
     store.close().await;
 }
@@ -185,7 +185,7 @@ async fn older_database_is_migrated_on(db: &TestDb) {
     let raw = Raw::of(&store);
     assert_eq!(
         sqlx_rows(&raw).await,
-        ["1:adopted:ok", "2:ran:ok", "3:ran:ok"]
+        ["1:adopted:ok", "2:ran:ok", "3:ran:ok", "4:ran:ok"]
     );
     // 0002's column is there, and the row is still
     raw.exec("UPDATE organisations SET name = 'renamed' WHERE id = 'org-1'")
@@ -258,7 +258,10 @@ async fn concurrent_starters(db: &TestDb) {
         stores.push(store);
     }
     let raw = Raw::of(&stores[0]);
-    assert_eq!(sqlx_rows(&raw).await, ["1:ran:ok", "2:ran:ok", "3:ran:ok"]);
+    assert_eq!(
+        sqlx_rows(&raw).await,
+        ["1:ran:ok", "2:ran:ok", "3:ran:ok", "4:ran:ok"]
+    );
     for s in stores {
         s.close().await;
     }

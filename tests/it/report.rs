@@ -535,3 +535,161 @@ fn write_base_rinex(dir: &Path, scenario: &Scenario) -> PathBuf {
     std::fs::write(&path, gz.finish().unwrap_or_default()).unwrap_or_else(|e| panic!("{e}"));
     path
 }
+
+/// Every point of a TPU LAS file: easting, northing, height (m) and the two sigmas (m) of its
+/// extra bytes, read from the records' bytes and the header's scales, not through the report.
+fn tpu_points(path: &str) -> Vec<([f64; 3], f32, f32)> {
+    let mut reader = las::Reader::from_path(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let t = *reader.header().transforms();
+    let total = reader.header().number_of_points();
+    let data = reader
+        .read_points(total)
+        .unwrap_or_else(|e| panic!("{path}: {e}"));
+    let len = data.record_len();
+    assert_eq!(len, 38, "{path}: format 6 with two f32 extra bytes");
+    data.raw_bytes()
+        .chunks_exact(len)
+        .map(|r| {
+            let int = |o: usize| i32::from_le_bytes([r[o], r[o + 1], r[o + 2], r[o + 3]]);
+            let f = |o: usize| f32::from_le_bytes([r[o], r[o + 1], r[o + 2], r[o + 3]]);
+            (
+                [
+                    f64::from(int(0)) * t.x.scale + t.x.offset,
+                    f64::from(int(4)) * t.y.scale + t.y.offset,
+                    f64::from(int(8)) * t.z.scale + t.z.offset,
+                ],
+                f(30),
+                f(34),
+            )
+        })
+        .collect()
+}
+
+/// The height at `(x, y)` of the least-squares plane `z = a + b dx + c dy` through `points`
+/// (normal equations solved by Cramer's rule).
+fn plane_height(points: &[[f64; 3]], x: f64, y: f64) -> f64 {
+    let (mut n, mut sx, mut sy, mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut sz, mut sxz, mut syz) = (0.0, 0.0, 0.0);
+    for p in points {
+        let (dx, dy, z) = (p[0] - x, p[1] - y, p[2]);
+        n += 1.0;
+        sx += dx;
+        sy += dy;
+        sxx += dx * dx;
+        sxy += dx * dy;
+        syy += dy * dy;
+        sz += z;
+        sxz += dx * z;
+        syz += dy * z;
+    }
+    let det3 = |m: [[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let a = [[n, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]];
+    let with_z = [[sz, sx, sy], [sxz, sxx, sxy], [syz, sxy, syy]];
+    det3(with_z) / det3(a)
+}
+
+#[test]
+fn check_point_heights_and_tpu_figures_match_an_independent_computation_from_the_las() {
+    let dir = temp_dir("independent");
+    let scenario = Scenario::builtin("tiny")
+        .unwrap_or_else(|e| panic!("{e}"))
+        .with_range_noise(RANGE_NOISE_M);
+    simulate(&scenario, 5, &dir, &mut |_, _| {}).unwrap_or_else(|e| panic!("{e}"));
+    let out = dir.join("report");
+    let mut req = request(&dir, &out, false);
+    req.scans.retain(|p| p.exists());
+    req.tpu_las = true;
+    req.base_path = None;
+    let report = run_report(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(report.tpu.sampled_every, 1);
+    let points: Vec<([f64; 3], f32, f32)> = report
+        .tpu
+        .las_files
+        .iter()
+        .flat_map(|f| tpu_points(f))
+        .collect();
+    assert_eq!(points.len() as u64, report.tpu.points);
+    assert_eq!(points.len() as u64, report.flight.points);
+
+    // TPU: the report's figures from the sigmas every point carries
+    let n = points.len() as f64;
+    let rms_h = (points.iter().map(|p| f64::from(p.1).powi(2)).sum::<f64>() / n).sqrt();
+    let rms_v = (points.iter().map(|p| f64::from(p.2).powi(2)).sum::<f64>() / n).sqrt();
+    let max_h = points.iter().map(|p| f64::from(p.1)).fold(0.0, f64::max);
+    let max_v = points.iter().map(|p| f64::from(p.2)).fold(0.0, f64::max);
+    let t = &report.tpu;
+    for (what, ours, theirs) in [
+        ("RMS horizontal", rms_h, t.rms_horizontal_m),
+        ("RMS vertical", rms_v, t.rms_vertical_m),
+        ("largest horizontal", max_h, t.max_horizontal_m),
+        ("largest vertical", max_v, t.max_vertical_m),
+    ] {
+        // the LAS keeps the sigmas as f32
+        assert!(
+            (ours - theirs).abs() <= 1e-6 * theirs.abs().max(1e-3),
+            "TPU {what}: {theirs} m in report.json, {ours} m from the LAS"
+        );
+    }
+
+    // check points: the plane of the LAS points near each, chosen as the report documents
+    let c = report
+        .accuracy
+        .checkpoints
+        .as_ref()
+        .unwrap_or_else(|| panic!("no check points"));
+    assert!(c.used >= 5, "{} check points used", c.used);
+    let mut sum_sq = 0.0;
+    let mut used = 0usize;
+    for row in &c.rows {
+        let near = |r: f64| -> Vec<[f64; 3]> {
+            points
+                .iter()
+                .map(|p| p.0)
+                .filter(|p| (p[0] - row.x_m).powi(2) + (p[1] - row.y_m).powi(2) <= r * r)
+                .collect()
+        };
+        let chosen = lidarmill::report::checkpoints::RADII_M
+            .iter()
+            .map(|&r| (r, near(r)))
+            .find(|(_, pts)| {
+                pts.len() >= lidarmill::report::checkpoints::MIN_SURFACE_POINTS as usize
+            });
+        let (Some(dz), Some((radius, pts))) = (row.dz_m, chosen) else {
+            assert!(
+                row.dz_m.is_none(),
+                "{}: a surface the LAS does not hold",
+                row.id
+            );
+            continue;
+        };
+        assert_eq!(row.radius_m, Some(radius), "{}: the radius", row.id);
+        // a point on the circle may fall either side once rounded to the LAS millimetre
+        assert!(
+            (i64::from(row.points) - pts.len() as i64).abs() <= 2,
+            "{}: {} points in the report, {} in the LAS",
+            row.id,
+            row.points,
+            pts.len()
+        );
+        let ours = plane_height(&pts, row.x_m, row.y_m) - row.z_m;
+        assert!(
+            (ours - dz).abs() < 0.002,
+            "{}: dz {dz} m in the report, {ours} m from the LAS",
+            row.id
+        );
+        sum_sq += ours * ours;
+        used += 1;
+    }
+    assert_eq!(used, c.used);
+    let rmse = (sum_sq / used as f64).sqrt();
+    assert!(
+        (rmse - c.rmse_z_m).abs() < 0.001,
+        "RMSEz {} m in the report, {rmse} m from the LAS",
+        c.rmse_z_m
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

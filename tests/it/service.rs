@@ -1,9 +1,10 @@
-//! The REST service over real HTTP on loopback, on SQLite always and on PostgreSQL when
-//! `TEST_DATABASE_URL` is set (each test makes its own database).
+//! The REST service over real HTTP on loopback, on SQLite and on PostgreSQL (each test makes
+//! its own database on the server of `TEST_DATABASE_URL`, by default the local one; a server
+//! that does not answer fails the test unless `LIDARMILL_TEST_SKIP_POSTGRES=1`).
 
 use lidarmill::client::{Client, Reply, read_events};
 use lidarmill::jobs::callbacks::CallbackPolicy;
-use lidarmill::jobs::worker::{Outcome, WorkerConfig, run_next_job};
+use lidarmill::jobs::worker::WorkerConfig;
 use lidarmill::service::{Running, start};
 use lidarmill::store::Store;
 use serde_json::{Value, json};
@@ -24,7 +25,11 @@ pub struct TestDb {
 
 impl TestDb {
     pub async fn sqlite(name: &str) -> TestDb {
-        let data = crate::temp_dir(&format!("svc-{name}-sqlite"));
+        Self::sqlite_at(crate::temp_dir(&format!("svc-{name}-sqlite")))
+    }
+
+    /// A SQLite database in the data folder `data` (which exists).
+    pub fn sqlite_at(data: PathBuf) -> TestDb {
         TestDb {
             url: lidarmill::store::default_database_url(&data),
             data,
@@ -33,19 +38,27 @@ impl TestDb {
         }
     }
 
-    /// `None` (and a note) when no PostgreSQL is configured.
+    /// A PostgreSQL database of the test's own on the server of `TEST_DATABASE_URL`, or of
+    /// [`DEFAULT_TEST_DATABASE_URL`] when that is unset. A server that does not answer fails the
+    /// test, loudly: only `LIDARMILL_TEST_SKIP_POSTGRES=1` skips the PostgreSQL variants (`None`,
+    /// and a line that says so).
     pub async fn postgres(name: &str) -> Option<TestDb> {
-        let Ok(admin) = std::env::var("TEST_DATABASE_URL") else {
-            eprintln!("TEST_DATABASE_URL not set: the PostgreSQL variant of {name} is skipped");
-            return None;
-        };
+        Some(Self::postgres_on(&postgres_admin_url()?, name).await)
+    }
+
+    /// A PostgreSQL database of the test's own on the server of the admin URL `admin`.
+    pub async fn postgres_on(admin: &str, name: &str) -> TestDb {
+        let admin = admin.to_string();
         // PostgreSQL cuts names at 63 bytes: keep the random part within them, so that the
         // database of a long test name left by a failed run does not stop the next one
         let stem: String = name.replace('-', "_").chars().take(40).collect();
         let db = format!("lidarmill_{stem}_{}", &lidarmill::store::new_id()[..8]);
-        let pool = sqlx::PgPool::connect(&admin)
-            .await
-            .unwrap_or_else(|e| panic!("TEST_DATABASE_URL {admin}: {e}"));
+        let pool = sqlx::PgPool::connect(&admin).await.unwrap_or_else(|e| {
+            panic!(
+                "PostgreSQL at {admin} does not answer ({e}): start it, point TEST_DATABASE_URL \
+                     at one, or set LIDARMILL_TEST_SKIP_POSTGRES=1 to skip the PostgreSQL tests"
+            )
+        });
         // PostgreSQL refuses a CREATE DATABASE while another copies the template: try again
         let mut tries = 0;
         loop {
@@ -67,12 +80,12 @@ impl TestDb {
             _ => admin.clone(),
         };
         let data = crate::temp_dir(&format!("svc-{name}-pg"));
-        Some(TestDb {
+        TestDb {
             url: format!("{base}/{db}"),
             data,
             admin_url: Some(admin),
             pg_name: Some(db),
-        })
+        }
     }
 
     pub async fn store(&self) -> Store {
@@ -96,7 +109,23 @@ impl TestDb {
     }
 }
 
-/// Runs an async test body on SQLite and, when configured, on PostgreSQL.
+/// The server the PostgreSQL tests use when `TEST_DATABASE_URL` is unset: the local one
+/// that the README's setup (and CI) runs.
+pub const DEFAULT_TEST_DATABASE_URL: &str = "postgres://postgres@127.0.0.1:5432/test";
+
+/// The PostgreSQL tests' admin URL; `None` only when `LIDARMILL_TEST_SKIP_POSTGRES=1`.
+pub fn postgres_admin_url() -> Option<String> {
+    if std::env::var("LIDARMILL_TEST_SKIP_POSTGRES").is_ok_and(|v| v == "1") {
+        eprintln!("LIDARMILL_TEST_SKIP_POSTGRES=1: this PostgreSQL test is SKIPPED");
+        return None;
+    }
+    Some(
+        std::env::var("TEST_DATABASE_URL")
+            .unwrap_or_else(|_| DEFAULT_TEST_DATABASE_URL.to_string()),
+    )
+}
+
+/// Runs an async test body on SQLite and on PostgreSQL ([`TestDb::postgres`]).
 macro_rules! on_both_databases {
     ($sqlite:ident, $postgres:ident, $body:path) => {
         #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -269,6 +298,28 @@ pub async fn upload_files(client: &Client, flight_id: &str, files: &[(PathBuf, &
             "{name}: the stored SHA-256 is the file's"
         );
     }
+}
+
+/// The file system of `dir` takes `O_DIRECT` writes (probed with a file of its own).
+pub fn takes_direct_writes(dir: &Path) -> bool {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let probe = dir.join("direct-probe");
+    let ok = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .custom_flags(libc::O_DIRECT)
+        .open(&probe)
+        .and_then(|mut f| {
+            // an aligned block: the address, the length and the offset all at 4096
+            let buf = vec![0u8; 8192];
+            let at = buf.as_ptr().align_offset(4096);
+            f.write_all(&buf[at..at + 4096])
+        })
+        .is_ok();
+    let _ = std::fs::remove_file(&probe);
+    ok
 }
 
 /// Creates the sensor (with the operator's sensor.json), a flight, and uploads the files.
@@ -549,6 +600,18 @@ async fn whole_flow(db: &TestDb) {
         text.contains(&format!("lidarmill_upload_bytes_total {uploaded}")),
         "{uploaded} bytes uploaded: {text}"
     );
+    // every file went to the disk through the writer the file system allows: O_DIRECT where
+    // it takes direct writes (ext4, xfs, tmpfs since Linux 6.6), the page cache elsewhere
+    let files = flight_files(&sim.dir).len();
+    let (used, unused) = if takes_direct_writes(&db.data) {
+        ("direct", "buffered")
+    } else {
+        ("buffered", "direct")
+    };
+    for (writer, n) in [(used, files), (unused, 0)] {
+        let line = format!("lidarmill_upload_files_written_total{{writer=\"{writer}\"}} {n}");
+        assert!(text.contains(&line), "{line} not in {text}");
+    }
 
     // reprocessing queues a georeference job per flight in the window, with the set named
     let rep = ok(
@@ -1241,61 +1304,65 @@ async fn idempotency_and_cancel(db: &TestDb) {
     );
     assert_eq!(r["state"], "queued");
 
-    // a running job stops at its next chunk: run it on a worker step in the background
+    // a running job stops at its next chunk. The job is held on a worker process as it first
+    // reports progress (`LIDARMILL_FAULTS` hold), canceled while it is held, and let go after
+    // the worker's heartbeats (at most 1 s apart) had time to see the cancel: it must end
+    // canceled, whatever the speed of the machine
     let other_id = other.json()["id"].as_str().unwrap_or_default().to_string();
     let _ = ok(
         c.post(&format!("/v1/jobs/{id}/cancel"), &json!({})).await,
         202,
         "cancel again",
     );
-    let store = svc.store.clone();
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let step = tokio::spawn(async move { run_next_job(&store, &test_workers(1), &stop_rx).await });
+    let go = db.data.join("hold-georeferencing");
+    let mut reached = go.as_os_str().to_owned();
+    reached.push(".reached");
+    let reached = PathBuf::from(reached);
+    let mut worker = lidarmill_worker_with_faults(
+        db,
+        5.0,
+        &format!("stage:georeferencing=hold:{}", go.display()),
+    );
     let t0 = Instant::now();
-    loop {
-        let j = ok(c.get(&format!("/v1/jobs/{other_id}")).await, 200, "job");
-        if j["state"] == "running" {
-            break;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(30), "never ran: {j}");
-        tokio::time::sleep(Duration::from_millis(5)).await;
+    while !reached.exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the job never reached its first stage"
+        );
+        assert!(
+            worker.try_wait().ok().flatten().is_none(),
+            "the worker exited"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
     }
+    let j = ok(c.get(&format!("/v1/jobs/{other_id}")).await, 200, "job");
+    assert_eq!(j["state"], "running", "{j}");
     let r = ok(
         c.post(&format!("/v1/jobs/{other_id}/cancel"), &json!({}))
             .await,
         202,
         "cancel running",
     );
-    assert!(
-        r["cancel_requested"] == true || r["state"] == "canceled",
-        "{r}"
+    assert_eq!(r["cancel_requested"], true, "{r}");
+    assert_eq!(r["state"], "running", "{r}");
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    std::fs::write(&go, b"").unwrap_or_else(|e| panic!("{e}"));
+    let j = wait_job(c, &other_id, Duration::from_secs(120)).await;
+    assert_eq!(
+        j["state"], "canceled",
+        "the cancel of a running job lands: {j}"
     );
-    let outcome = step
-        .await
-        .unwrap_or_else(|e| panic!("{e}"))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let _ = stop_tx;
-    let j = ok(c.get(&format!("/v1/jobs/{other_id}")).await, 200, "job");
-    match outcome {
-        Outcome::Ran { state, .. } => {
-            // a job quicker than the heartbeat may finish first; then it must have succeeded
-            assert!(state == "canceled" || state == "succeeded", "{state}");
-            assert_eq!(j["state"], state.as_str());
-        }
-        other => panic!("{other:?}"),
-    }
-    if j["state"] == "canceled" {
-        let arts = ok(
-            c.get(&format!("/v1/jobs/{other_id}/artifacts")).await,
-            200,
-            "artifacts",
-        );
-        assert_eq!(
-            arts["items"].as_array().map(Vec::len),
-            Some(0),
-            "a canceled job leaves no artifacts"
-        );
-    }
+    let arts = ok(
+        c.get(&format!("/v1/jobs/{other_id}/artifacts")).await,
+        200,
+        "artifacts",
+    );
+    assert_eq!(
+        arts["items"].as_array().map(Vec::len),
+        Some(0),
+        "a canceled job leaves no artifacts"
+    );
+    let _ = worker.kill();
     svc.running.shutdown().await;
     svc.store.close().await;
 }
@@ -1334,10 +1401,20 @@ impl Drop for WorkerProcess {
 }
 
 pub fn lidarmill_worker(db: &TestDb, lease_secs: f64) -> WorkerProcess {
+    lidarmill_worker_with_faults(db, lease_secs, "")
+}
+
+/// A `lidarmill worker` process whose fault points are armed by `faults`
+/// (`LIDARMILL_FAULTS`, see `lidarmill::faults`).
+pub fn lidarmill_worker_with_faults(db: &TestDb, lease_secs: f64, faults: &str) -> WorkerProcess {
     let child = std::process::Command::new(env!("CARGO_BIN_EXE_lidarmill"))
+        .env(lidarmill::faults::ENV, faults)
         .args(["worker", "--database", &db.url, "--data"])
         .arg(&db.data)
         .args(["--workers", "1", "--lease-secs", &lease_secs.to_string()])
+        // the tests' callback receivers are on loopback; a delivery a killed worker claimed
+        // goes to another after 11 s
+        .args(["--callback-allow-private", "--callback-lease-secs", "11"])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::inherit())
         .spawn()

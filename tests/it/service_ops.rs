@@ -1,8 +1,8 @@
 //! The service's operations beyond the happy path, over real HTTP on loopback: signed callbacks
 //! and their redelivery, a `lidarmill serve` process stopped by SIGTERM, calibration sets and
 //! the time they are valid from, flight deletion, retrying a job that failed for want of an
-//! input, and the Prometheus text of `/metrics`. Each runs on SQLite and, when
-//! `TEST_DATABASE_URL` is set, on PostgreSQL (the helpers are `service.rs`'s).
+//! input, and the Prometheus text of `/metrics`. Each runs on SQLite and on PostgreSQL
+//! (`TEST_DATABASE_URL`, by default the local server; the helpers are `service.rs`'s).
 
 use crate::service::{
     TestDb, create_flight, create_sensor, file_name, flight_files, lidarmill_worker, ok,
@@ -222,12 +222,14 @@ on_both_databases!(
 
 /// A child process whose stderr is echoed (tagged) and kept, line by line, for
 /// [`Logged::wait_line`]. Killed when dropped still running (a test that failed).
-struct Logged {
-    child: Child,
+pub(crate) struct Logged {
+    pub(crate) child: Child,
     lines: mpsc::UnboundedReceiver<String>,
+    /// Every line read so far.
+    seen: Vec<String>,
 }
 
-fn spawn_logged(cmd: &mut Command, tag: &'static str) -> Logged {
+pub(crate) fn spawn_logged(cmd: &mut Command, tag: &'static str) -> Logged {
     let mut child = cmd
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -247,17 +249,46 @@ fn spawn_logged(cmd: &mut Command, tag: &'static str) -> Logged {
             let _ = tx.send(line);
         }
     });
-    Logged { child, lines }
+    Logged {
+        child,
+        lines,
+        seen: Vec::new(),
+    }
 }
 
 impl Logged {
+    /// Every line the process said so far.
+    pub(crate) fn drain(&mut self) -> Vec<String> {
+        while let Ok(l) = self.lines.try_recv() {
+            self.seen.push(l);
+        }
+        self.seen.clone()
+    }
+
+    /// The base URL a `serve` process says it serves at (`serving http://ADDR`, in a text or
+    /// JSON line), waiting up to a minute for it.
+    pub(crate) async fn serving_url(&mut self) -> String {
+        let line = self
+            .wait_line("serving http://", Duration::from_secs(60))
+            .await;
+        line.split("serving ")
+            .nth(1)
+            .and_then(|rest| rest.split(['"', ' ']).next())
+            .filter(|u| !u.is_empty())
+            .unwrap_or_else(|| panic!("no address in {line:?}"))
+            .to_string()
+    }
+
     /// The first line from now on that contains `needle`.
-    async fn wait_line(&mut self, needle: &str, limit: Duration) -> String {
+    pub(crate) async fn wait_line(&mut self, needle: &str, limit: Duration) -> String {
         let deadline = tokio::time::Instant::now() + limit;
         loop {
             match tokio::time::timeout_at(deadline, self.lines.recv()).await {
-                Ok(Some(line)) if line.contains(needle) => return line,
-                Ok(Some(_)) => {}
+                Ok(Some(line)) if line.contains(needle) => {
+                    self.seen.push(line.clone());
+                    return line;
+                }
+                Ok(Some(line)) => self.seen.push(line),
                 Ok(None) => panic!("the process ended without saying {needle:?}"),
                 Err(_) => panic!("the process did not say {needle:?} within {limit:?}"),
             }
@@ -299,7 +330,7 @@ async fn wait_exit(child: &mut Child, limit: Duration) -> ExitStatus {
 }
 
 /// `lidarmill token create`: one line on stdout, the key.
-fn token_create(db: &TestDb, org: &str) -> String {
+pub(crate) fn token_create(db: &TestDb, org: &str) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_lidarmill"))
         .args([
             "token",
@@ -360,15 +391,8 @@ async fn sigterm_mid_job(db: &TestDb) {
             .arg(&db.data),
         "serve",
     );
-    let line = serve
-        .wait_line("serving http://", Duration::from_secs(60))
-        .await;
-    let base = line
-        .split("serving ")
-        .nth(1)
-        .and_then(|rest| rest.split_whitespace().next())
-        .unwrap_or_else(|| panic!("no address in {line:?}"));
-    let c = Client::new(base, Some(key)).unwrap_or_else(|e| panic!("{e}"));
+    let base = serve.serving_url().await;
+    let c = Client::new(&base, Some(key)).unwrap_or_else(|e| panic!("{e}"));
     let (sensor_id, fid) = sensor_and_flight(&c, &sim, "s").await;
     let other = create_flight(&c, &sensor_id, "second flight", "2026-05-02T10:00:00Z").await;
 

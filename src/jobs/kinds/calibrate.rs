@@ -60,7 +60,9 @@ impl Job<'_> {
             iterations += 1;
             iterating.at(1.0 - 0.5f64.powf(f64::from(iterations) / ITERATION_HALF_LIFE));
         })?;
-        let set = complete_set(outcome.file.clone(), operator);
+        let mut set = complete_set(outcome.file.clone(), operator);
+        // the run time is not part of the set, whose bytes repeat (module docs of `kinds`)
+        set.extra.remove("timings_s");
         let path = self.stage_dir("calibrate")?.join("calibration.json");
         write_calibration(&path, &set)?;
         artifacts.add(&path, "calibration");

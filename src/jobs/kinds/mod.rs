@@ -27,7 +27,10 @@
 //! when the job ends), so that a delivered line's output and a strip named after its file
 //! carry the upload's name. The JSON files name the inputs by their upload names and the
 //! outputs by their artifact names, never by the paths the worker read or wrote, and so do
-//! error messages.
+//! error messages. They leave out the run time (`seconds`, `pulses_per_second`, a calibration
+//! set's `timings_s`), which the job's result and log keep: the same inputs give a job the same artifacts, byte for byte, however often and
+//! however fast it ran (the fault matrix compares a job run again after a crash with a clean run
+//! by the artifacts' SHA-256).
 //!
 //! Inputs the files do not describe come from the flight: LAS times count from its GPS week,
 //! LAS lines without CRS are in its `crs` when that is an EPSG code, and a trajectory text is
@@ -884,10 +887,36 @@ impl Labels {
     }
 }
 
+/// The keys of run time (wall-clock seconds, and rates made from them) in the reports a job
+/// writes: at the top and in each of `strips`.
+const RUN_TIME_KEYS: [&str; 2] = ["seconds", "pulses_per_second"];
+
+/// Writes a job's JSON artifact without its run time ([`RUN_TIME_KEYS`], which the job's result
+/// keeps): a job gives the same bytes from the same inputs, however long it took, so that a job
+/// run again after a crash gives the artifacts of a clean run and they can be compared by hash.
 fn write_json(path: &Path, value: &impl Serialize) -> Result<(), JobError> {
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| JobError::Failed(format!("{}: {e}", path.display())))?;
+    let failed = |e: serde_json::Error| JobError::Failed(format!("{}: {e}", path.display()));
+    let mut v = serde_json::to_value(value).map_err(failed)?;
+    without_run_time(&mut v);
+    let text = serde_json::to_string_pretty(&v).map_err(failed)?;
     Ok(write_atomically(path, text.as_bytes())?)
+}
+
+fn without_run_time(v: &mut Value) {
+    if let Some(o) = v.as_object_mut() {
+        for k in RUN_TIME_KEYS {
+            o.remove(k);
+        }
+        if let Some(strips) = o.get_mut("strips").and_then(Value::as_array_mut) {
+            for s in strips {
+                if let Some(s) = s.as_object_mut() {
+                    for k in RUN_TIME_KEYS {
+                        s.remove(k);
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]

@@ -87,7 +87,11 @@ impl Job<'_> {
             .collect();
         self.relabel_report(&mut report, tpu_names);
         write_json(&json_path, &report)?;
+        // the page without its run time, as report.json (the module docs of `kinds`); the
+        // result keeps it
+        let seconds = std::mem::take(&mut report.seconds);
         write_atomically(&html_path, render_html(&report, &pngs).as_bytes())?;
+        report.seconds = seconds;
         meter.at(1.0);
         tracing::info!(
             stage = "reporting",

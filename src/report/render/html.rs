@@ -294,11 +294,16 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
 </style></head><body>");
     let _ = write!(
         h,
-        "<h1>Accuracy report</h1><p>lidarmill {} &middot; CRS {} ({}) &middot; heights ellipsoidal &middot; made in {:.1} s</p>",
+        "<h1>Accuracy report</h1><p>lidarmill {} &middot; CRS {} ({}) &middot; heights ellipsoidal{}</p>",
         escape(&r.lidarmill_version),
         escape(&r.crs),
         escape(&r.crs_name),
-        r.seconds
+        // a report of a job leaves its run time out (0), so that its bytes repeat
+        if r.seconds > 0.0 {
+            format!(" &middot; made in {:.1} s", r.seconds)
+        } else {
+            String::new()
+        }
     );
     if !r.warnings.is_empty() {
         h.push_str("<h2>Warnings</h2><ul>");
