@@ -240,6 +240,12 @@ pub fn line_header(
 /// size (a corrupt header would ask for gigabytes).
 pub const CHUNK_MAX_BYTES: usize = 64 << 20;
 
+/// How many records one chunk asked for `max` of them reads: at least one, and no more than
+/// fit in [`CHUNK_MAX_BYTES`].
+fn chunk_points(max: usize, record_bytes: usize) -> usize {
+    max.clamp(1, (CHUNK_MAX_BYTES / record_bytes.max(1)).max(1))
+}
+
 /// Reads a LAS/LAZ line's records in chunks.
 pub struct LasLineReader {
     file: String,
@@ -354,8 +360,7 @@ impl LasLineReader {
             out.resize_for(0);
             return Ok(0);
         }
-        let fit = (CHUNK_MAX_BYTES / self.summary.record_bytes.max(1)).max(1);
-        let want = left.min(max.clamp(1, fit) as u64);
+        let want = left.min(chunk_points(max, self.summary.record_bytes) as u64);
         let place = Place::field(&format!("point {}", self.points_read));
         let n = self.reader.fill_points(want, out).map_err(|e| {
             let message = match &e {
@@ -782,23 +787,30 @@ mod tests {
     }
 
     #[test]
-    fn a_laz_header_counting_millions_of_long_records_reads_in_bounded_chunks() {
+    fn a_laz_header_counting_millions_of_long_records_is_refused_before_a_buffer_is_sized() {
         // found by fuzz/fuzz_targets/las_lines.rs: 4608833 points of 19484 bytes in 512 bytes of
-        // LAZ; a chunk of 2^18 of them was a 5.1 GB buffer, allocated before decompressing
+        // LAZ; a chunk of 2^18 of them was a 5.1 GB buffer, allocated before decompressing. Its
+        // items make 28 bytes of the 19484: refused at the header
         let path = regression("laz_4608833_points_of_19484_bytes.laz");
-        let mut r = LasLineReader::open(&path).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(
-            (r.summary().points, r.summary().record_bytes),
-            (4608833, 19484)
+            open_error(&path),
+            format!(
+                "{}: laszip encoded VLR, items: the items add up to 28 bytes, but the point \
+                 records are 19484 bytes",
+                path.display()
+            )
         );
-        let mut chunk = r.new_chunk();
-        let e = loop {
-            match r.read_chunk(&mut chunk, 1 << 18) {
-                Ok(n) => assert!(n > 0 && n * 19484 <= CHUNK_MAX_BYTES, "{n} points"),
-                Err(e) => break e.to_string(),
-            }
-        };
-        assert!(e.starts_with(&format!("{}: point ", path.display())), "{e}");
+    }
+
+    #[test]
+    fn a_chunk_of_long_records_is_cut_to_its_byte_bound() {
+        // what keeps a file whose items do match its long records from a 5.1 GB buffer
+        assert_eq!(chunk_points(1 << 18, 19484), CHUNK_MAX_BYTES / 19484);
+        assert!(chunk_points(1 << 18, 19484) * 19484 <= CHUNK_MAX_BYTES);
+        assert_eq!(chunk_points(1 << 18, 30), 1 << 18);
+        assert_eq!(chunk_points(0, 30), 1);
+        assert_eq!(chunk_points(10, usize::MAX), 1);
+        assert_eq!(chunk_points(10, 0), 10);
     }
 
     #[test]

@@ -624,7 +624,9 @@ async fn a_key_over_its_rate_and_a_body_over_its_limit_are_told_so() {
     let r = client.post("/v1/sensors", &big).await.unwrap();
     assert_eq!(r.status, 413, "{}", r.text());
     assert_eq!(r.header("content-type"), Some("application/problem+json"));
-    for _ in 0..2 {
+    // a body announced over the limit is refused before the key is looked at, and costs the
+    // key nothing: the whole burst is left
+    for _ in 0..3 {
         ok(client.get("/v1/flights").await, 200, "within the burst");
     }
     let r = client.get("/v1/flights").await.unwrap();
