@@ -36,10 +36,10 @@ for t in "${TARGETS[@]}"; do
 done
 
 # What cargo-fuzz passes (`cargo fuzz build --sanitizer none`), without a sanitizer: those need
-# nightly. The explicit --target keeps these flags off build scripts and proc macros.
+# nightly. Debug assertions and overflow checks come from Cargo.toml's release profile. The explicit --target keeps these flags off build scripts and proc macros.
 export RUSTFLAGS="-Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4 \
 -Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table \
--Cllvm-args=-sanitizer-coverage-trace-compares --cfg fuzzing -Cdebug-assertions -Coverflow-checks"
+-Cllvm-args=-sanitizer-coverage-trace-compares --cfg fuzzing"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$FUZZ_DIR/target}"
 TRIPLE=$(rustc -vV | sed -n 's/^host: //p')
 BIN_ARGS=()

@@ -24,7 +24,8 @@
 //! Errors name the file and the point (`point 1234`, 0-based, in file order) or the header field.
 
 use super::las::{BackgroundFile, LasError, LasSummary};
-use super::{FormatError, Place, invalid, io_error, read_full};
+use super::laz_checks::{self, u64_at};
+use super::{FormatError, Place, invalid, io_error};
 use las::{PointData, PointDataBuilder, Reader};
 use serde::Serialize;
 use std::fs::File;
@@ -310,9 +311,6 @@ impl LasLineReader {
         let reader = Reader::new(BufReader::with_capacity(4 << 20, f))
             .map_err(|e| las_error(file, Place::field("header"), e))?;
         let header = reader.header().clone();
-        if header.point_format().is_compressed {
-            check_laz_items(file, &header)?;
-        }
         let (summary, layout) = line_header(file, &header)?;
         Ok(LasLineReader {
             file: file.to_string(),
@@ -447,9 +445,9 @@ impl LasLineReader {
 
 /// Checks, before the `las` crate reads a file, the sizes it takes on trust from the header:
 /// the points' extent (offset to point data plus count times record length) must be a file
-/// offset, the first EVLR must end inside the file, and a LAZ chunk table may count no more
-/// chunks than there are bytes of compressed points before it. The crate would otherwise
-/// overflow, or allocate what a corrupt header says (ending the process). Leaves `f` at its
+/// offset, the first EVLR must end inside the file, and a LAZ file's chunk table, items and
+/// chunks must agree with its bytes ([`laz_checks`]). The crate would otherwise overflow,
+/// allocate what a corrupt header says (ending the process), or panic. Leaves `f` at its
 /// start; a header the crate cannot read at all is left for it to name.
 fn check_extents(file: &str, f: &mut File) -> Result<(), FormatError> {
     let size_bytes = f.metadata().map_err(io_error(file))?.len();
@@ -480,19 +478,21 @@ fn check_extents(file: &str, f: &mut File) -> Result<(), FormatError> {
             check_first_evlr(file, f, evlr.start_of_first_evlr, size_bytes)?;
         }
         if raw.point_data_record_format & 0x80 != 0 {
-            check_laz_chunk_count(file, f, points_start_bytes, size_bytes)?;
+            let laz = laz_checks::LazFile {
+                // the las crate reads the VLRs after the fields of the file's version (and
+                // any padding), whatever a smaller header size says
+                vlrs_at: u64::from(raw.header_size.max(raw.version.header_size())),
+                vlrs: raw.number_of_variable_length_records,
+                points_start_bytes,
+                record_bytes,
+                points,
+                size_bytes,
+            };
+            laz_checks::check(file, f, &laz)?;
         }
     }
     f.seek(SeekFrom::Start(0)).map_err(io_error(file))?;
     Ok(())
-}
-
-/// The `u64` at byte `at` of the file, `None` when the file ends before its 8 bytes.
-fn u64_at(file: &str, f: &mut File, at: u64) -> Result<Option<u64>, FormatError> {
-    f.seek(SeekFrom::Start(at)).map_err(io_error(file))?;
-    let mut b = [0u8; 8];
-    let n = read_full(f, &mut b).map_err(io_error(file))?;
-    Ok((n == b.len()).then(|| u64::from_le_bytes(b)))
 }
 
 /// The first EVLR's record length (`u64` at byte 20 of its 60-byte header) against the bytes
@@ -517,106 +517,6 @@ fn check_first_evlr(
             format!(
                 "{length_bytes} bytes, but the file holds {left_bytes} bytes after the header of \
                  the EVLR at byte {start_bytes}"
-            ),
-        ));
-    }
-    Ok(())
-}
-
-/// A LAZ chunk table's count (the `u32` after its version) against the bytes of compressed
-/// points before the table, found as the LAZ reader finds it: at the offset the point data
-/// starts with, or at the one in the file's last 8 bytes when that one is not past the start.
-fn check_laz_chunk_count(
-    file: &str,
-    f: &mut File,
-    points_start_bytes: u64,
-    size_bytes: u64,
-) -> Result<(), FormatError> {
-    let past_start = |offset: u64| (offset as i64) > points_start_bytes as i64;
-    let mut table_at = u64_at(file, f, points_start_bytes)?;
-    if !table_at.is_some_and(past_start) && size_bytes >= 8 {
-        table_at = u64_at(file, f, size_bytes - 8)?;
-    }
-    let Some(table_at) = table_at.filter(|&at| past_start(at)) else {
-        return Ok(());
-    };
-    let Some(count_at) = table_at.checked_add(4) else {
-        return Ok(());
-    };
-    f.seek(SeekFrom::Start(count_at)).map_err(io_error(file))?;
-    let mut b = [0u8; 4];
-    if read_full(f, &mut b).map_err(io_error(file))? < b.len() {
-        return Ok(());
-    }
-    let chunks = u64::from(u32::from_le_bytes(b));
-    let data_bytes = table_at.saturating_sub(points_start_bytes.saturating_add(8));
-    if chunks > data_bytes {
-        return Err(invalid(
-            file,
-            Place::byte_field(count_at, "LAZ chunk table, number of chunks"),
-            format!(
-                "{chunks} chunks, but the compressed points before the chunk table at byte \
-                 {table_at} hold {data_bytes} bytes"
-            ),
-        ));
-    }
-    Ok(())
-}
-
-/// The point items of a LAZ file's `laszip encoded` VLR (record 22204: 34 bytes of fields, a
-/// `u16` count, then per item its `u16` type, size and version) against the point record: each
-/// item of a fixed layout its own size, and the sizes adding up to the record length. The LAZ
-/// decompressor splits every record by the items' sizes and panics where they disagree.
-fn check_laz_items(file: &str, header: &las::Header) -> Result<(), FormatError> {
-    let Some(vlr) = header
-        .vlrs()
-        .iter()
-        .find(|v| v.user_id == "laszip encoded" && v.record_id == 22204)
-    else {
-        return Ok(());
-    };
-    let place = |what: String| Place::field(&format!("laszip encoded VLR, {what}"));
-    let u16_at = |at: usize| {
-        vlr.data
-            .get(at..at + 2)
-            .map(|b| u16::from_le_bytes([b[0], b[1]]))
-    };
-    let Some(count) = u16_at(32) else {
-        return Ok(());
-    };
-    let mut total_bytes = 0u64;
-    for k in 0..usize::from(count) {
-        let (Some(kind), Some(size)) = (u16_at(34 + 6 * k), u16_at(36 + 6 * k)) else {
-            // the LAZ reader names a VLR cut short
-            return Ok(());
-        };
-        let fixed: Option<u16> = match kind {
-            6 => Some(20),      // Point10
-            7 | 12 => Some(8),  // GpsTime, RGBNIR14
-            8 | 11 => Some(6),  // RGB12, RGB14
-            9 | 13 => Some(29), // WavePacket13, WavePacket14
-            10 => Some(30),     // Point14
-            _ => None,          // bytes (0, 14) of any size, or a type the reader refuses
-        };
-        if let Some(fixed) = fixed
-            && size != fixed
-        {
-            return Err(invalid(
-                file,
-                place(format!("item {k}")),
-                format!("an item of type {kind} is {fixed} bytes, not {size}"),
-            ));
-        }
-        total_bytes += u64::from(size);
-    }
-    let record_bytes = u64::from(header.point_format().len());
-    if total_bytes != record_bytes {
-        return Err(invalid(
-            file,
-            place("items".to_string()),
-            format!(
-                "the items add up to {total_bytes} bytes, but the point records are \
-                 {record_bytes} bytes"
             ),
         ));
     }
@@ -835,7 +735,8 @@ mod tests {
             open_error(&path),
             format!(
                 "{}: byte 1151, LAZ chunk table, number of chunks: 4294967295 chunks, but the \
-                 compressed points before the chunk table at byte 1147 hold 136 bytes",
+                 compressed points before the chunk table at byte 1147 hold 136 bytes (each \
+                 chunk starts with a point of 30 bytes)",
                 path.display()
             )
         );
@@ -853,6 +754,239 @@ mod tests {
             points += n;
         }
         assert_eq!(points, 6);
+    }
+
+    #[test]
+    fn a_laz_without_point_items_is_refused_before_the_las_crate_reads_it() {
+        // found by fuzz/fuzz_targets/info.rs: the laz crate `expect`s an item inside
+        // `las::Reader::new` (a panic)
+        let path = regression("laz_without_items.laz");
+        assert_eq!(
+            open_error(&path),
+            format!(
+                "{}: byte 399, laszip encoded VLR, number of items: 0 items: a LAZ point record \
+                 is made of at least one item",
+                path.display()
+            )
+        );
+    }
+
+    #[test]
+    fn a_laz_1_4_layer_larger_than_its_file_is_refused_before_it_is_allocated() {
+        // found by fuzz/fuzz_targets/las_lines.rs: the layered decompressor resized a buffer to
+        // the first chunk's stated layer sizes (4 GB in a file of 1.2 kB) before reading them
+        let path = regression("laz14_layer_of_4093640713_bytes.laz");
+        assert_eq!(
+            open_error(&path),
+            format!(
+                "{}: byte 1045, LAZ chunk 0, layer sizes: the 9 layers of the chunk at byte 1011 \
+                 add up to 4102701451 bytes, but 66 bytes are left before the chunk table at \
+                 byte 1147",
+                path.display()
+            )
+        );
+    }
+
+    #[test]
+    fn a_laz_1_4_header_shorter_than_its_version_is_checked_where_the_las_crate_reads_its_vlrs() {
+        // found by fuzz/fuzz_targets/las_lines.rs: a LAS 1.4 header giving its size as 374
+        // bytes; the las crate reads the VLRs after the 375 bytes of 1.4's fields, and the
+        // checks, reading them from byte 374, missed the layer sizes it then allocated (2.2 GB)
+        let path = regression("laz14_header_of_374_bytes.laz");
+        assert_eq!(
+            open_error(&path),
+            format!(
+                "{}: byte 1045, LAZ chunk 0, layer sizes: the 9 layers of the chunk at byte 1011 \
+                 add up to 2191130690 bytes, but 66 bytes are left before the chunk table at \
+                 byte 1147",
+                path.display()
+            )
+        );
+    }
+
+    #[test]
+    fn a_laz_whose_gps_time_decoding_wraps_reads_to_an_answer() {
+        // found by fuzz/fuzz_targets/info.rs with overflow checks on in the laz crate: its GPS
+        // time decoder adds a decoded difference that wraps, as LASzip's own decoder does
+        let path = regression("laz_gps_time_diff_that_wraps.laz");
+        let e = LasLineReader::open(&path)
+            .and_then(|r| r.scan_times())
+            .map(|t| format!("read whole: {t:?}"))
+            .unwrap_or_else(|e| e.to_string());
+        assert_eq!(
+            e,
+            format!(
+                "{}: point 0: IoError: failed to fill whole buffer (the header counts 1536 points)",
+                path.display()
+            )
+        );
+    }
+
+    #[test]
+    fn a_laz_1_4_line_of_several_chunks_reads_whole_and_a_bad_layer_size_in_a_later_chunk_is_refused()
+     {
+        // simple1_4.las (format 7) repeated to 120 001 points: three layered chunks of at most
+        // 50 000 points, the laz crate's default
+        let mut r = LasLineReader::open(&data("simple1_4.las")).unwrap_or_else(|e| panic!("{e}"));
+        let mut chunk = r.new_chunk();
+        let n = r
+            .read_chunk(&mut chunk, 1 << 20)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let record_len = r.layout().record_len;
+        let records = chunk.raw_bytes()[..n * record_len].to_vec();
+        let path = crate::formats::test_support::temp_path("chunks.laz");
+        let mut w =
+            LasLineWriter::create(&path, r.header(), true).unwrap_or_else(|e| panic!("{e}"));
+        let mut written = 0;
+        while written < 120_001 {
+            let take = n.min(120_001 - written);
+            let mut part = r.new_chunk();
+            part.resize_for(take)
+                .copy_from_slice(&records[..take * record_len]);
+            w.write(&part).unwrap_or_else(|e| panic!("{e}"));
+            written += take;
+        }
+        w.finish().unwrap_or_else(|e| panic!("{e}"));
+        let mut laz = LasLineReader::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert!(laz.summary().compressed);
+        let mut back = laz.new_chunk();
+        let mut read = 0;
+        loop {
+            let got = laz
+                .read_chunk(&mut back, 7_777)
+                .unwrap_or_else(|e| panic!("{e}"));
+            if got == 0 {
+                break;
+            }
+            for (k, rec) in back.raw_bytes().chunks_exact(record_len).enumerate() {
+                let i = (read + k) % n;
+                assert_eq!(
+                    rec,
+                    &records[i * record_len..(i + 1) * record_len],
+                    "point {}",
+                    read + k
+                );
+            }
+            read += got;
+        }
+        assert_eq!(read, 120_001);
+        // the second chunk's first layer made 2 GB larger: refused at its byte
+        let mut bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{e}"));
+        let _ = std::fs::remove_file(&path);
+        let raw = las::raw::Header::read_from(&bytes[..]).unwrap_or_else(|e| panic!("{e}"));
+        let start = raw.offset_to_point_data as usize;
+        let mut at = [0u8; 8];
+        at.copy_from_slice(&bytes[start..start + 8]);
+        let table_at = u64::from_le_bytes(at);
+        let mut cursor = std::io::Cursor::new(&bytes[table_at as usize..]);
+        let table =
+            laz::laszip::ChunkTable::read(&mut cursor, false).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(table.len(), 3);
+        let second = start + 8 + table.as_ref()[0].byte_count as usize;
+        let sizes_at = second + record_len + 4;
+        let mut size = [0u8; 4];
+        size.copy_from_slice(&bytes[sizes_at..sizes_at + 4]);
+        let bad = u32::from_le_bytes(size).wrapping_add(1 << 31);
+        bytes[sizes_at..sizes_at + 4].copy_from_slice(&bad.to_le_bytes());
+        let cut = crate::formats::test_support::temp_file("bad_layer.laz", &bytes);
+        let e = open_error(&cut);
+        let _ = std::fs::remove_file(&cut);
+        let stated: u64 = bytes[sizes_at..sizes_at + 40]
+            .chunks_exact(4)
+            .map(|b| u64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+            .sum();
+        let room = table_at - (sizes_at as u64 + 40);
+        assert_eq!(
+            e,
+            format!(
+                "{}: byte {sizes_at}, LAZ chunk 1, layer sizes: the 10 layers of the chunk at \
+                 byte {second} add up to {stated} bytes, but {room} bytes are left before the \
+                 chunk table at byte {table_at}",
+                cut.display()
+            )
+        );
+    }
+
+    #[test]
+    fn a_laz_of_variable_chunks_whose_table_holds_fewer_points_than_its_header_is_refused() {
+        // the decompressor looks every chunk up in the table and would index past its end (a
+        // panic); simple1_4.las written with a laszip VLR of variable chunks (one chunk), read
+        // whole, then with its header counting 1.5 times its points
+        let r = LasLineReader::open(&data("simple1_4.las")).unwrap_or_else(|e| panic!("{e}"));
+        let header = r.header().clone();
+        let points = r.summary().points;
+        let mut records = r.new_chunk();
+        let mut r = r;
+        let n = r
+            .read_chunk(&mut records, 1 << 20)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(n as u64, points);
+        let format = header.point_format();
+        let vlr = laz::LazVlrBuilder::default()
+            .with_point_format(
+                format.to_u8().unwrap_or_else(|e| panic!("{e}")),
+                format.extra_bytes,
+            )
+            .unwrap_or_else(|e| panic!("{e}"))
+            .with_variable_chunk_size()
+            .build();
+        let mut data_bytes = Vec::new();
+        vlr.write_to(&mut data_bytes)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let mut builder = las::Builder::from(header);
+        builder.point_format.is_compressed = true;
+        builder.vlrs.insert(
+            0,
+            las::Vlr {
+                user_id: "laszip encoded".to_string(),
+                record_id: 22204,
+                description: "variable chunks".to_string(),
+                data: data_bytes,
+            },
+        );
+        let header = builder.into_header().unwrap_or_else(|e| panic!("{e}"));
+        let path = crate::formats::test_support::temp_path("variable.laz");
+        {
+            let file = File::create(&path).unwrap_or_else(|e| panic!("{e}"));
+            let mut w = las::Writer::new(std::io::BufWriter::new(file), header)
+                .unwrap_or_else(|e| panic!("{e}"));
+            for p in records.points() {
+                w.write_point(p.unwrap_or_else(|e| panic!("{e}")))
+                    .unwrap_or_else(|e| panic!("{e}"));
+            }
+            w.close().unwrap_or_else(|e| panic!("{e}"));
+        }
+        let mut laz = LasLineReader::open(&path).unwrap_or_else(|e| panic!("{e}"));
+        let mut back = laz.new_chunk();
+        assert_eq!(
+            laz.read_chunk(&mut back, 1 << 20)
+                .unwrap_or_else(|e| panic!("{e}")) as u64,
+            points
+        );
+        let mut bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{e}"));
+        let _ = std::fs::remove_file(&path);
+        let more = points * 3 / 2;
+        bytes[247..255].copy_from_slice(&more.to_le_bytes());
+        if bytes[107..111] != [0; 4] {
+            bytes[107..111].copy_from_slice(&(more as u32).to_le_bytes());
+        }
+        let raw = las::raw::Header::read_from(&bytes[..]).unwrap_or_else(|e| panic!("{e}"));
+        let start = raw.offset_to_point_data as usize;
+        let mut at = [0u8; 8];
+        at.copy_from_slice(&bytes[start..start + 8]);
+        let table_at = u64::from_le_bytes(at);
+        let more_path = crate::formats::test_support::temp_file("variable_more.laz", &bytes);
+        let e = open_error(&more_path);
+        let _ = std::fs::remove_file(&more_path);
+        assert_eq!(
+            e,
+            format!(
+                "{}: byte {}, LAZ chunk table, number of chunks: 1 chunks of {points} points in \
+                 all, but the header counts {more} points",
+                more_path.display(),
+                table_at + 4
+            )
+        );
     }
 
     #[test]

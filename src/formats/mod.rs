@@ -45,6 +45,7 @@ pub mod info;
 pub mod las;
 pub mod las_crs;
 pub mod las_lines;
+mod laz_checks;
 pub mod lmr;
 pub mod poq;
 pub mod records;
