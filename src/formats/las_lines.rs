@@ -24,7 +24,7 @@
 //! Errors name the file and the point (`point 1234`, 0-based, in file order) or the header field.
 
 use super::las::{BackgroundFile, LasError, LasSummary};
-use super::laz_checks::{self, u64_at};
+use super::laz_checks::{self, StackBound, u64_at};
 use super::{FormatError, Place, invalid, io_error};
 use las::{PointData, PointDataBuilder, Reader};
 use serde::Serialize;
@@ -308,7 +308,7 @@ impl LasLineReader {
     /// Opens an already opened file, named `file` in errors.
     pub fn from_file(file: &str, mut f: File) -> Result<LasLineReader, FormatError> {
         check_extents(file, &mut f)?;
-        let reader = Reader::new(BufReader::with_capacity(4 << 20, f))
+        let reader = Reader::new(StackBound(BufReader::with_capacity(4 << 20, f)))
             .map_err(|e| las_error(file, Place::field("header"), e))?;
         let header = reader.header().clone();
         let (summary, layout) = line_header(file, &header)?;
@@ -360,6 +360,7 @@ impl LasLineReader {
         }
         let want = left.min(chunk_points(max, self.summary.record_bytes) as u64);
         let place = Place::field(&format!("point {}", self.points_read));
+        let _armed = StackBound::<File>::arm();
         let n = self.reader.fill_points(want, out).map_err(|e| {
             let message = match &e {
                 las::Error::Io(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => format!(
@@ -804,21 +805,59 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_laz_whose_gps_time_decoding_wraps_reads_to_an_answer() {
-        // found by fuzz/fuzz_targets/info.rs with overflow checks on in the laz crate: its GPS
-        // time decoder adds a decoded difference that wraps, as LASzip's own decoder does
-        let path = regression("laz_gps_time_diff_that_wraps.laz");
-        let e = LasLineReader::open(&path)
+    /// What reading a whole file gives: its times, or the error.
+    fn read_whole(path: &Path) -> String {
+        LasLineReader::open(path)
             .and_then(|r| r.scan_times())
             .map(|t| format!("read whole: {t:?}"))
-            .unwrap_or_else(|e| e.to_string());
+            .unwrap_or_else(|e| e.to_string())
+    }
+
+    #[test]
+    fn laz_streams_that_break_the_decoders_invariants_read_to_an_answer() {
+        // found by fuzz/fuzz_targets/info.rs and las_lines.rs with the laz crate's overflow
+        // checks and debug assertions on: a GPS time difference that wraps, and arithmetic
+        // decoder symbols past 16 bits; the decoders wrap and truncate, as LASzip's do
+        let path = regression("laz_gps_time_diff_that_wraps.laz");
         assert_eq!(
-            e,
+            read_whole(&path),
             format!(
                 "{}: point 0: IoError: failed to fill whole buffer (the header counts 1536 points)",
                 path.display()
             )
+        );
+        let path = regression("laz_arithmetic_symbol_past_16_bits.laz");
+        assert_eq!(
+            read_whole(&path),
+            format!(
+                "{}: point 0: IoError: failed to fill whole buffer (the header counts 4294574086 \
+                 points)",
+                path.display()
+            )
+        );
+        // decoded to values, as LASzip would: the 159 points its header counts
+        let path = regression("laz_arithmetic_symbol_past_16_bits_2.laz");
+        assert_eq!(
+            read_whole(&path),
+            "read whole: LineTimes { first_s: Some(84340160.0), span_s: Some([0.0, \
+             84340209.32611328]), point_source_id: None, time_sorted: false, points: 159 }"
+        );
+    }
+
+    #[test]
+    fn a_laz_whose_gps_times_switch_sequence_without_end_is_refused_before_the_stack_overflows() {
+        // found by fuzz/fuzz_targets/las_lines.rs and info.rs: the laz crate's GPS time decoder
+        // called itself for each of some 100 000 "switch sequence" symbols and overflowed the
+        // stack, which aborts the process (a service's worker, or the upload validator of serve)
+        let path = regression("laz_gps_times_switching_sequence_without_end.laz");
+        let e = read_whole(&path);
+        assert!(
+            e.starts_with(&format!("{}: point ", path.display()))
+                && e.contains(
+                    "the LAZ decoder recursed past 256 KiB of stack: its GPS times switch \
+                     sequence without end (a corrupt chunk)"
+                ),
+            "{e}"
         );
     }
 

@@ -22,8 +22,72 @@
 //!   then the layers, back to back; the next chunk starts after the last layer.
 
 use super::{FormatError, Place, invalid, io_error, read_full};
+use std::cell::Cell;
 use std::fs::File;
-use std::io::{BufReader, Seek, SeekFrom};
+use std::io::{BufReader, Read, Seek, SeekFrom};
+
+/// How far the stack may grow below the point where points are asked for while the LAZ
+/// decompressor reads. A valid stream needs a few kilobytes: the decoder's calls are a dozen
+/// frames deep.
+pub(super) const DECODER_STACK_BYTES: usize = 256 << 10;
+
+thread_local! {
+    /// The stack's address where [`StackBound::arm`] was called on this thread; 0 when unarmed.
+    static STACK_BASE: Cell<usize> = const { Cell::new(0) };
+}
+
+/// An address on the current stack frame (the stack grows down on the targets built).
+fn stack_here() -> usize {
+    let marker = 0u8;
+    std::hint::black_box(&marker) as *const u8 as usize
+}
+
+/// The bytes under the LAZ decompressor, refusing to be read once the stack has grown more than
+/// [`DECODER_STACK_BYTES`] below where [`StackBound::arm`] was called on this thread.
+///
+/// The laz crate's GPS time decoder (LASzip's `GPSTIME11` v2, as in LASzip itself) calls itself
+/// once for every "switch to another sequence" symbol it decodes, and a corrupt or hostile
+/// stream can code such symbols back to back without end: hundreds of calls per byte of input,
+/// until the stack overflows, which aborts the whole process (a Rust stack overflow cannot be
+/// caught). The decoder reads a byte every few hundred of those calls at the least, and this
+/// reader then answers with an error, which unwinds the calls as any read error does.
+pub(super) struct StackBound<R>(pub R);
+
+/// Armed while points are read; restores the previous arming when dropped.
+pub(super) struct Armed(usize);
+
+impl<R> StackBound<R> {
+    /// Counts the stack's growth from here on this thread, until the guard is dropped.
+    pub(super) fn arm() -> Armed {
+        Armed(STACK_BASE.replace(stack_here()))
+    }
+}
+
+impl Drop for Armed {
+    fn drop(&mut self) {
+        STACK_BASE.set(self.0);
+    }
+}
+
+impl<R: Read> Read for StackBound<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let base = STACK_BASE.get();
+        if base != 0 && base.saturating_sub(stack_here()) > DECODER_STACK_BYTES {
+            return Err(std::io::Error::other(format!(
+                "the LAZ decoder recursed past {} KiB of stack: its GPS times switch sequence \
+                 without end (a corrupt chunk)",
+                DECODER_STACK_BYTES >> 10
+            )));
+        }
+        self.0.read(buf)
+    }
+}
+
+impl<R: Seek> Seek for StackBound<R> {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.0.seek(to)
+    }
+}
 
 /// The `laszip encoded` VLR's fields that the checks use.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -371,6 +435,32 @@ fn check_chunks(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_read_deeper_than_the_bound_below_the_arming_is_refused() {
+        fn down(depth: usize, r: &mut StackBound<&[u8]>) -> std::io::Result<usize> {
+            let pad = std::hint::black_box([0u8; 512]);
+            if depth == 0 {
+                let mut b = [0u8; 1];
+                return r.read(&mut b);
+            }
+            down(depth - 1, r).map(|n| n + usize::from(pad[0]))
+        }
+        let bytes = [7u8; 4];
+        let mut r = StackBound(&bytes[..]);
+        // unarmed: never refused
+        assert_eq!(down(1024, &mut r).ok(), Some(1));
+        let armed = StackBound::<&[u8]>::arm();
+        assert_eq!(down(8, &mut r).ok(), Some(1));
+        let e = down(1024, &mut r).err().map(|e| e.to_string());
+        assert!(
+            e.as_deref()
+                .is_some_and(|e| e.contains("recursed past 256 KiB")),
+            "{e:?}"
+        );
+        drop(armed);
+        assert_eq!(down(1024, &mut r).ok(), Some(1));
+    }
 
     fn vlr(compressor: u16, chunk_points: u32, items: &[(u16, u16, u16)]) -> Vec<u8> {
         let mut d = Vec::new();
