@@ -7,10 +7,18 @@
 //! filler is gone the same service takes the uploads, runs the job again to the clean run's
 //! artifacts, and writes again, with no restart.
 //!
+//! The same for PostgreSQL: a server of the test's own (as in `outage`) with its data on the
+//! small file system, filled while the service writes. Every write answers 201, 507 (the server
+//! could not extend a file: SQLSTATE 53100) or 503 (the server stopped itself, as it does when
+//! its write-ahead log finds no room), never 500 and never after the pool's timeout; an upload
+//! whose row finds no room leaves no file behind; what was answered 201 is kept; once the filler
+//! is gone (and the server started again, if it stopped) the same service writes again.
+//!
 //! Mounting needs root (CI runs as root); elsewhere `LIDARMILL_TEST_SKIP_MOUNT=1` skips the
-//! test, and without it the test fails saying so.
+//! tests, and without it they fail saying so.
 
 use crate::faults::{artifacts, job_body};
+use crate::outage::OwnPostgres;
 use crate::service::{TestDb, ok, queue, sensor_and_flight, service, sha256_file, simulate_uav};
 use axum::body::Body;
 use axum::http::Method;
@@ -203,6 +211,23 @@ fn checkpoints(tag: u32, bytes: usize) -> Vec<u8> {
     s.into_bytes()
 }
 
+/// Every flight in `made` (each answered 201) is listed.
+async fn assert_flights_kept(c: &Client, made: &[String]) {
+    let list = ok(c.get("/v1/flights?limit=1000").await, 200, "flights");
+    let listed: Vec<&str> = list["items"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|f| f["id"].as_str())
+        .collect();
+    for id in made {
+        assert!(
+            listed.contains(&id.as_str()),
+            "flight {id} answered 201 and is gone"
+        );
+    }
+}
+
 async fn wait_attempt_ended(
     db: &TestDb,
     job: &str,
@@ -358,19 +383,7 @@ async fn a_full_disk_answers_507_loses_nothing_and_passes() {
         clean_artifacts,
         "the artifacts after the full disk, byte for byte"
     );
-    let list = ok(c.get("/v1/flights?limit=1000").await, 200, "flights");
-    let listed: Vec<&str> = list["items"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .filter_map(|f| f["id"].as_str())
-        .collect();
-    for id in &made {
-        assert!(
-            listed.contains(&id.as_str()),
-            "flight {id} answered 201 and is gone"
-        );
-    }
+    assert_flights_kept(c, &made).await;
     assert_eq!(put(c, &flight, "cp.csv", big.clone()).await.status, 201);
     let at = offset(c, &upload).await;
     assert_eq!(at, kept, "the offset of the upload");
@@ -393,5 +406,142 @@ async fn a_full_disk_answers_507_loses_nothing_and_passes() {
     );
     let _: Value = ok(c.get("/readyz").await, 200, "readyz");
     svc.running.shutdown().await;
+    drop(m);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn postgres_on_a_full_disk_answers_507_or_503_keeps_what_it_acknowledged_and_writes_again() {
+    let Some(m) = Mount::tmpfs("pgfull", 192) else {
+        return;
+    };
+    let Some(pg) = OwnPostgres::start_in("pgfull", &m.0) else {
+        return;
+    };
+    let db = TestDb::postgres_on(&pg.admin_url(), "pgfull").await;
+    let svc = service(&db, 0).await;
+    let c = &svc.client;
+    let sim = simulate_uav(&crate::temp_dir("pgfull-sim"));
+    let (sensor, flight) = sensor_and_flight(c, &sim, "s").await;
+    let first = checkpoints(1, 4 << 10);
+    assert_eq!(put(c, &flight, "cp.csv", first).await.status, 201);
+    let before = files(c, &db, &flight).await;
+
+    // the server's file system full: writes answer 201 until one finds no room
+    let filler = m.0.join("filler");
+    fill(&filler, 0);
+    let mut made = Vec::new();
+    let mut refusals = Vec::new();
+    let t0 = Instant::now();
+    while refusals.len() < 3 {
+        let sent = Instant::now();
+        let r = c
+            .post(
+                "/v1/flights",
+                &json!({ "name": format!("f{}", made.len()), "sensor_id": sensor,
+                         "flown_at": "2026-05-01T10:00:00Z", "crs": "auto" }),
+            )
+            .await
+            .unwrap_or_else(|e| panic!("POST flights: {e}"));
+        assert!(
+            sent.elapsed() < Duration::from_secs(12),
+            "a write on a full disk took {:?}",
+            sent.elapsed()
+        );
+        match r.status {
+            201 => made.push(r.json()["id"].as_str().unwrap_or_default().to_string()),
+            507 => {
+                assert_full(&r, "POST /v1/flights on the server's full disk");
+                refusals.push(507);
+            }
+            503 => {
+                assert_eq!(r.header("content-type"), Some("application/problem+json"));
+                refusals.push(503);
+            }
+            s => panic!(
+                "a write on the server's full disk answered {s}: {}",
+                r.text()
+            ),
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(180),
+            "{} flights made on a full disk and none refused",
+            made.len()
+        );
+    }
+    // whole-file uploads while the server's disk is full: a row that still fits in its page
+    // (a file replaced) may be taken; one that finds no room is refused and leaves no file
+    let big = checkpoints(2, 64 << 10);
+    let sha_big = lidarmill::store::sha256_hex(&big);
+    let mut expected = before.clone();
+    let mut uploads = (0, None);
+    for k in 0..400 {
+        let name = if k == 0 {
+            "cp.csv".to_string()
+        } else {
+            format!("new{k}.csv")
+        };
+        let r = put(c, &flight, &name, big.clone()).await;
+        match r.status {
+            201 => {
+                expected.retain(|(n, _)| *n != name);
+                expected.push((name, sha_big.clone()));
+                uploads.0 += 1;
+            }
+            503 | 507 => {
+                uploads.1 = Some(r.status);
+                break;
+            }
+            s => panic!("PUT {name} with the server's disk full: {s} {}", r.text()),
+        }
+    }
+    assert!(uploads.1.is_some(), "400 uploads taken on a full disk");
+    expected.sort();
+    assert!(uploads_left(&db).is_empty(), "{:?}", uploads_left(&db));
+    let h = c.get("/healthz").await.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(h.status, 200);
+
+    // room again; a server that stopped itself is started again, lidarmill is not
+    std::fs::remove_file(&filler).unwrap_or_else(|e| panic!("{e}"));
+    let restarted = !pg.running();
+    if restarted {
+        pg.start_again();
+    }
+    let t1 = Instant::now();
+    loop {
+        match c.get("/readyz").await {
+            Ok(r) if r.status == 200 => break,
+            _ => {}
+        }
+        assert!(
+            t1.elapsed() < Duration::from_secs(60),
+            "/readyz not 200 again"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    eprintln!(
+        "pgfull: {} writes answered 201 on the full disk, then {refusals:?}; {} uploads \
+         taken, then {:?}; the server {}; ready again {:?} after space was freed",
+        made.len(),
+        uploads.0,
+        uploads.1,
+        if restarted {
+            "had stopped and was started again"
+        } else {
+            "kept running"
+        },
+        t1.elapsed()
+    );
+    assert_eq!(files(c, &db, &flight).await, expected, "the stored files");
+    assert_flights_kept(c, &made).await;
+    assert_eq!(put(c, &flight, "after.csv", big.clone()).await.status, 201);
+    assert!(
+        files(c, &db, &flight)
+            .await
+            .contains(&("after.csv".into(), sha_big)),
+        "the upload after space was freed"
+    );
+    svc.running.shutdown().await;
+    db.drop_db().await;
+    drop(pg);
     drop(m);
 }

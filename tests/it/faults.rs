@@ -248,6 +248,7 @@ async fn worker_moment(
 /// A job whose callback's dispatcher is killed at `fault`; a clean worker delivers the rest.
 async fn callback_moment(
     db: &TestDb,
+    store: &Store,
     c: &Client,
     flight: &str,
     rx: &mut crate::callbacks::Receiver,
@@ -282,6 +283,23 @@ async fn callback_moment(
             .unwrap_or_else(|| panic!("{what}: the receiver stopped"));
         assert_eq!(id(&again), id(&first), "{what}: one delivery id");
         assert_eq!(again.body, first.body, "{what}");
+        // the clean worker records it before it is stopped: killed between its POST and its
+        // record, it would leave the delivery to be made a third time by a later worker
+        let t0 = std::time::Instant::now();
+        loop {
+            let items = store
+                .outbox_for_job(&job)
+                .await
+                .unwrap_or_else(|e| panic!("{e}"));
+            if items.iter().any(|i| i.delivered_at.is_some()) {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "{what}: the second delivery never recorded: {items:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     } else {
         // recorded before the kill: never made again
         let again = tokio::time::timeout(Duration::from_secs(3), rx.deliveries.recv()).await;
@@ -572,7 +590,7 @@ async fn kill_matrix(db: &TestDb) {
             survived += 1;
         }
         for fault in ["callback.sent=kill", "callback.recorded=kill"] {
-            callback_moment(db, c, &flight, &mut rx, fault).await;
+            callback_moment(db, &svc.store, c, &flight, &mut rx, fault).await;
             survived += 1;
         }
         upload_moments(db, &svc.store, &uploads_flight).await;

@@ -31,7 +31,7 @@ const OUTAGE: Duration = Duration::from_secs(30);
 const ANSWER_WITHIN: Duration = Duration::from_secs(12);
 
 /// A PostgreSQL server in a temporary folder, stopped and removed when dropped.
-struct OwnPostgres {
+pub(crate) struct OwnPostgres {
     dir: PathBuf,
     bin: PathBuf,
     port: u16,
@@ -69,12 +69,17 @@ fn pg_bin_dir() -> PathBuf {
 
 impl OwnPostgres {
     /// Makes and starts a server; `None` only when the PostgreSQL tests are skipped.
-    fn start(name: &str) -> Option<OwnPostgres> {
+    pub(crate) fn start(name: &str) -> Option<OwnPostgres> {
+        Self::start_in(name, &std::env::temp_dir())
+    }
+
+    /// The same, with the server's folder (data, socket, log) under `parent`.
+    pub(crate) fn start_in(name: &str, parent: &Path) -> Option<OwnPostgres> {
         postgres_admin_url()?;
         let bin = pg_bin_dir();
         // not under the tests' folder: the server's user must reach it, and its socket path
         // must stay short
-        let dir = std::env::temp_dir().join(format!("lm-pg-{}-{name}", std::process::id()));
+        let dir = parent.join(format!("lm-pg-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
         // SAFETY: geteuid has no preconditions and cannot fail
@@ -112,11 +117,11 @@ impl OwnPostgres {
         }
     }
 
-    fn admin_url(&self) -> String {
+    pub(crate) fn admin_url(&self) -> String {
         format!("postgres://postgres@127.0.0.1:{}/postgres", self.port)
     }
 
-    fn start_again(&self) {
+    pub(crate) fn start_again(&self) {
         let opts = format!(
             "-p {} -k {} -c listen_addresses=127.0.0.1",
             self.port,
@@ -131,8 +136,18 @@ impl OwnPostgres {
             .args(["-o", &opts, "-w", "-t", "60", "start"]));
     }
 
+    /// Whether the server is running (`pg_ctl status`).
+    pub(crate) fn running(&self) -> bool {
+        self.command("pg_ctl")
+            .arg("-D")
+            .arg(self.dir.join("data"))
+            .arg("status")
+            .output()
+            .is_ok_and(|o| o.status.success())
+    }
+
     /// A fast shutdown: the server ends every session and stops listening.
-    fn stop(&self, mode: &str) {
+    pub(crate) fn stop(&self, mode: &str) {
         run(self
             .command("pg_ctl")
             .arg("-D")
