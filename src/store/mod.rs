@@ -164,9 +164,43 @@ pub fn default_database_url(data_dir: &Path) -> String {
     format!("sqlite://{}", data_dir.join("lidarmill.db").display())
 }
 
+/// How long a starter on SQLite waits for others that hold the database's write lock (another
+/// process migrating it, or switching a new file to WAL) before it gives up.
+pub const SQLITE_OPEN_WAIT: Duration = Duration::from_secs(120);
+
+/// Whether a SQLite call failed because another connection held the lock past the busy timeout
+/// (`SQLITE_BUSY` and its extended codes).
+fn sqlite_busy(e: &StoreError) -> bool {
+    match e {
+        StoreError::Db(sqlx::Error::Database(d)) => d
+            .code()
+            .and_then(|c| c.parse::<i32>().ok())
+            .is_some_and(|c| c & 0xff == 5),
+        _ => false,
+    }
+}
+
 impl Store {
-    /// Connects (creating the SQLite file and the data folder when missing) and migrates.
+    /// Connects (creating the SQLite file and the data folder when missing) and migrates. On
+    /// SQLite, a start that finds the database locked by another (several processes starting
+    /// at once, each migrating in turn) tries again for up to [`SQLITE_OPEN_WAIT`].
     pub async fn open(database_url: &str, data_dir: &Path) -> Result<Store> {
+        let started = std::time::Instant::now();
+        loop {
+            match Self::open_once(database_url, data_dir).await {
+                Err(e)
+                    if database_url.starts_with("sqlite:")
+                        && sqlite_busy(&e)
+                        && started.elapsed() < SQLITE_OPEN_WAIT =>
+                {
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                }
+                done => return done,
+            }
+        }
+    }
+
+    async fn open_once(database_url: &str, data_dir: &Path) -> Result<Store> {
         std::fs::create_dir_all(data_dir).map_err(|source| StoreError::Io {
             path: data_dir.display().to_string(),
             source,

@@ -272,3 +272,41 @@ on_both_databases!(
     concurrent_starters_migrate_once_on_postgres,
     concurrent_starters
 );
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_start_waits_for_a_sqlite_write_lock_held_past_the_busy_timeout() {
+    // several processes starting at once migrate one after another, each under the write lock:
+    // a start that finds the lock held longer than SQLite's busy timeout (10 s) waits on
+    // instead of failing with "database is locked"
+    let db = TestDb::sqlite("held_lock").await;
+    Store::open(&db.url, &db.data)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"))
+        .close()
+        .await;
+    let opts = SqliteConnectOptions::from_str(&db.url).unwrap_or_else(|e| panic!("{e}"));
+    let mut holder = sqlx::SqliteConnection::connect_with(&opts)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    use sqlx::{Connection, Executor};
+    holder
+        .execute("BEGIN IMMEDIATE")
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    let held = std::time::Duration::from_secs(12);
+    let release = tokio::spawn(async move {
+        tokio::time::sleep(held).await;
+        holder
+            .execute("COMMIT")
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        holder.close().await.unwrap_or_else(|e| panic!("{e}"));
+    });
+    let t0 = std::time::Instant::now();
+    let store = Store::open(&db.url, &db.data)
+        .await
+        .unwrap_or_else(|e| panic!("a start behind a held lock failed: {e}"));
+    assert!(t0.elapsed() >= held - std::time::Duration::from_secs(1));
+    release.await.unwrap_or_else(|e| panic!("{e}"));
+    store.close().await;
+}
