@@ -360,7 +360,7 @@ impl LasLineReader {
         }
         let want = left.min(chunk_points(max, self.summary.record_bytes) as u64);
         let place = Place::field(&format!("point {}", self.points_read));
-        let _armed = StackBound::<File>::arm();
+        let _armed = laz_checks::arm_stack_bound();
         let n = self.reader.fill_points(want, out).map_err(|e| {
             let message = match &e {
                 las::Error::Io(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => format!(

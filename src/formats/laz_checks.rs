@@ -32,7 +32,7 @@ use std::io::{BufReader, Read, Seek, SeekFrom};
 pub(super) const DECODER_STACK_BYTES: usize = 256 << 10;
 
 thread_local! {
-    /// The stack's address where [`StackBound::arm`] was called on this thread; 0 when unarmed.
+    /// The stack's address where [`arm_stack_bound`] was called on this thread; 0 when unarmed.
     static STACK_BASE: Cell<usize> = const { Cell::new(0) };
 }
 
@@ -43,7 +43,7 @@ fn stack_here() -> usize {
 }
 
 /// The bytes under the LAZ decompressor, refusing to be read once the stack has grown more than
-/// [`DECODER_STACK_BYTES`] below where [`StackBound::arm`] was called on this thread.
+/// [`DECODER_STACK_BYTES`] below where [`arm_stack_bound`] was called on this thread.
 ///
 /// The laz crate's GPS time decoder (LASzip's `GPSTIME11` v2, as in LASzip itself) calls itself
 /// once for every "switch to another sequence" symbol it decodes, and a corrupt or hostile
@@ -56,11 +56,10 @@ pub(super) struct StackBound<R>(pub R);
 /// Armed while points are read; restores the previous arming when dropped.
 pub(super) struct Armed(usize);
 
-impl<R> StackBound<R> {
-    /// Counts the stack's growth from here on this thread, until the guard is dropped.
-    pub(super) fn arm() -> Armed {
-        Armed(STACK_BASE.replace(stack_here()))
-    }
+/// Counts the stack's growth from here on this thread for every [`StackBound`], until the
+/// guard is dropped.
+pub(super) fn arm_stack_bound() -> Armed {
+    Armed(STACK_BASE.replace(stack_here()))
 }
 
 impl Drop for Armed {
@@ -450,7 +449,7 @@ mod tests {
         let mut r = StackBound(&bytes[..]);
         // unarmed: never refused
         assert_eq!(down(1024, &mut r).ok(), Some(1));
-        let armed = StackBound::<&[u8]>::arm();
+        let armed = arm_stack_bound();
         assert_eq!(down(8, &mut r).ok(), Some(1));
         let e = down(1024, &mut r).err().map(|e| e.to_string());
         assert!(

@@ -18,7 +18,7 @@
 //! tests, and without it they fail saying so.
 
 use crate::faults::{artifacts, job_body};
-use crate::outage::OwnPostgres;
+use crate::outage::{OwnPostgres, wait_ready};
 use crate::service::{TestDb, ok, queue, sensor_and_flight, service, sha256_file, simulate_uav};
 use axum::body::Body;
 use axum::http::Method;
@@ -211,6 +211,17 @@ fn checkpoints(tag: u32, bytes: usize) -> Vec<u8> {
     s.into_bytes()
 }
 
+/// `POST /v1/flights` of flight number `n` of `sensor`: a row in the database and nothing else.
+async fn post_flight(c: &Client, sensor: &str, n: usize) -> Reply {
+    c.post(
+        "/v1/flights",
+        &json!({ "name": format!("f{n}"), "sensor_id": sensor,
+                 "flown_at": "2026-05-01T10:00:00Z", "crs": "auto" }),
+    )
+    .await
+    .unwrap_or_else(|e| panic!("POST flights: {e}"))
+}
+
 /// Every flight in `made` (each answered 201) is listed.
 async fn assert_flights_kept(c: &Client, made: &[String]) {
     let list = ok(c.get("/v1/flights?limit=1000").await, 200, "flights");
@@ -318,14 +329,7 @@ async fn a_full_disk_answers_507_loses_nothing_and_passes() {
     let mut made = Vec::new();
     let t0 = Instant::now();
     let full = loop {
-        let r = c
-            .post(
-                "/v1/flights",
-                &json!({ "name": format!("f{}", made.len()), "sensor_id": sensor,
-                         "flown_at": "2026-05-01T10:00:00Z", "crs": "auto" }),
-            )
-            .await
-            .unwrap_or_else(|e| panic!("POST flights: {e}"));
+        let r = post_flight(c, &sensor, made.len()).await;
         match r.status {
             201 => made.push(r.json()["id"].as_str().unwrap_or_default().to_string()),
             507 => break r,
@@ -434,14 +438,7 @@ async fn postgres_on_a_full_disk_answers_507_or_503_keeps_what_it_acknowledged_a
     let t0 = Instant::now();
     while refusals.len() < 3 {
         let sent = Instant::now();
-        let r = c
-            .post(
-                "/v1/flights",
-                &json!({ "name": format!("f{}", made.len()), "sensor_id": sensor,
-                         "flown_at": "2026-05-01T10:00:00Z", "crs": "auto" }),
-            )
-            .await
-            .unwrap_or_else(|e| panic!("POST flights: {e}"));
+        let r = post_flight(c, &sensor, made.len()).await;
         assert!(
             sent.elapsed() < Duration::from_secs(12),
             "a write on a full disk took {:?}",
@@ -507,17 +504,7 @@ async fn postgres_on_a_full_disk_answers_507_or_503_keeps_what_it_acknowledged_a
         pg.start_again();
     }
     let t1 = Instant::now();
-    loop {
-        match c.get("/readyz").await {
-            Ok(r) if r.status == 200 => break,
-            _ => {}
-        }
-        assert!(
-            t1.elapsed() < Duration::from_secs(60),
-            "/readyz not 200 again"
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
+    wait_ready(c, Duration::from_secs(60)).await;
     eprintln!(
         "pgfull: {} writes answered 201 on the full disk, then {refusals:?}; {} uploads \
          taken, then {:?}; the server {}; ready again {:?} after space was freed",

@@ -210,6 +210,23 @@ async fn unavailable(c: &Client, path: &str) -> Reply {
     r
 }
 
+/// Polls `/readyz` until it answers 200 (panics after `limit`).
+pub(crate) async fn wait_ready(c: &Client, limit: Duration) {
+    let t0 = Instant::now();
+    loop {
+        if let Ok(r) = c.get("/readyz").await
+            && r.status == 200
+        {
+            return;
+        }
+        assert!(
+            t0.elapsed() < limit,
+            "/readyz not 200 again within {limit:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
 async fn wait_for_file(p: &Path, limit: Duration) {
     let t0 = Instant::now();
     while !p.exists() {
@@ -303,18 +320,7 @@ async fn postgres_restarted_and_away_loses_no_job_and_needs_no_restart() {
 
     pg.start_again();
     let back = Instant::now();
-    let t0 = Instant::now();
-    loop {
-        match c.get("/readyz").await {
-            Ok(r) if r.status == 200 => break,
-            _ => {}
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(30),
-            "/readyz not 200 again"
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
+    wait_ready(c, Duration::from_secs(30)).await;
     let j1 = ended(c, &held, Duration::from_secs(60)).await;
     let j2 = ended(c, &waiting, Duration::from_secs(180)).await;
     eprintln!(
