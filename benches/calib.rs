@@ -38,6 +38,7 @@ fn planes(c: &mut Criterion) {
             .map(|i| dir.join(format!("strip_{i}.lmr")))
             .collect(),
         max_measurements: DEFAULT_MAX_MEASUREMENTS,
+        adjustment: Default::default(),
         inputs: Default::default(),
     };
     let mut group = c.benchmark_group("calibrate");

@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
+use lidarmill::calib::strip_corrections::{CorrectionModel, CorrectionOptions};
 use lidarmill::calib::{IterationRecord, Unknown};
 use lidarmill::formats::calibration::CalibrationFile;
 use lidarmill::formats::las::LasFlavor;
@@ -10,7 +11,8 @@ use lidarmill::geodesy::crs::CrsSpec;
 use lidarmill::geodesy::geoid::Geoid;
 use lidarmill::georef::Calibration;
 use lidarmill::pipeline::calibrate::{
-    CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate, write_calibration,
+    AdjustOptions, CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate,
+    write_calibration, write_corrected_trajectories,
 };
 use lidarmill::pipeline::georef::{DEFAULT_CHUNK_PULSES, GeorefRequest, OutputFormat, run_georef};
 use lidarmill::pipeline::report::{ReportOptions, ReportRequest, run_report};
@@ -69,7 +71,8 @@ enum LasVersionArg {
 enum Command {
     /// Simulate a flight: trajectory, raw pulses, sensor.json, truth, targets and check points.
     Simulate {
-        /// A built-in scenario (mars-3000, uav-120, tiny) or a scenario JSON file.
+        /// A built-in scenario (mars-3000, mars-3000-drift, uav-120, uav-120-drift, tiny, tiny-full)
+        /// or a scenario JSON file.
         #[arg(long)]
         scenario: String,
         #[arg(long)]
@@ -139,6 +142,26 @@ enum Command {
         /// Most pulses used over all strips (every k-th beyond).
         #[arg(long, default_value_t = DEFAULT_MAX_MEASUREMENTS)]
         max_pulses: usize,
+        /// Strip adjustment: per-line trajectory corrections estimated with the calibration,
+        /// `none`, `offset`, `linear` or `spline[:N]` (nodes every N s). With a model, the
+        /// corrected SBETs and the corrections table are written beside --out.
+        #[arg(long, default_value = "none")]
+        trajectory_model: String,
+        /// Lines held as recorded (1-based positions among the scans, comma-separated).
+        #[arg(long)]
+        fix_lines: Option<String>,
+        /// SMRMSG file: its mean sigmas are the corrections' a-priori sigmas.
+        #[arg(long)]
+        smrmsg: Option<PathBuf>,
+        /// Check points used as ground control, CSV `id,x,y,z` in the output CRS.
+        #[arg(long)]
+        control: Option<PathBuf>,
+        /// Ids of --control kept out of the adjustment (check points), comma-separated.
+        #[arg(long)]
+        control_holdout: Option<String>,
+        /// One-sigma of a control point's height (m).
+        #[arg(long, default_value_t = 0.02)]
+        control_sigma: f64,
         /// Scan files, one per strip: .lmr (or CSV), Optech .csd, delivered .las/.laz lines.
         #[arg(required = true)]
         scans: Vec<PathBuf>,
@@ -789,10 +812,46 @@ fn calibrate(cmd: Command) -> Result<()> {
         estimate,
         out,
         max_pulses,
+        trajectory_model,
+        fix_lines,
+        smrmsg,
+        control,
+        control_holdout,
+        control_sigma,
         scans,
     } = cmd
     else {
         bail!("not a calibrate command");
+    };
+    let mut fixed_strips = Vec::new();
+    for item in fix_lines.iter().flat_map(|s| s.split(',')).map(str::trim) {
+        if item.is_empty() {
+            continue;
+        }
+        match item.parse::<usize>() {
+            Ok(k) if k >= 1 && k <= scans.len() => fixed_strips.push(k - 1),
+            _ => bail!(
+                "--fix-lines: {item:?} is not a line number from 1 to {}",
+                scans.len()
+            ),
+        }
+    }
+    let adjustment = AdjustOptions {
+        trajectory: CorrectionOptions {
+            model: CorrectionModel::parse(&trajectory_model)?,
+            fixed_strips,
+            ..CorrectionOptions::default()
+        },
+        smrmsg_path: smrmsg,
+        control_path: control,
+        holdout_ids: control_holdout
+            .iter()
+            .flat_map(|s| s.split(','))
+            .map(|s| s.trim().to_string())
+            .filter(|s| !s.is_empty())
+            .collect(),
+        control_sigma_m: control_sigma,
+        crs: lidarmill::geodesy::crs::CrsSpec::Auto,
     };
     let sensor = load_sensor(sensor.as_ref(), &scans)?;
     let inputs = inputs.options(&sensor)?;
@@ -808,6 +867,7 @@ fn calibrate(cmd: Command) -> Result<()> {
         unknowns: Unknown::parse_list(&estimate)?,
         scans,
         max_measurements: max_pulses,
+        adjustment,
     };
     let terminal = std::io::stderr().is_terminal();
     let mut show = |r: &IterationRecord| {
@@ -856,6 +916,25 @@ fn calibrate(cmd: Command) -> Result<()> {
         eprintln!("warning: {w}");
     }
     println!("-> {}", out.display());
+    if !outcome.result.trajectory_corrections.is_empty() {
+        let dir = out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."));
+        let written = write_corrected_trajectories(
+            &req.trajectory_path,
+            &outcome.result,
+            &outcome.strips,
+            &outcome.frame,
+            dir,
+        )?;
+        println!(
+            "-> {} ({} lines), {}",
+            written.flight.display(),
+            written.lines.len(),
+            written.table.display()
+        );
+    }
     Ok(())
 }
 

@@ -88,6 +88,7 @@
 
 pub mod linalg;
 pub mod planes;
+pub mod strip_corrections;
 pub mod targets;
 
 use crate::formats::lmr::Pulse;
@@ -374,6 +375,12 @@ pub struct CalibResult {
     pub warnings: Vec<String>,
     pub target_measurements: Vec<TargetMeasurement>,
     pub timings: Timings,
+    /// The lines' trajectory model (`none` when only the calibration was estimated).
+    pub trajectory_model: String,
+    /// Each line's estimated corrections ([`strip_corrections`]); empty for `none`.
+    pub trajectory_corrections: Vec<strip_corrections::LineCorrection>,
+    /// Control points that entered the adjustment.
+    pub control_patches: usize,
 }
 
 /// Where an estimator spent its time (s).
@@ -428,6 +435,9 @@ pub struct LocalPose {
     pub velocity_mps: Vector3<f64>,
     /// Angular rate in the body frame (rad/s).
     pub rate_body_radps: Vector3<f64>,
+    /// The local down direction (the ellipsoid's inward normal) in the working frame, at the
+    /// interval's first record: the axis of a heading correction.
+    pub down_local: Vector3<f64>,
 }
 
 /// Looks up poses in the working frame.
@@ -435,15 +445,43 @@ pub struct PoseSource<'a> {
     trajectory: &'a Trajectory,
     ecef_to_local: Rotation3<f64>,
     origin_ecef_m: Vector3<f64>,
+    /// The turn of the local level frame per metre moved east and north (rad/m) and the
+    /// tangent of the latitude, at the frame's origin.
+    level_turn: LevelTurn,
+}
+
+/// How the local level frame turns as the IMU moves (the radii of curvature), at one latitude.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LevelTurn {
+    /// 1 / N (rad per metre east).
+    pub per_m_east: f64,
+    /// 1 / M (rad per metre north).
+    pub per_m_north: f64,
+    pub tan_lat: f64,
 }
 
 impl<'a> PoseSource<'a> {
     pub fn new(trajectory: &'a Trajectory, frame: &LocalEnu) -> Self {
+        let lat = frame.origin.lat_rad;
+        let e = frame.ellipsoid;
+        let n = e.prime_vertical_radius_m(lat);
+        let w2 = 1.0 - e.e2() * lat.sin().powi(2);
+        let m = n * (1.0 - e.e2()) / w2;
         PoseSource {
             trajectory,
             ecef_to_local: frame.enu_to_ecef.transpose(),
             origin_ecef_m: frame.origin_ecef.0,
+            level_turn: LevelTurn {
+                per_m_east: 1.0 / n,
+                per_m_north: 1.0 / m,
+                tan_lat: lat.tan(),
+            },
         }
+    }
+
+    /// How the local level frame turns as the IMU moves, at the frame's origin.
+    pub fn level_turn(&self) -> LevelTurn {
+        self.level_turn
     }
 
     /// The pose at `time_s` (with rates when `rates`), or `None` outside the trajectory.
@@ -470,11 +508,13 @@ impl<'a> PoseSource<'a> {
         } else {
             (Vector3::zeros(), Vector3::zeros())
         };
+        let record = self.trajectory.record_body_to_ecef(index);
         LocalPose {
             position_m: self.ecef_to_local * (p.position_ecef_m - self.origin_ecef_m),
             body_to_local: self.ecef_to_local * p.body_to_ecef,
             velocity_mps,
             rate_body_radps,
+            down_local: self.ecef_to_local * (record * self.trajectory.down_body(index)),
         }
     }
 

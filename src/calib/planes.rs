@@ -41,9 +41,53 @@
 //!
 //! The a-posteriori covariance is `sigma0^2 N^-1` with `sigma0^2 = sum w r^2 / (n - 3 P - u)`
 //! (`n` observations, `P` patches, `u` unknowns).
+//!
+//! # Strip adjustment: per-line trajectory corrections
+//!
+//! With a trajectory model ([`super::strip_corrections`]: `offset`, `linear`, `spline`) each
+//! line's corrections are unknowns beside the calibration, entering in the rounds at the two
+//! finest cell sizes (once the boresight has brought the strips together). A point's row `b_i`
+//! then has the global entries and, for the trajectory, only the six components of the (at
+//! most four) basis functions non-zero at its time, all of its own line. Each patch is
+//! eliminated as above over the unknowns it touches (the globals and its two or three lines'
+//! local terms) and scattered into the normal matrix, which is block-sparse in lines: the
+//! global rows are dense, and a line's block couples only with the lines it overlaps. With
+//! `u + 6 K L` unknowns (`K` basis functions, `L` lines: 483 for 40 lines and `linear`) the
+//! matrix is solved by a dense Cholesky factorisation, a fraction of a second next to the
+//! accumulation over the patches, which is linear in the patches and parallel.
+//!
+//! Weights: every coefficient has the a-priori observation `x = 0` with the POS's sigma (from
+//! the SMRMSG or the defaults of [`super::strip_corrections::CorrectionOptions`]; drifts per
+//! minute with the same sigma), weighted `(sigma_obs / sigma_prior)^2` against the point
+//! observations of robust sigma `sigma_obs`. Lines may be held fixed (references).
+//!
+//! Datum: relative observations leave a block's common translation and rotation free, and a
+//! common attitude offset of every line is the boresight itself. With no control point and no
+//! fixed line, the mean over the lines of each component's mean correction is held at zero
+//! (six conditions of weight `10^6` times the priors'): the block keeps the mean position and
+//! orientation of its recorded trajectory, and the boresight takes the lines' common attitude.
+//! With a fixed line or control the datum comes from them.
+//!
+//! Ground control: a control point (a surveyed check point used as control) makes a patch of
+//! every strip's points within a radius holding about 24 of them, planar and near level, whose
+//! plane must pass through the point: the point enters the plane fit with weight
+//! `(sigma_obs / sigma_control)^2` and has no Jacobian of its own, so that it pulls the planes,
+//! and through them the lines and the calibration, to the ground. Points held out stay check
+//! points for the report.
+//!
+//! Statistics: sigmas come from `sigma0^2 N^-1` over all unknowns; a line's term whose
+//! posterior variance is more than half its prior's is reported as not observable from the
+//! block's geometry, and a global unknown correlated above 0.9 with a line's term is warned
+//! about. The Gauss-Newton steps are damped only while they fail (Levenberg-Marquardt down to
+//! no damping), because damping scaled by the diagonal would stall the directions only the
+//! priors determine.
 
 use super::LocalPose;
 use super::linalg::{Plane, fit_plane, spd_cholesky};
+use super::strip_corrections::{
+    COMPONENTS, CorrectionModel, CorrectionOptions, LineCorrection, SPAN_MARGIN_S,
+    corrected_trajectory, correction_jacobian,
+};
 use super::{
     CalibError, CalibInput, CalibResult, IterationRecord, Measurement, Model, PoseSource, Timings,
     Unknown, georeference_all, has_opposite_strips, strip_directions,
@@ -53,6 +97,7 @@ use crate::trajectory::Lookup;
 use nalgebra::Vector3;
 use nalgebra::{DMatrix, DVector, Matrix3};
 use rayon::prelude::*;
+use std::borrow::Cow;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
@@ -73,6 +118,10 @@ pub struct PlanesOptions {
     pub max_iterations_per_round: u32,
     /// Convergence: no boresight angle changes by more than this (deg).
     pub tolerance_deg: f64,
+    /// Per-line trajectory corrections ([`super::strip_corrections`]); none by default.
+    pub trajectory: CorrectionOptions,
+    /// Ground control: surveyed points the georeferenced surface must pass through.
+    pub control: Vec<ControlPoint>,
 }
 
 impl Default for PlanesOptions {
@@ -86,11 +135,14 @@ impl Default for PlanesOptions {
             max_patches: 30_000,
             max_iterations_per_round: 12,
             tolerance_deg: 2e-6,
+            trajectory: CorrectionOptions::default(),
+            control: Vec::new(),
         }
     }
 }
 
-/// One patch: the measurements in it and their robust weights.
+/// One patch: the measurements in it and their robust weights, and for a control patch the
+/// surveyed point its plane must pass through.
 #[derive(Clone, Debug)]
 struct Patch {
     members: Vec<u32>,
@@ -98,6 +150,9 @@ struct Patch {
     sloped: bool,
     /// Trajectory interval and fraction of each member, while the time offset is fixed.
     lookups: Vec<Option<(u32, f64)>>,
+    /// A control point: its position in the working frame, its index and its weight in the
+    /// plane fit (`(sigma_obs / sigma_control)^2`, set by [`reweight`]).
+    control: Option<(Vector3<f64>, usize, f64)>,
 }
 
 impl Patch {
@@ -133,6 +188,23 @@ impl Patch {
                 }
             })
             .collect();
+    }
+
+    /// The plane through the members (and the control point) with their weights.
+    fn fit(&self, pts: &[Vector3<f64>]) -> Option<super::linalg::Plane> {
+        let mut p: Vec<Vector3<f64>> = Vec::with_capacity(pts.len() + 1);
+        let mut w: Vec<f64> = Vec::with_capacity(pts.len() + 1);
+        for (x, wi) in pts.iter().zip(&self.weights) {
+            if x.iter().all(|c| c.is_finite()) {
+                p.push(*x);
+                w.push(*wi);
+            }
+        }
+        if let Some((c, _, wc)) = self.control {
+            p.push(c);
+            w.push(wc);
+        }
+        fit_plane(&p, Some(&w))
     }
 }
 
@@ -244,6 +316,7 @@ fn find_patches(
                     weights,
                     sloped,
                     lookups: Vec::new(),
+                    control: None,
                 }),
                 strip_groups,
                 strip_points,
@@ -292,140 +365,415 @@ fn patch_points(
         .collect()
 }
 
-/// Residuals of every patch (NaN for a point off the trajectory), refitting the planes.
+/// The residuals of one patch's members (NaN for a point off the trajectory) and the control
+/// point's weighted squared residual, the plane refitted.
+struct PatchResiduals {
+    members: Vec<f64>,
+    control_cost: f64,
+}
+
+/// Residuals of every patch, refitting the planes.
 fn residuals(
     poses: &PoseSource<'_>,
     model: &Model,
     measurements: &[Measurement],
     patches: &[Patch],
-) -> Vec<Vec<f64>> {
+) -> Vec<PatchResiduals> {
     patches
         .par_iter()
         .map(|patch| {
             let pts = patch_points(poses, model, measurements, patch);
-            let ok: Vec<(Vector3<f64>, f64)> = pts
-                .iter()
-                .zip(&patch.weights)
-                .filter(|(p, _)| p.iter().all(|c| c.is_finite()))
-                .map(|(p, w)| (*p, *w))
-                .collect();
-            let (p, w): (Vec<Vector3<f64>>, Vec<f64>) = ok.into_iter().unzip();
-            match fit_plane(&p, Some(&w)) {
-                Some(plane) => pts.iter().map(|x| plane.distance_m(*x)).collect(),
-                None => vec![f64::NAN; pts.len()],
+            match patch.fit(&pts) {
+                Some(plane) => PatchResiduals {
+                    members: pts.iter().map(|x| plane.distance_m(*x)).collect(),
+                    control_cost: patch
+                        .control
+                        .map_or(0.0, |(c, _, w)| w * plane.distance_m(c).powi(2)),
+                },
+                None => PatchResiduals {
+                    members: vec![f64::NAN; pts.len()],
+                    control_cost: 0.0,
+                },
             }
         })
         .collect()
 }
 
-fn weighted_cost(patches: &[Patch], res: &[Vec<f64>]) -> (f64, f64) {
+fn weighted_cost(patches: &[Patch], res: &[PatchResiduals]) -> f64 {
     let mut cost = 0.0;
-    let mut sw = 0.0;
     for (p, r) in patches.iter().zip(res) {
-        for (w, r) in p.weights.iter().zip(r) {
+        cost += r.control_cost;
+        for (w, r) in p.weights.iter().zip(&r.members) {
             if r.is_finite() {
                 cost += w * r * r;
-                sw += w;
             }
         }
     }
-    (cost, sw)
+    cost
 }
 
-/// The reduced normal equations at a calibration: `(N, g, cost, observations)`.
+/// The lines' corrections being estimated, and where their unknowns sit after the global ones.
+#[derive(Clone, Debug)]
+struct Block {
+    lines: Vec<LineCorrection>,
+    /// Index into `lines` of each strip's line.
+    by_strip: Vec<Option<usize>>,
+    /// First unknown of each line (after the `u` global ones), `None` when held fixed.
+    starts: Vec<Option<usize>>,
+    n_traj: usize,
+    /// A-priori sigmas of the six components (m, rad).
+    prior_sigmas: [f64; 6],
+    /// Whether the corrections are estimated in this round.
+    active: bool,
+    /// Hold the block's mean correction at zero (no control and no fixed line: module docs).
+    mean_datum: bool,
+}
+
+impl Block {
+    fn new(
+        model: CorrectionModel,
+        options: &CorrectionOptions,
+        strips: usize,
+        measurements: &[Measurement],
+        dt: f64,
+    ) -> Result<Block, CalibError> {
+        let mut span: Vec<Option<(f64, f64)>> = vec![None; strips];
+        for m in measurements {
+            if let Some(s) = span.get_mut(m.strip as usize) {
+                let t = m.time_s + dt;
+                *s = Some(s.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+            }
+        }
+        let mut lines = Vec::new();
+        let mut by_strip = vec![None; strips];
+        if model != CorrectionModel::None {
+            for (s, sp) in span.iter().enumerate() {
+                if let Some((a, b)) = sp {
+                    let mut l = LineCorrection::new(s, *a, *b, model);
+                    l.fixed = options.fixed_strips.contains(&s);
+                    by_strip[s] = Some(lines.len());
+                    lines.push(l);
+                }
+            }
+        }
+        for f in &options.fixed_strips {
+            if *f >= strips {
+                return Err(CalibError::BadOption {
+                    option: "fix-lines".into(),
+                    message: format!("line {} does not exist: there are {strips}", f + 1),
+                });
+            }
+        }
+        // the spans (with their margins) must not overlap in time: one correction per instant
+        let mut order: Vec<&LineCorrection> = lines.iter().collect();
+        order.sort_by(|a, b| a.t_start_s.total_cmp(&b.t_start_s));
+        for w in order.windows(2) {
+            if w[1].t_start_s - SPAN_MARGIN_S <= w[0].t_end_s + SPAN_MARGIN_S {
+                return Err(CalibError::BadOption {
+                    option: "trajectory-model".into(),
+                    message: format!(
+                        "lines {} and {} are flown at the same time ({:.1} to {:.1} s and {:.1} \
+                         to {:.1} s): per-line corrections need lines that follow one another",
+                        w[0].strip + 1,
+                        w[1].strip + 1,
+                        w[0].t_start_s,
+                        w[0].t_end_s,
+                        w[1].t_start_s,
+                        w[1].t_end_s
+                    ),
+                });
+            }
+        }
+        let mut starts = Vec::with_capacity(lines.len());
+        let mut n_traj = 0;
+        for l in &lines {
+            if l.fixed {
+                starts.push(None);
+            } else {
+                starts.push(Some(n_traj));
+                n_traj += 6 * l.basis_count();
+            }
+        }
+        Ok(Block {
+            lines,
+            by_strip,
+            starts,
+            n_traj,
+            prior_sigmas: options.sigmas(),
+            active: false,
+            mean_datum: false,
+        })
+    }
+
+    /// Unknowns estimated now.
+    fn unknowns(&self) -> usize {
+        if self.active { self.n_traj } else { 0 }
+    }
+
+    /// The current corrections as a trajectory, or the recorded one when there are none.
+    fn trajectory<'t>(
+        &self,
+        base: &'t crate::trajectory::Trajectory,
+        frame: &crate::geodesy::LocalEnu,
+    ) -> Result<Cow<'t, crate::trajectory::Trajectory>, CalibError> {
+        let any = self
+            .lines
+            .iter()
+            .any(|l| l.coefficients.iter().any(|c| *c != [0.0; 6]));
+        if !any {
+            return Ok(Cow::Borrowed(base));
+        }
+        corrected_trajectory(base, frame, &self.lines)
+            .map(Cow::Owned)
+            .map_err(|e| CalibError::NoConvergence(format!("corrected trajectory: {e}")))
+    }
+
+    /// Adds `dx` (the trajectory part of a step) to the coefficients.
+    fn apply(&self, dx: &[f64]) -> Block {
+        let mut out = self.clone();
+        if !self.active {
+            return out;
+        }
+        for (l, start) in out.lines.iter_mut().zip(&self.starts) {
+            let Some(s) = start else { continue };
+            for (k, c) in l.coefficients.iter_mut().enumerate() {
+                for (i, ci) in c.iter_mut().enumerate() {
+                    *ci += dx[s + 6 * k + i];
+                }
+            }
+        }
+        out
+    }
+
+    /// Each estimated coefficient's index (after the globals), value and a-priori sigma.
+    fn priors(&self) -> Vec<(usize, f64, f64)> {
+        let mut out = Vec::new();
+        if !self.active {
+            return out;
+        }
+        for (l, start) in self.lines.iter().zip(&self.starts) {
+            let Some(s) = start else { continue };
+            for (k, c) in l.coefficients.iter().enumerate() {
+                for (i, ci) in c.iter().enumerate() {
+                    out.push((s + 6 * k + i, *ci, self.prior_sigmas[i]));
+                }
+            }
+        }
+        out
+    }
+
+    /// The datum condition, one per component: the mean over the free lines of each line's
+    /// mean correction, as `(index, factor)` pairs of the unknowns it sums.
+    fn datum_rows(&self) -> Vec<Vec<(usize, f64)>> {
+        if !self.active || !self.mean_datum {
+            return Vec::new();
+        }
+        let free = self.starts.iter().filter(|s| s.is_some()).count();
+        if free == 0 {
+            return Vec::new();
+        }
+        (0..6)
+            .map(|c| {
+                let mut row = Vec::new();
+                for (l, start) in self.lines.iter().zip(&self.starts) {
+                    let Some(s) = start else { continue };
+                    // the line's mean correction: the offset term, or the spline's mean node
+                    let terms: Vec<usize> = match l.model {
+                        CorrectionModel::Spline { .. } => (0..l.basis_count()).collect(),
+                        _ => vec![0],
+                    };
+                    let f = 1.0 / (free * terms.len()) as f64;
+                    for k in terms {
+                        row.push((s + 6 * k + c, f));
+                    }
+                }
+                row
+            })
+            .collect()
+    }
+
+    /// The datum condition's cost with weight `w` per component.
+    fn datum_cost(&self, weights: &[f64; 6]) -> f64 {
+        self.datum_rows()
+            .iter()
+            .enumerate()
+            .map(|(c, row)| {
+                let v: f64 = row.iter().map(|(j, f)| f * self.value(*j)).sum();
+                weights[c] * v * v
+            })
+            .sum()
+    }
+
+    /// The coefficient of unknown `j` (after the globals).
+    fn value(&self, j: usize) -> f64 {
+        for (l, start) in self.lines.iter().zip(&self.starts) {
+            if let Some(s) = start
+                && j >= *s
+                && j < s + 6 * l.basis_count()
+            {
+                return l.coefficients[(j - s) / 6][(j - s) % 6];
+            }
+        }
+        0.0
+    }
+
+    /// The priors' cost with observation sigma `sigma_obs`: `sum (sigma_obs / sigma_j)^2 x_j^2`,
+    /// and the datum condition's.
+    fn prior_cost(&self, sigma_obs: f64) -> f64 {
+        self.priors()
+            .iter()
+            .map(|(_, x, s)| (sigma_obs / s).powi(2) * x * x)
+            .sum::<f64>()
+            + self.datum_cost(&datum_weights(self, sigma_obs))
+    }
+
+    /// The trajectory unknowns of measurement `m` at trajectory time `t_s`: `(index after the
+    /// globals, basis value)`, and the line's first unknown.
+    #[inline]
+    fn basis(&self, m: &Measurement, t_s: f64) -> Option<LineBasis> {
+        if !self.active {
+            return None;
+        }
+        let li = (*self.by_strip.get(m.strip as usize)?)?;
+        let start = self.starts[li]?;
+        let (b, n) = self.lines[li].basis(t_s);
+        Some((start, b, n))
+    }
+}
+
+/// A measurement's line terms: the line's first unknown, the basis functions `(index, value)`
+/// non-zero at its time, and how many there are.
+type LineBasis = (usize, [(usize, f64); 4], usize);
+
+/// The reduced normal equations at a calibration and corrections: `(N, g, cost)` over the `u`
+/// global unknowns followed by the block's; the planes are eliminated per patch, each patch
+/// touching only the unknowns of its own lines.
 fn normal_equations(
     poses: &PoseSource<'_>,
     model: &Model,
     measurements: &[Measurement],
     patches: &[Patch],
     unknowns: &[Unknown],
+    block: &Block,
 ) -> (DMatrix<f64>, Vec<f64>, f64) {
     let u = unknowns.len();
+    let n_all = u + block.unknowns();
     let rates = unknowns.contains(&Unknown::TimeOffset);
     let dt = model.calibration.time_offset_s;
+    let turn = poses.level_turn();
+    let chunk = patches
+        .len()
+        .div_ceil(4 * rayon::current_num_threads())
+        .max(1);
     let parts: Vec<(DMatrix<f64>, Vec<f64>, f64)> = patches
-        .par_iter()
-        .map(|patch| {
-            let mut n_red = DMatrix::zeros(u, u);
-            let mut g = vec![0.0; u];
+        .par_chunks(chunk)
+        .map(|group| {
+            let mut n_glob = DMatrix::zeros(n_all, n_all);
+            let mut g_glob = vec![0.0; n_all];
+            let mut cost_all = 0.0;
             let mut jac = vec![Vector3::zeros(); u];
-            let mut pts = Vec::with_capacity(patch.members.len());
-            let mut rows: Vec<Vector3<f64>> = Vec::with_capacity(patch.members.len() * u);
-            let fresh = patch.lookups.len() != patch.members.len();
-            for (k, &i) in patch.members.iter().enumerate() {
-                let m = &measurements[i as usize];
-                match patch.pose(poses, m, k, dt, rates, fresh) {
-                    Some(pose) => {
-                        pts.push(model.point_and_jacobian(&pose, m, unknowns, &mut jac));
-                        rows.extend_from_slice(&jac);
-                    }
-                    None => {
+            for patch in group {
+                // per member: the point, and (unknown, dX/dx) pairs
+                let mut pts = Vec::with_capacity(patch.members.len());
+                let mut rows: Vec<Vec<(usize, Vector3<f64>)>> =
+                    Vec::with_capacity(patch.members.len());
+                let fresh = patch.lookups.len() != patch.members.len();
+                for (k, &i) in patch.members.iter().enumerate() {
+                    let m = &measurements[i as usize];
+                    let Some(pose) = patch.pose(poses, m, k, dt, rates, fresh) else {
                         pts.push(Vector3::new(f64::NAN, f64::NAN, f64::NAN));
-                        rows.extend(std::iter::repeat_n(Vector3::zeros(), u));
-                    }
-                }
-            }
-            let ok: Vec<(Vector3<f64>, f64)> = pts
-                .iter()
-                .zip(&patch.weights)
-                .filter(|(p, _)| p.iter().all(|c| c.is_finite()))
-                .map(|(p, w)| (*p, *w))
-                .collect();
-            let (okp, okw): (Vec<Vector3<f64>>, Vec<f64>) = ok.into_iter().unzip();
-            let Some(plane) = fit_plane(&okp, Some(&okw)) else {
-                return (n_red, g, 0.0);
-            };
-            let mut cost = 0.0;
-            let [t1, t2] = plane.axes;
-            let mut npp = Matrix3::zeros();
-            let mut npx = vec![0.0; 3 * u];
-            let mut b = vec![0.0; u];
-            for ((x, row), &w) in pts.iter().zip(rows.chunks_exact(u)).zip(&patch.weights) {
-                if !x.iter().all(|c| c.is_finite()) || w == 0.0 {
-                    continue;
-                }
-                let d = *x - plane.centroid_m;
-                let r = plane.normal.dot(&d);
-                cost += w * r * r;
-                let a = [t1.dot(&d), t2.dot(&d), -1.0];
-                for (k, bk) in b.iter_mut().enumerate() {
-                    *bk = plane.normal.dot(&row[k]);
-                }
-                for p in 0..3 {
-                    for q in 0..3 {
-                        npp[(p, q)] += w * a[p] * a[q];
-                    }
-                    for k in 0..u {
-                        npx[p * u + k] += w * a[p] * b[k];
-                    }
-                }
-                for k in 0..u {
-                    g[k] += w * b[k] * r;
-                    for l in 0..u {
-                        n_red[(k, l)] += w * b[k] * b[l];
-                    }
-                }
-            }
-            let Some(inv) = spd_cholesky(npp).map(|f| f.inverse()) else {
-                return (DMatrix::zeros(u, u), vec![0.0; u], 0.0);
-            };
-            // N_red -= N_px^T N_pp^-1 N_px
-            for k in 0..u {
-                for l in 0..u {
-                    let mut s = 0.0;
-                    for p in 0..3 {
-                        for q in 0..3 {
-                            s += npx[p * u + k] * inv[(p, q)] * npx[q * u + l];
+                        rows.push(Vec::new());
+                        continue;
+                    };
+                    let x = model.point_and_jacobian(&pose, m, unknowns, &mut jac);
+                    let mut row: Vec<(usize, Vector3<f64>)> =
+                        jac.iter().enumerate().map(|(j, v)| (j, *v)).collect();
+                    if let Some((start, b, nb)) = block.basis(m, m.time_s + dt) {
+                        let d = correction_jacobian(&pose, &x, &turn);
+                        for &(kb, phi) in &b[..nb] {
+                            for (c, dc) in d.iter().enumerate() {
+                                row.push((u + start + 6 * kb + c, dc * phi));
+                            }
                         }
                     }
-                    n_red[(k, l)] -= s;
+                    pts.push(x);
+                    rows.push(row);
                 }
+                let Some(plane) = patch.fit(&pts) else {
+                    continue;
+                };
+                // the patch's unknowns, local indices by binary search
+                let mut idx: Vec<usize> = rows.iter().flatten().map(|(j, _)| *j).collect();
+                idx.sort_unstable();
+                idx.dedup();
+                let ml = idx.len();
+                let [t1, t2] = plane.axes;
+                let mut npp = Matrix3::zeros();
+                let mut gp = Vector3::zeros();
+                let mut npx = vec![0.0; 3 * ml];
+                let mut nxx = vec![0.0; ml * ml];
+                let mut gx = vec![0.0; ml];
+                let mut cost = 0.0;
+                let mut b: Vec<(usize, f64)> = Vec::new();
+                for ((x, row), &w) in pts.iter().zip(&rows).zip(&patch.weights) {
+                    if !x.iter().all(|c| c.is_finite()) || w == 0.0 {
+                        continue;
+                    }
+                    let d = *x - plane.centroid_m;
+                    let r = plane.normal.dot(&d);
+                    cost += w * r * r;
+                    let a = Vector3::new(t1.dot(&d), t2.dot(&d), -1.0);
+                    npp += a * a.transpose() * w;
+                    gp += a * (w * r);
+                    b.clear();
+                    for (j, v) in row {
+                        let l = idx.partition_point(|q| q < j);
+                        b.push((l, plane.normal.dot(v)));
+                    }
+                    for &(l, bl) in &b {
+                        gx[l] += w * bl * r;
+                        for p in 0..3 {
+                            npx[p * ml + l] += w * a[p] * bl;
+                        }
+                        for &(q, bq) in &b {
+                            nxx[l * ml + q] += w * bl * bq;
+                        }
+                    }
+                }
+                if let Some((c, _, w)) = patch.control {
+                    let d = c - plane.centroid_m;
+                    let r = plane.normal.dot(&d);
+                    cost += w * r * r;
+                    let a = Vector3::new(t1.dot(&d), t2.dot(&d), -1.0);
+                    npp += a * a.transpose() * w;
+                    gp += a * (w * r);
+                }
+                let Some(inv) = spd_cholesky(npp).map(|f| f.inverse()) else {
+                    continue;
+                };
+                // N_red = N_xx - N_px^T N_pp^-1 N_px, g_red = g_x - N_px^T N_pp^-1 g_p
+                let mut t = vec![0.0; 3 * ml];
+                for p in 0..3 {
+                    for l in 0..ml {
+                        t[p * ml + l] = (0..3).map(|q| inv[(p, q)] * npx[q * ml + l]).sum();
+                    }
+                }
+                let ig = inv * gp;
+                for l in 0..ml {
+                    let gl = idx[l];
+                    g_glob[gl] += gx[l] - (0..3).map(|p| npx[p * ml + l] * ig[p]).sum::<f64>();
+                    for q in 0..ml {
+                        let s: f64 = (0..3).map(|p| npx[p * ml + l] * t[p * ml + q]).sum();
+                        n_glob[(gl, idx[q])] += nxx[l * ml + q] - s;
+                    }
+                }
+                cost_all += cost;
             }
-            (n_red, g, cost)
+            (n_glob, g_glob, cost_all)
         })
         .collect();
-    let mut n = DMatrix::zeros(u, u);
-    let mut g = vec![0.0; u];
+    let mut n = DMatrix::zeros(n_all, n_all);
+    let mut g = vec![0.0; n_all];
     let mut cost = 0.0;
     for (pn, pg, pc) in parts {
         cost += pc;
@@ -437,11 +785,49 @@ fn normal_equations(
     (n, g, cost)
 }
 
-/// Robust sigma (m) from the median absolute residual, and the new weights.
-fn reweight(patches: &mut [Patch], res: &[Vec<f64>], floor_m: f64) -> f64 {
+/// The datum condition's weight per component: far above any line's prior, so that it holds
+/// to a micrometre or a microradian while the normal matrix stays positive definite.
+fn datum_weights(block: &Block, sigma_obs: f64) -> [f64; 6] {
+    block.prior_sigmas.map(|s| 1e6 * (sigma_obs / s).powi(2))
+}
+
+/// Adds the block's a-priori observations (`x_j = 0` with sigma `sigma_j`, in the units of
+/// observations of sigma `sigma_obs`) and its datum condition to the normal equations; returns
+/// their cost.
+fn add_priors(n: &mut DMatrix<f64>, g: &mut [f64], u: usize, block: &Block, sigma_obs: f64) -> f64 {
+    let mut cost = 0.0;
+    for (j, x, s) in block.priors() {
+        let w = (sigma_obs / s).powi(2);
+        n[(u + j, u + j)] += w;
+        g[u + j] += w * x;
+        cost += w * x * x;
+    }
+    let weights = datum_weights(block, sigma_obs);
+    for (c, row) in block.datum_rows().iter().enumerate() {
+        let w = weights[c];
+        let v: f64 = row.iter().map(|(j, f)| f * block.value(*j)).sum();
+        for (j, fj) in row {
+            g[u + j] += w * fj * v;
+            for (k, fk) in row {
+                n[(u + j, u + k)] += w * fj * fk;
+            }
+        }
+        cost += w * v * v;
+    }
+    cost
+}
+
+/// Robust sigma (m) from the median absolute residual, and the new weights; control points
+/// get `(sigma / sigma_control)^2`.
+fn reweight(
+    patches: &mut [Patch],
+    res: &[PatchResiduals],
+    floor_m: f64,
+    control: &[ControlPoint],
+) -> f64 {
     let mut abs: Vec<f64> = res
         .iter()
-        .flatten()
+        .flat_map(|r| r.members.iter())
         .filter(|r| r.is_finite())
         .map(|r| r.abs())
         .collect();
@@ -452,15 +838,114 @@ fn reweight(patches: &mut [Patch], res: &[Vec<f64>], floor_m: f64) -> f64 {
     let (_, median, _) = abs.select_nth_unstable_by(mid, f64::total_cmp);
     let sigma = (1.4826 * *median).max(floor_m);
     for (p, r) in patches.iter_mut().zip(res) {
-        for (w, r) in p.weights.iter_mut().zip(r) {
+        for (w, r) in p.weights.iter_mut().zip(&r.members) {
             *w = if r.is_finite() {
                 robust_weight(*r, sigma)
             } else {
                 0.0
             };
         }
+        if let Some((_, i, w)) = p.control.as_mut() {
+            *w = (sigma / control[*i].sigma_m).powi(2);
+        }
     }
     sigma
+}
+
+/// A surveyed point used as ground control: the surface under it must pass through it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ControlPoint {
+    pub id: String,
+    /// Its position in the working frame (m).
+    pub position_m: Vector3<f64>,
+    /// One-sigma of its height (m).
+    pub sigma_m: f64,
+}
+
+/// Control patches: for each control point, each strip's points within `radius_m` of it
+/// (horizontally), planar and near level, with the control point as part of the plane.
+fn control_patches(
+    points: &[Option<Vector3<f64>>],
+    measurements: &[Measurement],
+    control: &[ControlPoint],
+    radius_m: f64,
+    roughness_m: f64,
+    options: &PlanesOptions,
+) -> Vec<Patch> {
+    use std::collections::HashMap;
+    if control.is_empty() {
+        return Vec::new();
+    }
+    let cell = |x: f64, y: f64| ((x / radius_m).floor() as i64, (y / radius_m).floor() as i64);
+    let mut near: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+    for (c, cp) in control.iter().enumerate() {
+        let (cx, cy) = cell(cp.position_m.x, cp.position_m.y);
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                near.entry((cx + dx, cy + dy)).or_default().push(c);
+            }
+        }
+    }
+    let r2 = radius_m * radius_m;
+    let mut hits: Vec<(usize, u16, u32)> = points
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(i, p)| {
+            let mut out = Vec::new();
+            if let Some(p) = p
+                && let Some(cs) = near.get(&cell(p.x, p.y))
+            {
+                for &c in cs {
+                    let d = p - control[c].position_m;
+                    if d.x * d.x + d.y * d.y <= r2 {
+                        out.push((c, measurements[i].strip, i as u32));
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    hits.par_sort_unstable();
+    let level_cos = 20f64.to_radians().cos();
+    let mut patches = Vec::new();
+    let mut start = 0;
+    while start < hits.len() {
+        let c = hits[start].0;
+        let end = start + hits[start..].partition_point(|h| h.0 == c);
+        let mut members: Vec<u32> = Vec::new();
+        let mut s0 = start;
+        while s0 < end {
+            let strip = hits[s0].1;
+            let s1 = s0 + hits[s0..end].partition_point(|h| h.1 == strip);
+            let group = &hits[s0..s1];
+            s0 = s1;
+            if group.len() < options.min_points_per_strip {
+                continue;
+            }
+            let step = group.len().div_ceil(2 * options.max_points_per_strip);
+            let chosen: Vec<u32> = group.iter().step_by(step).map(|h| h.2).collect();
+            let pts: Vec<Vector3<f64>> =
+                chosen.iter().filter_map(|&i| points[i as usize]).collect();
+            match fit_plane(&pts, None) {
+                Some(pl) if pl.rmse_m <= roughness_m && pl.normal.z.abs() >= level_cos => {
+                    members.extend(chosen)
+                }
+                _ => {}
+            }
+        }
+        if !members.is_empty() {
+            let weights = vec![1.0; members.len()];
+            patches.push(Patch {
+                members,
+                weights,
+                sloped: false,
+                lookups: Vec::new(),
+                control: Some((control[c].position_m, c, 1.0)),
+            });
+        }
+        start = end;
+    }
+    patches
 }
 
 fn apply(c: &Calibration, unknowns: &[Unknown], dx: &[f64]) -> Calibration {
@@ -479,12 +964,30 @@ fn boresight_deg(c: &Calibration) -> [f64; 3] {
     ]
 }
 
+/// The largest change of an attitude correction in a step (deg) and of a position one (m).
+fn trajectory_step(block: &Block, dx: &[f64]) -> (f64, f64) {
+    let mut att: f64 = 0.0;
+    let mut pos: f64 = 0.0;
+    for (j, _, _) in block.priors() {
+        if j % 6 < 3 {
+            pos = pos.max(dx[j].abs());
+        } else {
+            att = att.max(dx[j].abs().to_degrees());
+        }
+    }
+    (att, pos)
+}
+
 /// Estimates the calibration from planar patches; `progress` sees every iteration and stops
 /// the estimation by returning [`ControlFlow::Break`].
 ///
+/// With a trajectory model ([`PlanesOptions::trajectory`]) each line's corrections are
+/// estimated with the calibration in the rounds at the finest cells, and with control points
+/// ([`PlanesOptions::control`]) the block is tied to the ground.
+///
 /// Errors: no measurements, fewer patches than needed (`3 x unknowns`, at least 10) in a round,
-/// normal equations that stay singular (the geometry cannot determine the unknowns), or
-/// [`CalibError::Stopped`].
+/// normal equations that stay singular (the geometry cannot determine the unknowns), lines
+/// flown at the same time, or [`CalibError::Stopped`].
 pub fn calibrate_planes(
     input: &CalibInput<'_>,
     options: &PlanesOptions,
@@ -498,8 +1001,8 @@ pub fn calibrate_planes(
             "no pulse with a return in any strip".into(),
         ));
     }
-    let poses = PoseSource::new(input.trajectory, &input.frame);
-    let directions = strip_directions(&poses, input.strips.len(), ms);
+    let base_poses = PoseSource::new(input.trajectory, &input.frame);
+    let directions = strip_directions(&base_poses, input.strips.len(), ms);
     let mut warnings = Vec::new();
     if !has_opposite_strips(&directions) {
         warnings.push(
@@ -513,6 +1016,13 @@ pub fn calibrate_planes(
             "{strips_with_data} strip(s) with measurements inside the trajectory; overlapping strips are needed"
         )));
     }
+    let mut block = Block::new(
+        options.trajectory.model,
+        &options.trajectory,
+        input.strips.len(),
+        ms,
+        input.initial.time_offset_s,
+    )?;
     let sigma_range_m = input.range_sigma_m.max(0.002);
     let mut ranges: Vec<f64> = ms.iter().step_by(97).map(|m| m.range_m).collect();
     let mid = ranges.len() / 2;
@@ -531,10 +1041,14 @@ pub fn calibrate_planes(
     let mut last_round = false;
     let mut total_iterations = 0u32;
     let mut timings = Timings::default();
+    let mut sigma_obs = sigma_range_m;
+    let mut control_used = 0usize;
     let final_state: Option<(Vec<Patch>, DMatrix<f64>, f64, usize)> = loop {
         round += 1;
         let model = Model::new(cal);
         let clock = Instant::now();
+        let traj = block.trajectory(input.trajectory, &input.frame)?;
+        let poses = PoseSource::new(&traj, &input.frame);
         // a large cell needs only a fraction of the points: about four times the cap per strip
         let stride = match min_cell_m {
             Some(min_cell) => ((cell_m / min_cell).powi(2) / 4.0).floor().max(1.0) as usize,
@@ -551,6 +1065,33 @@ pub fn calibrate_planes(
         let (mut patches, density) =
             find_patches(&points, search, cell_m, roughness_m, tolerance_rad, options);
         let density = density * stride as f64;
+        if min_cell_m.is_none() && density > 0.0 {
+            min_cell_m = Some((24.0 / density).sqrt().max(0.5));
+        }
+        let min_cell = min_cell_m.unwrap_or(cell_m);
+        // the lines' corrections and the control enter at the finest cells, once the
+        // boresight has brought the strips together
+        let fine = cell_m <= 2.0001 * min_cell;
+        if fine && !block.active && block.n_traj > 0 {
+            block.active = true;
+            block.mean_datum =
+                options.control.is_empty() && block.starts.iter().all(|s| s.is_some());
+        }
+        if fine && !options.control.is_empty() {
+            let radius_m = (24.0 / (std::f64::consts::PI * density.max(1e-9)))
+                .sqrt()
+                .clamp(0.5, 0.5 * cell_m.max(1.0));
+            let control = control_patches(
+                &points,
+                search,
+                &options.control,
+                radius_m,
+                roughness_m,
+                options,
+            );
+            control_used = control.len();
+            patches.extend(control);
+        }
         if stride > 1 {
             for p in patches.iter_mut() {
                 for m in p.members.iter_mut() {
@@ -566,11 +1107,9 @@ pub fn calibrate_planes(
                 .par_iter_mut()
                 .for_each(|p| p.cache_lookups(&poses, ms, dt));
         }
+        drop(traj);
         timings.patch_search_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
-        if min_cell_m.is_none() && density > 0.0 {
-            min_cell_m = Some((24.0 / density).sqrt().max(0.5));
-        }
         if patches.len() < needed_patches {
             return Err(CalibError::TooFewPatches {
                 found: patches.len(),
@@ -587,48 +1126,74 @@ pub fn calibrate_planes(
         } else {
             options.tolerance_deg.max(1e-4)
         };
+        let n_all = u + block.unknowns();
         let mut lambda = 1e-4;
-        for iteration in 1..=options.max_iterations_per_round {
+        // the lines' terms converge more slowly where only their priors hold them
+        let iterations = if block.active {
+            3 * options.max_iterations_per_round
+        } else {
+            options.max_iterations_per_round
+        };
+        for iteration in 1..=iterations {
             total_iterations += 1;
             let model = Model::new(cal);
+            let traj = block.trajectory(input.trajectory, &input.frame)?;
+            let poses = PoseSource::new(&traj, &input.frame);
             let res = residuals(&poses, &model, ms, &patches);
-            reweight(&mut patches, &res, 0.5 * sigma_range_m);
-            let (n, g, cost) = normal_equations(&poses, &model, ms, &patches, unknowns);
+            sigma_obs = reweight(&mut patches, &res, 0.5 * sigma_range_m, &options.control);
+            let (mut n, mut g, cost) =
+                normal_equations(&poses, &model, ms, &patches, unknowns, &block);
+            let prior_cost = add_priors(&mut n, &mut g, u, &block, sigma_obs);
             let sw: f64 = patches.iter().flat_map(|p| p.weights.iter()).sum();
             let rmse_m = (cost / sw.max(1e-300)).sqrt();
             if rmse_before_m.is_nan() {
                 rmse_before_m = rmse_m;
             }
+            let cost = cost + prior_cost;
+            drop(traj);
             let mut accepted = None;
             for _ in 0..8 {
                 let mut damped = n.clone();
-                for k in 0..u {
+                for k in 0..n_all {
                     damped[(k, k)] += lambda * n[(k, k)];
                 }
-                let minus_g = DVector::from_iterator(u, g.iter().map(|v| -v));
+                let minus_g = DVector::from_iterator(n_all, g.iter().map(|v| -v));
                 let Some(step) = spd_cholesky(damped).map(|f| f.solve(&minus_g)) else {
-                    lambda *= 10.0;
+                    lambda = (lambda * 10.0).max(1e-9);
                     continue;
                 };
-                let trial = apply(&cal, unknowns, step.as_slice());
-                let trial_res = residuals(&poses, &Model::new(trial), ms, &patches);
-                let (trial_cost, _) = weighted_cost(&patches, &trial_res);
+                let trial = apply(&cal, unknowns, &step.as_slice()[..u]);
+                let trial_block = block.apply(&step.as_slice()[u..]);
+                let trial_traj = trial_block.trajectory(input.trajectory, &input.frame)?;
+                let trial_poses = PoseSource::new(&trial_traj, &input.frame);
+                let trial_res = residuals(&trial_poses, &Model::new(trial), ms, &patches);
+                let trial_cost =
+                    weighted_cost(&patches, &trial_res) + trial_block.prior_cost(sigma_obs);
                 if trial_cost <= cost {
-                    lambda = (lambda * 0.1).max(1e-9);
-                    accepted = Some((trial, step));
+                    // down to Gauss-Newton: damping scaled by the diagonal would stall the
+                    // directions that only the priors determine (a common attitude offset of
+                    // all lines against the boresight), whose curvature is far below the
+                    // diagonal's entries
+                    lambda = if lambda < 1e-11 { 0.0 } else { lambda * 0.1 };
+                    accepted = Some((trial, trial_block, step));
                     break;
                 }
-                lambda *= 10.0;
+                lambda = (lambda * 10.0).max(1e-9);
             }
             let observations: usize = patches.iter().map(|p| p.members.len()).sum();
             let (step_deg, converged) = match accepted {
-                Some((trial, step)) => {
-                    cal = trial;
+                Some((trial, trial_block, step)) => {
                     let step_deg = step.as_slice()[..3]
                         .iter()
                         .map(|v| v.abs().to_degrees())
                         .fold(0.0, f64::max);
-                    (step_deg, step_deg < tolerance_deg)
+                    let (att_deg, pos_m) = trajectory_step(&block, &step.as_slice()[u..]);
+                    cal = trial;
+                    block = trial_block;
+                    (
+                        step_deg.max(att_deg),
+                        step_deg.max(att_deg) < tolerance_deg && pos_m < 1e-4,
+                    )
                 }
                 None => (0.0, true),
             };
@@ -656,14 +1221,20 @@ pub fn calibrate_planes(
         if last_round {
             // final statistics with the last weights
             let model = Model::new(cal);
-            let (n, _, cost) = normal_equations(&poses, &model, ms, &patches, unknowns);
+            let traj = block.trajectory(input.trajectory, &input.frame)?;
+            let poses = PoseSource::new(&traj, &input.frame);
+            let (mut n, mut g, cost) =
+                normal_equations(&poses, &model, ms, &patches, unknowns, &block);
+            let cost = cost + add_priors(&mut n, &mut g, u, &block, sigma_obs);
             let observations: usize = patches
                 .iter()
-                .map(|p| p.weights.iter().filter(|w| **w > 0.0).count())
+                .map(|p| {
+                    p.weights.iter().filter(|w| **w > 0.0).count()
+                        + usize::from(p.control.is_some())
+                })
                 .sum();
             break Some((patches, n, cost, observations));
         }
-        let min_cell = min_cell_m.unwrap_or(cell_m);
         if cell_m <= min_cell * 1.0001 {
             last_round = true;
         } else {
@@ -673,7 +1244,11 @@ pub fn calibrate_planes(
     let Some((patches, n, cost, observations)) = final_state else {
         return Err(CalibError::NoConvergence("no final round".into()));
     };
-    let redundancy = observations as f64 - 3.0 * patches.len() as f64 - u as f64;
+    let n_all = n.nrows();
+    // every prior is an observation of its unknown: they cancel in the redundancy
+    // (the datum condition is one more per component)
+    let redundancy = observations as f64 - 3.0 * patches.len() as f64 - u as f64
+        + block.datum_rows().len() as f64;
     if redundancy <= 0.0 {
         return Err(CalibError::TooFewPatches {
             found: patches.len(),
@@ -693,18 +1268,15 @@ pub fn calibrate_planes(
         )));
     };
     let sigmas: Vec<f64> = (0..u).map(|k| (sigma0_sq * inv[(k, k)]).sqrt()).collect();
+    let corr = |i: usize, j: usize| -> f64 {
+        if i == j {
+            1.0
+        } else {
+            (inv[(i, j)] / (inv[(i, i)] * inv[(j, j)]).sqrt()).clamp(-1.0, 1.0)
+        }
+    };
     let correlation: Vec<Vec<f64>> = (0..u)
-        .map(|i| {
-            (0..u)
-                .map(|j| {
-                    if i == j {
-                        1.0
-                    } else {
-                        (inv[(i, j)] / (inv[(i, i)] * inv[(j, j)]).sqrt()).clamp(-1.0, 1.0)
-                    }
-                })
-                .collect()
-        })
+        .map(|i| (0..u).map(|j| corr(i, j)).collect())
         .collect();
     for i in 0..u {
         for j in i + 1..u {
@@ -718,12 +1290,77 @@ pub fn calibrate_planes(
             }
         }
     }
+    // the lines' sigmas, and the terms the block's geometry leaves to their a-priori sigma
+    let mut lines = block.lines.clone();
+    if block.active {
+        for (l, start) in lines.iter_mut().zip(&block.starts) {
+            let Some(s) = start else { continue };
+            let dim = 6 * l.basis_count();
+            l.covariance = (0..dim * dim)
+                .map(|i| sigma0_sq * inv[(u + s + i / dim, u + s + i % dim)])
+                .collect();
+            l.sigmas = (0..l.basis_count())
+                .map(|k| {
+                    let mut out = [0.0; 6];
+                    for (c, o) in out.iter_mut().enumerate() {
+                        let j = u + s + 6 * k + c;
+                        *o = (sigma0_sq * inv[(j, j)]).sqrt();
+                    }
+                    out
+                })
+                .collect();
+            let mut weak = Vec::new();
+            let terms = l.basis_count();
+            for (c, name) in COMPONENTS.iter().enumerate() {
+                // the share of the prior in the posterior variance, over the line's terms
+                let w = (sigma_obs / block.prior_sigmas[c]).powi(2);
+                let share = (0..terms)
+                    .map(|k| inv[(u + s + 6 * k + c, u + s + 6 * k + c)] * w)
+                    .sum::<f64>()
+                    / terms as f64;
+                if share > 0.5 {
+                    weak.push(*name);
+                }
+            }
+            if !weak.is_empty() {
+                warnings.push(format!(
+                    "line {} ({}): {} not observable from the block's geometry; kept near the \
+                     a-priori trajectory",
+                    l.strip + 1,
+                    input.strips.get(l.strip).map_or("?", |s| s.as_str()),
+                    weak.join(", ")
+                ));
+            }
+        }
+        // the strongest correlation of a line's terms with a global unknown
+        for (k, unknown) in unknowns.iter().enumerate() {
+            let worst = (u..n_all)
+                .map(|j| (j, corr(k, j)))
+                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()));
+            if let Some((j, r)) = worst
+                && r.abs() > 0.9
+            {
+                warnings.push(format!(
+                    "{} is correlated at {r:.3} with a line's {}: the block cannot separate them well",
+                    unknown.name(),
+                    COMPONENTS[(j - u) % 6]
+                ));
+            }
+        }
+    }
+    if !options.control.is_empty() && control_used == 0 {
+        warnings.push(format!(
+            "none of the {} control points lies on planar ground covered by a strip",
+            options.control.len()
+        ));
+    }
     if !patches.iter().any(|p| p.sloped) {
         warnings.push(
             "no sloped patches (roofs): pitch and heading rest on the terrain's slope alone".into(),
         );
     }
     let sw: f64 = patches.iter().flat_map(|p| p.weights.iter()).sum();
+    let plain_cost = cost - block.prior_cost(sigma_obs);
     Ok(CalibResult {
         method: "planes",
         calibration: cal,
@@ -734,11 +1371,14 @@ pub fn calibrate_planes(
         patches: patches.len(),
         iterations: total_iterations,
         rmse_before_m,
-        rmse_after_m: (cost / sw.max(1e-300)).sqrt(),
+        rmse_after_m: (plain_cost.max(0.0) / sw.max(1e-300)).sqrt(),
         history,
         warnings,
         target_measurements: Vec::new(),
         timings,
+        trajectory_model: options.trajectory.model.label(),
+        trajectory_corrections: lines,
+        control_patches: control_used,
     })
 }
 

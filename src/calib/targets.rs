@@ -661,6 +661,9 @@ pub fn calibrate_targets(
         warnings,
         target_measurements: measurements_out,
         timings,
+        trajectory_model: "none".into(),
+        trajectory_corrections: Vec::new(),
+        control_patches: 0,
     })
 }
 

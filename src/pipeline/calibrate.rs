@@ -17,7 +17,11 @@
 use super::georef::{prepare_flight, write_atomically};
 use super::scans::{PulseStream, ScanFile, ScanOptions};
 use super::{PipelineError, Progress};
-use crate::calib::planes::{PlanesOptions, calibrate_planes};
+use crate::calib::planes::{ControlPoint, PlanesOptions, calibrate_planes};
+use crate::calib::strip_corrections::{
+    COMPONENTS, CorrectionOptions, LineCorrection, correct_sbet_record, correction_at,
+    report_factor,
+};
 use crate::calib::targets::{TargetsOptions, calibrate_targets};
 use crate::calib::{
     CalibError, CalibInput, CalibResult, IterationRecord, Measurement, TargetKind, TargetPolygon,
@@ -56,6 +60,25 @@ pub struct CalibrateRequest {
     pub max_measurements: usize,
     /// How to read scan files other than `.lmr` (LAS lines, CSD).
     pub inputs: ScanOptions,
+    /// The strip adjustment: per-line trajectory corrections and ground control.
+    pub adjustment: AdjustOptions,
+}
+
+/// The strip adjustment's settings (the planes method only).
+#[derive(Clone, Debug, Default)]
+pub struct AdjustOptions {
+    /// The lines' correction model, fixed lines and a-priori sigmas.
+    pub trajectory: CorrectionOptions,
+    /// An SMRMSG file: its mean sigmas become the a-priori sigmas of the corrections.
+    pub smrmsg_path: Option<PathBuf>,
+    /// Check points used as ground control (CSV `id,x,y,z` in the output CRS, FORMATS.md).
+    pub control_path: Option<PathBuf>,
+    /// Ids of that file kept out of the control: check points for the report.
+    pub holdout_ids: Vec<String>,
+    /// One-sigma of a control point's height (m); 0 means 0.02 m.
+    pub control_sigma_m: f64,
+    /// The CRS of the control points.
+    pub crs: CrsSpec,
 }
 
 /// Pulses kept by default: enough for every method, 40 MB of records.
@@ -70,6 +93,10 @@ pub struct CalibrateOutcome {
     pub stride: usize,
     pub read_s: f64,
     pub total_s: f64,
+    /// The strips' names, in the order of the measurements' strip indices.
+    pub strips: Vec<String>,
+    /// The working frame of the estimate (for the corrected trajectories).
+    pub frame: LocalEnu,
 }
 
 fn input_error(file: &Path, message: impl Into<String>) -> PipelineError {
@@ -257,8 +284,18 @@ pub fn run_calibrate(
                 initial: start.unwrap_or(initial),
                 ..input
             };
+            let mut trajectory_options = req.adjustment.trajectory.clone();
+            if let Some(p) = &req.adjustment.smrmsg_path {
+                apply_smrmsg_sigmas(p, &mut trajectory_options)?;
+            }
+            let control = match &req.adjustment.control_path {
+                Some(p) => read_control(p, &req.adjustment, &trajectory, &frame)?,
+                None => Vec::new(),
+            };
             let options = PlanesOptions {
                 unknowns: req.unknowns.clone(),
+                trajectory: trajectory_options,
+                control,
                 ..PlanesOptions::default()
             };
             let mut r =
@@ -267,7 +304,13 @@ pub fn run_calibrate(
             r
         }
     };
-    let file = calibration_file(&req.sensor, &result);
+    let mut file = calibration_file(&req.sensor, &result);
+    if !result.trajectory_corrections.is_empty() {
+        file.extra.insert(
+            "trajectory_corrections".into(),
+            corrections_json(&result, &names),
+        );
+    }
     Ok(CalibrateOutcome {
         file,
         result,
@@ -275,7 +318,229 @@ pub fn run_calibrate(
         stride,
         read_s,
         total_s: started.elapsed().as_secs_f64(),
+        strips: names,
+        frame,
     })
+}
+
+/// The mean sigmas of an SMRMSG file as the corrections' a-priori sigmas.
+fn apply_smrmsg_sigmas(path: &Path, options: &mut CorrectionOptions) -> Result<(), PipelineError> {
+    let records = crate::formats::smrmsg::read_smrmsg(path)?;
+    if records.is_empty() {
+        return Err(input_error(path, "no records"));
+    }
+    let n = records.len() as f64;
+    let mean = |f: &dyn Fn(&crate::formats::smrmsg::SmrmsgRecord) -> f64| {
+        records.iter().map(f).sum::<f64>() / n
+    };
+    let arcmin = (1.0f64 / 60.0).to_radians();
+    let floor = |v: f64, min: f64| if v.is_finite() && v > min { v } else { min };
+    options.position_sigma_m = [
+        floor(mean(&|r| r.east_sigma_m), 1e-3),
+        floor(mean(&|r| r.north_sigma_m), 1e-3),
+        floor(mean(&|r| r.down_sigma_m), 1e-3),
+    ];
+    options.attitude_sigma_rad = [
+        floor(mean(&|r| r.roll_sigma_arcmin) * arcmin, 1e-7),
+        floor(mean(&|r| r.pitch_sigma_arcmin) * arcmin, 1e-7),
+        floor(mean(&|r| r.heading_sigma_arcmin) * arcmin, 1e-7),
+    ];
+    Ok(())
+}
+
+/// Reads the control points (all of the file but the held-out ids) into the working frame.
+pub fn read_control(
+    path: &Path,
+    adjust: &AdjustOptions,
+    trajectory: &Trajectory,
+    frame: &LocalEnu,
+) -> Result<Vec<ControlPoint>, PipelineError> {
+    let text = std::fs::read_to_string(path).map_err(|e| input_error(path, e.to_string()))?;
+    let points =
+        crate::formats::checkpoints::parse_checkpoints_csv(&path.display().to_string(), &text)?;
+    let (lat, lon) = trajectory.mean_lat_lon_deg();
+    let crs = crate::geodesy::crs::Crs::resolve(adjust.crs, lat, lon)
+        .map_err(|e| input_error(path, e.to_string()))?;
+    let sigma_m = if adjust.control_sigma_m > 0.0 {
+        adjust.control_sigma_m
+    } else {
+        0.02
+    };
+    let mut out = Vec::new();
+    for p in points {
+        if adjust.holdout_ids.contains(&p.id) {
+            continue;
+        }
+        let (lat_rad, lon_rad) = crs
+            .unproject(p.x_m, p.y_m)
+            .map_err(|e| input_error(path, format!("{}: {e}", p.id)))?;
+        let ecef = crs.ellipsoid().to_ecef(crate::geodesy::Geodetic {
+            lat_rad,
+            lon_rad,
+            h_m: p.z_m,
+        });
+        out.push(ControlPoint {
+            id: p.id,
+            position_m: frame.from_ecef(ecef),
+            sigma_m,
+        });
+    }
+    if out.is_empty() {
+        return Err(input_error(
+            path,
+            "no control point left after the held-out ones",
+        ));
+    }
+    Ok(out)
+}
+
+/// The corrected trajectories a strip adjustment writes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CorrectedTrajectories {
+    /// The whole flight, every line's span corrected, the turns as recorded.
+    pub flight: PathBuf,
+    /// One per line: the records within its span.
+    pub lines: Vec<PathBuf>,
+    /// The corrections at 1 s steps, CSV.
+    pub table: PathBuf,
+}
+
+/// Writes the corrected SBETs and the corrections table into `out_dir` (module docs of
+/// [`crate::calib::strip_corrections`]), streaming the recorded SBET.
+pub fn write_corrected_trajectories(
+    sbet: &Path,
+    result: &CalibResult,
+    strips: &[String],
+    frame: &LocalEnu,
+    out_dir: &Path,
+) -> Result<CorrectedTrajectories, PipelineError> {
+    use crate::formats::sbet::{SbetReader, SbetWriter};
+    std::fs::create_dir_all(out_dir).map_err(|e| input_error(out_dir, e.to_string()))?;
+    let lines = &result.trajectory_corrections;
+    let name = |l: &LineCorrection| {
+        strips
+            .get(l.strip)
+            .map_or_else(|| (l.strip + 1).to_string(), |s| sanitize(s))
+    };
+    let flight = out_dir.join("trajectory_corrected.sbet");
+    let mut whole = SbetWriter::create(&flight)?;
+    let mut per_line: Vec<(PathBuf, SbetWriter)> = Vec::new();
+    for l in lines {
+        let p = out_dir.join(format!("trajectory_line_{}.sbet", name(l)));
+        per_line.push((p.clone(), SbetWriter::create(&p)?));
+    }
+    let mut reader = SbetReader::open(sbet)?;
+    let mut chunk = Vec::new();
+    let mut out = Vec::new();
+    while reader.read_chunk(&mut chunk, 1 << 16)? > 0 {
+        out.clear();
+        for r in &chunk {
+            out.push(match correction_at(lines, r.time_s) {
+                Some(c) => correct_sbet_record(r, frame, &c),
+                None => *r,
+            });
+        }
+        whole.write(&out)?;
+        for (l, (_, w)) in lines.iter().zip(per_line.iter_mut()) {
+            let mine: Vec<_> = out.iter().filter(|r| l.covers(r.time_s)).copied().collect();
+            if !mine.is_empty() {
+                w.write(&mine)?;
+            }
+        }
+    }
+    whole.finish()?;
+    let mut line_paths = Vec::new();
+    for (p, w) in per_line {
+        w.finish()?;
+        line_paths.push(p);
+    }
+    let table = out_dir.join("trajectory_corrections.csv");
+    let mut csv = String::from("line,time_s");
+    for c in COMPONENTS {
+        csv.push_str(&format!(",{c}"));
+    }
+    for c in COMPONENTS {
+        csv.push_str(&format!(",sigma_{c}"));
+    }
+    csv.push('\n');
+    for l in lines {
+        let steps = (l.t_end_s - l.t_start_s).ceil().max(0.0) as usize;
+        for k in 0..=steps {
+            let t = (l.t_start_s + k as f64).min(l.t_end_s);
+            let v = l.value(t);
+            let s = l.value_sigma(t).unwrap_or([f64::NAN; 6]);
+            csv.push_str(&format!("{},{t:.3}", name(l)));
+            for (c, x) in v.iter().enumerate() {
+                csv.push_str(&format!(",{:.6}", x * report_factor(c)));
+            }
+            for (c, x) in s.iter().enumerate() {
+                csv.push_str(&format!(",{:.6}", x * report_factor(c)));
+            }
+            csv.push('\n');
+        }
+    }
+    write_atomically(&table, csv.as_bytes())?;
+    Ok(CorrectedTrajectories {
+        flight,
+        lines: line_paths,
+        table,
+    })
+}
+
+/// A strip name fit for a file name.
+fn sanitize(s: &str) -> String {
+    s.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+/// The lines' corrections as `calibration.json` carries them (`trajectory_corrections`): per
+/// line the model, span, and each coefficient with its sigma in m and deg (drifts per minute),
+/// and whether it is significant (beyond 3 sigma).
+pub fn corrections_json(result: &CalibResult, strips: &[String]) -> Value {
+    let lines: Vec<Value> = result
+        .trajectory_corrections
+        .iter()
+        .map(|l| {
+            let terms: Vec<Value> = l
+                .coefficients
+                .iter()
+                .enumerate()
+                .map(|(k, c)| {
+                    let mut m = serde_json::Map::new();
+                    for (i, name) in COMPONENTS.iter().enumerate() {
+                        let v = c[i] * report_factor(i);
+                        let s = l.sigmas.get(k).map(|s| s[i] * report_factor(i));
+                        m.insert(
+                            (*name).to_string(),
+                            json!({
+                                "value": v,
+                                "sigma": s,
+                                "significant": s.is_some_and(|s| s > 0.0 && v.abs() > 3.0 * s),
+                            }),
+                        );
+                    }
+                    Value::Object(m)
+                })
+                .collect();
+            json!({
+                "line": strips.get(l.strip).cloned().unwrap_or_else(|| (l.strip + 1).to_string()),
+                "model": l.model.label(),
+                "fixed": l.fixed,
+                "t_start_s": l.t_start_s,
+                "t_end_s": l.t_end_s,
+                "t_ref_s": l.t_ref_s,
+                "terms": terms,
+            })
+        })
+        .collect();
+    json!({ "model": result.trajectory_model, "control_points": result.control_patches, "lines": lines })
 }
 
 /// An estimator stopped by the progress callback is a cancelled job.
@@ -325,6 +590,9 @@ pub fn calibration_file(sensor: &SensorConfig, r: &CalibResult) -> CalibrationFi
     extra.insert("timings_s".into(), json!(r.timings));
     if !r.target_measurements.is_empty() {
         extra.insert("target_measurements".into(), json!(r.target_measurements));
+    }
+    if !r.trajectory_corrections.is_empty() {
+        extra.insert("trajectory_corrections".into(), corrections_json(r, &[]));
     }
     let bs = |u: Unknown| sigma(u).unwrap_or(0.0);
     CalibrationFile {

@@ -211,6 +211,7 @@ pub fn run_demo(
             unknowns: Unknown::BORESIGHT.to_vec(),
             scans: scans.clone(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
+            adjustment: Default::default(),
             inputs: Default::default(),
         };
         let outcome = run_calibrate(&req, &mut NoProgress, &mut |_| {})?;

@@ -9,7 +9,7 @@
 //! | `trajectory.smrmsg` | 1 Hz SMRMSG accuracy records |
 //! | `strip_<n>.lmr` | raw pulses of strip `n` (1-based, flying order); header `strip` = `"<n>"`, `time_system` = `gps_sow`, `gps_week` and `sensor` from the scenario |
 //! | `sensor.json` | what the operator believes: the scenario's `believed` calibration, the scanner, an error budget from the scenario's noise and trajectory accuracy |
-//! | `truth.json` | the true calibration as a `sensor.json`-shaped object under `calibration`, `crs_epsg`, the strips (time windows, direction, altitude, pulse counts), the scene objects with their true key points, the seed and the whole scenario |
+//! | `truth.json` | the true calibration as a `sensor.json`-shaped object under `calibration`, `crs_epsg`, the strips (time windows, direction, altitude, pulse counts), the scene objects with their true key points, the recorded trajectory's errors per strip when the scenario has them (`trajectory_errors`: each strip's resolved offsets, drifts and oscillation, `t_mid_s`, `span_end_s`; the SBET is the truth plus these, `sim::drift`), the seed and the whole scenario |
 //! | `truth_<n>.bin` | the true point of every pulse of strip `n`, in file order (below) |
 //! | `targets.geojson` | RFC 7946 FeatureCollection of Polygon features (lon/lat WGS84), properties `id`, `kind` (`gable_roof`, `flat_surface`, `pyramid`), `height_m`, `azimuth_deg`, `length_m`, `width_m`, `margin_m` |
 //! | `checkpoints.csv` | `id,x,y,z`: check points on open ground in the output CRS, ellipsoidal heights, millimetres |
@@ -497,6 +497,7 @@ pub fn simulate(
             "smrmsg_records": smrmsg.len(),
         },
         "strips": strips_json,
+        "trajectory_errors": sim.trajectory_errors().map(|e| serde_json::to_value(e).unwrap_or(Value::Null)),
         "objects": objects_json(&sim)?,
         "check_points_file": "checkpoints.csv",
         "targets_file": "targets.geojson",

@@ -16,6 +16,7 @@
 //! | [`scanner`] | oscillating mirror, the forward model with the true calibration, range noise, intensity, truth per pulse |
 //! | [`scenario`] | the JSON-loadable description of it all and the built-in scenarios |
 //! | [`targets`] | calibration target polygons and check points |
+//! | [`drift`] | per-line errors of the recorded trajectory (offsets, drifts, oscillations, jumps between lines) |
 //! | [`rng`] | SplitMix64 / xoshiro256++ and Box-Muller, counter-based per pulse |
 //!
 //! # Built-in scenarios ([`Scenario::builtin`])
@@ -24,6 +25,7 @@
 //! |---|---|---|---|---|---|---|---|
 //! | `mars-3000` | S, N at x = 0; S, N at x = 1300 m (2000 m long); E, W at y = 0 (2300 m) | 3000 m, 4000 m | 60 m/s | 60 deg | 30 kHz, 20 | 6.3 M | 0.144 /m^2, 0.108 /m^2 |
 //! | `uav-120` | S, N at x = 0; S, N at x = 60 m; E, W at y = 0 (all 250 m) | 120 m, 90 m | 10 m/s | 70 deg | 16 kHz, 30 | 2.4 M | 9.5 /m^2, 12.7 /m^2 |
+//! | `mars-3000-drift`, `uav-120-drift` | as above; the SBET with per-line errors ([`drift`]) | | | | | | |
 //! | `tiny`, `tiny-full` | S at x = 0, N at x = 6 m (60 m) | 60 m | 8 m/s | 60 deg | 5 kHz, 24 | 75 k | 9.0 /m^2 |
 //!
 //! `mars-3000` flies with boresight roll -2.4, pitch 2.205, heading 3.2 deg while its
@@ -31,6 +33,11 @@
 //! in strips 1, 2, 5, 6 and 23 deg off nadir in strips 3 and 4. `uav-120` has a few hundredths of
 //! a degree of boresight. `tiny` has `believed` = `truth` (nonzero boresight, lever arm, range
 //! offset), `tiny-full` adds a scan-angle scale and offset and a time offset.
+//! `mars-3000-drift` is `mars-3000` with a POS that errs per line (0.01 deg attitude offsets,
+//! 0.005 deg/min drifts, 5 cm position offsets, each of zero mean over the lines; 2 cm range
+//! noise), `uav-120-drift` is `uav-120` with 0.03 deg offsets, 0.02 deg/min drifts, 3 cm
+//! offsets and a 40 s oscillation on three lines; their SMRMSG reports those sizes, and
+//! `truth.json` carries the errors (`trajectory_errors`).
 //!
 //! # Frames and conventions
 //!
@@ -53,6 +60,7 @@
 //! assert!(truth.iter().all(|t| t.h_m > 0.0 && t.h_m < 40.0)); // ground near the origin's 20 m
 //! ```
 
+pub mod drift;
 pub mod flight;
 pub mod rng;
 pub mod scanner;
@@ -96,6 +104,8 @@ pub struct Simulation {
     truth: Calibration,
     believed: Calibration,
     pulse_counts: Vec<u64>,
+    /// The recorded trajectory's errors, when the scenario has any.
+    errors: Option<drift::ErrorModel>,
 }
 
 fn invalid(field: &str, message: impl Into<String>) -> ScenarioError {
@@ -262,7 +272,16 @@ impl Simulation {
                 format!("{total} pulses in all: at most {MAX_TOTAL_PULSES}"),
             ));
         }
+        let errors = match &scenario.trajectory_errors {
+            Some(spec) => {
+                spec.validate(scenario.flight.strips.len())
+                    .map_err(|(field, message)| invalid(&field, message))?;
+                Some(spec.model(trajectory.strips()))
+            }
+            None => None,
+        };
         let sim = Simulation {
+            errors,
             scenario: scenario.clone(),
             scene,
             trajectory,
@@ -388,8 +407,28 @@ impl Simulation {
         self.trajectory.record_count(SBET_RATE_HZ)
     }
     /// SBET records `first .. first + n` (fewer at the end).
+    /// With trajectory errors ([`drift`]) these are the recorded, not the true, records.
     pub fn sbet_chunk(&self, first: u64, n: usize) -> Vec<SbetRecord> {
-        self.trajectory.sbet_chunk(first, n, SBET_RATE_HZ)
+        match &self.errors {
+            None => self.trajectory.sbet_chunk(first, n, SBET_RATE_HZ),
+            Some(errors) => {
+                use rayon::prelude::*;
+                let total = self.sbet_record_count();
+                let last = first.saturating_add(n as u64).min(total);
+                (first.min(last)..last)
+                    .into_par_iter()
+                    .map(|i| {
+                        let tag = self.trajectory.record_time_s(i, SBET_RATE_HZ);
+                        errors.recorded(&self.trajectory, tag)
+                    })
+                    .collect()
+            }
+        }
+    }
+
+    /// The recorded trajectory's errors, resolved per strip; `None` when it is the truth.
+    pub fn trajectory_errors(&self) -> Option<&drift::ErrorModel> {
+        self.errors.as_ref()
     }
     /// SMRMSG records at 1 Hz over the whole flight.
     pub fn smrmsg_records(&self) -> Vec<SmrmsgRecord> {

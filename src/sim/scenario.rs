@@ -15,8 +15,10 @@
 //! Built-ins ([`Scenario::builtin`]): `mars-3000` (medium-range system at 3000 and 4000 m above
 //! ground), `uav-120` (small UAV at 120 and 90 m), `tiny` (tests: two opposite strips, about 75
 //! thousand pulses, `believed` = `truth`) and `tiny-full` (`tiny` with a scan-angle scale and
-//! offset and a time offset in both calibrations as well).
+//! offset and a time offset in both calibrations as well); `mars-3000-drift` and
+//! `uav-120-drift` are the first two with per-line trajectory errors ([`super::drift`]).
 
+use super::drift::{LineErrors, Oscillation, TrajectoryErrors};
 use super::flight::{AccuracySpec, FlightSpec, MotionSpec, StripSpec, WindSpec};
 use super::scanner::{Calibration, ScannerSpec};
 use super::scene::{SceneObject, TerrainSpec};
@@ -232,10 +234,20 @@ pub struct Scenario {
     /// How many check points to place on open ground.
     #[serde(default = "default_check_points")]
     pub check_point_count: usize,
+    /// Errors of the recorded trajectory ([`super::drift`]); none by default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory_errors: Option<TrajectoryErrors>,
 }
 
 /// Names of the built-in scenarios.
-pub const BUILTIN_NAMES: [&str; 4] = ["mars-3000", "uav-120", "tiny", "tiny-full"];
+pub const BUILTIN_NAMES: [&str; 6] = [
+    "mars-3000",
+    "mars-3000-drift",
+    "uav-120",
+    "uav-120-drift",
+    "tiny",
+    "tiny-full",
+];
 
 fn field_error(file: &str, field: &str, message: impl Into<String>) -> ScenarioError {
     ScenarioError::Field {
@@ -301,6 +313,7 @@ fn locate_error(v: &Value) -> Option<(String, String)> {
     field!("believed", CalibrationSpec);
     field!("truth", CalibrationSpec);
     field!("check_point_count", usize);
+    field!("trajectory_errors", Option<TrajectoryErrors>);
     None
 }
 
@@ -357,7 +370,9 @@ impl Scenario {
     pub fn builtin(name: &str) -> Result<Scenario, ScenarioError> {
         match name {
             "mars-3000" => Ok(mars_3000()),
+            "mars-3000-drift" => Ok(mars_3000_drift()),
             "uav-120" => Ok(uav_120()),
+            "uav-120-drift" => Ok(uav_120_drift()),
             "tiny" => Ok(tiny()),
             "tiny-full" => Ok(tiny_full()),
             _ => Err(ScenarioError::UnknownBuiltin {
@@ -537,6 +552,7 @@ fn mars_3000() -> Scenario {
             time_offset_s: 0.0,
         },
         check_point_count: 36,
+        trajectory_errors: None,
     }
 }
 
@@ -610,7 +626,93 @@ fn uav_120() -> Scenario {
             time_offset_s: 0.0,
         },
         check_point_count: 30,
+        trajectory_errors: None,
     }
+}
+
+fn line(offset_enu_m: [f64; 3], offset_rph_deg: [f64; 3], drift_rph: [f64; 3]) -> LineErrors {
+    LineErrors {
+        offset_enu_m,
+        offset_rph_deg,
+        drift_rph_deg_per_min: drift_rph,
+        ..LineErrors::default()
+    }
+}
+
+/// `mars-3000` flown with a POS that errs per line: 0.01 deg attitude offsets, 0.005 deg/min
+/// attitude drifts and 5 cm position offsets (each of zero mean over the six lines, module docs
+/// of [`super::drift`]), 2 cm range noise, and an SMRMSG that says so.
+fn mars_3000_drift() -> Scenario {
+    let mut s = mars_3000();
+    s.name = "mars-3000-drift".into();
+    s.description = "mars-3000 with per-line trajectory errors: 0.01 deg attitude offsets, \
+                     0.005 deg/min drifts, 5 cm position offsets"
+        .into();
+    let (a, d, p) = (0.01, 0.005, 0.05);
+    s.trajectory_errors = Some(TrajectoryErrors {
+        lines: vec![
+            line([p, -p, p], [a, -a, a], [d, d, -d]),
+            line([-p, p, p], [-a, a, a], [d, -d, d]),
+            line([p, p, -p], [a, a, -a], [-d, d, d]),
+            line([-p, -p, -p], [-a, -a, -a], [-d, -d, -d]),
+            line([-p, p, p], [a, a, a], [d, -d, -d]),
+            line([p, -p, -p], [-a, -a, -a], [-d, d, d]),
+        ],
+        random: None,
+        time_offset_s: 0.0,
+    });
+    s.accuracy = AccuracySpec {
+        horizontal_sigma_m: 0.05,
+        vertical_sigma_m: 0.05,
+        velocity_sigma_mps: 0.005,
+        roll_pitch_sigma_deg: 0.01,
+        heading_sigma_deg: 0.01,
+    };
+    s.with_range_noise(0.02)
+}
+
+/// `uav-120` with a small UAV's POS: 0.03 deg attitude offsets, 0.02 deg/min drifts, 3 cm
+/// position offsets and, on three lines, a slow oscillation (40 s, 0.015 deg and 2 cm, odd
+/// about each line's middle); the smooth corrections of the `spline` model follow it.
+fn uav_120_drift() -> Scenario {
+    let mut s = uav_120();
+    s.name = "uav-120-drift".into();
+    s.description = "uav-120 with per-line trajectory errors: offsets, drifts and a slow \
+                     oscillation"
+        .into();
+    let (a, d, p) = (0.03, 0.02, 0.03);
+    let osc = |phase_rad: f64| Oscillation {
+        period_s: 40.0,
+        phase_rad,
+        enu_m: [0.0, 0.0, 0.02],
+        rph_deg: [0.015, 0.015, 0.0],
+    };
+    let mut lines = vec![
+        line([p, -p, p], [a, -a, a], [d, d, -d]),
+        line([-p, p, p], [-a, a, a], [d, -d, d]),
+        line([p, p, -p], [a, a, -a], [-d, d, d]),
+        line([-p, -p, -p], [-a, -a, -a], [-d, -d, -d]),
+        line([-p, p, p], [a, a, a], [d, -d, -d]),
+        line([p, -p, -p], [-a, -a, -a], [-d, d, d]),
+    ];
+    // phases 0 and pi: each line's oscillation averages to zero over its window, so the
+    // block's mean correction is zero (the datum of an adjustment without control)
+    for (i, phase) in [(0, 0.0), (3, std::f64::consts::PI), (4, 0.0)] {
+        lines[i].oscillation = Some(osc(phase));
+    }
+    s.trajectory_errors = Some(TrajectoryErrors {
+        lines,
+        random: None,
+        time_offset_s: 0.0,
+    });
+    s.accuracy = AccuracySpec {
+        horizontal_sigma_m: 0.03,
+        vertical_sigma_m: 0.03,
+        velocity_sigma_mps: 0.01,
+        roll_pitch_sigma_deg: 0.03,
+        heading_sigma_deg: 0.03,
+    };
+    s.with_range_noise(0.01)
 }
 
 /// For tests: two opposite strips at 60 m, about 75 thousand pulses, `believed` = `truth`.
@@ -690,6 +792,7 @@ fn tiny() -> Scenario {
         believed: truth,
         truth,
         check_point_count: 12,
+        trajectory_errors: None,
     }
 }
 

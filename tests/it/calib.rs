@@ -25,11 +25,11 @@ fn temp_dir(name: &str) -> PathBuf {
 }
 
 /// A simulated flight on disk, removed when dropped.
-struct Flight {
-    dir: PathBuf,
-    strips: usize,
-    sensor: SensorConfig,
-    truth: SensorConfig,
+pub(crate) struct Flight {
+    pub(crate) dir: PathBuf,
+    pub(crate) strips: usize,
+    pub(crate) sensor: SensorConfig,
+    pub(crate) truth: SensorConfig,
 }
 
 impl Drop for Flight {
@@ -38,7 +38,7 @@ impl Drop for Flight {
     }
 }
 
-fn fly(name: &str, scenario: &Scenario, seed: u64) -> Flight {
+pub(crate) fn fly(name: &str, scenario: &Scenario, seed: u64) -> Flight {
     let dir = temp_dir(name);
     let summary = simulate(scenario, seed, &dir, &mut |_, _| {}).unwrap_or_else(|e| panic!("{e}"));
     let sensor = SensorConfig::load(&dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}"));
@@ -56,7 +56,7 @@ fn fly(name: &str, scenario: &Scenario, seed: u64) -> Flight {
 }
 
 impl Flight {
-    fn scans(&self) -> Vec<PathBuf> {
+    pub(crate) fn scans(&self) -> Vec<PathBuf> {
         (1..=self.strips)
             .map(|i| self.dir.join(format!("strip_{i}.lmr")))
             .collect()
@@ -71,6 +71,7 @@ impl Flight {
             unknowns,
             scans: self.scans(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
+            adjustment: Default::default(),
             inputs: Default::default(),
         };
         let mut show = |r: &IterationRecord| eprintln!("{r}");
@@ -79,11 +80,20 @@ impl Flight {
 
     /// Georeferences with a calibration and compares every point with its truth.
     fn check(&self, calibration: &CalibrationFile) -> ErrorStats {
+        self.check_with(calibration, &self.dir.join("trajectory.sbet"))
+    }
+
+    /// The same with another trajectory (a corrected one).
+    pub(crate) fn check_with(
+        &self,
+        calibration: &CalibrationFile,
+        trajectory: &Path,
+    ) -> ErrorStats {
         let out = self.dir.join("georef-calibrated");
         let req = GeorefRequest {
             sensor: self.sensor.clone(),
             calibration: Some(calibration.clone()),
-            trajectory_path: self.dir.join("trajectory.sbet"),
+            trajectory_path: trajectory.to_path_buf(),
             crs: lidarmill::geodesy::crs::CrsSpec::Auto,
             format: OutputFormat::Las,
             flavor: lidarmill::formats::las::LasFlavor::Las14Format6,
@@ -279,6 +289,7 @@ fn a_single_strip_or_a_target_seen_once_is_an_error_that_says_what_is_missing() 
         unknowns: Unknown::BORESIGHT.to_vec(),
         scans: vec![flight.dir.join("strip_1.lmr")],
         max_measurements: DEFAULT_MAX_MEASUREMENTS,
+        adjustment: Default::default(),
         inputs: Default::default(),
     };
     let e = run_calibrate(&one, &mut NoProgress, &mut |_| {})
@@ -350,6 +361,7 @@ fn planes_with_targets_too_sparse_for_the_field_method_starts_from_the_sensor_an
         unknowns: lidarmill::calib::Unknown::BORESIGHT.to_vec(),
         scans: vec![input.join("strip_1.lmr"), input.join("strip_2.lmr")],
         max_measurements: DEFAULT_MAX_MEASUREMENTS,
+        adjustment: Default::default(),
         inputs: Default::default(),
     };
     let outcome =

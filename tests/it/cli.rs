@@ -3,6 +3,8 @@
 
 use crate::{temp_dir, test_data};
 use lidarmill::formats::sbet::{SbetWriter, read_sbet};
+use lidarmill::sim::Scenario;
+use lidarmill::sim::drift::{LineErrors, TrajectoryErrors};
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -780,4 +782,119 @@ fn the_demo_tells_its_own_progress_without_the_services_request_log() {
         "{}",
         stderr(&loud)
     );
+}
+
+#[test]
+fn calibrate_with_a_trajectory_model_writes_corrected_sbets_that_differ_only_within_the_lines() {
+    let dir = temp_dir("strips-cli");
+    let mut scenario = Scenario::builtin("tiny").unwrap_or_else(|e| panic!("{e}"));
+    scenario.name = "tiny-drift".into();
+    scenario.trajectory_errors = Some(TrajectoryErrors {
+        lines: vec![
+            LineErrors {
+                offset_enu_m: [0.0, 0.0, 0.03],
+                offset_rph_deg: [0.02, -0.02, 0.0],
+                ..LineErrors::default()
+            },
+            LineErrors {
+                offset_enu_m: [0.0, 0.0, -0.03],
+                offset_rph_deg: [-0.02, 0.02, 0.0],
+                ..LineErrors::default()
+            },
+        ],
+        ..TrajectoryErrors::default()
+    });
+    let scenario_path = dir.join("scenario.json");
+    std::fs::write(&scenario_path, scenario.to_json_pretty()).unwrap_or_else(|e| panic!("{e}"));
+    let input = dir.join("in");
+    let o = lidarmill(&[
+        "simulate",
+        "--scenario",
+        p(&scenario_path),
+        "--out",
+        p(&input),
+        "--seed",
+        "3",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = dir.join("out");
+    std::fs::create_dir_all(&out).unwrap_or_else(|e| panic!("{e}"));
+    let calibrate = |model: &str| {
+        lidarmill(&[
+            "calibrate",
+            "--sensor",
+            p(&input.join("sensor.json")),
+            "--trajectory",
+            p(&input.join("trajectory.sbet")),
+            "--trajectory-model",
+            model,
+            "--smrmsg",
+            p(&input.join("trajectory.smrmsg")),
+            "--out",
+            p(&out.join("calibration.json")),
+            p(&input.join("strip_1.lmr")),
+            p(&input.join("strip_2.lmr")),
+        ])
+    };
+    let bad = calibrate("quadratic");
+    let msg = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success());
+    assert!(
+        msg.contains("quadratic") && msg.contains("spline:N"),
+        "{msg}"
+    );
+    let o = calibrate("linear");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let recorded = read_sbet(&input.join("trajectory.sbet")).unwrap_or_else(|e| panic!("{e}"));
+    let corrected =
+        read_sbet(&out.join("trajectory_corrected.sbet")).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(recorded.len(), corrected.len());
+    let cal: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("calibration.json")).unwrap_or_default(),
+    )
+    .unwrap_or(serde_json::Value::Null);
+    let lines = cal["trajectory_corrections"]["lines"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    assert_eq!(lines.len(), 2, "{cal}");
+    assert_eq!(lines[0]["model"], "linear");
+    let spans: Vec<(f64, f64)> = lines
+        .iter()
+        .map(|l| {
+            (
+                l["t_start_s"].as_f64().unwrap_or(f64::NAN) - 1.0,
+                l["t_end_s"].as_f64().unwrap_or(f64::NAN) + 1.0,
+            )
+        })
+        .collect();
+    let mut inside = 0;
+    for (a, b) in recorded.iter().zip(&corrected) {
+        assert_eq!(a.time_s, b.time_s);
+        let covered = spans.iter().any(|(s, e)| a.time_s >= *s && a.time_s <= *e);
+        if covered {
+            inside += 1;
+            // a correction of centimetres and hundredths of a degree, velocities as recorded
+            assert!(a.alt_m != b.alt_m && (a.alt_m - b.alt_m).abs() < 0.5);
+            assert!((a.roll_rad - b.roll_rad).abs() < 0.1f64.to_radians());
+            assert_eq!(a.vel_x_mps, b.vel_x_mps);
+        } else {
+            assert_eq!(a, b, "outside the lines the record is as recorded");
+        }
+    }
+    assert!(inside > 100);
+    for (k, (s, e)) in spans.iter().enumerate() {
+        let line = read_sbet(&out.join(format!("trajectory_line_{}.sbet", k + 1)))
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert!(!line.is_empty());
+        assert!(line.iter().all(|r| r.time_s >= *s && r.time_s <= *e));
+    }
+    let table = std::fs::read_to_string(out.join("trajectory_corrections.csv")).unwrap_or_default();
+    assert!(
+        table.starts_with("line,time_s,de_m,dn_m,du_m,droll_deg"),
+        "{table}"
+    );
+    assert!(table.lines().count() > 10);
+    let _ = std::fs::remove_dir_all(&dir);
 }

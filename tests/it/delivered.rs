@@ -135,6 +135,7 @@ impl Delivered {
             unknowns: Unknown::BORESIGHT.to_vec(),
             scans: self.lines(ext),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
+            adjustment: Default::default(),
             inputs: ScanOptions::default(),
         };
         run_calibrate(&req, &mut NoProgress, &mut |r| eprintln!("{r}"))

@@ -20,6 +20,7 @@ mod report;
 mod service;
 mod service_inputs;
 mod service_ops;
+mod strip_adjust;
 
 use std::path::PathBuf;
 

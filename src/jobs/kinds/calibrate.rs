@@ -49,6 +49,7 @@ impl Job<'_> {
             unknowns: estimate.to_vec(),
             scans: self.inputs.scans.clone(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
+            adjustment: Default::default(),
             inputs: self.scan_options(),
         };
         let middle = from + CALIBRATE_READ_SHARE * (to - from);
