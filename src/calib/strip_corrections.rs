@@ -440,10 +440,14 @@ mod tests {
                     minus.coefficients[k][c] -= h;
                     let fd = (point(&plus).0 - point(&minus).0) / (2.0 * h);
                     let analytic = jac[c] * phi;
-                    let allowed = 1e-5;
-                    // the pose interpolates the corrections between records 5 ms apart,
-                    // while the basis is taken at the pulse's time: errors of 1e-5 of the
-                    // component's whole sensitivity for a basis function near its support's end
+                    // the pose interpolates the corrections linearly between records 5 ms
+                    // apart, while the basis is taken at the pulse's time: for a cubic on
+                    // nodes 0.4 s apart that is up to phi'' dt^2 / 8 = 2e-5 of the component's
+                    // whole sensitivity (the linear model is exact)
+                    let allowed = match kind {
+                        CorrectionModel::Spline { .. } => 5e-5,
+                        _ => 1e-5,
+                    };
                     assert!(
                         (fd - analytic).norm() < allowed * jac[c].norm().max(1.0),
                         "{kind:?} basis {k} {}: analytic {analytic:?} finite difference {fd:?}",
