@@ -150,7 +150,7 @@ enum Command {
         /// Lines held as recorded (1-based positions among the scans, comma-separated).
         #[arg(long)]
         fix_lines: Option<String>,
-        /// SMRMSG file: its mean sigmas are the corrections' a-priori sigmas.
+        /// SMRMSG or POQ file: its mean sigmas are the corrections' a-priori sigmas.
         #[arg(long)]
         smrmsg: Option<PathBuf>,
         /// Check points used as ground control, CSV `id,x,y,z` in the output CRS.
@@ -161,7 +161,7 @@ enum Command {
         control_holdout: Option<String>,
         /// One-sigma of a control point's height (m).
         #[arg(long, default_value_t = 0.02)]
-        control_sigma: f64,
+        control_sigma_m: f64,
         /// Scan files, one per strip: .lmr (or CSV), Optech .csd, delivered .las/.laz lines.
         #[arg(required = true)]
         scans: Vec<PathBuf>,
@@ -180,6 +180,11 @@ enum Command {
         /// A calibration.json: the report compares the sensor's values (before) with it (after).
         #[arg(long)]
         calibration: Option<PathBuf>,
+        /// The strip adjustment's corrected SBET (`trajectory_corrected.sbet`), which the
+        /// calibration goes with: the "after" is georeferenced with it, the "before" with
+        /// --trajectory.
+        #[arg(long)]
+        corrected_trajectory: Option<PathBuf>,
         /// Check points, CSV `id,x,y,z` in the output CRS.
         #[arg(long)]
         checkpoints: Option<PathBuf>,
@@ -764,6 +769,7 @@ fn georef(cmd: Command) -> Result<()> {
         sensor,
         calibration,
         trajectory_path: trajectory_path(trajectory),
+        corrected_trajectory_path: None,
         inputs,
         crs,
         format: match format {
@@ -817,7 +823,7 @@ fn calibrate(cmd: Command) -> Result<()> {
         smrmsg,
         control,
         control_holdout,
-        control_sigma,
+        control_sigma_m,
         scans,
     } = cmd
     else {
@@ -850,7 +856,7 @@ fn calibrate(cmd: Command) -> Result<()> {
             .map(|s| s.trim().to_string())
             .filter(|s| !s.is_empty())
             .collect(),
-        control_sigma_m: control_sigma,
+        control_sigma_m,
         crs: lidarmill::geodesy::crs::CrsSpec::Auto,
     };
     let sensor = load_sensor(sensor.as_ref(), &scans)?;
@@ -923,8 +929,8 @@ fn calibrate(cmd: Command) -> Result<()> {
             .unwrap_or(std::path::Path::new("."));
         let written = write_corrected_trajectories(
             &req.trajectory_path,
+            req.inputs.trajectory_text.as_ref(),
             &outcome.result,
-            &outcome.strips,
             &outcome.frame,
             dir,
         )?;
@@ -945,6 +951,7 @@ fn report(cmd: Command) -> Result<()> {
         inputs,
         smrmsg,
         calibration,
+        corrected_trajectory,
         checkpoints,
         targets,
         base,
@@ -981,6 +988,7 @@ fn report(cmd: Command) -> Result<()> {
         sensor_path: sensor.unwrap_or_default(),
         calibration,
         trajectory_path: trajectory_path(trajectory),
+        corrected_trajectory_path: corrected_trajectory,
         inputs,
         smrmsg_path: smrmsg,
         checkpoints_path: checkpoints,

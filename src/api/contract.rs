@@ -127,19 +127,53 @@ fn job_params_schemas() -> Vec<(&'static str, Value)> {
     let estimate = json!({"type": "array", "items": {"type": "string", "enum": ESTIMATE_TERMS},
         "maxItems": 16, "description": "the terms to estimate; the boresight always"});
     let tpu = json!({"type": "boolean", "default": false});
+    // the strip adjustment (jobs::kinds::StripAdjustment)
+    let model = json!({"type": "string",
+        "pattern": "^(none|offset|linear|spline|spline:([1-9]|[1-9][0-9]|[1-5][0-9][0-9]|600))$",
+        "default": "none",
+        "description": "the lines' trajectory corrections: none, offset, linear, spline (nodes every 10 s) or spline:N (N s)"});
+    let fix_lines = json!({"type": "array", "items": {"type": "integer", "minimum": 1},
+        "maxItems": 1000, "description": "lines held as recorded (1 for the first scan)"});
+    let control = json!({"type": "boolean", "default": false,
+        "description": "the flight's check points as ground control"});
+    let holdout = json!({"type": "array", "items": {"type": "string"}, "maxItems": 10000,
+        "description": "check point ids kept out of the control: the report's check points"});
+    // lines, control and held-out ids only with a model (of the planes method), held-out ids
+    // only with control
+    let with_model = json!({"required": ["trajectory_model"],
+        "properties": {"trajectory_model": {"not": {"const": "none"}}}});
+    let adjust_rules = json!({"allOf": [
+        {"if": {"anyOf": [
+            {"required": ["fix_lines"], "properties": {"fix_lines": {"minItems": 1}}},
+            {"required": ["control_holdout"], "properties": {"control_holdout": {"minItems": 1}}},
+            {"required": ["control"], "properties": {"control": {"const": true}}}]},
+         "then": with_model},
+        {"if": with_model, "then": {"properties": {"method": {"const": "planes"}}}},
+        {"if": {"required": ["control_holdout"], "properties": {"control_holdout": {"minItems": 1}}},
+         "then": {"required": ["control"], "properties": {"control": {"const": true}}}}
+    ]});
     // the field method estimates the boresight only
     let targets_boresight_only = json!({
         "if": {"required": ["method"], "properties": {"method": {"const": "targets"}}},
         "then": {"properties": {"estimate": {"items": {"const": "boresight"}}}}
     });
     let object = |props: Value| json!({"type": "object", "additionalProperties": false, "properties": props});
-    let mut calibrate =
-        object(json!({"calibration_version": version, "method": method, "estimate": estimate}));
+    let mut calibrate = object(json!({"calibration_version": version, "method": method,
+        "estimate": estimate, "trajectory_model": model, "fix_lines": fix_lines,
+        "control": control, "control_holdout": holdout}));
     let mut process = object(json!({"calibration_version": version, "method": method,
-        "estimate": estimate, "format": format, "tpu": tpu}));
+        "estimate": estimate, "trajectory_model": model, "fix_lines": fix_lines,
+        "control": control, "control_holdout": holdout, "format": format, "tpu": tpu}));
     for o in [&mut calibrate, &mut process] {
-        if let (Some(m), Some(extra)) = (o.as_object_mut(), targets_boresight_only.as_object()) {
-            m.extend(extra.clone());
+        if let Some(m) = o.as_object_mut() {
+            let mut rules = vec![targets_boresight_only.clone()];
+            rules.extend(
+                adjust_rules["allOf"]
+                    .as_array()
+                    .cloned()
+                    .unwrap_or_default(),
+            );
+            m.insert("allOf".into(), Value::Array(rules));
         }
     }
     vec![

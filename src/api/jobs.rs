@@ -41,9 +41,10 @@ pub struct NewJobRequest {
     #[schema(value_type = JobTypeParam)]
     pub job_type: String,
     /// georeference: `calibration_version`, `crs`, `format` (las | laz); calibrate: `method`
-    /// (planes | targets), `estimate` (list of unknowns); report: `calibration_version`, `tpu`;
-    /// process: `method`, `estimate`, `format`, `tpu`. The schema per type is in
-    /// `NewJobRequest`'s `oneOf`.
+    /// (planes | targets), `estimate` (list of unknowns), the strip adjustment's
+    /// `trajectory_model` (none | offset | linear | spline[:N]), `fix_lines`, `control`,
+    /// `control_holdout`; report: `calibration_version`, `tpu`; process: those of calibrate,
+    /// `format`, `tpu`. The schema per type is in `NewJobRequest`'s `oneOf`.
     #[schema(value_type = Object)]
     #[serde(default)]
     pub params: Value,

@@ -313,7 +313,8 @@ pub struct IterationRecord {
     pub observations: usize,
     pub rmse_m: f64,
     pub boresight_deg: [f64; 3],
-    /// Largest change of a boresight angle in this iteration (deg).
+    /// Largest change of a boresight angle, or of a line's attitude correction, in this
+    /// iteration (deg).
     pub step_deg: f64,
 }
 
@@ -376,7 +377,7 @@ pub struct CalibResult {
     pub target_measurements: Vec<TargetMeasurement>,
     pub timings: Timings,
     /// The lines' trajectory model (`none` when only the calibration was estimated).
-    pub trajectory_model: String,
+    pub trajectory_model: strip_corrections::CorrectionModel,
     /// Each line's estimated corrections ([`strip_corrections`]); empty for `none`.
     pub trajectory_corrections: Vec<strip_corrections::LineCorrection>,
     /// Control points that entered the adjustment.
@@ -453,10 +454,10 @@ pub struct PoseSource<'a> {
 /// How the local level frame turns as the IMU moves (the radii of curvature), at one latitude.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LevelTurn {
-    /// 1 / N (rad per metre east).
-    pub per_m_east: f64,
-    /// 1 / M (rad per metre north).
-    pub per_m_north: f64,
+    /// 1 / N: the turn per metre moved east (rad/m).
+    pub rad_per_m_east: f64,
+    /// 1 / M: the turn per metre moved north (rad/m).
+    pub rad_per_m_north: f64,
     pub tan_lat: f64,
 }
 
@@ -472,8 +473,8 @@ impl<'a> PoseSource<'a> {
             ecef_to_local: frame.enu_to_ecef.transpose(),
             origin_ecef_m: frame.origin_ecef.0,
             level_turn: LevelTurn {
-                per_m_east: 1.0 / n,
-                per_m_north: 1.0 / m,
+                rad_per_m_east: 1.0 / n,
+                rad_per_m_north: 1.0 / m,
                 tan_lat: lat.tan(),
             },
         }

@@ -58,8 +58,8 @@
 //!
 //! Weights: every coefficient has the a-priori observation `x = 0` with the POS's sigma (from
 //! the SMRMSG or the defaults of [`super::strip_corrections::CorrectionOptions`]; drifts per
-//! minute with the same sigma), weighted `(sigma_obs / sigma_prior)^2` against the point
-//! observations of robust sigma `sigma_obs`. Lines may be held fixed (references).
+//! minute with the same sigma), weighted `(sigma_obs_m / sigma_prior)^2` against the point
+//! observations of robust sigma `sigma_obs_m`. Lines may be held fixed (references).
 //!
 //! Datum: relative observations leave a block's common translation and rotation free, and a
 //! common attitude offset of every line is the boresight itself. With no control point and no
@@ -71,7 +71,7 @@
 //! Ground control: a control point (a surveyed check point used as control) makes a patch of
 //! every strip's points within a radius holding about 24 of them, planar and near level, whose
 //! plane must pass through the point: the point enters the plane fit with weight
-//! `(sigma_obs / sigma_control)^2` and has no Jacobian of its own, so that it pulls the planes,
+//! `(sigma_obs_m / sigma_control)^2` and has no Jacobian of its own, so that it pulls the planes,
 //! and through them the lines and the calibration, to the ground. Points held out stay check
 //! points for the report.
 //!
@@ -150,9 +150,19 @@ struct Patch {
     sloped: bool,
     /// Trajectory interval and fraction of each member, while the time offset is fixed.
     lookups: Vec<Option<(u32, f64)>>,
-    /// A control point: its position in the working frame, its index and its weight in the
-    /// plane fit (`(sigma_obs / sigma_control)^2`, set by [`reweight`]).
-    control: Option<(Vector3<f64>, usize, f64)>,
+    /// The control point of a control patch.
+    control: Option<PatchControl>,
+}
+
+/// A control point in a patch: it enters the plane fit as one more point, of its own weight.
+#[derive(Clone, Copy, Debug)]
+struct PatchControl {
+    /// In the working frame (m).
+    position_m: Vector3<f64>,
+    /// One-sigma of its height (m).
+    sigma_m: f64,
+    /// Its weight in the plane fit, `(sigma_obs_m / sigma_m)^2` (set by [`reweight`]).
+    weight: f64,
 }
 
 impl Patch {
@@ -200,9 +210,9 @@ impl Patch {
                 w.push(*wi);
             }
         }
-        if let Some((c, _, wc)) = self.control {
-            p.push(c);
-            w.push(wc);
+        if let Some(c) = self.control {
+            p.push(c.position_m);
+            w.push(c.weight);
         }
         fit_plane(&p, Some(&w))
     }
@@ -341,7 +351,7 @@ fn find_patches(
     (patches, density_per_m2)
 }
 
-/// The residuals of one patch at a calibration: plane fitted with the patch's weights.
+/// The points of one patch's members at a calibration (NaN off the trajectory).
 fn patch_points(
     poses: &PoseSource<'_>,
     model: &Model,
@@ -388,7 +398,7 @@ fn residuals(
                     members: pts.iter().map(|x| plane.distance_m(*x)).collect(),
                     control_cost: patch
                         .control
-                        .map_or(0.0, |(c, _, w)| w * plane.distance_m(c).powi(2)),
+                        .map_or(0.0, |c| c.weight * plane.distance_m(c.position_m).powi(2)),
                 },
                 None => PatchResiduals {
                     members: vec![f64::NAN; pts.len()],
@@ -421,7 +431,7 @@ struct Block {
     /// First unknown of each line (after the `u` global ones), `None` when held fixed.
     starts: Vec<Option<usize>>,
     n_traj: usize,
-    /// A-priori sigmas of the six components (m, rad).
+    /// A-priori sigmas of the six components (m, m, m, rad, rad, rad).
     prior_sigmas: [f64; 6],
     /// Whether the corrections are estimated in this round.
     active: bool,
@@ -430,13 +440,16 @@ struct Block {
 }
 
 impl Block {
+    /// The lines of `names` that have measurements; `control` says whether control points
+    /// will give the datum.
     fn new(
-        model: CorrectionModel,
         options: &CorrectionOptions,
-        strips: usize,
+        names: &[String],
         measurements: &[Measurement],
         dt: f64,
+        control: bool,
     ) -> Result<Block, CalibError> {
+        let strips = names.len();
         let mut span: Vec<Option<(f64, f64)>> = vec![None; strips];
         for m in measurements {
             if let Some(s) = span.get_mut(m.strip as usize) {
@@ -446,10 +459,11 @@ impl Block {
         }
         let mut lines = Vec::new();
         let mut by_strip = vec![None; strips];
-        if model != CorrectionModel::None {
+        if options.model != CorrectionModel::None {
             for (s, sp) in span.iter().enumerate() {
                 if let Some((a, b)) = sp {
-                    let mut l = LineCorrection::new(s, *a, *b, model);
+                    let mut l = LineCorrection::new(s, *a, *b, options.model);
+                    l.name = names[s].clone();
                     l.fixed = options.fixed_strips.contains(&s);
                     by_strip[s] = Some(lines.len());
                     lines.push(l);
@@ -501,7 +515,7 @@ impl Block {
             n_traj,
             prior_sigmas: options.sigmas(),
             active: false,
-            mean_datum: false,
+            mean_datum: !control && options.fixed_strips.is_empty(),
         })
     }
 
@@ -545,7 +559,8 @@ impl Block {
         out
     }
 
-    /// Each estimated coefficient's index (after the globals), value and a-priori sigma.
+    /// Each estimated coefficient's index (after the globals), value and a-priori sigma, in
+    /// the order of the indices (`priors()[j].0 == j`).
     fn priors(&self) -> Vec<(usize, f64, f64)> {
         let mut out = Vec::new();
         if !self.active {
@@ -594,37 +609,25 @@ impl Block {
 
     /// The datum condition's cost with weight `w` per component.
     fn datum_cost(&self, weights: &[f64; 6]) -> f64 {
+        let x = self.priors();
         self.datum_rows()
             .iter()
-            .enumerate()
-            .map(|(c, row)| {
-                let v: f64 = row.iter().map(|(j, f)| f * self.value(*j)).sum();
-                weights[c] * v * v
+            .zip(weights)
+            .map(|(row, w)| {
+                let v: f64 = row.iter().map(|(j, f)| f * x[*j].1).sum();
+                w * v * v
             })
             .sum()
     }
 
-    /// The coefficient of unknown `j` (after the globals).
-    fn value(&self, j: usize) -> f64 {
-        for (l, start) in self.lines.iter().zip(&self.starts) {
-            if let Some(s) = start
-                && j >= *s
-                && j < s + 6 * l.basis_count()
-            {
-                return l.coefficients[(j - s) / 6][(j - s) % 6];
-            }
-        }
-        0.0
-    }
-
-    /// The priors' cost with observation sigma `sigma_obs`: `sum (sigma_obs / sigma_j)^2 x_j^2`,
+    /// The priors' cost with observation sigma `sigma_obs_m`: `sum (sigma_obs_m / sigma_j)^2 x_j^2`,
     /// and the datum condition's.
-    fn prior_cost(&self, sigma_obs: f64) -> f64 {
+    fn prior_cost(&self, sigma_obs_m: f64) -> f64 {
         self.priors()
             .iter()
-            .map(|(_, x, s)| (sigma_obs / s).powi(2) * x * x)
+            .map(|(_, x, s)| (sigma_obs_m / s).powi(2) * x * x)
             .sum::<f64>()
-            + self.datum_cost(&datum_weights(self, sigma_obs))
+            + self.datum_cost(&datum_weights(self, sigma_obs_m))
     }
 
     /// The trajectory unknowns of measurement `m` at trajectory time `t_s`: `(index after the
@@ -672,38 +675,42 @@ fn normal_equations(
             let mut g_glob = vec![0.0; n_all];
             let mut cost_all = 0.0;
             let mut jac = vec![Vector3::zeros(); u];
+            // per member: the point, and its (unknown, dX/dx) pairs in `entries[spans[k]]`
+            let mut pts = Vec::new();
+            let mut entries: Vec<(usize, Vector3<f64>)> = Vec::new();
+            let mut spans: Vec<std::ops::Range<usize>> = Vec::new();
+            let mut b: Vec<(usize, f64)> = Vec::new();
             for patch in group {
-                // per member: the point, and (unknown, dX/dx) pairs
-                let mut pts = Vec::with_capacity(patch.members.len());
-                let mut rows: Vec<Vec<(usize, Vector3<f64>)>> =
-                    Vec::with_capacity(patch.members.len());
+                pts.clear();
+                entries.clear();
+                spans.clear();
                 let fresh = patch.lookups.len() != patch.members.len();
                 for (k, &i) in patch.members.iter().enumerate() {
                     let m = &measurements[i as usize];
+                    let first = entries.len();
                     let Some(pose) = patch.pose(poses, m, k, dt, rates, fresh) else {
                         pts.push(Vector3::new(f64::NAN, f64::NAN, f64::NAN));
-                        rows.push(Vec::new());
+                        spans.push(first..first);
                         continue;
                     };
                     let x = model.point_and_jacobian(&pose, m, unknowns, &mut jac);
-                    let mut row: Vec<(usize, Vector3<f64>)> =
-                        jac.iter().enumerate().map(|(j, v)| (j, *v)).collect();
-                    if let Some((start, b, nb)) = block.basis(m, m.time_s + dt) {
+                    entries.extend(jac.iter().enumerate().map(|(j, v)| (j, *v)));
+                    if let Some((start, basis, nb)) = block.basis(m, m.time_s + dt) {
                         let d = correction_jacobian(&pose, &x, &turn);
-                        for &(kb, phi) in &b[..nb] {
+                        for &(kb, phi) in &basis[..nb] {
                             for (c, dc) in d.iter().enumerate() {
-                                row.push((u + start + 6 * kb + c, dc * phi));
+                                entries.push((u + start + 6 * kb + c, dc * phi));
                             }
                         }
                     }
                     pts.push(x);
-                    rows.push(row);
+                    spans.push(first..entries.len());
                 }
                 let Some(plane) = patch.fit(&pts) else {
                     continue;
                 };
                 // the patch's unknowns, local indices by binary search
-                let mut idx: Vec<usize> = rows.iter().flatten().map(|(j, _)| *j).collect();
+                let mut idx: Vec<usize> = entries.iter().map(|(j, _)| *j).collect();
                 idx.sort_unstable();
                 idx.dedup();
                 let ml = idx.len();
@@ -714,19 +721,25 @@ fn normal_equations(
                 let mut nxx = vec![0.0; ml * ml];
                 let mut gx = vec![0.0; ml];
                 let mut cost = 0.0;
-                let mut b: Vec<(usize, f64)> = Vec::new();
-                for ((x, row), &w) in pts.iter().zip(&rows).zip(&patch.weights) {
+                // the members, and the control point as one more point without unknowns
+                let control = patch.control.map(|c| (c.position_m, 0..0, c.weight));
+                let members = pts
+                    .iter()
+                    .zip(&spans)
+                    .zip(&patch.weights)
+                    .map(|((x, span), w)| (*x, span.clone(), *w));
+                for (x, span, w) in members.chain(control) {
                     if !x.iter().all(|c| c.is_finite()) || w == 0.0 {
                         continue;
                     }
-                    let d = *x - plane.centroid_m;
+                    let d = x - plane.centroid_m;
                     let r = plane.normal.dot(&d);
                     cost += w * r * r;
                     let a = Vector3::new(t1.dot(&d), t2.dot(&d), -1.0);
                     npp += a * a.transpose() * w;
                     gp += a * (w * r);
                     b.clear();
-                    for (j, v) in row {
+                    for (j, v) in &entries[span] {
                         let l = idx.partition_point(|q| q < j);
                         b.push((l, plane.normal.dot(v)));
                     }
@@ -739,14 +752,6 @@ fn normal_equations(
                             nxx[l * ml + q] += w * bl * bq;
                         }
                     }
-                }
-                if let Some((c, _, w)) = patch.control {
-                    let d = c - plane.centroid_m;
-                    let r = plane.normal.dot(&d);
-                    cost += w * r * r;
-                    let a = Vector3::new(t1.dot(&d), t2.dot(&d), -1.0);
-                    npp += a * a.transpose() * w;
-                    gp += a * (w * r);
                 }
                 let Some(inv) = spd_cholesky(npp).map(|f| f.inverse()) else {
                     continue;
@@ -787,25 +792,31 @@ fn normal_equations(
 
 /// The datum condition's weight per component: far above any line's prior, so that it holds
 /// to a micrometre or a microradian while the normal matrix stays positive definite.
-fn datum_weights(block: &Block, sigma_obs: f64) -> [f64; 6] {
-    block.prior_sigmas.map(|s| 1e6 * (sigma_obs / s).powi(2))
+fn datum_weights(block: &Block, sigma_obs_m: f64) -> [f64; 6] {
+    block.prior_sigmas.map(|s| 1e6 * (sigma_obs_m / s).powi(2))
 }
 
 /// Adds the block's a-priori observations (`x_j = 0` with sigma `sigma_j`, in the units of
-/// observations of sigma `sigma_obs`) and its datum condition to the normal equations; returns
+/// observations of sigma `sigma_obs_m`) and its datum condition to the normal equations; returns
 /// their cost.
-fn add_priors(n: &mut DMatrix<f64>, g: &mut [f64], u: usize, block: &Block, sigma_obs: f64) -> f64 {
+fn add_priors(
+    n: &mut DMatrix<f64>,
+    g: &mut [f64],
+    u: usize,
+    block: &Block,
+    sigma_obs_m: f64,
+) -> f64 {
     let mut cost = 0.0;
-    for (j, x, s) in block.priors() {
-        let w = (sigma_obs / s).powi(2);
+    let x = block.priors();
+    for &(j, xj, s) in &x {
+        let w = (sigma_obs_m / s).powi(2);
         n[(u + j, u + j)] += w;
-        g[u + j] += w * x;
-        cost += w * x * x;
+        g[u + j] += w * xj;
+        cost += w * xj * xj;
     }
-    let weights = datum_weights(block, sigma_obs);
-    for (c, row) in block.datum_rows().iter().enumerate() {
-        let w = weights[c];
-        let v: f64 = row.iter().map(|(j, f)| f * block.value(*j)).sum();
+    let weights = datum_weights(block, sigma_obs_m);
+    for (row, &w) in block.datum_rows().iter().zip(&weights) {
+        let v: f64 = row.iter().map(|(j, f)| f * x[*j].1).sum();
         for (j, fj) in row {
             g[u + j] += w * fj * v;
             for (k, fk) in row {
@@ -819,12 +830,7 @@ fn add_priors(n: &mut DMatrix<f64>, g: &mut [f64], u: usize, block: &Block, sigm
 
 /// Robust sigma (m) from the median absolute residual, and the new weights; control points
 /// get `(sigma / sigma_control)^2`.
-fn reweight(
-    patches: &mut [Patch],
-    res: &[PatchResiduals],
-    floor_m: f64,
-    control: &[ControlPoint],
-) -> f64 {
+fn reweight(patches: &mut [Patch], res: &[PatchResiduals], floor_m: f64) -> f64 {
     let mut abs: Vec<f64> = res
         .iter()
         .flat_map(|r| r.members.iter())
@@ -845,8 +851,8 @@ fn reweight(
                 0.0
             };
         }
-        if let Some((_, i, w)) = p.control.as_mut() {
-            *w = (sigma / control[*i].sigma_m).powi(2);
+        if let Some(c) = p.control.as_mut() {
+            c.weight = (sigma / c.sigma_m).powi(2);
         }
     }
     sigma
@@ -940,7 +946,11 @@ fn control_patches(
                 weights,
                 sloped: false,
                 lookups: Vec::new(),
-                control: Some((control[c].position_m, c, 1.0)),
+                control: Some(PatchControl {
+                    position_m: control[c].position_m,
+                    sigma_m: control[c].sigma_m,
+                    weight: 1.0,
+                }),
             });
         }
         start = end;
@@ -977,6 +987,10 @@ fn trajectory_step(block: &Block, dx: &[f64]) -> (f64, f64) {
     }
     (att, pos)
 }
+
+/// The last round's patches, normal matrix, points' and priors' weighted costs, and the
+/// number of observations.
+type FinalState = (Vec<Patch>, DMatrix<f64>, f64, f64, usize);
 
 /// Estimates the calibration from planar patches; `progress` sees every iteration and stops
 /// the estimation by returning [`ControlFlow::Break`].
@@ -1017,12 +1031,14 @@ pub fn calibrate_planes(
         )));
     }
     let mut block = Block::new(
-        options.trajectory.model,
         &options.trajectory,
-        input.strips.len(),
+        input.strips,
         ms,
         input.initial.time_offset_s,
+        !options.control.is_empty(),
     )?;
+    // the trajectory of the current corrections: rebuilt only when a step changes them
+    let mut traj = block.trajectory(input.trajectory, &input.frame)?;
     let sigma_range_m = input.range_sigma_m.max(0.002);
     let mut ranges: Vec<f64> = ms.iter().step_by(97).map(|m| m.range_m).collect();
     let mid = ranges.len() / 2;
@@ -1041,13 +1057,12 @@ pub fn calibrate_planes(
     let mut last_round = false;
     let mut total_iterations = 0u32;
     let mut timings = Timings::default();
-    let mut sigma_obs = sigma_range_m;
+    let mut sigma_obs_m = sigma_range_m;
     let mut control_used = 0usize;
-    let final_state: Option<(Vec<Patch>, DMatrix<f64>, f64, usize)> = loop {
+    let final_state: Option<FinalState> = loop {
         round += 1;
         let model = Model::new(cal);
         let clock = Instant::now();
-        let traj = block.trajectory(input.trajectory, &input.frame)?;
         let poses = PoseSource::new(&traj, &input.frame);
         // a large cell needs only a fraction of the points: about four times the cap per strip
         let stride = match min_cell_m {
@@ -1072,10 +1087,8 @@ pub fn calibrate_planes(
         // the lines' corrections and the control enter at the finest cells, once the
         // boresight has brought the strips together
         let fine = cell_m <= 2.0001 * min_cell;
-        if fine && !block.active && block.n_traj > 0 {
+        if fine && block.n_traj > 0 {
             block.active = true;
-            block.mean_datum =
-                options.control.is_empty() && block.starts.iter().all(|s| s.is_some());
         }
         if fine && !options.control.is_empty() {
             let radius_m = (24.0 / (std::f64::consts::PI * density.max(1e-9)))
@@ -1107,7 +1120,6 @@ pub fn calibrate_planes(
                 .par_iter_mut()
                 .for_each(|p| p.cache_lookups(&poses, ms, dt));
         }
-        drop(traj);
         timings.patch_search_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
         if patches.len() < needed_patches {
@@ -1128,6 +1140,8 @@ pub fn calibrate_planes(
         };
         let n_all = u + block.unknowns();
         let mut lambda = 1e-4;
+        // the residuals at the current values: those of the step accepted last, once there is one
+        let mut current_res: Option<Vec<PatchResiduals>> = None;
         // the lines' terms converge more slowly where only their priors hold them
         let iterations = if block.active {
             3 * options.max_iterations_per_round
@@ -1137,20 +1151,21 @@ pub fn calibrate_planes(
         for iteration in 1..=iterations {
             total_iterations += 1;
             let model = Model::new(cal);
-            let traj = block.trajectory(input.trajectory, &input.frame)?;
             let poses = PoseSource::new(&traj, &input.frame);
-            let res = residuals(&poses, &model, ms, &patches);
-            sigma_obs = reweight(&mut patches, &res, 0.5 * sigma_range_m, &options.control);
+            let res = match current_res.take() {
+                Some(r) => r,
+                None => residuals(&poses, &model, ms, &patches),
+            };
+            sigma_obs_m = reweight(&mut patches, &res, 0.5 * sigma_range_m);
             let (mut n, mut g, cost) =
                 normal_equations(&poses, &model, ms, &patches, unknowns, &block);
-            let prior_cost = add_priors(&mut n, &mut g, u, &block, sigma_obs);
+            let prior_cost = add_priors(&mut n, &mut g, u, &block, sigma_obs_m);
             let sw: f64 = patches.iter().flat_map(|p| p.weights.iter()).sum();
             let rmse_m = (cost / sw.max(1e-300)).sqrt();
             if rmse_before_m.is_nan() {
                 rmse_before_m = rmse_m;
             }
             let cost = cost + prior_cost;
-            drop(traj);
             let mut accepted = None;
             for _ in 0..8 {
                 let mut damped = n.clone();
@@ -1168,21 +1183,21 @@ pub fn calibrate_planes(
                 let trial_poses = PoseSource::new(&trial_traj, &input.frame);
                 let trial_res = residuals(&trial_poses, &Model::new(trial), ms, &patches);
                 let trial_cost =
-                    weighted_cost(&patches, &trial_res) + trial_block.prior_cost(sigma_obs);
+                    weighted_cost(&patches, &trial_res) + trial_block.prior_cost(sigma_obs_m);
                 if trial_cost <= cost {
                     // down to Gauss-Newton: damping scaled by the diagonal would stall the
                     // directions that only the priors determine (a common attitude offset of
                     // all lines against the boresight), whose curvature is far below the
                     // diagonal's entries
                     lambda = if lambda < 1e-11 { 0.0 } else { lambda * 0.1 };
-                    accepted = Some((trial, trial_block, step));
+                    accepted = Some((trial, trial_block, trial_traj, trial_res, step));
                     break;
                 }
                 lambda = (lambda * 10.0).max(1e-9);
             }
             let observations: usize = patches.iter().map(|p| p.members.len()).sum();
             let (step_deg, converged) = match accepted {
-                Some((trial, trial_block, step)) => {
+                Some((trial, trial_block, trial_traj, trial_res, step)) => {
                     let step_deg = step.as_slice()[..3]
                         .iter()
                         .map(|v| v.abs().to_degrees())
@@ -1190,6 +1205,8 @@ pub fn calibrate_planes(
                     let (att_deg, pos_m) = trajectory_step(&block, &step.as_slice()[u..]);
                     cal = trial;
                     block = trial_block;
+                    traj = trial_traj;
+                    current_res = Some(trial_res);
                     (
                         step_deg.max(att_deg),
                         step_deg.max(att_deg) < tolerance_deg && pos_m < 1e-4,
@@ -1221,11 +1238,10 @@ pub fn calibrate_planes(
         if last_round {
             // final statistics with the last weights
             let model = Model::new(cal);
-            let traj = block.trajectory(input.trajectory, &input.frame)?;
             let poses = PoseSource::new(&traj, &input.frame);
             let (mut n, mut g, cost) =
                 normal_equations(&poses, &model, ms, &patches, unknowns, &block);
-            let cost = cost + add_priors(&mut n, &mut g, u, &block, sigma_obs);
+            let prior_cost = add_priors(&mut n, &mut g, u, &block, sigma_obs_m);
             let observations: usize = patches
                 .iter()
                 .map(|p| {
@@ -1233,7 +1249,7 @@ pub fn calibrate_planes(
                         + usize::from(p.control.is_some())
                 })
                 .sum();
-            break Some((patches, n, cost, observations));
+            break Some((patches, n, cost, prior_cost, observations));
         }
         if cell_m <= min_cell * 1.0001 {
             last_round = true;
@@ -1241,7 +1257,7 @@ pub fn calibrate_planes(
             cell_m = (cell_m * 0.5).max(min_cell);
         }
     };
-    let Some((patches, n, cost, observations)) = final_state else {
+    let Some((patches, n, points_cost, prior_cost, observations)) = final_state else {
         return Err(CalibError::NoConvergence("no final round".into()));
     };
     let n_all = n.nrows();
@@ -1256,7 +1272,7 @@ pub fn calibrate_planes(
             detail: "no redundancy left".into(),
         });
     }
-    let sigma0_sq = cost / redundancy;
+    let sigma0_sq = (points_cost + prior_cost) / redundancy;
     let Some(inv) = spd_cholesky(n).map(|f| f.inverse()) else {
         return Err(CalibError::Singular(format!(
             "the patches cannot separate {}",
@@ -1296,24 +1312,16 @@ pub fn calibrate_planes(
         for (l, start) in lines.iter_mut().zip(&block.starts) {
             let Some(s) = start else { continue };
             let dim = 6 * l.basis_count();
-            l.covariance = (0..dim * dim)
-                .map(|i| sigma0_sq * inv[(u + s + i / dim, u + s + i % dim)])
-                .collect();
-            l.sigmas = (0..l.basis_count())
-                .map(|k| {
-                    let mut out = [0.0; 6];
-                    for (c, o) in out.iter_mut().enumerate() {
-                        let j = u + s + 6 * k + c;
-                        *o = (sigma0_sq * inv[(j, j)]).sqrt();
-                    }
-                    out
-                })
-                .collect();
+            l.set_covariance(
+                (0..dim * dim)
+                    .map(|i| sigma0_sq * inv[(u + s + i / dim, u + s + i % dim)])
+                    .collect(),
+            );
             let mut weak = Vec::new();
             let terms = l.basis_count();
             for (c, name) in COMPONENTS.iter().enumerate() {
                 // the share of the prior in the posterior variance, over the line's terms
-                let w = (sigma_obs / block.prior_sigmas[c]).powi(2);
+                let w = (sigma_obs_m / block.prior_sigmas[c]).powi(2);
                 let share = (0..terms)
                     .map(|k| inv[(u + s + 6 * k + c, u + s + 6 * k + c)] * w)
                     .sum::<f64>()
@@ -1360,7 +1368,6 @@ pub fn calibrate_planes(
         );
     }
     let sw: f64 = patches.iter().flat_map(|p| p.weights.iter()).sum();
-    let plain_cost = cost - block.prior_cost(sigma_obs);
     Ok(CalibResult {
         method: "planes",
         calibration: cal,
@@ -1371,12 +1378,12 @@ pub fn calibrate_planes(
         patches: patches.len(),
         iterations: total_iterations,
         rmse_before_m,
-        rmse_after_m: (plain_cost.max(0.0) / sw.max(1e-300)).sqrt(),
+        rmse_after_m: (points_cost / sw.max(1e-300)).sqrt(),
         history,
         warnings,
         target_measurements: Vec::new(),
         timings,
-        trajectory_model: options.trajectory.model.label(),
+        trajectory_model: options.trajectory.model,
         trajectory_corrections: lines,
         control_patches: control_used,
     })

@@ -161,6 +161,8 @@ impl CorrectionOptions {
 pub struct LineCorrection {
     /// 0-based strip index.
     pub strip: usize,
+    /// The strip's name (its scan file's `strip`).
+    pub name: String,
     /// First and last measurement of the line (trajectory time, s).
     pub t_start_s: f64,
     pub t_end_s: f64,
@@ -173,7 +175,8 @@ pub struct LineCorrection {
     pub fixed: bool,
     /// One six-vector per basis function (m, rad; drifts per minute).
     pub coefficients: Vec<[f64; 6]>,
-    /// Their one-sigma a-posteriori standard deviations (same units), when estimated.
+    /// Their one-sigma a-posteriori standard deviations (same units), when estimated: the
+    /// roots of `covariance`'s diagonal.
     pub sigmas: Vec<[f64; 6]>,
     /// The a-posteriori covariance of the coefficients, `6 k + c` by `6 k + c` (row-major),
     /// when estimated.
@@ -191,6 +194,7 @@ impl LineCorrection {
         };
         let mut l = LineCorrection {
             strip,
+            name: (strip + 1).to_string(),
             t_start_s,
             t_end_s,
             t_ref_s: 0.5 * (t_start_s + t_end_s),
@@ -266,26 +270,27 @@ impl LineCorrection {
         c
     }
 
-    /// One-sigma of the correction at `t_s` from the coefficients' covariance (their sigmas
-    /// alone when the covariance is not known).
+    /// Sets the coefficients' covariance (`6 k + c` by `6 k + c`, row-major) and their sigmas.
+    pub fn set_covariance(&mut self, covariance: Vec<f64>) {
+        let dim = 6 * self.coefficients.len();
+        self.sigmas = (0..self.coefficients.len())
+            .map(|k| std::array::from_fn(|c| covariance[(6 * k + c) * (dim + 1)].max(0.0).sqrt()))
+            .collect();
+        self.covariance = covariance;
+    }
+
+    /// One-sigma of the correction at `t_s` from the coefficients' covariance, when estimated.
     pub fn value_sigma(&self, t_s: f64) -> Option<[f64; 6]> {
-        if self.sigmas.len() != self.coefficients.len() {
+        let dim = 6 * self.coefficients.len();
+        if dim == 0 || self.covariance.len() != dim * dim {
             return None;
         }
         let (b, n) = self.basis(t_s);
-        let dim = 6 * self.coefficients.len();
         let mut v = [0.0; 6];
         for (c, vc) in v.iter_mut().enumerate() {
             for &(k, pk) in &b[..n] {
                 for &(l, pl) in &b[..n] {
-                    let cov = if self.covariance.len() == dim * dim {
-                        self.covariance[(6 * k + c) * dim + 6 * l + c]
-                    } else if k == l {
-                        self.sigmas[k][c].powi(2)
-                    } else {
-                        0.0
-                    };
-                    *vc += pk * pl * cov;
+                    *vc += pk * pl * self.covariance[(6 * k + c) * dim + 6 * l + c];
                 }
             }
         }
@@ -306,9 +311,10 @@ pub fn correction_jacobian(
     let down = pose.down_local;
     let pitch_axis = down.cross(&x_axis).normalize();
     // a metre east turns the level frame about north by 1/N and about up by tan(lat)/N (the
-    // meridians converge); a metre north turns it about west by 1/M
-    let east_turn = Vector3::new(0.0, turn.per_m_east, turn.per_m_east * turn.tan_lat);
-    let north_turn = Vector3::new(-turn.per_m_north, 0.0, 0.0);
+    // meridians converge); a metre north turns it about west by 1/M: rotation vectors per
+    // metre on the working frame's E, N, U axes
+    let east_turn = Vector3::new(0.0, turn.rad_per_m_east, turn.rad_per_m_east * turn.tan_lat);
+    let north_turn = Vector3::new(-turn.rad_per_m_north, 0.0, 0.0);
     [
         Vector3::new(1.0, 0.0, 0.0) + east_turn.cross(&rw),
         Vector3::new(0.0, 1.0, 0.0) + north_turn.cross(&rw),
@@ -365,21 +371,25 @@ pub fn correct_sbet_record(r: &SbetRecord, frame: &LocalEnu, c: &[f64; 6]) -> Sb
     }
 }
 
-/// The trajectory with every line's correction applied (unchanged outside the spans).
+/// The trajectory with every line's correction applied (unchanged outside the spans, which
+/// must not overlap).
 pub fn corrected_trajectory(
     base: &Trajectory,
     frame: &LocalEnu,
     lines: &[LineCorrection],
 ) -> Result<Trajectory, TrajectoryError> {
     use rayon::prelude::*;
-    let samples: Vec<TrajectorySample> = base
-        .samples()
-        .par_iter()
-        .map(|s| match correction_at(lines, s.time_s) {
-            Some(c) if c != [0.0; 6] => correct_sample(s, frame, &c),
-            _ => *s,
-        })
-        .collect();
+    let mut samples = base.samples().to_vec();
+    for l in lines {
+        if l.coefficients.iter().all(|c| *c == [0.0; 6]) {
+            continue;
+        }
+        let first = samples.partition_point(|s| s.time_s < l.t_start_s - SPAN_MARGIN_S);
+        let end = samples.partition_point(|s| s.time_s <= l.t_end_s + SPAN_MARGIN_S);
+        samples[first..end]
+            .par_iter_mut()
+            .for_each(|s| *s = correct_sample(s, frame, &l.value(s.time_s)));
+    }
     Trajectory::new(samples)
 }
 

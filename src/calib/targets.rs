@@ -661,7 +661,7 @@ pub fn calibrate_targets(
         warnings,
         target_measurements: measurements_out,
         timings,
-        trajectory_model: "none".into(),
+        trajectory_model: Default::default(),
         trajectory_corrections: Vec::new(),
         control_patches: 0,
     })

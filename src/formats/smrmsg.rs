@@ -57,6 +57,16 @@ pub struct SmrmsgRecord {
 }
 
 impl SmrmsgRecord {
+    /// Roll, pitch and heading sigmas in radians.
+    pub fn attitude_sigmas_rad(&self) -> [f64; 3] {
+        [
+            self.roll_sigma_arcmin,
+            self.pitch_sigma_arcmin,
+            self.heading_sigma_arcmin,
+        ]
+        .map(|a| (a / 60.0).to_radians())
+    }
+
     /// The fields in file order (see [`SMRMSG_FIELD_NAMES`]).
     pub fn to_array(&self) -> [f64; SMRMSG_FIELD_COUNT] {
         [

@@ -29,6 +29,7 @@ use crate::calib::{
 };
 use crate::formats::calibration::{CalibrationFile, ResidualRmse};
 use crate::formats::sensor::{BoresightDeg, SensorConfig};
+use crate::formats::trajtext::TrajTextOptions;
 use crate::geodesy::crs::CrsSpec;
 use crate::geodesy::{LocalEnu, WGS84};
 use crate::georef::Calibration;
@@ -65,20 +66,34 @@ pub struct CalibrateRequest {
 }
 
 /// The strip adjustment's settings (the planes method only).
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct AdjustOptions {
     /// The lines' correction model, fixed lines and a-priori sigmas.
     pub trajectory: CorrectionOptions,
-    /// An SMRMSG file: its mean sigmas become the a-priori sigmas of the corrections.
+    /// An SMRMSG (or POQ) file: its mean sigmas become the a-priori sigmas of the corrections.
     pub smrmsg_path: Option<PathBuf>,
     /// Check points used as ground control (CSV `id,x,y,z` in the output CRS, FORMATS.md).
     pub control_path: Option<PathBuf>,
     /// Ids of that file kept out of the control: check points for the report.
     pub holdout_ids: Vec<String>,
-    /// One-sigma of a control point's height (m); 0 means 0.02 m.
+    /// One-sigma of a control point's height (m).
     pub control_sigma_m: f64,
     /// The CRS of the control points.
     pub crs: CrsSpec,
+}
+
+impl Default for AdjustOptions {
+    /// No corrections, no control; control points of 2 cm when there are some.
+    fn default() -> Self {
+        AdjustOptions {
+            trajectory: CorrectionOptions::default(),
+            smrmsg_path: None,
+            control_path: None,
+            holdout_ids: Vec::new(),
+            control_sigma_m: 0.02,
+            crs: CrsSpec::Auto,
+        }
+    }
 }
 
 /// Pulses kept by default: enough for every method, 40 MB of records.
@@ -93,8 +108,6 @@ pub struct CalibrateOutcome {
     pub stride: usize,
     pub read_s: f64,
     pub total_s: f64,
-    /// The strips' names, in the order of the measurements' strip indices.
-    pub strips: Vec<String>,
     /// The working frame of the estimate (for the corrected trajectories).
     pub frame: LocalEnu,
 }
@@ -304,13 +317,7 @@ pub fn run_calibrate(
             r
         }
     };
-    let mut file = calibration_file(&req.sensor, &result);
-    if !result.trajectory_corrections.is_empty() {
-        file.extra.insert(
-            "trajectory_corrections".into(),
-            corrections_json(&result, &names),
-        );
-    }
+    let file = calibration_file(&req.sensor, &result);
     Ok(CalibrateOutcome {
         file,
         result,
@@ -318,33 +325,39 @@ pub fn run_calibrate(
         stride,
         read_s,
         total_s: started.elapsed().as_secs_f64(),
-        strips: names,
         frame,
     })
 }
 
-/// The mean sigmas of an SMRMSG file as the corrections' a-priori sigmas.
+/// The mean sigmas of an SMRMSG or POQ file as the corrections' a-priori sigmas (at least
+/// 1 mm and 0.1 microradian).
 fn apply_smrmsg_sigmas(path: &Path, options: &mut CorrectionOptions) -> Result<(), PipelineError> {
-    let records = crate::formats::smrmsg::read_smrmsg(path)?;
+    let records = crate::formats::trajectory_file::read_trajectory_accuracy(path)?;
     if records.is_empty() {
         return Err(input_error(path, "no records"));
     }
     let n = records.len() as f64;
-    let mean = |f: &dyn Fn(&crate::formats::smrmsg::SmrmsgRecord) -> f64| {
-        records.iter().map(f).sum::<f64>() / n
+    let mut sums = [0.0; 6];
+    for r in &records {
+        let [roll, pitch, heading] = r.attitude_sigmas_rad();
+        let v = [
+            r.east_sigma_m,
+            r.north_sigma_m,
+            r.down_sigma_m,
+            roll,
+            pitch,
+            heading,
+        ];
+        for (s, x) in sums.iter_mut().zip(v) {
+            *s += x;
+        }
+    }
+    let mean = |c: usize, min: f64| {
+        let v = sums[c] / n;
+        if v.is_finite() && v > min { v } else { min }
     };
-    let arcmin = (1.0f64 / 60.0).to_radians();
-    let floor = |v: f64, min: f64| if v.is_finite() && v > min { v } else { min };
-    options.position_sigma_m = [
-        floor(mean(&|r| r.east_sigma_m), 1e-3),
-        floor(mean(&|r| r.north_sigma_m), 1e-3),
-        floor(mean(&|r| r.down_sigma_m), 1e-3),
-    ];
-    options.attitude_sigma_rad = [
-        floor(mean(&|r| r.roll_sigma_arcmin) * arcmin, 1e-7),
-        floor(mean(&|r| r.pitch_sigma_arcmin) * arcmin, 1e-7),
-        floor(mean(&|r| r.heading_sigma_arcmin) * arcmin, 1e-7),
-    ];
+    options.position_sigma_m = [mean(0, 1e-3), mean(1, 1e-3), mean(2, 1e-3)];
+    options.attitude_sigma_rad = [mean(3, 1e-7), mean(4, 1e-7), mean(5, 1e-7)];
     Ok(())
 }
 
@@ -361,11 +374,27 @@ pub fn read_control(
     let (lat, lon) = trajectory.mean_lat_lon_deg();
     let crs = crate::geodesy::crs::Crs::resolve(adjust.crs, lat, lon)
         .map_err(|e| input_error(path, e.to_string()))?;
-    let sigma_m = if adjust.control_sigma_m > 0.0 {
-        adjust.control_sigma_m
-    } else {
-        0.02
-    };
+    if !(adjust.control_sigma_m.is_finite() && adjust.control_sigma_m > 0.0) {
+        return Err(input_error(
+            path,
+            format!(
+                "control sigma {} m: must be positive",
+                adjust.control_sigma_m
+            ),
+        ));
+    }
+    let sigma_m = adjust.control_sigma_m;
+    // a held-out id the file lacks is a typing error, not a check point
+    if let Some(id) = adjust
+        .holdout_ids
+        .iter()
+        .find(|id| !points.iter().any(|p| &p.id == *id))
+    {
+        return Err(input_error(
+            path,
+            format!("held-out id {id:?} is not a point of the file"),
+        ));
+    }
     let mut out = Vec::new();
     for p in points {
         if adjust.holdout_ids.contains(&p.id) {
@@ -406,33 +435,60 @@ pub struct CorrectedTrajectories {
 }
 
 /// Writes the corrected SBETs and the corrections table into `out_dir` (module docs of
-/// [`crate::calib::strip_corrections`]), streaming the recorded SBET.
+/// [`crate::calib::strip_corrections`]), streaming the recorded trajectory. An SBET keeps
+/// every field but the corrected position and attitude; a text export (read with
+/// `text_options`, or its header's columns) becomes an SBET of its samples with no wander,
+/// velocities, accelerations or rates (zeros), which no georeferencing reads.
 pub fn write_corrected_trajectories(
-    sbet: &Path,
+    trajectory: &Path,
+    text_options: Option<&TrajTextOptions>,
     result: &CalibResult,
-    strips: &[String],
     frame: &LocalEnu,
     out_dir: &Path,
 ) -> Result<CorrectedTrajectories, PipelineError> {
-    use crate::formats::sbet::{SbetReader, SbetWriter};
+    use crate::formats::sbet::{SbetReader, SbetRecord, SbetWriter};
+    use crate::formats::trajectory_file::{TrajectoryFormat, TrajectoryReader};
     std::fs::create_dir_all(out_dir).map_err(|e| input_error(out_dir, e.to_string()))?;
     let lines = &result.trajectory_corrections;
-    let name = |l: &LineCorrection| {
-        strips
-            .get(l.strip)
-            .map_or_else(|| (l.strip + 1).to_string(), |s| sanitize(s))
-    };
+    let name = |l: &LineCorrection| super::georef::output_name(&l.name, l.strip + 1, "sbet");
     let flight = out_dir.join("trajectory_corrected.sbet");
     let mut whole = SbetWriter::create(&flight)?;
     let mut per_line: Vec<(PathBuf, SbetWriter)> = Vec::new();
     for l in lines {
-        let p = out_dir.join(format!("trajectory_line_{}.sbet", name(l)));
+        let p = out_dir.join(format!("trajectory_line_{}", name(l)));
         per_line.push((p.clone(), SbetWriter::create(&p)?));
     }
-    let mut reader = SbetReader::open(sbet)?;
+    // an SBET is read as records (every field kept), a text export as samples
+    let mut text = TrajectoryReader::open(trajectory, text_options)?;
+    let mut sbet = match text.format() {
+        TrajectoryFormat::Sbet => Some(SbetReader::open(trajectory)?),
+        TrajectoryFormat::Text(_) => None,
+    };
+    let mut samples = Vec::new();
     let mut chunk = Vec::new();
     let mut out = Vec::new();
-    while reader.read_chunk(&mut chunk, 1 << 16)? > 0 {
+    loop {
+        let n = match sbet.as_mut() {
+            Some(reader) => reader.read_chunk(&mut chunk, 1 << 16)?,
+            None => {
+                text.read_chunk(&mut samples, 1 << 16)?;
+                chunk.clear();
+                chunk.extend(samples.iter().map(|s| SbetRecord {
+                    time_s: s.time_s,
+                    lat_rad: s.lat_rad,
+                    lon_rad: s.lon_rad,
+                    alt_m: s.h_m,
+                    roll_rad: s.roll_rad,
+                    pitch_rad: s.pitch_rad,
+                    platform_heading_rad: s.heading_rad,
+                    ..SbetRecord::default()
+                }));
+                chunk.len()
+            }
+        };
+        if n == 0 {
+            break;
+        }
         out.clear();
         for r in &chunk {
             out.push(match correction_at(lines, r.time_s) {
@@ -469,7 +525,7 @@ pub fn write_corrected_trajectories(
             let t = (l.t_start_s + k as f64).min(l.t_end_s);
             let v = l.value(t);
             let s = l.value_sigma(t).unwrap_or([f64::NAN; 6]);
-            csv.push_str(&format!("{},{t:.3}", name(l)));
+            csv.push_str(&format!("{},{t:.3}", l.name));
             for (c, x) in v.iter().enumerate() {
                 csv.push_str(&format!(",{:.6}", x * report_factor(c)));
             }
@@ -487,23 +543,10 @@ pub fn write_corrected_trajectories(
     })
 }
 
-/// A strip name fit for a file name.
-fn sanitize(s: &str) -> String {
-    s.chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect()
-}
-
 /// The lines' corrections as `calibration.json` carries them (`trajectory_corrections`): per
 /// line the model, span, and each coefficient with its sigma in m and deg (drifts per minute),
 /// and whether it is significant (beyond 3 sigma).
-pub fn corrections_json(result: &CalibResult, strips: &[String]) -> Value {
+pub fn corrections_json(result: &CalibResult) -> Value {
     let lines: Vec<Value> = result
         .trajectory_corrections
         .iter()
@@ -530,7 +573,7 @@ pub fn corrections_json(result: &CalibResult, strips: &[String]) -> Value {
                 })
                 .collect();
             json!({
-                "line": strips.get(l.strip).cloned().unwrap_or_else(|| (l.strip + 1).to_string()),
+                "line": l.name,
                 "model": l.model.label(),
                 "fixed": l.fixed,
                 "t_start_s": l.t_start_s,
@@ -540,7 +583,11 @@ pub fn corrections_json(result: &CalibResult, strips: &[String]) -> Value {
             })
         })
         .collect();
-    json!({ "model": result.trajectory_model, "control_points": result.control_patches, "lines": lines })
+    json!({
+        "model": result.trajectory_model.label(),
+        "control_points": result.control_patches,
+        "lines": lines,
+    })
 }
 
 /// An estimator stopped by the progress callback is a cancelled job.
@@ -592,7 +639,7 @@ pub fn calibration_file(sensor: &SensorConfig, r: &CalibResult) -> CalibrationFi
         extra.insert("target_measurements".into(), json!(r.target_measurements));
     }
     if !r.trajectory_corrections.is_empty() {
-        extra.insert("trajectory_corrections".into(), corrections_json(r, &[]));
+        extra.insert("trajectory_corrections".into(), corrections_json(r));
     }
     let bs = |u: Unknown| sigma(u).unwrap_or(0.0);
     CalibrationFile {

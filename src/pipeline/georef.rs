@@ -56,6 +56,10 @@ pub struct GeorefRequest {
     /// A calibration result that overrides the sensor's calibration values.
     pub calibration: Option<CalibrationFile>,
     pub trajectory_path: PathBuf,
+    /// The strip adjustment's corrected SBET, when the points are to be georeferenced with it
+    /// (`trajectory_path` still reconstructs the pulses of delivered LAS lines, which were made
+    /// with the recorded trajectory).
+    pub corrected_trajectory_path: Option<PathBuf>,
     pub crs: CrsSpec,
     pub format: OutputFormat,
     pub flavor: LasFlavor,
@@ -104,6 +108,10 @@ pub struct GeorefReport {
     pub calibration_source: String,
     pub format: String,
     pub trajectory: TrajectoryReport,
+    /// The corrected trajectory the points were georeferenced with (the request's
+    /// `corrected_trajectory_path`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub corrected_trajectory: Option<String>,
     pub strips: Vec<StripReport>,
     pub pulses_read: u64,
     pub points_written: u64,
@@ -571,6 +579,13 @@ pub fn run_georef(
         end_s: whole.end_s(),
         gaps: flight.gaps.clone(),
     };
+    let corrected = match &req.corrected_trajectory_path {
+        Some(p) => Some((
+            prepare_flight(&scans, p, None, req.crs, &calibration)?,
+            trajectory_label(p, &scans),
+        )),
+        None => None,
+    };
 
     let total: u64 = pulse_count_estimate(&scans);
     progress.set_total(total.max(1));
@@ -597,10 +612,20 @@ pub fn run_georef(
             ..calibration
         };
         let trajectory = strip_trajectory(whole, span, shift_s, &padded, &traj_file)?;
+        let forward = match &corrected {
+            Some((f, file)) => Some(strip_trajectory(
+                &f.trajectory,
+                span,
+                shift_s,
+                &padded,
+                file,
+            )?),
+            None => None,
+        };
         let report = georef_strip(
             scan,
             i + 1,
-            &trajectory,
+            [&trajectory, forward.as_ref().unwrap_or(&trajectory)],
             &traj_file,
             calibration,
             source,
@@ -639,6 +664,7 @@ pub fn run_georef(
             (OutputFormat::Laz, LasFlavor::Las12Format1) => "LAZ (LAS 1.2 point format 1)".into(),
         },
         trajectory: trajectory_report,
+        corrected_trajectory: corrected.map(|(_, file)| file),
         strips,
         pulses_read,
         points_written,
@@ -700,10 +726,12 @@ fn output_path(
 }
 
 #[allow(clippy::too_many_arguments)]
+/// `[trajectory, forward]`: the recorded trajectory (the pulses of delivered lines are
+/// reconstructed with it) and the one the points are georeferenced with.
 fn georef_strip(
     scan: &ScanFile,
     position: usize,
-    trajectory: &Trajectory,
+    [trajectory, forward]: [&Trajectory; 2],
     traj_file: &str,
     calibration: Calibration,
     source: Calibration,
@@ -725,7 +753,7 @@ fn georef_strip(
         return georef_las_line(
             scan,
             source_id,
-            trajectory,
+            [trajectory, forward],
             traj_file,
             calibration,
             source,
@@ -766,7 +794,7 @@ fn georef_strip(
         tpu_extra_bytes: false,
     };
     let writer = LasStripWriter::create(&out_path, options)?;
-    let georeferencer = Georeferencer::new(trajectory, calibration, crs);
+    let georeferencer = Georeferencer::new(forward, calibration, crs);
     let chunk_pulses = req.chunk_pulses.max(1);
 
     let (pulse_tx, pulse_rx) = sync_channel::<Result<Vec<Pulse>, PipelineError>>(1);
@@ -882,12 +910,13 @@ fn georef_strip(
 
 /// A delivered LAS line re-georeferenced: its records read, their pulses recovered with the
 /// source calibration, georeferenced with `calibration`, and the records written back with only
-/// X, Y, Z, the scan angle (and, where the time offset changed, the GPS time) replaced.
+/// X, Y, Z, the scan angle (and, where the time offset changed, the GPS time) replaced. The
+/// pulses are recovered with `trajectory`, the recorded one, and georeferenced with `forward`.
 #[allow(clippy::too_many_arguments)]
 fn georef_las_line(
     scan: &ScanFile,
     source_id: u16,
-    trajectory: &Trajectory,
+    [trajectory, forward]: [&Trajectory; 2],
     traj_file: &str,
     calibration: Calibration,
     source: Calibration,
@@ -907,11 +936,11 @@ fn georef_las_line(
     let crs = &line.crs.crs;
     let writer =
         LasLineWriter::create(out_path, &line.las_header, req.format == OutputFormat::Laz)?;
-    let georeferencer = Georeferencer::new(trajectory, calibration, crs);
+    let georeferencer = Georeferencer::new(forward, calibration, crs);
     // the calibration the points were made with; one pass per point when only the boresight,
-    // lever arm and range offset change
+    // lever arm and range offset change (and the trajectory does not)
     let inverter = Georeferencer::new(trajectory, source, crs);
-    let fused = inverter.fuses_with(&georeferencer);
+    let fused = std::ptr::eq(trajectory, forward) && inverter.fuses_with(&georeferencer);
     let chunk_pulses = req.chunk_pulses.max(1);
     // the GPS time is the corrected time: it moves with the time offset
     let time_change_s = calibration.time_offset_s - source.time_offset_s;

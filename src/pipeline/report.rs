@@ -97,6 +97,11 @@ pub struct ReportRequest {
     pub sensor_path: PathBuf,
     pub calibration: Option<(CalibrationFile, PathBuf)>,
     pub trajectory_path: PathBuf,
+    /// The trajectory of the delivered product (the first phase: the calibration's, or the
+    /// sensor's values without one) when it is not `trajectory_path`: the strip adjustment's
+    /// corrected SBET, which goes with the calibration estimated with it. The "before" phase
+    /// and the pulses of delivered lines keep `trajectory_path`.
+    pub corrected_trajectory_path: Option<PathBuf>,
     pub smrmsg_path: Option<PathBuf>,
     pub checkpoints_path: Option<PathBuf>,
     pub targets_path: Option<PathBuf>,
@@ -552,6 +557,13 @@ pub fn run_report(
     )?;
     let crs = &flight.crs;
     let traj_file = super::georef::trajectory_label(&req.trajectory_path, &scans);
+    let corrected = match &req.corrected_trajectory_path {
+        Some(p) => Some((
+            prepare_flight(&scans, p, None, req.crs, &padded)?,
+            super::georef::trajectory_label(p, &scans),
+        )),
+        None => None,
+    };
     let mut warnings = Vec::new();
 
     let cell_m = match req.options.cell_m {
@@ -656,6 +668,16 @@ pub fn run_report(
         } = flight.spans[i];
         let trajectory =
             strip_trajectory(&flight.trajectory, span_s, shift_s, &padded, &traj_file)?;
+        let corrected_strip = match &corrected {
+            Some((f, file)) => Some(strip_trajectory(
+                &f.trajectory,
+                span_s,
+                shift_s,
+                &padded,
+                file,
+            )?),
+            None => None,
+        };
         let id = scan.strip.clone();
         ids.push(id.clone());
         // the line flown, from the poses at the first and last pulse
@@ -712,7 +734,14 @@ pub fn run_report(
         };
         let georeferencers: Vec<Georeferencer> = phases
             .iter()
-            .map(|ph| Georeferencer::new(&trajectory, ph.calibration, crs))
+            .enumerate()
+            .map(|(k, ph)| {
+                let t = match (&corrected_strip, k) {
+                    (Some(c), 0) => c,
+                    _ => &trajectory,
+                };
+                Georeferencer::new(t, ph.calibration, crs)
+            })
             .collect();
         let chunk_pulses = req.chunk_pulses.max(1);
         let (tx, rx) = sync_channel::<Result<Vec<Pulse>, PipelineError>>(1);
@@ -1186,6 +1215,7 @@ pub fn run_report(
         inputs: Inputs {
             sensor: req.sensor_path.display().to_string(),
             trajectory: traj_file.clone(),
+            corrected_trajectory: corrected.as_ref().map(|(_, file)| file.clone()),
             smrmsg: req.smrmsg_path.as_ref().map(|p| p.display().to_string()),
             calibration: req
                 .calibration

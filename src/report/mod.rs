@@ -23,7 +23,8 @@
 //! - `lidarmill_version`, `crs` (`EPSG:n`), `crs_name`, `seconds` (run time; not in the
 //!   `report.json` of a job, whose result keeps it).
 //! - `inputs`: the files read (`sensor`, `trajectory`, `smrmsg`, `calibration`, `checkpoints`,
-//!   `targets`, `base`, `scans`).
+//!   `targets`, `base`, `scans`; `corrected_trajectory` when the product was georeferenced
+//!   with a strip adjustment's corrected SBET, the "before" with `trajectory`).
 //! - `settings`: `cell_m` (grid cell), `cell_criteria` {`min_points`, `max_roughness_m`,
 //!   `max_slope_deg`}, `min_overlap_cells`, `checkpoint_sigma_m`, `base_limits`
 //!   {`coverage_margin_s`, `max_baseline_m`}.
@@ -100,6 +101,10 @@ use serde::Serialize;
 pub struct Inputs {
     pub sensor: String,
     pub trajectory: String,
+    /// The trajectory the delivered product was georeferenced with when not `trajectory`: the
+    /// strip adjustment's corrected SBET.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub corrected_trajectory: Option<String>,
     pub smrmsg: Option<String>,
     pub calibration: Option<String>,
     pub checkpoints: Option<String>,

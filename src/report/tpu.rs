@@ -38,8 +38,6 @@ use crate::linalg::{rot_x, rot_y, rot_z};
 use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
-const ARCMIN_RAD: f64 = std::f64::consts::PI / (180.0 * 60.0);
-
 /// One-sigma input uncertainties in the equation's units.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct TpuSigmas {
@@ -82,9 +80,7 @@ impl TpuSigmas {
         self.north_m = r.north_sigma_m;
         self.east_m = r.east_sigma_m;
         self.down_m = r.down_sigma_m;
-        self.roll_rad = r.roll_sigma_arcmin * ARCMIN_RAD;
-        self.pitch_rad = r.pitch_sigma_arcmin * ARCMIN_RAD;
-        self.heading_rad = r.heading_sigma_arcmin * ARCMIN_RAD;
+        [self.roll_rad, self.pitch_rad, self.heading_rad] = r.attitude_sigmas_rad();
         self
     }
 }

@@ -630,13 +630,27 @@ fn uav_120() -> Scenario {
     }
 }
 
-fn line(offset_enu_m: [f64; 3], offset_rph_deg: [f64; 3], drift_rph: [f64; 3]) -> LineErrors {
-    LineErrors {
-        offset_enu_m,
-        offset_rph_deg,
-        drift_rph_deg_per_min: drift_rph,
-        ..LineErrors::default()
-    }
+/// Six lines' errors: position offsets of `p` m, attitude offsets of `a` deg and attitude
+/// drifts of `d` deg/min, with signs such that every component sums to zero over the six
+/// (the datum of a block without control keeps the mean, module docs of [`super::drift`]).
+fn zero_mean_lines(p: f64, a: f64, d: f64) -> Vec<LineErrors> {
+    let signs: [([f64; 3], [f64; 3], [f64; 3]); 6] = [
+        ([1., -1., 1.], [1., -1., 1.], [1., 1., -1.]),
+        ([-1., 1., 1.], [-1., 1., 1.], [1., -1., 1.]),
+        ([1., 1., -1.], [1., 1., -1.], [-1., 1., 1.]),
+        ([-1., -1., -1.], [-1., -1., -1.], [-1., -1., -1.]),
+        ([-1., 1., 1.], [1., 1., 1.], [1., -1., -1.]),
+        ([1., -1., -1.], [-1., -1., -1.], [-1., 1., 1.]),
+    ];
+    signs
+        .iter()
+        .map(|(sp, sa, sd)| LineErrors {
+            offset_enu_m: sp.map(|s| s * p),
+            offset_rph_deg: sa.map(|s| s * a),
+            drift_rph_deg_per_min: sd.map(|s| s * d),
+            ..LineErrors::default()
+        })
+        .collect()
 }
 
 /// `mars-3000` flown with a POS that errs per line: 0.01 deg attitude offsets, 0.005 deg/min
@@ -648,16 +662,8 @@ fn mars_3000_drift() -> Scenario {
     s.description = "mars-3000 with per-line trajectory errors: 0.01 deg attitude offsets, \
                      0.005 deg/min drifts, 5 cm position offsets"
         .into();
-    let (a, d, p) = (0.01, 0.005, 0.05);
     s.trajectory_errors = Some(TrajectoryErrors {
-        lines: vec![
-            line([p, -p, p], [a, -a, a], [d, d, -d]),
-            line([-p, p, p], [-a, a, a], [d, -d, d]),
-            line([p, p, -p], [a, a, -a], [-d, d, d]),
-            line([-p, -p, -p], [-a, -a, -a], [-d, -d, -d]),
-            line([-p, p, p], [a, a, a], [d, -d, -d]),
-            line([p, -p, -p], [-a, -a, -a], [-d, d, d]),
-        ],
+        lines: zero_mean_lines(0.05, 0.01, 0.005),
         random: None,
         time_offset_s: 0.0,
     });
@@ -680,21 +686,13 @@ fn uav_120_drift() -> Scenario {
     s.description = "uav-120 with per-line trajectory errors: offsets, drifts and a slow \
                      oscillation"
         .into();
-    let (a, d, p) = (0.03, 0.02, 0.03);
     let osc = |phase_rad: f64| Oscillation {
         period_s: 40.0,
         phase_rad,
         enu_m: [0.0, 0.0, 0.02],
         rph_deg: [0.015, 0.015, 0.0],
     };
-    let mut lines = vec![
-        line([p, -p, p], [a, -a, a], [d, d, -d]),
-        line([-p, p, p], [-a, a, a], [d, -d, d]),
-        line([p, p, -p], [a, a, -a], [-d, d, d]),
-        line([-p, -p, -p], [-a, -a, -a], [-d, -d, -d]),
-        line([-p, p, p], [a, a, a], [d, -d, -d]),
-        line([p, -p, -p], [-a, -a, -a], [-d, d, d]),
-    ];
+    let mut lines = zero_mean_lines(0.03, 0.03, 0.02);
     // phases 0 and pi: each line's oscillation averages to zero over its window, so the
     // block's mean correction is zero (the datum of an adjustment without control)
     for (i, phase) in [(0, 0.0), (3, std::f64::consts::PI), (4, 0.0)] {

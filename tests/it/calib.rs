@@ -2,6 +2,7 @@
 
 use lidarmill::calib::{IterationRecord, Unknown};
 use lidarmill::formats::calibration::CalibrationFile;
+use lidarmill::formats::checkpoints::CheckPoint;
 use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::pipeline::NoProgress;
 use lidarmill::pipeline::calibrate::{
@@ -10,6 +11,7 @@ use lidarmill::pipeline::calibrate::{
 use lidarmill::pipeline::compare::{ErrorAccumulator, ErrorStats, compare_las_with_truth};
 use lidarmill::pipeline::georef::{DEFAULT_CHUNK_PULSES, GeorefRequest, OutputFormat, run_georef};
 use lidarmill::pipeline::simulate::simulate;
+use lidarmill::report::checkpoints::{CheckpointAccumulator, CheckpointReport};
 use lidarmill::sim::Scenario;
 use std::path::{Path, PathBuf};
 
@@ -89,11 +91,23 @@ impl Flight {
         calibration: &CalibrationFile,
         trajectory: &Path,
     ) -> ErrorStats {
+        self.check_points_with(calibration, trajectory, &[]).0
+    }
+
+    /// [`Self::check_with`], and the check points' RMSEz (`points`: none when empty) against
+    /// the strips' surface as the report finds it.
+    pub(crate) fn check_points_with(
+        &self,
+        calibration: &CalibrationFile,
+        trajectory: &Path,
+        points: &[CheckPoint],
+    ) -> (ErrorStats, CheckpointReport) {
         let out = self.dir.join("georef-calibrated");
         let req = GeorefRequest {
             sensor: self.sensor.clone(),
             calibration: Some(calibration.clone()),
             trajectory_path: trajectory.to_path_buf(),
+            corrected_trajectory_path: None,
             crs: lidarmill::geodesy::crs::CrsSpec::Auto,
             format: OutputFormat::Las,
             flavor: lidarmill::formats::las::LasFlavor::Las14Format6,
@@ -104,6 +118,7 @@ impl Flight {
         };
         let report = run_georef(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"));
         let mut acc = ErrorAccumulator::default();
+        let mut surface = CheckpointAccumulator::new(points.to_vec());
         for (i, s) in report.strips.iter().enumerate() {
             acc.merge(
                 &compare_las_with_truth(
@@ -113,9 +128,24 @@ impl Flight {
                 )
                 .unwrap_or_else(|e| panic!("{e}")),
             );
+            if !points.is_empty() {
+                let mut reader =
+                    las::Reader::from_path(&s.output).unwrap_or_else(|e| panic!("{e}"));
+                loop {
+                    let data = reader
+                        .read_points(1 << 20)
+                        .unwrap_or_else(|e| panic!("{e}"));
+                    if data.is_empty() {
+                        break;
+                    }
+                    for ((x, y), z) in data.x().zip(data.y()).zip(data.z()) {
+                        surface.add(x, y, z);
+                    }
+                }
+            }
         }
         let _ = std::fs::remove_dir_all(&out);
-        acc.stats()
+        (acc.stats(), surface.finish(0.0))
     }
 }
 

@@ -819,31 +819,57 @@ fn calibrate_with_a_trajectory_model_writes_corrected_sbets_that_differ_only_wit
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = dir.join("out");
     std::fs::create_dir_all(&out).unwrap_or_else(|e| panic!("{e}"));
-    let calibrate = |model: &str| {
-        lidarmill(&[
+    let files = [
+        "sensor.json",
+        "trajectory.sbet",
+        "trajectory.smrmsg",
+        "strip_1.lmr",
+        "strip_2.lmr",
+    ]
+    .map(|f| input.join(f));
+    let calibration = out.join("calibration.json");
+    let calibrate = |model: &str, extra: &[&str]| {
+        let mut args = vec![
             "calibrate",
             "--sensor",
-            p(&input.join("sensor.json")),
+            p(&files[0]),
             "--trajectory",
-            p(&input.join("trajectory.sbet")),
+            p(&files[1]),
             "--trajectory-model",
             model,
             "--smrmsg",
-            p(&input.join("trajectory.smrmsg")),
-            "--out",
-            p(&out.join("calibration.json")),
-            p(&input.join("strip_1.lmr")),
-            p(&input.join("strip_2.lmr")),
-        ])
+            p(&files[2]),
+        ];
+        args.extend_from_slice(extra);
+        args.extend(["--out", p(&calibration), p(&files[3]), p(&files[4])]);
+        lidarmill(&args)
     };
-    let bad = calibrate("quadratic");
+    let bad = calibrate("quadratic", &[]);
     let msg = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success());
     assert!(
         msg.contains("quadratic") && msg.contains("spline:N"),
         "{msg}"
     );
-    let o = calibrate("linear");
+    // a held-out id that the control file lacks is refused, naming the file and the id
+    let control = input.join("checkpoints.csv");
+    let typo = calibrate(
+        "linear",
+        &[
+            "--control",
+            p(&control),
+            "--control-holdout",
+            "no-such-point",
+        ],
+    );
+    let msg = String::from_utf8_lossy(&typo.stderr);
+    assert!(!typo.status.success());
+    assert!(
+        msg.contains("checkpoints.csv") && msg.contains("\"no-such-point\""),
+        "{msg}"
+    );
+    assert!(!out.join("calibration.json").exists());
+    let o = calibrate("linear", &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
     let recorded = read_sbet(&input.join("trajectory.sbet")).unwrap_or_else(|e| panic!("{e}"));

@@ -44,6 +44,7 @@ fn georef_request(
         sensor: sensor.clone(),
         calibration,
         trajectory_path: trajectory,
+        corrected_trajectory_path: None,
         crs: CrsSpec::Auto,
         format,
         flavor: LasFlavor::Las14Format6,

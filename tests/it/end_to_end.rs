@@ -80,6 +80,7 @@ fn the_operators_zero_boresight_on_mars_3000_misplaces_points_by_hundreds_of_met
         sensor,
         calibration: None,
         trajectory_path: input.join("trajectory.sbet"),
+        corrected_trajectory_path: None,
         crs: CrsSpec::Auto,
         format: OutputFormat::Las,
         flavor: LasFlavor::Las14Format6,

@@ -447,3 +447,126 @@ fn a_bad_strip_is_an_input_error_that_names_its_upload_not_its_path() {
     assert!(!message.contains(&bad.display().to_string()), "{message}");
     let _ = std::fs::remove_dir_all(&work);
 }
+
+/// `uav-120-drift` at a quarter of its pulse rate, line 1 on a good trajectory and the others
+/// 6 cm high on average, for the strip-adjusting process job.
+fn drift_flight() -> (PathBuf, JobInputs, f64) {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("jobs-drift-flight");
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut scenario = Scenario::builtin("uav-120-drift").unwrap_or_else(|e| panic!("{e}"));
+    scenario.scanner.pulse_rate_hz = 4000.0;
+    if let Some(t) = scenario.trajectory_errors.as_mut() {
+        t.lines[0] = Default::default();
+        for l in t.lines.iter_mut().skip(1) {
+            l.offset_enu_m[2] += 0.06;
+            l.oscillation = None;
+        }
+    }
+    let summary = simulate(&scenario, 8, &dir, &mut |_, _| {}).unwrap_or_else(|e| panic!("{e}"));
+    let scans: Vec<PathBuf> = (1..=summary.strips.len())
+        .map(|i| dir.join(format!("strip_{i}.lmr")))
+        .collect();
+    let base = inputs();
+    let sensor = SensorConfig::load(&dir.join("sensor.json")).unwrap_or_else(|e| panic!("{e}"));
+    let calibration = CalibrationFile {
+        boresight_deg: sensor.boresight_deg.clone(),
+        lever_arm_m: Some(sensor.lever_arm_m),
+        range_offset_m: Some(sensor.range_offset_m),
+        ..base.calibration
+    };
+    let inputs = JobInputs {
+        scan_names: (1..=scans.len()).map(|i| format!("line-{i}.lmr")).collect(),
+        scans,
+        trajectory: Some(dir.join("trajectory.sbet")),
+        trajectory_accuracy: Some(dir.join("trajectory.smrmsg")),
+        checkpoints: Some(dir.join("checkpoints.csv")),
+        targets: None,
+        sensor,
+        calibration,
+        ..base
+    };
+    (dir, inputs, scenario.range_noise_m)
+}
+
+#[test]
+fn a_process_job_with_a_strip_adjustment_georeferences_and_reports_with_the_corrected_trajectory() {
+    let (dir, inputs, noise) = drift_flight();
+    let ids: Vec<String> = std::fs::read_to_string(dir.join("checkpoints.csv"))
+        .unwrap_or_default()
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next().map(str::to_string))
+        .collect();
+    let holdout: Vec<String> = ids.iter().step_by(2).cloned().collect();
+    let params = json!({
+        "trajectory_model": "linear",
+        "fix_lines": [1],
+        "control": true,
+        "control_holdout": holdout,
+    });
+    let work = work_dir("process-adjusted");
+    let control = Control::never();
+    let out = run_job(&spec("process", params), &inputs, &work, &control)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let r = &out.result;
+    eprintln!("process result: {r}");
+    // the corrected trajectories and their table are artifacts
+    assert_eq!(
+        names_of_kind(&out, "trajectory"),
+        ["trajectory_corrected.sbet"]
+    );
+    assert_eq!(
+        names_of_kind(&out, "trajectory_line").len(),
+        inputs.scans.len()
+    );
+    assert_eq!(
+        names_of_kind(&out, "trajectory_corrections"),
+        ["trajectory_corrections.csv"]
+    );
+    // the set stored for the sensor leaves the flight's corrections out; calibration.json and
+    // the result keep them
+    let set = out
+        .new_calibration
+        .as_ref()
+        .unwrap_or_else(|| panic!("no set"));
+    assert!(!set.extra.contains_key("trajectory_corrections"));
+    let file = out
+        .artifacts
+        .iter()
+        .find(|a| a.name == "calibration.json")
+        .map(|a| std::fs::read_to_string(&a.path).unwrap_or_default())
+        .unwrap_or_default();
+    assert!(file.contains("\"trajectory_corrections\""));
+    let lines = r["calibration"]["trajectory_corrections"]["lines"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no corrections in {r}"));
+    assert_eq!(lines.len(), inputs.scans.len());
+    assert_eq!(lines[0]["fixed"], true);
+    // the other lines' 6 cm height offset is found
+    assert!(
+        lines[1..].iter().all(|l| l["significant"]
+            .as_array()
+            .is_some_and(|s| s.iter().any(|t| t == "du_m offset"))),
+        "{lines:?}"
+    );
+    // georeferenced and reported with the corrected trajectory
+    assert_eq!(
+        r["georeference"]["corrected_trajectory"],
+        "trajectory_corrected.sbet"
+    );
+    let report = std::fs::read_to_string(work.join("report/report.json")).unwrap_or_default();
+    assert!(report.contains("\"corrected_trajectory\": \"trajectory_corrected.sbet\""));
+    assert!(!report.contains(&work.display().to_string()));
+    // the held-out check points alone are the report's, within 1.5x the noise after and far
+    // off before (the recorded trajectory with the operator's calibration)
+    assert_eq!(
+        r["report"]["checkpoints"]["check_points"],
+        json!(holdout.len())
+    );
+    let after = num(r, "/report/checkpoints/rmse_z_m");
+    let before = num(r, "/report/checkpoints/rmse_z_before_m");
+    assert!(after < 1.5 * noise, "RMSEz {before} -> {after} m");
+    assert!(before > 2.0 * after, "RMSEz {before} -> {after} m");
+    let _ = std::fs::remove_dir_all(&work);
+    let _ = std::fs::remove_dir_all(&dir);
+}

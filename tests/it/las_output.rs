@@ -23,6 +23,7 @@ fn georef(
         sensor,
         calibration: None,
         trajectory_path: input.join("trajectory.sbet"),
+        corrected_trajectory_path: None,
         crs,
         format,
         flavor,
@@ -231,6 +232,7 @@ fn an_output_crs_that_needs_a_datum_shift_is_refused_before_anything_is_written(
         sensor,
         calibration: None,
         trajectory_path: input.join("trajectory.sbet"),
+        corrected_trajectory_path: None,
         crs: CrsSpec::Epsg(EpsgCode(2436)), // Beijing 1954 GK: Krassowsky ellipsoid + towgs84
         format: OutputFormat::Las,
         flavor: LasFlavor::Las14Format6,
@@ -260,6 +262,7 @@ fn two_inputs_with_the_same_strip_id_do_not_overwrite_each_others_output() {
         sensor,
         calibration: None,
         trajectory_path: input.join("trajectory.sbet"),
+        corrected_trajectory_path: None,
         crs: CrsSpec::Auto,
         format: OutputFormat::Las,
         flavor: LasFlavor::Las14Format6,

@@ -82,6 +82,7 @@ fn request(dir: &Path, out: &Path, calibration: bool) -> ReportRequest {
         sensor_path,
         calibration,
         trajectory_path: dir.join("trajectory.sbet"),
+        corrected_trajectory_path: None,
         smrmsg_path: None,
         checkpoints_path: Some(dir.join("checkpoints.csv")),
         targets_path: Some(dir.join("targets.geojson")),

@@ -7,6 +7,7 @@ use lidarmill::calib::strip_corrections::{
     COMPONENTS, CorrectionModel, CorrectionOptions, report_factor,
 };
 use lidarmill::calib::{CalibInput, CalibResult, Unknown};
+use lidarmill::formats::checkpoints::parse_checkpoints_csv;
 use lidarmill::geodesy::LocalEnu;
 use lidarmill::georef::Calibration;
 use lidarmill::pipeline::NoProgress;
@@ -168,14 +169,33 @@ impl DriftFlight {
     }
 }
 
-#[test]
-fn mars_3000_drift_linear_corrections_recover_the_boresight_that_none_leaves_biased() {
-    mars_3000_drift_case();
+/// A built-in scenario flown at `pulse_rate_hz` (`None`: its own rate). `mars-3000-drift` is
+/// flown at a fifth of its rate and the control block at a quarter, which keeps every figure
+/// they assert (the sigmas grow by about 2x and stay inside the bounds); the `_full_density`
+/// tests are the long run (`cargo test --release --test it -- --ignored full_density`).
+fn scenario_at(name: &str, pulse_rate_hz: Option<f64>) -> Scenario {
+    let mut s = Scenario::builtin(name).unwrap_or_else(|e| panic!("{e}"));
+    if let Some(rate) = pulse_rate_hz {
+        s.name = format!("{name}-{rate}hz");
+        s.scanner.pulse_rate_hz = rate;
+    }
+    s
 }
 
-/// The body of [`mars_3000_drift_linear_corrections_recover_the_boresight_that_none_leaves_biased`] (also run alone by hand).
-pub fn mars_3000_drift_case() {
-    let scenario = Scenario::builtin("mars-3000-drift").unwrap_or_else(|e| panic!("{e}"));
+#[test]
+fn mars_3000_drift_linear_corrections_recover_the_boresight_that_none_leaves_biased() {
+    mars_3000_drift_case(Some(6000.0));
+}
+
+#[test]
+#[ignore = "long: the scenario at its full pulse rate"]
+fn mars_3000_drift_full_density() {
+    mars_3000_drift_case(None);
+}
+
+/// The body of [`mars_3000_drift_linear_corrections_recover_the_boresight_that_none_leaves_biased`].
+pub fn mars_3000_drift_case(pulse_rate_hz: Option<f64>) {
+    let scenario = scenario_at("mars-3000-drift", pulse_rate_hz);
     let flight = fly_drift("mars-drift", &scenario, 11);
     let none = flight.adjust(CorrectionModel::None, None);
     let err_none = flight.boresight_errors_deg(&none);
@@ -209,14 +229,15 @@ pub fn mars_3000_drift_case() {
     }
 }
 
+/// At its own pulse rate: at half of it the pitch is found to 0.0018 deg, too near the bound.
 #[test]
 fn uav_120_drift_spline_corrections_follow_the_oscillation_and_bring_the_strips_together() {
-    uav_120_drift_case();
+    uav_120_drift_case(None);
 }
 
-/// The body of [`uav_120_drift_spline_corrections_follow_the_oscillation_and_bring_the_strips_together`] (also run alone by hand).
-pub fn uav_120_drift_case() {
-    let scenario = Scenario::builtin("uav-120-drift").unwrap_or_else(|e| panic!("{e}"));
+/// The body of [`uav_120_drift_spline_corrections_follow_the_oscillation_and_bring_the_strips_together`].
+pub fn uav_120_drift_case(pulse_rate_hz: Option<f64>) {
+    let scenario = scenario_at("uav-120-drift", pulse_rate_hz);
     let flight = fly_drift("uav-drift", &scenario, 5);
     let none = flight.adjust(CorrectionModel::None, None);
     let spline = flight.adjust(
@@ -273,13 +294,19 @@ pub fn uav_120_drift_case() {
 
 #[test]
 fn a_fixed_line_and_control_points_tie_a_block_with_a_common_height_error_to_the_ground() {
-    control_case();
+    control_case(Some(4000.0));
 }
 
-/// The body of [`a_fixed_line_and_control_points_tie_a_block_with_a_common_height_error_to_the_ground`] (also run alone by hand).
-pub fn control_case() {
-    let mut scenario = Scenario::builtin("uav-120-drift").unwrap_or_else(|e| panic!("{e}"));
-    scenario.name = "uav-120-drift-datum".into();
+#[test]
+#[ignore = "long: the scenario at its full pulse rate"]
+fn control_full_density() {
+    control_case(None);
+}
+
+/// The body of [`a_fixed_line_and_control_points_tie_a_block_with_a_common_height_error_to_the_ground`].
+pub fn control_case(pulse_rate_hz: Option<f64>) {
+    let mut scenario = scenario_at("uav-120-drift", pulse_rate_hz);
+    scenario.name.push_str("-datum");
     // line 1 flies on a good trajectory (the reference); the others are 6 cm high on average
     if let Some(t) = scenario.trajectory_errors.as_mut() {
         t.lines[0] = Default::default();
@@ -320,25 +347,44 @@ pub fn control_case() {
     );
     let written = write_corrected_trajectories(
         &flight.dir.join("trajectory.sbet"),
+        None,
         &adjusted,
-        &(1..=flight.strips)
-            .map(|i| i.to_string())
-            .collect::<Vec<_>>(),
         &frame,
         &flight.dir.join("corrected"),
     )
     .unwrap_or_else(|e| panic!("{e}"));
-    let before = flight.check_with(
+    // the held-out check points against the surface, and every point against the truth
+    let csv = flight.dir.join("checkpoints.csv");
+    let checks: Vec<_> = parse_checkpoints_csv(
+        "checkpoints.csv",
+        &std::fs::read_to_string(&csv).unwrap_or_default(),
+    )
+    .unwrap_or_else(|e| panic!("{e}"))
+    .into_iter()
+    .filter(|p| holdout.contains(&p.id))
+    .collect();
+    assert_eq!(checks.len(), holdout.len());
+    let (before, checks_before) = flight.check_points_with(
         &calibration_file(&flight.sensor, &none),
         &flight.dir.join("trajectory.sbet"),
+        &checks,
     );
-    let after = flight.check_with(
+    let (after, checks_after) = flight.check_points_with(
         &calibration_file(&flight.sensor, &adjusted),
         &written.flight,
+        &checks,
     );
-    eprintln!("before {before:?}\nafter {after:?}");
+    eprintln!(
+        "before {before:?} check points RMSEz {:.4} m\nafter {after:?} check points RMSEz {:.4} m",
+        checks_before.rmse_z_m, checks_after.rmse_z_m
+    );
     let noise = scenario.range_noise_m;
+    assert_eq!(checks_after.used, checks.len(), "{checks_after:?}");
+    assert!(checks_after.rmse_z_m < 1.5 * noise, "{checks_after:?}");
+    assert!(
+        checks_before.rmse_z_m > 2.0 * checks_after.rmse_z_m,
+        "{checks_before:?}"
+    );
     assert!(after.rmse_h_m < 1.5 * noise, "{after:?}");
     assert!(before.rmse_h_m > 2.0 * after.rmse_h_m, "{before:?}");
-    let _ = holdout;
 }

@@ -1,15 +1,31 @@
 //! The `calibrate` kind: a new calibration set estimated from the operator's, written as
-//! `calibrate/calibration.json` with every scan and time term, so that it applies alone.
+//! `calibrate/calibration.json` with every scan and time term, so that it applies alone. With
+//! a strip adjustment ([`StripAdjustment`]) the lines' trajectory corrections are estimated
+//! with it: `calibration.json` holds them (`trajectory_corrections`), the corrected SBETs and
+//! the corrections table are artifacts, and the set stored for the sensor leaves them out
+//! (they belong to the flight, not to the sensor).
 
-use super::{Artifacts, Job, JobError, Meter, WHOLE_JOB};
+use super::{Artifacts, Job, JobError, Meter, StripAdjustment, WHOLE_JOB};
 use crate::calib::Unknown;
+use crate::calib::strip_corrections::{COMPONENTS, CorrectionModel, CorrectionOptions};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::sensor::SensorConfig;
 use crate::pipeline::calibrate::{
-    CalibrateOutcome, CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate,
-    write_calibration,
+    AdjustOptions, CalibrateOutcome, CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method,
+    corrections_json, run_calibrate, write_calibration, write_corrected_trajectories,
 };
 use serde_json::{Map, Value, json};
+use std::path::PathBuf;
+
+/// What the calibrating stage gives the stages after it.
+pub(super) struct Calibrated {
+    /// The new set, as stored for the sensor.
+    pub set: CalibrationFile,
+    /// The stage's summary (the job's `result`, or its `calibration`).
+    pub summary: Value,
+    /// The whole flight's corrected SBET of a strip adjustment.
+    pub corrected_trajectory: Option<PathBuf>,
+}
 
 /// Share of the calibrating stage given to reading the strips.
 const CALIBRATE_READ_SHARE: f64 = 0.3;
@@ -22,20 +38,32 @@ impl Job<'_> {
         &self,
         method: Method,
         estimate: &[Unknown],
+        adjust: &StripAdjustment,
         artifacts: &mut Artifacts,
     ) -> Result<(CalibrationFile, Value), JobError> {
-        self.calibrate(method, estimate, &self.operator(), WHOLE_JOB, artifacts)
+        let c = self.calibrate(
+            method,
+            estimate,
+            adjust,
+            &self.operator(),
+            WHOLE_JOB,
+            artifacts,
+        )?;
+        Ok((c.set, c.summary))
     }
 
-    /// Estimates a new set from `operator`; writes `calibrate/calibration.json`.
+    /// Estimates a new set from `operator`; writes `calibrate/calibration.json` and, with a
+    /// strip adjustment, `trajectory_corrected.sbet`, `trajectory_line_<strip>.sbet` and
+    /// `trajectory_corrections.csv`.
     pub(super) fn calibrate(
         &self,
         method: Method,
         estimate: &[Unknown],
+        adjust: &StripAdjustment,
         operator: &SensorConfig,
         [from, to]: [f64; 2],
         artifacts: &mut Artifacts,
-    ) -> Result<(CalibrationFile, Value), JobError> {
+    ) -> Result<Calibrated, JobError> {
         if method == Method::Targets && self.inputs.targets.is_none() {
             return Err(JobError::Input(
                 "no calibration targets (targets.geojson): the targets method needs them".into(),
@@ -49,7 +77,7 @@ impl Job<'_> {
             unknowns: estimate.to_vec(),
             scans: self.inputs.scans.clone(),
             max_measurements: DEFAULT_MAX_MEASUREMENTS,
-            adjustment: Default::default(),
+            adjustment: self.adjust_options(adjust)?,
             inputs: self.scan_options(),
         };
         let middle = from + CALIBRATE_READ_SHARE * (to - from);
@@ -64,9 +92,29 @@ impl Job<'_> {
         let mut set = complete_set(outcome.file.clone(), operator);
         // the run time is not part of the set, whose bytes repeat (module docs of `kinds`)
         set.extra.remove("timings_s");
-        let path = self.stage_dir("calibrate")?.join("calibration.json");
+        let dir = self.stage_dir("calibrate")?;
+        let path = dir.join("calibration.json");
         write_calibration(&path, &set)?;
         artifacts.add(&path, "calibration");
+        let corrected_trajectory = if adjust.model == CorrectionModel::None {
+            None
+        } else {
+            let written = write_corrected_trajectories(
+                &req.trajectory_path,
+                self.inputs.trajectory_text.as_ref(),
+                &outcome.result,
+                &outcome.frame,
+                &dir,
+            )?;
+            artifacts.add(&written.flight, "trajectory");
+            for line in &written.lines {
+                artifacts.add(line, "trajectory_line");
+            }
+            artifacts.add(&written.table, "trajectory_corrections");
+            Some(written.flight)
+        };
+        // the corrections are the flight's; the sensor's history keeps the calibration
+        set.extra.remove("trajectory_corrections");
         iterating.at(1.0);
         tracing::info!(
             stage = "calibrating",
@@ -76,7 +124,47 @@ impl Job<'_> {
             "calibration set estimated"
         );
         let summary = calibration_summary(&set, &outcome);
-        Ok((set, summary))
+        Ok(Calibrated {
+            set,
+            summary,
+            corrected_trajectory,
+        })
+    }
+
+    /// The calibration's strip adjustment: the model and fixed lines of the params, the
+    /// a-priori sigmas of the flight's SMRMSG/POQ (the defaults without one), the flight's
+    /// check points as control in the flight's CRS.
+    fn adjust_options(&self, adjust: &StripAdjustment) -> Result<AdjustOptions, JobError> {
+        let n = self.inputs.scans.len();
+        if let Some(k) = adjust.fixed_strips.iter().find(|k| **k >= n) {
+            return Err(JobError::Params(format!(
+                "fix_lines: line {} of a flight of {n} scan files",
+                k + 1
+            )));
+        }
+        let control_path = match (adjust.control, &self.inputs.checkpoints) {
+            (false, _) => None,
+            (true, Some(p)) => Some(p.clone()),
+            (true, None) => {
+                return Err(JobError::Input(
+                    "no check points (checkpoints.csv): control needs them".into(),
+                ));
+            }
+        };
+        Ok(AdjustOptions {
+            trajectory: CorrectionOptions {
+                model: adjust.model,
+                fixed_strips: adjust.fixed_strips.clone(),
+                ..CorrectionOptions::default()
+            },
+            smrmsg_path: (adjust.model != CorrectionModel::None)
+                .then(|| self.inputs.trajectory_accuracy.clone())
+                .flatten(),
+            control_path,
+            holdout_ids: adjust.holdout.clone(),
+            crs: self.flight_crs()?,
+            ..AdjustOptions::default()
+        })
     }
 }
 
@@ -119,6 +207,46 @@ fn calibration_summary(set: &CalibrationFile, outcome: &CalibrateOutcome) -> Val
     out.insert("patches".into(), json!(r.patches));
     out.insert("measurements".into(), json!(outcome.measurements));
     out.insert("warnings".into(), json!(r.warnings));
+    if r.trajectory_model != CorrectionModel::None {
+        out.insert(
+            "trajectory_corrections".into(),
+            corrections_summary(&corrections_json(r)),
+        );
+    }
     out.insert("seconds".into(), json!(outcome.total_s));
     Value::Object(out)
+}
+
+/// The strip adjustment in a few words: per line whether it was fixed and which of its terms
+/// are significant (`"du_m offset"`, `"dheading_deg drift/min"`, `"droll_deg node 3"`).
+fn corrections_summary(full: &Value) -> Value {
+    let lines: Vec<Value> = full["lines"]
+        .as_array()
+        .map(Vec::as_slice)
+        .unwrap_or_default()
+        .iter()
+        .map(|l| {
+            let terms = l["terms"].as_array().map(Vec::as_slice).unwrap_or_default();
+            let model = l["model"].as_str().unwrap_or_default();
+            let mut significant = Vec::new();
+            for (k, term) in terms.iter().enumerate() {
+                let which = match (model, k) {
+                    ("offset" | "linear", 0) => "offset".to_string(),
+                    ("linear", 1) => "drift/min".to_string(),
+                    _ => format!("node {}", k + 1),
+                };
+                for c in COMPONENTS {
+                    if term[c]["significant"] == true {
+                        significant.push(format!("{c} {which}"));
+                    }
+                }
+            }
+            json!({"line": l["line"], "fixed": l["fixed"], "significant": significant})
+        })
+        .collect();
+    json!({
+        "model": full["model"],
+        "control_points": full["control_points"],
+        "lines": lines,
+    })
 }

@@ -1,7 +1,7 @@
 //! The `georeference` kind: every strip to LAS/LAZ with the job's calibration set, in the
 //! params' CRS or the flight's, and `georeference/georef.json`.
 
-use super::{Artifacts, Job, JobError, Meter, WHOLE_JOB, write_json};
+use super::{Artifacts, Job, JobError, Meter, WHOLE_JOB, artifact_label, write_json};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::las::LasFlavor;
 use crate::formats::sensor::SensorConfig;
@@ -52,6 +52,7 @@ impl Job<'_> {
             sensor: sensor.clone(),
             calibration: Some(calibration.clone()),
             trajectory_path: self.trajectory()?,
+            corrected_trajectory_path: self.corrected_trajectory.map(Path::to_path_buf),
             crs,
             format,
             flavor: LasFlavor::Las14Format6,
@@ -68,6 +69,11 @@ impl Job<'_> {
             strip.input = name.clone();
         }
         report.trajectory.file = self.labels.text(&report.trajectory.file);
+        // by its artifact's name
+        report.corrected_trajectory = report
+            .corrected_trajectory
+            .take()
+            .map(|f| artifact_label(&f));
         report.calibration_source = calibration_label.to_string();
         let json_path = dir.join("georef.json");
         write_json(&json_path, &report)?;
@@ -107,6 +113,7 @@ fn georeference_summary(r: &GeorefReport, scan_names: &[String]) -> Value {
         "crs_name": r.crs_name,
         "format": r.format,
         "calibration_source": r.calibration_source,
+        "corrected_trajectory": r.corrected_trajectory,
         "pulses_read": r.pulses_read,
         "points_written": r.points_written,
         "seconds": r.seconds,

@@ -10,16 +10,20 @@
 //! | type | params (all optional) | artifacts |
 //! |---|---|---|
 //! | `georeference` | `crs` (`"auto"`, `"EPSG:n"` or `n`; the flight's CRS), `format` (`las`, `laz`) | one LAS/LAZ per strip, `georef.json` |
-//! | `calibrate` | `method` (`planes`, `targets`), `estimate` (terms of [`Unknown::parse_list`], a list or comma-separated; the boresight) | `calibration.json` |
+//! | `calibrate` | `method` (`planes`, `targets`), `estimate` (terms of [`Unknown::parse_list`], a list or comma-separated; the boresight), the strip adjustment ([`StripAdjustment`]): `trajectory_model` (`none`, `offset`, `linear`, `spline`, `spline:N`), `fix_lines` (a list of line numbers from 1), `control` (bool: the check points as ground control), `control_holdout` (a list of ids kept as check points) | `calibration.json`; with a model `trajectory_corrected.sbet`, `trajectory_line_<strip>.sbet`, `trajectory_corrections.csv` |
 //! | `report` | `tpu` (bool: also `<strip>_tpu.las` with per-point sigmas) | `report.json`, `report.html`, the PNG plots |
-//! | `process` | `method`, `estimate`, `format`, `tpu` | all of them |
+//! | `process` | those of `calibrate`, `format`, `tpu` | all of them; after a strip adjustment `checkpoints_holdout.csv` is the report's check points |
 //!
 //! The calibrations: the job's calibration set applied to the sensor's configuration is "the
 //! operator's calibration". `georeference` uses it. `calibrate` starts from it, and its result
 //! is a complete set (every scan and time term written, so that applying it to the sensor gives
 //! exactly the estimated values). `report` compares the sensor's own values (before) with the
 //! set (after), or reports the set alone when it changes nothing. `process` calibrates,
-//! georeferences with the new set and reports the new set against the operator's.
+//! georeferences with the new set and reports the new set against the operator's; after a
+//! strip adjustment the georeference and the report's "after" use the corrected SBET (the
+//! "before" the recorded one), and the report's check points are those held out of the
+//! control. The set a strip adjustment returns for the sensor leaves out the flight's
+//! `trajectory_corrections`, which `calibration.json` keeps.
 //!
 //! Files are written only under `work_dir`, a folder per stage (`calibrate/`, `georeference/`,
 //! `report/`); artifact names are flat and unique within the job. The scans are read through
@@ -45,14 +49,17 @@
 //!
 //! # `result`
 //!
-//! - `georeference`: `{crs, crs_name, format, calibration_source, pulses_read, points_written,
+//! - `georeference`: `{crs, crs_name, format, calibration_source, corrected_trajectory (the
+//!   artifact's name, or null), pulses_read, points_written,
 //!   seconds, strips: [{name, strip, output, pulses_read, points_written, skipped: {no_return,
 //!   outside_trajectory, in_trajectory_gap, projection_failed}, skipped_total}]}`.
 //! - `calibrate`: `{method, boresight_deg: {roll, pitch, heading}, sigma_deg, lever_arm_m,
 //!   lever_arm_sigma_m, range_offset_m, range_offset_sigma_m, scan_angle_scale,
 //!   scan_angle_offset_deg, time_offset_s, estimated: [names], sigmas: {name: value},
 //!   residual_rmse_m: {before, after}, observations, iterations, patches, measurements,
-//!   warnings, seconds}` (the `_sigma` keys only for what was estimated).
+//!   warnings, trajectory_corrections: {model, control_points, lines: [{line, fixed,
+//!   significant: ["du_m offset", ...]}]}, seconds}` (the `_sigma` keys only for what was
+//!   estimated; `trajectory_corrections` only with a strip adjustment).
 //! - `report`: the headline numbers of `report.json`: `{crs, strips, pulses, points,
 //!   calibration_source, interswath_rmsdz_m: {before, after}, interswath_cells,
 //!   usgs_lbs_interswath: [{quality_level, limit_m, passes}], checkpoints: {check_points, used,
@@ -76,6 +83,7 @@ mod georeference;
 mod process;
 mod report;
 
+use crate::calib::strip_corrections::CorrectionModel;
 use crate::calib::{CalibError, Unknown};
 use crate::formats::FormatError;
 use crate::formats::calibration::CalibrationFile;
@@ -111,6 +119,7 @@ pub enum JobSpec {
     Calibrate {
         method: Method,
         estimate: Vec<Unknown>,
+        adjust: StripAdjustment,
     },
     /// The accuracy report of the job's calibration set.
     Report { tpu: bool },
@@ -118,10 +127,34 @@ pub enum JobSpec {
     Process {
         method: Method,
         estimate: Vec<Unknown>,
+        adjust: StripAdjustment,
         format: OutputFormat,
         tpu: bool,
     },
 }
+
+/// The strip adjustment of a calibrating job (params `trajectory_model`, `fix_lines`,
+/// `control`, `control_holdout`; the planes method only).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StripAdjustment {
+    /// The lines' trajectory corrections ([`CorrectionModel::parse`]); `None`: the calibration
+    /// alone.
+    pub model: CorrectionModel,
+    /// Lines held as recorded, 0-based positions among the flight's scans (1-based in params).
+    pub fixed_strips: Vec<usize>,
+    /// The flight's check points are ground control, but those of `holdout`.
+    pub control: bool,
+    /// Check point ids kept out of the control: the report's check points.
+    pub holdout: Vec<String>,
+}
+
+/// The params of a calibrating job's strip adjustment.
+const ADJUST_PARAMS: [&str; 4] = [
+    "trajectory_model",
+    "fix_lines",
+    "control",
+    "control_holdout",
+];
 
 impl JobSpec {
     /// Parses a job's params (a JSON object, or null for the defaults; module docs). Unknown
@@ -160,12 +193,15 @@ impl JobSpec {
                 })
             }
             "calibrate" => {
-                p.only("calibrate", &["calibration_version", "method", "estimate"])?;
+                let mut known = vec!["calibration_version", "method", "estimate"];
+                known.extend(ADJUST_PARAMS);
+                p.only("calibrate", &known)?;
                 p.calibration_version()?;
                 let method = p.method()?;
                 Ok(JobSpec::Calibrate {
                     method,
                     estimate: p.estimate(method)?,
+                    adjust: p.adjustment(method)?,
                 })
             }
             "report" => {
@@ -176,15 +212,15 @@ impl JobSpec {
                 })
             }
             "process" => {
-                p.only(
-                    "process",
-                    &["calibration_version", "method", "estimate", "format", "tpu"],
-                )?;
+                let mut known = vec!["calibration_version", "method", "estimate", "format", "tpu"];
+                known.extend(ADJUST_PARAMS);
+                p.only("process", &known)?;
                 p.calibration_version()?;
                 let method = p.method()?;
                 Ok(JobSpec::Process {
                     method,
                     estimate: p.estimate(method)?,
+                    adjust: p.adjustment(method)?,
                     format: p.format()?,
                     tpu: p.flag("tpu")?,
                 })
@@ -352,6 +388,7 @@ pub fn run_job(
         work_dir,
         control,
         labels: &labels,
+        corrected_trajectory: None,
     };
     first
         .check_cancelled()
@@ -364,6 +401,7 @@ pub fn run_job(
         work_dir,
         control,
         labels: &labels,
+        corrected_trajectory: None,
     };
     let outcome = job.run(spec);
     // the links are a view of the stored files for this run only
@@ -377,6 +415,9 @@ struct Job<'a> {
     work_dir: &'a Path,
     control: &'a dyn JobControl,
     labels: &'a Labels,
+    /// The strip adjustment's corrected SBET the points are georeferenced with (`process`
+    /// after a calibration with a trajectory model).
+    corrected_trajectory: Option<&'a Path>,
 }
 
 impl Job<'_> {
@@ -388,19 +429,25 @@ impl Job<'_> {
             JobSpec::Georeference { crs, format } => {
                 (self.georeference_job(*crs, *format, &mut artifacts)?, None)
             }
-            JobSpec::Calibrate { method, estimate } => {
-                let (set, result) = self.calibrate_job(*method, estimate, &mut artifacts)?;
+            JobSpec::Calibrate {
+                method,
+                estimate,
+                adjust,
+            } => {
+                let (set, result) =
+                    self.calibrate_job(*method, estimate, adjust, &mut artifacts)?;
                 (result, Some(set))
             }
             JobSpec::Report { tpu } => (self.report_job(*tpu, &mut artifacts)?, None),
             JobSpec::Process {
                 method,
                 estimate,
+                adjust,
                 format,
                 tpu,
             } => {
                 let (set, result) =
-                    self.process_job(*method, estimate, *format, *tpu, &mut artifacts)?;
+                    self.process_job(*method, estimate, adjust, *format, *tpu, &mut artifacts)?;
                 (result, Some(set))
             }
         };
@@ -625,6 +672,92 @@ impl Params<'_> {
         Ok(unknowns)
     }
 
+    /// A JSON list (empty when absent), each item read by `item` or refused naming it.
+    fn list<T>(
+        &self,
+        field: &str,
+        what: &str,
+        item: impl Fn(&Value) -> Option<T>,
+    ) -> Result<Vec<T>, JobError> {
+        match self.get(field) {
+            None | Some(Value::Null) => Ok(Vec::new()),
+            Some(Value::Array(items)) => items
+                .iter()
+                .enumerate()
+                .map(|(k, v)| {
+                    item(v).ok_or_else(|| {
+                        params_error(
+                            &format!("{field}[{k}]"),
+                            format!("expected {what}, found {v}"),
+                        )
+                    })
+                })
+                .collect(),
+            Some(v) => Err(params_error(
+                field,
+                format!("expected a list, found {}", json_kind(v)),
+            )),
+        }
+    }
+
+    /// The strip adjustment: a model (`none` by default) for the planes method; lines,
+    /// control and held-out ids only with one.
+    fn adjustment(&self, method: Method) -> Result<StripAdjustment, JobError> {
+        let model = match self.get("trajectory_model") {
+            None | Some(Value::Null) => CorrectionModel::None,
+            Some(Value::String(s)) => CorrectionModel::parse(s).map_err(|e| match e {
+                CalibError::BadOption { message, .. } => params_error("trajectory_model", message),
+                other => params_error("trajectory_model", other.to_string()),
+            })?,
+            Some(v) => {
+                return Err(params_error(
+                    "trajectory_model",
+                    format!(
+                        "expected \"none\", \"offset\", \"linear\" or \"spline[:N]\", found {}",
+                        json_kind(v)
+                    ),
+                ));
+            }
+        };
+        // line numbers from 1 (an integral number: JSON Schema's integers include 3.0)
+        let fixed_strips = self.list("fix_lines", "a line number from 1", |v| {
+            v.as_f64()
+                .filter(|x| *x >= 1.0 && x.fract() == 0.0)
+                .map(|x| x as usize - 1)
+        })?;
+        let adjust = StripAdjustment {
+            model,
+            fixed_strips,
+            control: self.flag("control")?,
+            holdout: self.list("control_holdout", "a check point id", |v| {
+                v.as_str().map(str::to_string)
+            })?,
+        };
+        if model == CorrectionModel::None {
+            for (field, given) in [
+                ("fix_lines", !adjust.fixed_strips.is_empty()),
+                ("control", adjust.control),
+                ("control_holdout", !adjust.holdout.is_empty()),
+            ] {
+                if given {
+                    return Err(params_error(
+                        field,
+                        "only with a trajectory_model (offset, linear, spline)",
+                    ));
+                }
+            }
+        } else if method == Method::Targets {
+            return Err(params_error(
+                "trajectory_model",
+                "the strip adjustment is of the planes method",
+            ));
+        }
+        if !adjust.control && !adjust.holdout.is_empty() {
+            return Err(params_error("control_holdout", "only with control: true"));
+        }
+        Ok(adjust)
+    }
+
     /// `"auto"`, `"EPSG:n"`, `"n"` or `n`, of a CRS lidarmill can project to.
     fn crs(&self) -> Result<Option<CrsSpec>, JobError> {
         let spec = match self.get("crs") {
@@ -752,6 +885,14 @@ impl Artifacts {
         });
         name
     }
+}
+
+/// A file the job wrote, as the JSON files name it: by its artifact's (file) name.
+fn artifact_label(path: &str) -> String {
+    Path::new(path)
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.to_string())
 }
 
 /// The media type of an artifact, from its extension.
@@ -1029,7 +1170,8 @@ mod tests {
             spec("calibrate", json!({})),
             Ok(JobSpec::Calibrate {
                 method: Method::Planes,
-                estimate: Unknown::BORESIGHT.to_vec()
+                estimate: Unknown::BORESIGHT.to_vec(),
+                adjust: StripAdjustment::default(),
             })
         );
         assert_eq!(
@@ -1041,6 +1183,7 @@ mod tests {
             Ok(JobSpec::Process {
                 method: Method::Planes,
                 estimate: Unknown::BORESIGHT.to_vec(),
+                adjust: StripAdjustment::default(),
                 format: OutputFormat::Las,
                 tpu: false
             })
@@ -1091,6 +1234,65 @@ mod tests {
             assert!(m.starts_with("calibration_version: "), "{t}: {m}");
             let m = params_message(spec(t, json!({"calibration_version": "2"})));
             assert!(m.starts_with("calibration_version: "), "{t}: {m}");
+        }
+    }
+
+    #[test]
+    fn a_strip_adjustment_is_parsed_for_the_planes_method_and_refused_where_it_has_no_meaning() {
+        assert_eq!(
+            spec(
+                "process",
+                json!({"trajectory_model": "spline:20", "fix_lines": [1, 3.0], "control": true,
+                       "control_holdout": ["cp1", "cp7"]})
+            ),
+            Ok(JobSpec::Process {
+                method: Method::Planes,
+                estimate: Unknown::BORESIGHT.to_vec(),
+                adjust: StripAdjustment {
+                    model: CorrectionModel::Spline {
+                        node_spacing_s: 20.0
+                    },
+                    fixed_strips: vec![0, 2],
+                    control: true,
+                    holdout: vec!["cp1".into(), "cp7".into()],
+                },
+                format: OutputFormat::Las,
+                tpu: false,
+            })
+        );
+        for (params, starts) in [
+            (
+                json!({"trajectory_model": "cubic"}),
+                "trajectory_model: \"cubic\"",
+            ),
+            (json!({"trajectory_model": 3}), "trajectory_model: expected"),
+            (
+                json!({"fix_lines": [1]}),
+                "fix_lines: only with a trajectory_model",
+            ),
+            (
+                json!({"control": true}),
+                "control: only with a trajectory_model",
+            ),
+            (
+                json!({"trajectory_model": "linear", "fix_lines": [0]}),
+                "fix_lines[0]: expected a line number from 1, found 0",
+            ),
+            (
+                json!({"trajectory_model": "linear", "fix_lines": "1,3"}),
+                "fix_lines: expected a list",
+            ),
+            (
+                json!({"trajectory_model": "linear", "control_holdout": ["a"]}),
+                "control_holdout: only with control: true",
+            ),
+            (
+                json!({"trajectory_model": "offset", "method": "targets"}),
+                "trajectory_model: the strip adjustment is of the planes method",
+            ),
+        ] {
+            let m = params_message(spec("calibrate", params.clone()));
+            assert!(m.starts_with(starts), "{params}: {m}");
         }
     }
 
@@ -1275,6 +1477,7 @@ mod tests {
             JobSpec::Process {
                 method: Method::Planes,
                 estimate: Unknown::BORESIGHT.to_vec(),
+                adjust: StripAdjustment::default(),
                 format: OutputFormat::Las,
                 tpu: false,
             },
@@ -1298,6 +1501,7 @@ mod tests {
         let spec = JobSpec::Calibrate {
             method: Method::Targets,
             estimate: Unknown::BORESIGHT.to_vec(),
+            adjust: StripAdjustment::default(),
         };
         let e = run_job(
             &spec,

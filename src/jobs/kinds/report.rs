@@ -1,7 +1,7 @@
 //! The `report` kind: the accuracy report of the job's calibration set (against the sensor's
 //! own values when the set changes them), `report/report.json`, `report.html` and the plots.
 
-use super::{Artifacts, Job, JobError, Meter, WHOLE_JOB, write_json};
+use super::{Artifacts, Job, JobError, Meter, WHOLE_JOB, artifact_label, write_json};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::sensor::SensorConfig;
 use crate::geodesy::crs::CrsSpec;
@@ -49,6 +49,7 @@ impl Job<'_> {
             sensor_path: PathBuf::from("sensor.json"),
             calibration: after.map(|(c, label)| (c.clone(), PathBuf::from(label))),
             trajectory_path: self.trajectory()?,
+            corrected_trajectory_path: self.corrected_trajectory.map(Path::to_path_buf),
             smrmsg_path: inputs.trajectory_accuracy.clone(),
             checkpoints_path: inputs.checkpoints.clone(),
             targets_path: inputs.targets.clone(),
@@ -107,6 +108,10 @@ impl Job<'_> {
         let text = |s: &str| self.labels.text(s);
         let inputs = &mut r.inputs;
         inputs.trajectory = text(&inputs.trajectory);
+        inputs.corrected_trajectory = inputs
+            .corrected_trajectory
+            .take()
+            .map(|f| artifact_label(&f));
         for file in [
             &mut inputs.smrmsg,
             &mut inputs.checkpoints,
