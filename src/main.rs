@@ -185,6 +185,10 @@ enum Command {
         /// --trajectory.
         #[arg(long)]
         corrected_trajectory: Option<PathBuf>,
+        /// The strip adjustment's `trajectory_corrections.csv`: each line's corrections are
+        /// summarized and plotted over time.
+        #[arg(long)]
+        trajectory_corrections: Option<PathBuf>,
         /// Check points, CSV `id,x,y,z` in the output CRS.
         #[arg(long)]
         checkpoints: Option<PathBuf>,
@@ -859,6 +863,10 @@ fn calibrate(cmd: Command) -> Result<()> {
         control_sigma_m,
         crs: lidarmill::geodesy::crs::CrsSpec::Auto,
     };
+    // the folder of --out before minutes of work, not after
+    if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("--out: {}", dir.display()))?;
+    }
     let sensor = load_sensor(sensor.as_ref(), &scans)?;
     let inputs = inputs.options(&sensor)?;
     let req = CalibrateRequest {
@@ -952,6 +960,7 @@ fn report(cmd: Command) -> Result<()> {
         smrmsg,
         calibration,
         corrected_trajectory,
+        trajectory_corrections,
         checkpoints,
         targets,
         base,
@@ -989,6 +998,7 @@ fn report(cmd: Command) -> Result<()> {
         calibration,
         trajectory_path: trajectory_path(trajectory),
         corrected_trajectory_path: corrected_trajectory,
+        trajectory_corrections_path: trajectory_corrections,
         inputs,
         smrmsg_path: smrmsg,
         checkpoints_path: checkpoints,

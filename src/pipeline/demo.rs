@@ -242,6 +242,7 @@ pub fn run_demo(
                 calibration: Some((calibrated.file.clone(), calibration_path.clone())),
                 trajectory_path: input.join("trajectory.sbet"),
                 corrected_trajectory_path: None,
+                trajectory_corrections_path: None,
                 smrmsg_path: Some(input.join("trajectory.smrmsg")),
                 checkpoints_path: checkpoints.exists().then_some(checkpoints),
                 targets_path: targets.exists().then(|| targets.clone()),

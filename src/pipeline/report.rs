@@ -102,6 +102,9 @@ pub struct ReportRequest {
     /// corrected SBET, which goes with the calibration estimated with it. The "before" phase
     /// and the pulses of delivered lines keep `trajectory_path`.
     pub corrected_trajectory_path: Option<PathBuf>,
+    /// The strip adjustment's `trajectory_corrections.csv`: its lines' corrections are
+    /// summarized and plotted over time.
+    pub trajectory_corrections_path: Option<PathBuf>,
     pub smrmsg_path: Option<PathBuf>,
     pub checkpoints_path: Option<PathBuf>,
     pub targets_path: Option<PathBuf>,
@@ -1208,6 +1211,18 @@ pub fn run_report(
         None => None,
     };
 
+    let trajectory_corrections = match &req.trajectory_corrections_path {
+        Some(p) => {
+            let lines = crate::report::corrections::read_corrections_csv(p)?;
+            plots.extend(corrections_plots(&lines));
+            Some(crate::report::corrections::summarize(
+                &p.display().to_string(),
+                &lines,
+            ))
+        }
+        None => None,
+    };
+
     let report = Report {
         lidarmill_version: env!("CARGO_PKG_VERSION").to_string(),
         crs: crs.label(),
@@ -1247,6 +1262,7 @@ pub fn run_report(
         accuracy,
         before,
         calibration,
+        trajectory_corrections,
         tpu,
         base,
         plots: plots.iter().map(|(r, _)| r.clone()).collect(),
@@ -1265,6 +1281,56 @@ pub fn run_report(
     let html = render_html(&report, &pngs);
     write_atomically(&req.out_dir.join("report.html"), html.as_bytes())?;
     Ok(report)
+}
+
+/// One chart per component of the lines' corrections over the flight's time, a curve per line.
+fn corrections_plots(lines: &[crate::report::corrections::LineSeries]) -> Vec<(PlotRef, Vec<u8>)> {
+    use crate::calib::strip_corrections::COMPONENTS;
+    use crate::report::corrections::plot_unit;
+    let t0 = lines
+        .iter()
+        .filter_map(|l| l.samples.first().map(|s| s.0))
+        .fold(f64::INFINITY, f64::min);
+    let names = ["east", "north", "up", "roll", "pitch", "heading"];
+    COMPONENTS
+        .iter()
+        .enumerate()
+        .map(|(c, component)| {
+            let (factor, unit) = plot_unit(c);
+            let series = lines
+                .iter()
+                .enumerate()
+                .map(|(k, l)| {
+                    Series::new(
+                        &format!("line {}", l.line),
+                        l.samples
+                            .iter()
+                            .map(|(t, v, _)| (t - t0, v[c] * factor))
+                            .collect(),
+                        k,
+                        Style::Line,
+                    )
+                })
+                .collect();
+            let title = format!("Trajectory correction, {}", names[c]);
+            let img = Chart {
+                title: title.clone(),
+                x_label: "seconds from the first line's start".into(),
+                y_label: format!("{} ({unit})", names[c]),
+                series,
+                reference_lines: vec![(0.0, String::new())],
+                y_from_zero: true,
+            }
+            .render(900, 360);
+            (
+                PlotRef {
+                    file: format!("trajectory_corrections_{component}.png"),
+                    title,
+                },
+                img.to_png(),
+            )
+        })
+        .collect()
 }
 
 #[cfg(test)]

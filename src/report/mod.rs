@@ -51,6 +51,10 @@
 //!   `comparison[]` {`metric`, `before`, `after`, `unit`}, `targets[]` {`id`, `kind`, `strips`,
 //!   `before`/`after` {`ridge_offset_m` (gable roof), `apex_shift_m` (pyramid), `tilt_difference_deg` and `height_offset_m` (flat surface), `points` [a, b]}, `plot`},
 //!   `target_measurements` (the estimator's, as it wrote them, when present).
+//! - `trajectory_corrections` (with the strip adjustment's table): `file`, `components`
+//!   (`de_m` ... `dheading_deg`), `lines` [{`line`, `t_start_s`, `t_end_s`, `max_abs`, `rms`,
+//!   `significant` (per component: beyond 3 sigma somewhere on the line)}]; the plots
+//!   `trajectory_corrections_<component>.png` show each component over time, per line.
 //! - `tpu`: `sigmas` (the inputs' one-sigma values, radians and metres), `source`, `sampled_every`
 //!   (pulses), `points`, `rms_horizontal_m`, `rms_vertical_m`, `max_horizontal_m`,
 //!   `max_vertical_m`, `curves[]` {`strip`, `flying_height_m`, `scan_angle_deg[]`,
@@ -85,6 +89,7 @@
 
 pub mod base_qc;
 pub mod checkpoints;
+pub mod corrections;
 pub mod interswath;
 pub mod intraswath;
 pub mod render;
@@ -265,6 +270,9 @@ pub struct Report {
     pub accuracy: Accuracy,
     pub before: Option<Accuracy>,
     pub calibration: Option<CalibrationEvidence>,
+    /// The strip adjustment's corrections per line ([`corrections`]), when given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub trajectory_corrections: Option<corrections::CorrectionsReport>,
     pub tpu: TpuReport,
     pub base: Option<base_qc::BaseQc>,
     pub plots: Vec<PlotRef>,

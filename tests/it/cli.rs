@@ -817,8 +817,8 @@ fn calibrate_with_a_trajectory_model_writes_corrected_sbets_that_differ_only_wit
         "3",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // a folder that does not exist yet: calibrate makes it
     let out = dir.join("out");
-    std::fs::create_dir_all(&out).unwrap_or_else(|e| panic!("{e}"));
     let files = [
         "sensor.json",
         "trajectory.sbet",

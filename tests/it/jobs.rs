@@ -556,6 +556,24 @@ fn a_process_job_with_a_strip_adjustment_georeferences_and_reports_with_the_corr
     );
     let report = std::fs::read_to_string(work.join("report/report.json")).unwrap_or_default();
     assert!(report.contains("\"corrected_trajectory\": \"trajectory_corrected.sbet\""));
+    // the report shows each line's corrections: the fixed line none, the others' height
+    let parsed: Value = serde_json::from_str(&report).unwrap_or(Value::Null);
+    let corrections = &parsed["trajectory_corrections"];
+    assert_eq!(corrections["file"], "trajectory_corrections.csv");
+    let rows = corrections["lines"].as_array().cloned().unwrap_or_default();
+    assert_eq!(rows.len(), inputs.scans.len(), "{corrections}");
+    assert_eq!(rows[0]["max_abs"][2], 0.0);
+    assert_eq!(rows[0]["significant"][2], false);
+    for row in &rows[1..] {
+        assert_eq!(row["significant"][2], true, "{row}");
+        // the injected 6 cm (and the line's own +-3 cm), found within a few cm
+        let rms_up = row["rms"][2].as_f64().unwrap_or(f64::NAN);
+        assert!(rms_up > 0.02 && rms_up < 0.12, "{row}");
+    }
+    for c in ["de_m", "du_m", "dheading_deg"] {
+        let plot = format!("trajectory_corrections_{c}.png");
+        assert!(names_of_kind(&out, "plot").contains(&plot), "{plot}");
+    }
     assert!(!report.contains(&work.display().to_string()));
     // the held-out check points alone are the report's, within 1.5x the noise after and far
     // off before (the recorded trajectory with the operator's calibration)

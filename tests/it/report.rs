@@ -83,6 +83,7 @@ fn request(dir: &Path, out: &Path, calibration: bool) -> ReportRequest {
         calibration,
         trajectory_path: dir.join("trajectory.sbet"),
         corrected_trajectory_path: None,
+        trajectory_corrections_path: None,
         smrmsg_path: None,
         checkpoints_path: Some(dir.join("checkpoints.csv")),
         targets_path: Some(dir.join("targets.geojson")),

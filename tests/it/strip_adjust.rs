@@ -15,6 +15,7 @@ use lidarmill::pipeline::calibrate::{
     AdjustOptions, DEFAULT_MAX_MEASUREMENTS, calibration_file, read_control, read_flight,
     write_corrected_trajectories,
 };
+use lidarmill::sim::drift::{RandomErrors, TrajectoryErrors};
 use lidarmill::sim::{Scenario, Simulation};
 
 /// A simulated flight and its simulation (for the trajectory errors' truth).
@@ -387,4 +388,107 @@ pub fn control_case(pulse_rate_hz: Option<f64>) {
     );
     assert!(after.rmse_h_m < 1.5 * noise, "{after:?}");
     assert!(before.rmse_h_m > 2.0 * after.rmse_h_m, "{before:?}");
+}
+
+/// The a-posteriori sigmas against the scatter of the estimates over 20 seeds of
+/// `mars-3000-drift` at a fifth of its pulse rate, each seed with new range noise and new
+/// trajectory errors drawn from the a-priori sigmas (zero mean over the lines, as the datum
+/// holds them): per unknown the RMS of (estimate - truth) over the RMS of its sigma, printed;
+/// the assertion is on each group pooled (the three boresight angles; each component of the
+/// lines' offsets and drifts), whose ratio 20 seeds know to about 10 %. Fixed truths (the
+/// scenario's own) would not do: a term the block leaves to its prior then scatters far less
+/// than its sigma, which describes a truth drawn from the prior. The long run
+/// (`cargo test --release --test it -- --ignored --nocapture sigmas_are_honest`, about 15 min);
+/// its figures are in BENCHMARKS.md.
+#[test]
+#[ignore = "long: 20 flights"]
+fn sigmas_are_honest_over_20_seeds() {
+    let mut scenario = scenario_at("mars-3000-drift", Some(6000.0));
+    let acc = scenario.accuracy;
+    let (h, v) = (acc.horizontal_sigma_m, acc.vertical_sigma_m);
+    let (rp, hd) = (acc.roll_pitch_sigma_deg, acc.heading_sigma_deg);
+    let seeds = 20u64;
+    // per unknown: sums of error^2 and sigma^2
+    let mut boresight = [[0.0f64; 2]; 3];
+    let mut terms: std::collections::BTreeMap<(usize, usize, usize), [f64; 2]> = Default::default();
+    for seed in 100..100 + seeds {
+        scenario.trajectory_errors = Some(TrajectoryErrors {
+            random: Some(RandomErrors {
+                seed,
+                offset_enu_m: [h, h, v],
+                offset_rph_deg: [rp, rp, hd],
+                drift_enu_m_per_min: [h, h, v],
+                drift_rph_deg_per_min: [rp, rp, hd],
+                zero_mean: true,
+            }),
+            ..TrajectoryErrors::default()
+        });
+        let flight = fly_drift(&format!("honest-{seed}"), &scenario, seed);
+        let r = flight.adjust(CorrectionModel::Linear, None);
+        let err = flight.boresight_errors_deg(&r);
+        for k in 0..3 {
+            let s = r.sigmas[k].to_degrees();
+            boresight[k][0] += err[k] * err[k];
+            boresight[k][1] += s * s;
+        }
+        let errors = flight
+            .sim
+            .trajectory_errors()
+            .unwrap_or_else(|| panic!("no errors"));
+        for l in &r.trajectory_corrections {
+            let e = errors.error_at(l.t_ref_s);
+            let line = &errors.lines()[l.strip];
+            for (c, ec) in e.iter().enumerate() {
+                // per minute, as the model's drift term
+                let drift = if c < 3 {
+                    -line.drift_enu_m_per_min[c]
+                } else {
+                    -line.drift_rph_deg_per_min[c - 3].to_radians()
+                };
+                for (k, truth) in [-ec, drift].iter().enumerate().take(l.coefficients.len()) {
+                    let d = l.coefficients[k][c] - truth;
+                    let t = terms.entry((c, k, l.strip)).or_default();
+                    t[0] += d * d;
+                    t[1] += l.sigmas[k][c] * l.sigmas[k][c];
+                }
+            }
+        }
+        eprintln!("seed {seed}: boresight errors {err:?} deg");
+    }
+    let ratio = |s: &[f64; 2]| (s[0] / s[1]).sqrt();
+    let names = ["roll", "pitch", "heading"];
+    let mut pooled = [0.0f64; 2];
+    for (k, s) in boresight.iter().enumerate() {
+        eprintln!("boresight {}: scatter / sigma {:.2}", names[k], ratio(s));
+        pooled[0] += s[0];
+        pooled[1] += s[1];
+    }
+    let boresight_ratio = ratio(&pooled);
+    eprintln!("boresight pooled: {boresight_ratio:.2}");
+    let mut groups = Vec::new();
+    for (c, name) in COMPONENTS.iter().enumerate() {
+        for k in 0..2 {
+            let mut g = [0.0f64; 2];
+            for ((cc, kk, strip), s) in &terms {
+                if (*cc, *kk) == (c, k) {
+                    eprintln!(
+                        "line {} {name} {}: scatter / sigma {:.2}",
+                        strip + 1,
+                        ["offset", "drift"][k],
+                        ratio(s)
+                    );
+                    g[0] += s[0];
+                    g[1] += s[1];
+                }
+            }
+            if g[1] > 0.0 {
+                eprintln!("{name} {} pooled: {:.2}", ["offset", "drift"][k], ratio(&g));
+                groups.push((c, k, ratio(&g)));
+            }
+        }
+    }
+    assert!((0.8..1.2).contains(&boresight_ratio), "{boresight_ratio}");
+    for (c, k, r) in &groups {
+        assert!((0.8..1.2).contains(r), "{} {k}: {r}", COMPONENTS[*c]);
+    }
 }

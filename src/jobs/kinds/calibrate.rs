@@ -23,8 +23,8 @@ pub(super) struct Calibrated {
     pub set: CalibrationFile,
     /// The stage's summary (the job's `result`, or its `calibration`).
     pub summary: Value,
-    /// The whole flight's corrected SBET of a strip adjustment.
-    pub corrected_trajectory: Option<PathBuf>,
+    /// The whole flight's corrected SBET of a strip adjustment, and its corrections table.
+    pub corrected_trajectory: Option<(PathBuf, PathBuf)>,
 }
 
 /// Share of the calibrating stage given to reading the strips.
@@ -111,7 +111,7 @@ impl Job<'_> {
                 artifacts.add(line, "trajectory_line");
             }
             artifacts.add(&written.table, "trajectory_corrections");
-            Some(written.flight)
+            Some((written.flight, written.table))
         };
         // the corrections are the flight's; the sensor's history keeps the calibration
         set.extra.remove("trajectory_corrections");

@@ -389,6 +389,7 @@ pub fn run_job(
         control,
         labels: &labels,
         corrected_trajectory: None,
+        trajectory_corrections: None,
     };
     first
         .check_cancelled()
@@ -402,6 +403,7 @@ pub fn run_job(
         control,
         labels: &labels,
         corrected_trajectory: None,
+        trajectory_corrections: None,
     };
     let outcome = job.run(spec);
     // the links are a view of the stored files for this run only
@@ -418,6 +420,8 @@ struct Job<'a> {
     /// The strip adjustment's corrected SBET the points are georeferenced with (`process`
     /// after a calibration with a trajectory model).
     corrected_trajectory: Option<&'a Path>,
+    /// Its `trajectory_corrections.csv`, which the report plots.
+    trajectory_corrections: Option<&'a Path>,
 }
 
 impl Job<'_> {

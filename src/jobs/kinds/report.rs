@@ -50,6 +50,7 @@ impl Job<'_> {
             calibration: after.map(|(c, label)| (c.clone(), PathBuf::from(label))),
             trajectory_path: self.trajectory()?,
             corrected_trajectory_path: self.corrected_trajectory.map(Path::to_path_buf),
+            trajectory_corrections_path: self.trajectory_corrections.map(Path::to_path_buf),
             smrmsg_path: inputs.trajectory_accuracy.clone(),
             checkpoints_path: inputs.checkpoints.clone(),
             targets_path: inputs.targets.clone(),
@@ -112,6 +113,9 @@ impl Job<'_> {
             .corrected_trajectory
             .take()
             .map(|f| artifact_label(&f));
+        if let Some(c) = r.trajectory_corrections.as_mut() {
+            c.file = artifact_label(&c.file);
+        }
         for file in [
             &mut inputs.smrmsg,
             &mut inputs.checkpoints,

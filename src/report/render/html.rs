@@ -283,6 +283,67 @@ fn calibration_values(v: &serde_json::Value) -> String {
 }
 
 /// The page. `plots` maps each PNG file name of `report.plots` to its bytes.
+/// The strip adjustment's corrections: per line and component the largest and RMS correction,
+/// significant ones marked, and the plots over time.
+fn corrections_section(
+    h: &mut String,
+    c: &crate::report::corrections::CorrectionsReport,
+    plots: &HashMap<String, Vec<u8>>,
+) {
+    use crate::report::corrections::{SIGNIFICANCE_SIGMAS, plot_unit};
+    let _ = write!(
+        h,
+        "<h2 id=\"trajectory-corrections\">5b. Trajectory corrections</h2><p>The strip adjustment's \
+         corrections of each line's trajectory ({}): largest and RMS over the line; \
+         in <strong>bold</strong> where a correction exceeds {SIGNIFICANCE_SIGMAS} \
+         times its sigma somewhere on the line.</p><table><tr><th>line</th><th>from (s)</th><th>to (s)</th>",
+        escape(&c.file)
+    );
+    for (k, name) in c.components.iter().enumerate() {
+        let _ = write!(
+            h,
+            "<th>{} max / RMS ({})</th>",
+            escape(name),
+            plot_unit(k).1
+        );
+    }
+    h.push_str("</tr>");
+    for l in &c.lines {
+        let _ = write!(
+            h,
+            "<tr><td>{}</td><td>{:.1}</td><td>{:.1}</td>",
+            escape(&l.line),
+            l.t_start_s,
+            l.t_end_s
+        );
+        for k in 0..6 {
+            let (factor, _) = plot_unit(k);
+            let decimals = if k < 3 { 1 } else { 4 };
+            let cell = format!(
+                "{:.decimals$} / {:.decimals$}",
+                l.max_abs[k] * factor,
+                l.rms[k] * factor
+            );
+            if l.significant[k] {
+                let _ = write!(h, "<td><strong>{cell}</strong></td>");
+            } else {
+                let _ = write!(h, "<td>{cell}</td>");
+            }
+        }
+        h.push_str("</tr>");
+    }
+    h.push_str("</table><div class=\"grid\">");
+    for name in c.components {
+        let file = format!("trajectory_corrections_{name}.png");
+        h.push_str(&image(
+            plots,
+            &file,
+            &format!("Correction {name} over time, per line"),
+        ));
+    }
+    h.push_str("</div>");
+}
+
 pub fn render_html(r: &Report, plots: &HashMap<String, Vec<u8>>) -> String {
     let mut h = String::with_capacity(1 << 20);
     h.push_str("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>lidarmill accuracy report</title><style>\
@@ -479,6 +540,9 @@ td:first-child{text-align:left}.pass{color:#17752b;font-weight:bold}.fail{color:
         h.push_str("<details><summary>The same measurements before the calibration</summary>");
         accuracy_section(&mut h, before, r, plots, " (before)");
         h.push_str("</details>");
+    }
+    if let Some(c) = &r.trajectory_corrections {
+        corrections_section(&mut h, c, plots);
     }
     // 6. TPU
     let t = &r.tpu;
