@@ -65,6 +65,14 @@ pub const COMPONENTS: [&str; 6] = [
     "dheading_deg",
 ];
 
+/// A correction term (or value) is significant beyond this many of its sigmas.
+pub const SIGNIFICANCE_SIGMAS: f64 = 3.0;
+
+/// Whether `value` is significant against `sigma` (a missing or zero sigma never is).
+pub fn is_significant(value: f64, sigma: Option<f64>) -> bool {
+    sigma.is_some_and(|s| s.is_finite() && s > 0.0 && value.abs() > SIGNIFICANCE_SIGMAS * s)
+}
+
 /// Factor from the working unit (m, rad) to the reported unit (m, deg) of component `c`.
 pub fn report_factor(c: usize) -> f64 {
     if c < 3 { 1.0 } else { 1f64.to_degrees() }

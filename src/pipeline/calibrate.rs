@@ -20,7 +20,7 @@ use super::{PipelineError, Progress};
 use crate::calib::planes::{ControlPoint, PlanesOptions, calibrate_planes};
 use crate::calib::strip_corrections::{
     COMPONENTS, CorrectionOptions, LineCorrection, correct_sbet_record, correction_at,
-    report_factor,
+    is_significant, report_factor,
 };
 use crate::calib::targets::{TargetsOptions, calibrate_targets};
 use crate::calib::{
@@ -565,7 +565,7 @@ pub fn corrections_json(result: &CalibResult) -> Value {
                             json!({
                                 "value": v,
                                 "sigma": s,
-                                "significant": s.is_some_and(|s| s > 0.0 && v.abs() > 3.0 * s),
+                                "significant": is_significant(v, s),
                             }),
                         );
                     }

@@ -325,6 +325,23 @@ pub struct PreparedFlight {
     pub file_span_s: Option<[f64; 2]>,
 }
 
+/// A strip adjustment's corrected SBET (when given) read as [`prepare_flight`] reads the
+/// recorded trajectory, with its label for messages and reports.
+pub fn prepare_corrected(
+    scans: &[ScanFile],
+    path: Option<&Path>,
+    crs_spec: CrsSpec,
+    calibration: &Calibration,
+) -> Result<Option<(PreparedFlight, String)>, PipelineError> {
+    match path {
+        Some(p) => Ok(Some((
+            prepare_flight(scans, p, None, crs_spec, calibration)?,
+            trajectory_label(p, scans),
+        ))),
+        None => Ok(None),
+    }
+}
+
 /// Reads the strips' time spans and the trajectory within them, and resolves the CRS.
 ///
 /// `trajectory_path` empty: the trajectory the scans carry (Optech CSD). With `CrsSpec::Auto`
@@ -579,13 +596,12 @@ pub fn run_georef(
         end_s: whole.end_s(),
         gaps: flight.gaps.clone(),
     };
-    let corrected = match &req.corrected_trajectory_path {
-        Some(p) => Some((
-            prepare_flight(&scans, p, None, req.crs, &calibration)?,
-            trajectory_label(p, &scans),
-        )),
-        None => None,
-    };
+    let corrected = prepare_corrected(
+        &scans,
+        req.corrected_trajectory_path.as_deref(),
+        req.crs,
+        &calibration,
+    )?;
 
     let total: u64 = pulse_count_estimate(&scans);
     progress.set_total(total.max(1));

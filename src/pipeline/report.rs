@@ -560,13 +560,12 @@ pub fn run_report(
     )?;
     let crs = &flight.crs;
     let traj_file = super::georef::trajectory_label(&req.trajectory_path, &scans);
-    let corrected = match &req.corrected_trajectory_path {
-        Some(p) => Some((
-            prepare_flight(&scans, p, None, req.crs, &padded)?,
-            super::georef::trajectory_label(p, &scans),
-        )),
-        None => None,
-    };
+    let corrected = super::georef::prepare_corrected(
+        &scans,
+        req.corrected_trajectory_path.as_deref(),
+        req.crs,
+        &padded,
+    )?;
     let mut warnings = Vec::new();
 
     let cell_m = match req.options.cell_m {

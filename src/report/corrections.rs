@@ -7,14 +7,12 @@
 //! is significant: somewhere on the line the correction exceeds three times its own sigma.
 //! The plots show each component over the flight's time, one curve per line.
 
-use crate::calib::strip_corrections::COMPONENTS;
+pub use crate::calib::strip_corrections::SIGNIFICANCE_SIGMAS;
+use crate::calib::strip_corrections::{COMPONENTS, is_significant};
 use crate::formats::{FormatError, Place};
 use serde::Serialize;
 use std::io::BufRead;
 use std::path::Path;
-
-/// A correction is significant beyond this many of its sigmas.
-pub const SIGNIFICANCE_SIGMAS: f64 = 3.0;
 
 /// One line's corrections: the samples of the table.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -155,9 +153,7 @@ pub fn summarize(file: &str, lines: &[LineSeries]) -> CorrectionsReport {
                 for c in 0..6 {
                     max_abs[c] = max_abs[c].max(v[c].abs());
                     sum_sq[c] += v[c] * v[c];
-                    if s[c].is_finite() && s[c] > 0.0 && v[c].abs() > SIGNIFICANCE_SIGMAS * s[c] {
-                        significant[c] = true;
-                    }
+                    significant[c] |= is_significant(v[c], Some(s[c]));
                 }
             }
             let n = l.samples.len().max(1) as f64;

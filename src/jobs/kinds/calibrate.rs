@@ -6,16 +6,19 @@
 //! (they belong to the flight, not to the sensor).
 
 use super::{Artifacts, Job, JobError, Meter, StripAdjustment, WHOLE_JOB};
+use crate::calib::CalibResult;
 use crate::calib::Unknown;
-use crate::calib::strip_corrections::{COMPONENTS, CorrectionModel, CorrectionOptions};
+use crate::calib::strip_corrections::{
+    COMPONENTS, CorrectionModel, CorrectionOptions, is_significant,
+};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::sensor::SensorConfig;
 use crate::pipeline::calibrate::{
-    AdjustOptions, CalibrateOutcome, CalibrateRequest, DEFAULT_MAX_MEASUREMENTS, Method,
-    corrections_json, run_calibrate, write_calibration, write_corrected_trajectories,
+    AdjustOptions, CalibrateOutcome, CalibrateRequest, CorrectedTrajectories,
+    DEFAULT_MAX_MEASUREMENTS, Method, run_calibrate, write_calibration,
+    write_corrected_trajectories,
 };
 use serde_json::{Map, Value, json};
-use std::path::PathBuf;
 
 /// What the calibrating stage gives the stages after it.
 pub(super) struct Calibrated {
@@ -23,8 +26,8 @@ pub(super) struct Calibrated {
     pub set: CalibrationFile,
     /// The stage's summary (the job's `result`, or its `calibration`).
     pub summary: Value,
-    /// The whole flight's corrected SBET of a strip adjustment, and its corrections table.
-    pub corrected_trajectory: Option<(PathBuf, PathBuf)>,
+    /// The corrected SBETs and the corrections table of a strip adjustment.
+    pub corrected: Option<CorrectedTrajectories>,
 }
 
 /// Share of the calibrating stage given to reading the strips.
@@ -96,7 +99,7 @@ impl Job<'_> {
         let path = dir.join("calibration.json");
         write_calibration(&path, &set)?;
         artifacts.add(&path, "calibration");
-        let corrected_trajectory = if adjust.model == CorrectionModel::None {
+        let corrected = if adjust.model == CorrectionModel::None {
             None
         } else {
             let written = write_corrected_trajectories(
@@ -111,7 +114,7 @@ impl Job<'_> {
                 artifacts.add(line, "trajectory_line");
             }
             artifacts.add(&written.table, "trajectory_corrections");
-            Some((written.flight, written.table))
+            Some(written)
         };
         // the corrections are the flight's; the sensor's history keeps the calibration
         set.extra.remove("trajectory_corrections");
@@ -127,7 +130,7 @@ impl Job<'_> {
         Ok(Calibrated {
             set,
             summary,
-            corrected_trajectory,
+            corrected,
         })
     }
 
@@ -208,10 +211,7 @@ fn calibration_summary(set: &CalibrationFile, outcome: &CalibrateOutcome) -> Val
     out.insert("measurements".into(), json!(outcome.measurements));
     out.insert("warnings".into(), json!(r.warnings));
     if r.trajectory_model != CorrectionModel::None {
-        out.insert(
-            "trajectory_corrections".into(),
-            corrections_summary(&corrections_json(r)),
-        );
+        out.insert("trajectory_corrections".into(), corrections_summary(r));
     }
     out.insert("seconds".into(), json!(outcome.total_s));
     Value::Object(out)
@@ -219,34 +219,30 @@ fn calibration_summary(set: &CalibrationFile, outcome: &CalibrateOutcome) -> Val
 
 /// The strip adjustment in a few words: per line whether it was fixed and which of its terms
 /// are significant (`"du_m offset"`, `"dheading_deg drift/min"`, `"droll_deg node 3"`).
-fn corrections_summary(full: &Value) -> Value {
-    let lines: Vec<Value> = full["lines"]
-        .as_array()
-        .map(Vec::as_slice)
-        .unwrap_or_default()
+fn corrections_summary(r: &CalibResult) -> Value {
+    let lines: Vec<Value> = r
+        .trajectory_corrections
         .iter()
         .map(|l| {
-            let terms = l["terms"].as_array().map(Vec::as_slice).unwrap_or_default();
-            let model = l["model"].as_str().unwrap_or_default();
             let mut significant = Vec::new();
-            for (k, term) in terms.iter().enumerate() {
-                let which = match (model, k) {
-                    ("offset" | "linear", 0) => "offset".to_string(),
-                    ("linear", 1) => "drift/min".to_string(),
+            for (k, (c, s)) in l.coefficients.iter().zip(&l.sigmas).enumerate() {
+                let which = match (l.model, k) {
+                    (CorrectionModel::Offset | CorrectionModel::Linear, 0) => "offset".to_string(),
+                    (CorrectionModel::Linear, 1) => "drift/min".to_string(),
                     _ => format!("node {}", k + 1),
                 };
-                for c in COMPONENTS {
-                    if term[c]["significant"] == true {
-                        significant.push(format!("{c} {which}"));
+                for (i, name) in COMPONENTS.iter().enumerate() {
+                    if is_significant(c[i], Some(s[i])) {
+                        significant.push(format!("{name} {which}"));
                     }
                 }
             }
-            json!({"line": l["line"], "fixed": l["fixed"], "significant": significant})
+            json!({"line": l.name, "fixed": l.fixed, "significant": significant})
         })
         .collect();
     json!({
-        "model": full["model"],
-        "control_points": full["control_points"],
+        "model": r.trajectory_model.label(),
+        "control_points": r.control_patches,
         "lines": lines,
     })
 }

@@ -52,7 +52,7 @@ impl Job<'_> {
             sensor: sensor.clone(),
             calibration: Some(calibration.clone()),
             trajectory_path: self.trajectory()?,
-            corrected_trajectory_path: self.corrected_trajectory.map(Path::to_path_buf),
+            corrected_trajectory_path: self.corrected.map(|c| c.flight.clone()),
             crs,
             format,
             flavor: LasFlavor::Las14Format6,

@@ -92,7 +92,7 @@ use crate::formats::sensor::SensorConfig;
 use crate::formats::trajtext::TrajTextOptions;
 use crate::geodesy::crs::{Crs, CrsError, CrsSpec, EpsgCode};
 use crate::georef::Calibration;
-use crate::pipeline::calibrate::Method;
+use crate::pipeline::calibrate::{CorrectedTrajectories, Method};
 use crate::pipeline::georef::{OutputFormat, write_atomically};
 use crate::pipeline::scans::ScanOptions;
 use crate::pipeline::{PipelineError, Progress};
@@ -388,8 +388,7 @@ pub fn run_job(
         work_dir,
         control,
         labels: &labels,
-        corrected_trajectory: None,
-        trajectory_corrections: None,
+        corrected: None,
     };
     first
         .check_cancelled()
@@ -402,8 +401,7 @@ pub fn run_job(
         work_dir,
         control,
         labels: &labels,
-        corrected_trajectory: None,
-        trajectory_corrections: None,
+        corrected: None,
     };
     let outcome = job.run(spec);
     // the links are a view of the stored files for this run only
@@ -417,11 +415,10 @@ struct Job<'a> {
     work_dir: &'a Path,
     control: &'a dyn JobControl,
     labels: &'a Labels,
-    /// The strip adjustment's corrected SBET the points are georeferenced with (`process`
-    /// after a calibration with a trajectory model).
-    corrected_trajectory: Option<&'a Path>,
-    /// Its `trajectory_corrections.csv`, which the report plots.
-    trajectory_corrections: Option<&'a Path>,
+    /// The strip adjustment's outputs (`process` after a calibration with a trajectory
+    /// model): the points are georeferenced with its corrected SBET, the report plots its
+    /// table.
+    corrected: Option<&'a CorrectedTrajectories>,
 }
 
 impl Job<'_> {

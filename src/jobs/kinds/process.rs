@@ -43,14 +43,7 @@ impl Job<'_> {
         let inputs = self.checks_without_control(adjust)?;
         let job = Job {
             inputs: &inputs,
-            corrected_trajectory: calibrated
-                .corrected_trajectory
-                .as_ref()
-                .map(|c| c.0.as_path()),
-            trajectory_corrections: calibrated
-                .corrected_trajectory
-                .as_ref()
-                .map(|c| c.1.as_path()),
+            corrected: calibrated.corrected.as_ref(),
             ..*self
         };
         let new_label = "the new calibration (calibration.json)";
