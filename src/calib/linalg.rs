@@ -1,10 +1,14 @@
 //! Small dense linear algebra for the adjustments, on nalgebra: symmetric positive definite
-//! solves and inverses (nalgebra's `Cholesky`, up to a dozen unknowns, with the relative pivot
-//! floor of [`spd_cholesky`]), the symmetric 3x3 eigenproblem (`SymmetricEigen`) and weighted
+//! solves and inverses (nalgebra's `Cholesky` with the relative pivot floor of [`spd_cholesky`];
+//! [`ScaledCholesky`] for normal equations whose unknowns differ in scale by many orders, such as
+//! a block's metres and radians), the symmetric 3x3 eigenproblem (`SymmetricEigen`) and weighted
 //! plane fits.
 
 use nalgebra::allocator::Allocator;
-use nalgebra::{Cholesky, DefaultAllocator, Dim, Matrix3, OMatrix, SymmetricEigen, Vector3};
+use nalgebra::{
+    Cholesky, DMatrix, DVector, DefaultAllocator, Dim, Dyn, Matrix3, OMatrix, SymmetricEigen,
+    Vector3,
+};
 
 /// The Cholesky factorisation `A = L L^T` of a symmetric matrix (its lower triangle is read), or
 /// `None` when `A` is not positive definite: a pivot `L_ii^2` at or below `1e-14` times the
@@ -25,6 +29,62 @@ where
             pivot.is_finite() && pivot > floor
         })
         .then_some(factor)
+}
+
+/// The Cholesky factorisation of a symmetric positive definite matrix scaled to a unit
+/// diagonal: `A = D L L^T D` with `D = diag(A)^(1/2)`.
+///
+/// The pivot floor of [`spd_cholesky`] is relative to the largest diagonal entry, which suits
+/// unknowns of one kind. A block's normal equations mix radians seen from 3 km (diagonal entries
+/// near 1e13) with metres held by their priors alone (entries below 1e-2): unscaled, a direction
+/// the data determine well but the priors hold weakly has a pivot under the floor and is refused,
+/// although the system is well conditioned. Scaled to a unit diagonal, the floor becomes a bound
+/// on the condition number in the unknowns' own units (Jacobi equilibration), which is what
+/// decides whether the solution means anything.
+pub struct ScaledCholesky {
+    factor: Cholesky<f64, Dyn>,
+    /// `1 / sqrt(A_ii)`
+    scale: DVector<f64>,
+}
+
+impl ScaledCholesky {
+    /// `None` when `a` is not positive definite: a diagonal entry at or below zero, or a pivot
+    /// of the scaled matrix at or below `1e-14` (or not finite).
+    pub fn new(mut a: DMatrix<f64>) -> Option<Self> {
+        let n = a.nrows();
+        let mut scale = DVector::zeros(n);
+        for i in 0..n {
+            let d = a[(i, i)];
+            if !(d.is_finite() && d > 0.0) {
+                return None;
+            }
+            scale[i] = 1.0 / d.sqrt();
+        }
+        for j in 0..n {
+            for i in 0..n {
+                a[(i, j)] *= scale[i] * scale[j];
+            }
+        }
+        spd_cholesky(a).map(|factor| Self { factor, scale })
+    }
+
+    /// `x` with `A x = b`.
+    pub fn solve(&self, b: &DVector<f64>) -> DVector<f64> {
+        let y = self.factor.solve(&b.component_mul(&self.scale));
+        y.component_mul(&self.scale)
+    }
+
+    /// `A^-1`.
+    pub fn inverse(&self) -> DMatrix<f64> {
+        let mut inv = self.factor.inverse();
+        let n = inv.nrows();
+        for j in 0..n {
+            for i in 0..n {
+                inv[(i, j)] *= self.scale[i] * self.scale[j];
+            }
+        }
+        inv
+    }
 }
 
 /// Eigenvalues (ascending) and unit eigenvectors of a symmetric 3x3 matrix.
@@ -202,7 +262,6 @@ pub fn intersect_two_planes(a: &Plane, b: &Plane) -> Option<(Vector3<f64>, Vecto
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{DMatrix, DVector};
 
     #[test]
     fn cholesky_solves_and_inverts_a_small_system_and_refuses_a_singular_one() {
@@ -216,6 +275,45 @@ mod tests {
         // a pivot of rounding noise: positive, but 1e-16 of the diagonal
         let nearly = Matrix3::new(1.0, 1.0, 0.0, 1.0, 1.0 + 1e-16 * 4.0, 0.0, 0.0, 0.0, 1.0);
         assert!(spd_cholesky(nearly).is_none());
+    }
+
+    /// Unknowns 1e8 apart in scale (radians at 3 km, metres held by a prior): the unscaled
+    /// floor refuses the system, the scaled factorisation solves and inverts it to rounding,
+    /// and still refuses a singular one.
+    #[test]
+    fn scaled_cholesky_solves_a_system_of_unknowns_of_different_scales() {
+        // a well-conditioned core C, scaled by s: A = S C S
+        let c = DMatrix::from_row_slice(3, 3, &[1.0, 0.6, 0.1, 0.6, 1.0, -0.3, 0.1, -0.3, 1.0]);
+        let s = [3e6, 1.0, 2e-2];
+        let a = DMatrix::from_fn(3, 3, |i, j| s[i] * c[(i, j)] * s[j]);
+        assert!(
+            spd_cholesky(a.clone()).is_none(),
+            "the relative floor refuses it"
+        );
+        let f = ScaledCholesky::new(a.clone()).unwrap_or_else(|| panic!("well conditioned"));
+        let x = DVector::from_vec(vec![2e-6, -0.3, 40.0]);
+        let b = &a * &x;
+        let solved = f.solve(&b);
+        for i in 0..3 {
+            assert!(((solved[i] - x[i]) / x[i]).abs() < 1e-12, "{solved} {x}");
+        }
+        // A^-1 = S^-1 C^-1 S^-1, entry by entry to rounding (A A^-1 itself carries the
+        // rounding of its large entries into its small ones)
+        let inv = f.inverse();
+        let c_inv = c
+            .clone()
+            .try_inverse()
+            .unwrap_or_else(|| panic!("invertible"));
+        for i in 0..3 {
+            for j in 0..3 {
+                let scaled = inv[(i, j)] * s[i] * s[j];
+                assert!((scaled - c_inv[(i, j)]).abs() < 1e-12, "{inv} {c_inv}");
+            }
+        }
+        let singular = DMatrix::from_row_slice(2, 2, &[1e12, 1e6, 1e6, 1.0]);
+        assert!(ScaledCholesky::new(singular).is_none());
+        let negative = DMatrix::from_row_slice(2, 2, &[1.0, 0.0, 0.0, -1.0]);
+        assert!(ScaledCholesky::new(negative).is_none());
     }
 
     #[test]

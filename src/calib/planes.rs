@@ -54,7 +54,12 @@
 //! global rows are dense, and a line's block couples only with the lines it overlaps. With
 //! `u + 6 K L` unknowns (`K` basis functions, `L` lines: 483 for 40 lines and `linear`) the
 //! matrix is solved by a dense Cholesky factorisation, a fraction of a second next to the
-//! accumulation over the patches, which is linear in the patches and parallel.
+//! accumulation over the patches, which is linear in the patches and parallel. It is factorised
+//! scaled to a unit diagonal ([`super::linalg::ScaledCholesky`]): its diagonal spans 1e13
+//! (radians seen from 3 km) to 1e-3 (metres that only their priors hold), and unscaled a
+//! relative pivot floor refused it, so that the damping never came down and the iteration
+//! stalled short of the minimum. An iteration in which no damping gives a factorisable system
+//! is an error, not a convergence.
 //!
 //! Weights: every coefficient has the a-priori observation `x = 0` with the POS's sigma (from
 //! the SMRMSG or the defaults of [`super::strip_corrections::CorrectionOptions`]; drifts per
@@ -83,7 +88,7 @@
 //! priors determine.
 
 use super::LocalPose;
-use super::linalg::{Plane, fit_plane, spd_cholesky};
+use super::linalg::{Plane, ScaledCholesky, fit_plane, spd_cholesky};
 use super::strip_corrections::{
     COMPONENTS, CorrectionModel, CorrectionOptions, LineCorrection, SPAN_MARGIN_S,
     corrected_trajectory, correction_jacobian,
@@ -1167,16 +1172,20 @@ pub fn calibrate_planes(
             }
             let cost = cost + prior_cost;
             let mut accepted = None;
+            // whether any damping gave a factorisable system: if none did, the iteration did
+            // not stop at a minimum, it could not move
+            let mut factorised = false;
             for _ in 0..8 {
                 let mut damped = n.clone();
                 for k in 0..n_all {
                     damped[(k, k)] += lambda * n[(k, k)];
                 }
                 let minus_g = DVector::from_iterator(n_all, g.iter().map(|v| -v));
-                let Some(step) = spd_cholesky(damped).map(|f| f.solve(&minus_g)) else {
+                let Some(step) = ScaledCholesky::new(damped).map(|f| f.solve(&minus_g)) else {
                     lambda = (lambda * 10.0).max(1e-9);
                     continue;
                 };
+                factorised = true;
                 let trial = apply(&cal, unknowns, &step.as_slice()[..u]);
                 let trial_block = block.apply(&step.as_slice()[u..]);
                 let trial_traj = trial_block.trajectory(input.trajectory, &input.frame)?;
@@ -1212,7 +1221,20 @@ pub fn calibrate_planes(
                         step_deg.max(att_deg) < tolerance_deg && pos_m < 1e-4,
                     )
                 }
-                None => (0.0, true),
+                // no step lowers the cost: the minimum, to rounding
+                None if factorised => (0.0, true),
+                None => {
+                    return Err(CalibError::Singular(format!(
+                        "round {round}: the patches cannot separate {} and the {} trajectory \
+                         unknowns (not positive definite at any damping)",
+                        unknowns
+                            .iter()
+                            .map(|u| u.name())
+                            .collect::<Vec<_>>()
+                            .join(", "),
+                        n_all - u
+                    )));
+                }
             };
             let record = IterationRecord {
                 round,
@@ -1273,7 +1295,7 @@ pub fn calibrate_planes(
         });
     }
     let sigma0_sq = (points_cost + prior_cost) / redundancy;
-    let Some(inv) = spd_cholesky(n).map(|f| f.inverse()) else {
+    let Some(inv) = ScaledCholesky::new(n).map(|f| f.inverse()) else {
         return Err(CalibError::Singular(format!(
             "the patches cannot separate {}",
             unknowns

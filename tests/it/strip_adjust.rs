@@ -7,16 +7,23 @@ use lidarmill::calib::strip_corrections::{
     COMPONENTS, CorrectionModel, CorrectionOptions, report_factor,
 };
 use lidarmill::calib::{CalibInput, CalibResult, Unknown};
+use lidarmill::formats::calibration::CalibrationFile;
 use lidarmill::formats::checkpoints::parse_checkpoints_csv;
+use lidarmill::formats::sbet::write_sbet_to;
+use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::geodesy::LocalEnu;
+use lidarmill::geodesy::crs::CrsSpec;
 use lidarmill::georef::Calibration;
 use lidarmill::pipeline::NoProgress;
 use lidarmill::pipeline::calibrate::{
     AdjustOptions, DEFAULT_MAX_MEASUREMENTS, calibration_file, read_control, read_flight,
     write_corrected_trajectories,
 };
+use lidarmill::pipeline::report::{ReportOptions, ReportRequest, run_report};
+use lidarmill::report::Report;
 use lidarmill::sim::drift::{RandomErrors, TrajectoryErrors};
 use lidarmill::sim::{Scenario, Simulation};
+use std::path::{Path, PathBuf};
 
 /// A simulated flight and its simulation (for the trajectory errors' truth).
 struct DriftFlight {
@@ -118,6 +125,61 @@ impl DriftFlight {
         (result, frame)
     }
 
+    /// The simulator's true trajectory (the recorded one without its errors) as an SBET.
+    fn write_true_trajectory(&self) -> PathBuf {
+        let mut scenario = self.sim.scenario().clone();
+        scenario.trajectory_errors = None;
+        let truth = Simulation::new(&scenario).unwrap_or_else(|e| panic!("{e}"));
+        let records = truth.sbet_chunk(0, truth.sbet_record_count() as usize);
+        let path = self.dir.join("trajectory_true.sbet");
+        let file = std::fs::File::create(&path).unwrap_or_else(|e| panic!("{e}"));
+        write_sbet_to(std::io::BufWriter::new(file), &records).unwrap_or_else(|e| panic!("{e}"));
+        path
+    }
+
+    /// The report of the block as delivered with `calibration` (the sensor's values when
+    /// `None`) georeferenced with `trajectory` (the recorded one when `None`), its pulses and
+    /// `sensor` the flight's; the check points are `checkpoints` of the flight's folder.
+    fn report(
+        &self,
+        name: &str,
+        sensor: &SensorConfig,
+        calibration: Option<&CalibrationFile>,
+        trajectory: Option<&Path>,
+        checkpoints: &str,
+    ) -> Report {
+        let out = self.dir.join(name);
+        std::fs::create_dir_all(&out).unwrap_or_else(|e| panic!("{e}"));
+        let sensor_path = out.join("sensor.json");
+        std::fs::write(&sensor_path, sensor.to_json_pretty()).unwrap_or_else(|e| panic!("{e}"));
+        let calibration = calibration.map(|c| {
+            let path = out.join("calibration.json");
+            let text = serde_json::to_string_pretty(c).unwrap_or_else(|e| panic!("{e}"));
+            std::fs::write(&path, text).unwrap_or_else(|e| panic!("{e}"));
+            (c.clone(), path)
+        });
+        let req = ReportRequest {
+            sensor: sensor.clone(),
+            sensor_path,
+            calibration,
+            trajectory_path: self.dir.join("trajectory.sbet"),
+            corrected_trajectory_path: trajectory.map(Path::to_path_buf),
+            trajectory_corrections_path: None,
+            smrmsg_path: None,
+            checkpoints_path: Some(self.dir.join(checkpoints)),
+            targets_path: None,
+            base_path: None,
+            tpu_las: false,
+            crs: CrsSpec::Auto,
+            out_dir: out,
+            scans: self.scans(),
+            chunk_pulses: 1 << 19,
+            options: ReportOptions::default(),
+            inputs: Default::default(),
+        };
+        run_report(&req, &mut NoProgress).unwrap_or_else(|e| panic!("{e}"))
+    }
+
     fn boresight_errors_deg(&self, r: &CalibResult) -> [f64; 3] {
         let c = &r.calibration;
         [
@@ -194,7 +256,11 @@ fn mars_3000_drift_full_density() {
     mars_3000_drift_case(None);
 }
 
-/// The body of [`mars_3000_drift_linear_corrections_recover_the_boresight_that_none_leaves_biased`].
+/// The body of [`mars_3000_drift_linear_corrections_recover_the_boresight_that_none_leaves_biased`]:
+/// the boresight within 0.002 deg with `linear` and biased with `none`, the lines' corrections
+/// within 3 sigma of the injected errors, then the report's figures ([`Figures`]): interswath
+/// RMSDz within 1.2x of the floor (0.0128 against 0.0131 m at 6 kHz) and the check points'
+/// RMSEz within 1.2x of the range noise (0.0057 m against 0.02 m).
 pub fn mars_3000_drift_case(pulse_rate_hz: Option<f64>) {
     let scenario = scenario_at("mars-3000-drift", pulse_rate_hz);
     let flight = fly_drift("mars-drift", &scenario, 11);
@@ -204,7 +270,12 @@ pub fn mars_3000_drift_case(pulse_rate_hz: Option<f64>) {
         "none: errors {err_none:?} deg, rmse {:.4} m",
         none.rmse_after_m
     );
-    let linear = flight.adjust(CorrectionModel::Linear, Some(none.calibration));
+    let (linear, frame) = flight.adjust_with(
+        CorrectionModel::Linear,
+        Some(none.calibration),
+        Vec::new(),
+        None,
+    );
     let err = flight.boresight_errors_deg(&linear);
     let sig: Vec<f64> = linear.sigmas.iter().map(|s| s.to_degrees()).collect();
     eprintln!(
@@ -228,6 +299,86 @@ pub fn mars_3000_drift_case(pulse_rate_hz: Option<f64>) {
             assert!(v.abs() < 3.0, "{} {v}: {z:?}", COMPONENTS[*c]);
         }
     }
+    let figures = flight.report_figures(&none, &linear, &frame);
+    let noise = scenario.range_noise_m;
+    figures.assert_within(1.2, noise);
+}
+
+/// The report's figures of a strip adjustment: interswath RMSDz on smooth open cells and the
+/// check points' RMSEz, of the block delivered with the adjustment's calibration and corrected
+/// trajectory (`after`), with the boresight alone and the recorded trajectory (`none`), and
+/// with the true calibration and the true trajectory (`floor`: what the pulses' noise leaves).
+#[derive(Debug)]
+struct Figures {
+    /// (interswath RMSDz, check points RMSEz), m
+    floor: (f64, f64),
+    none: (f64, f64),
+    after: (f64, f64),
+}
+
+impl Figures {
+    /// After: the interswath RMSDz within `factor` of the floor's, the check points' RMSEz
+    /// within `factor` of the range noise; both clearly better than the boresight alone.
+    fn assert_within(&self, factor: f64, noise_m: f64) {
+        eprintln!("{self:?}");
+        assert!(self.after.0 < factor * self.floor.0, "{self:?}");
+        assert!(self.after.1 < factor * noise_m, "{self:?}");
+        assert!(self.none.0 > 1.5 * self.after.0, "{self:?}");
+    }
+}
+
+impl DriftFlight {
+    /// [`Figures`] of the block adjusted as `adjusted` (in `frame`), against `none`.
+    fn report_figures(
+        &self,
+        none: &CalibResult,
+        adjusted: &CalibResult,
+        frame: &LocalEnu,
+    ) -> Figures {
+        let written = write_corrected_trajectories(
+            &self.dir.join("trajectory.sbet"),
+            None,
+            adjusted,
+            frame,
+            &self.dir.join("corrected"),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let truth = self.write_true_trajectory();
+        let figures = |r: &Report| {
+            let a = &r.accuracy;
+            let rmse = a.checkpoints.as_ref().map_or(f64::NAN, |c| {
+                assert_eq!(c.used, c.check_points, "{c:?}");
+                c.rmse_z_m
+            });
+            (a.interswath.overall.rms_m, rmse)
+        };
+        let floor = self.report(
+            "report-truth",
+            &self.truth,
+            None,
+            Some(&truth),
+            "checkpoints.csv",
+        );
+        let before = self.report(
+            "report-none",
+            &self.sensor,
+            Some(&calibration_file(&self.sensor, none)),
+            None,
+            "checkpoints.csv",
+        );
+        let after = self.report(
+            "report-adjusted",
+            &self.sensor,
+            Some(&calibration_file(&self.sensor, adjusted)),
+            Some(&written.flight),
+            "checkpoints.csv",
+        );
+        Figures {
+            floor: figures(&floor),
+            none: figures(&before),
+            after: figures(&after),
+        }
+    }
 }
 
 /// At its own pulse rate: at half of it the pitch is found to 0.0018 deg, too near the bound.
@@ -236,16 +387,20 @@ fn uav_120_drift_spline_corrections_follow_the_oscillation_and_bring_the_strips_
     uav_120_drift_case(None);
 }
 
-/// The body of [`uav_120_drift_spline_corrections_follow_the_oscillation_and_bring_the_strips_together`].
+/// The body of [`uav_120_drift_spline_corrections_follow_the_oscillation_and_bring_the_strips_together`]:
+/// as the mars case with a spline of 10 s nodes (interswath RMSDz 0.0030 m against a floor of
+/// 0.0030 m, check points 0.0043 m against 0.01 m of range noise).
 pub fn uav_120_drift_case(pulse_rate_hz: Option<f64>) {
     let scenario = scenario_at("uav-120-drift", pulse_rate_hz);
     let flight = fly_drift("uav-drift", &scenario, 5);
     let none = flight.adjust(CorrectionModel::None, None);
-    let spline = flight.adjust(
+    let (spline, frame) = flight.adjust_with(
         CorrectionModel::Spline {
             node_spacing_s: 10.0,
         },
         Some(none.calibration),
+        Vec::new(),
+        None,
     );
     let err_none = flight.boresight_errors_deg(&none);
     let err = flight.boresight_errors_deg(&spline);
@@ -291,6 +446,9 @@ pub fn uav_120_drift_case(pulse_rate_hz: Option<f64>) {
     for v in &z {
         assert!(v.abs() < 3.0, "{z:?}");
     }
+    flight
+        .report_figures(&none, &spline, &frame)
+        .assert_within(1.2, noise);
 }
 
 #[test]
@@ -390,6 +548,25 @@ pub fn control_case(pulse_rate_hz: Option<f64>) {
     assert!(before.rmse_h_m > 2.0 * after.rmse_h_m, "{before:?}");
 }
 
+/// Per-line errors drawn with `seed` from the scenario's a-priori sigmas (offsets, and as much
+/// per minute of drift), zero mean over the lines.
+fn errors_from_priors(scenario: &Scenario, seed: u64) -> TrajectoryErrors {
+    let acc = scenario.accuracy;
+    let (h, v) = (acc.horizontal_sigma_m, acc.vertical_sigma_m);
+    let (rp, hd) = (acc.roll_pitch_sigma_deg, acc.heading_sigma_deg);
+    TrajectoryErrors {
+        random: Some(RandomErrors {
+            seed,
+            offset_enu_m: [h, h, v],
+            offset_rph_deg: [rp, rp, hd],
+            drift_enu_m_per_min: [h, h, v],
+            drift_rph_deg_per_min: [rp, rp, hd],
+            zero_mean: true,
+        }),
+        ..TrajectoryErrors::default()
+    }
+}
+
 /// The a-posteriori sigmas against the scatter of the estimates over 20 seeds of
 /// `mars-3000-drift` at a fifth of its pulse rate, each seed with new range noise and new
 /// trajectory errors drawn from the a-priori sigmas (zero mean over the lines, as the datum
@@ -404,25 +581,15 @@ pub fn control_case(pulse_rate_hz: Option<f64>) {
 #[ignore = "long: 20 flights"]
 fn sigmas_are_honest_over_20_seeds() {
     let mut scenario = scenario_at("mars-3000-drift", Some(6000.0));
-    let acc = scenario.accuracy;
-    let (h, v) = (acc.horizontal_sigma_m, acc.vertical_sigma_m);
-    let (rp, hd) = (acc.roll_pitch_sigma_deg, acc.heading_sigma_deg);
-    let seeds = 20u64;
+    let seeds: u64 = std::env::var("LIDARMILL_HONEST_SEEDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20);
     // per unknown: sums of error^2 and sigma^2
     let mut boresight = [[0.0f64; 2]; 3];
     let mut terms: std::collections::BTreeMap<(usize, usize, usize), [f64; 2]> = Default::default();
     for seed in 100..100 + seeds {
-        scenario.trajectory_errors = Some(TrajectoryErrors {
-            random: Some(RandomErrors {
-                seed,
-                offset_enu_m: [h, h, v],
-                offset_rph_deg: [rp, rp, hd],
-                drift_enu_m_per_min: [h, h, v],
-                drift_rph_deg_per_min: [rp, rp, hd],
-                zero_mean: true,
-            }),
-            ..TrajectoryErrors::default()
-        });
+        scenario.trajectory_errors = Some(errors_from_priors(&scenario, seed));
         let flight = fly_drift(&format!("honest-{seed}"), &scenario, seed);
         let r = flight.adjust(CorrectionModel::Linear, None);
         let err = flight.boresight_errors_deg(&r);
@@ -490,5 +657,33 @@ fn sigmas_are_honest_over_20_seeds() {
     assert!((0.8..1.2).contains(&boresight_ratio), "{boresight_ratio}");
     for (c, k, r) in &groups {
         assert!((0.8..1.2).contains(r), "{} {k}: {r}", COMPONENTS[*c]);
+    }
+}
+
+/// A block with 2 mm range noise: the lines' horizontal offsets are held by their priors alone
+/// (their normal-equation pivots near 1e-3) while the boresight's diagonal is near 1e13. The
+/// normal equations were once refused unscaled (a pivot under 1e-14 of the largest diagonal
+/// entry), so that the damping never came down below 0.1, the steps shrank by a few per cent
+/// an iteration without the cost reaching its minimum, and the final covariance could not be
+/// formed ("the normal equations are singular"); solved scaled to a unit diagonal, the
+/// adjustment converges in a few steps to the truth within its sigmas.
+#[test]
+fn a_low_noise_block_converges_to_the_truth_within_its_sigmas() {
+    let mut scenario = scenario_at("mars-3000-drift", Some(6000.0));
+    scenario.range_noise_m = 0.002;
+    scenario.trajectory_errors = Some(errors_from_priors(&scenario, 100));
+    let flight = fly_drift("low-noise", &scenario, 3);
+    let linear = flight.adjust(CorrectionModel::Linear, None);
+    let err = flight.boresight_errors_deg(&linear);
+    let sig: Vec<f64> = linear.sigmas.iter().map(|s| s.to_degrees()).collect();
+    eprintln!("low noise: errors {err:?} deg, sigmas {sig:?} deg");
+    for k in 0..3 {
+        assert!(err[k].abs() < 1e-4, "{err:?}");
+        assert!(err[k].abs() < 3.0 * sig[k], "{err:?} {sig:?}");
+    }
+    let z = flight.normalized_correction_errors(&linear);
+    assert_eq!(z.len(), 6 * 2 * 6, "every line's offsets and drifts");
+    for (c, v) in &z {
+        assert!(v.abs() < 3.0, "{} {v}", COMPONENTS[*c]);
     }
 }
