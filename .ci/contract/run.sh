@@ -64,10 +64,14 @@ cat > "$work/auth.json" <<JSON
 JSON
 
 echo "== schemathesis, ${seconds} s"
+# One worker: schemathesis's workers are threads, and CPython 3.11 keeps the AST constructor's
+# recursion depth in state its threads share, so two workers parsing sources at once (hypothesis
+# describes a strategy's lambdas by parsing their module) can fail the run with "SystemError:
+# AST constructor recursion depth mismatch" (python/cpython#106905) although the API is fine.
 status=0
 (cd "$work" && LIDARMILL_CONTRACT_FILES="$work/flight" PYTHONPATH="$here" SCHEMATHESIS_HOOKS=hooks \
     "$venv/bin/schemathesis" run "$work/openapi.json" --url "$api" --auth-wfc "$work/auth.json" \
-    --checks all --max-time "$seconds" --workers 2 --no-color \
+    --checks all --max-time "$seconds" --workers 1 --no-color \
     --suppress-health-check too_slow,filter_too_much,data_too_large \
     > "$work/schemathesis.log" 2>&1) || status=$?
 tail -40 "$work/schemathesis.log"
