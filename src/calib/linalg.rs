@@ -36,7 +36,7 @@ where
 ///
 /// The pivot floor of [`spd_cholesky`] is relative to the largest diagonal entry, which suits
 /// unknowns of one kind. A block's normal equations mix radians seen from 3 km (diagonal entries
-/// near 1e13) with metres held by their priors alone (entries below 1e-2): unscaled, a direction
+/// near 1e13) with metres held mostly by their priors (entries near 1e-3 at 2 mm range noise): unscaled, a direction
 /// the data determine well but the priors hold weakly has a pivot under the floor and is refused,
 /// although the system is well conditioned. Scaled to a unit diagonal, the floor becomes a bound
 /// on the condition number in the unknowns' own units (Jacobi equilibration), which is what

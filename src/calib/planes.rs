@@ -56,7 +56,8 @@
 //! matrix is solved by a dense Cholesky factorisation, a fraction of a second next to the
 //! accumulation over the patches, which is linear in the patches and parallel. It is factorised
 //! scaled to a unit diagonal ([`super::linalg::ScaledCholesky`]): its diagonal spans 1e13
-//! (radians seen from 3 km) to 1e-3 (metres that only their priors hold), and unscaled a
+//! (radians seen from 3 km) to about 1e-3 (metres that mostly their priors hold, weighted
+//! `(sigma_obs_m / sigma_prior)^2`, at 2 mm range noise), and unscaled a
 //! relative pivot floor refused it, so that the damping never came down and the iteration
 //! stalled short of the minimum. An iteration in which no damping gives a factorisable system
 //! is an error, not a convergence.
@@ -795,6 +796,15 @@ fn normal_equations(
     (n, g, cost)
 }
 
+/// The unknowns' names, comma-separated, for an error message.
+fn unknown_names(unknowns: &[Unknown]) -> String {
+    unknowns
+        .iter()
+        .map(|u| u.name())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// The datum condition's weight per component: far above any line's prior, so that it holds
 /// to a micrometre or a microradian while the normal matrix stays positive definite.
 fn datum_weights(block: &Block, sigma_obs_m: f64) -> [f64; 6] {
@@ -1227,11 +1237,7 @@ pub fn calibrate_planes(
                     return Err(CalibError::Singular(format!(
                         "round {round}: the patches cannot separate {} and the {} trajectory \
                          unknowns (not positive definite at any damping)",
-                        unknowns
-                            .iter()
-                            .map(|u| u.name())
-                            .collect::<Vec<_>>()
-                            .join(", "),
+                        unknown_names(unknowns),
                         n_all - u
                     )));
                 }
@@ -1298,11 +1304,7 @@ pub fn calibrate_planes(
     let Some(inv) = ScaledCholesky::new(n).map(|f| f.inverse()) else {
         return Err(CalibError::Singular(format!(
             "the patches cannot separate {}",
-            unknowns
-                .iter()
-                .map(|u| u.name())
-                .collect::<Vec<_>>()
-                .join(", ")
+            unknown_names(unknowns)
         )));
     };
     let sigmas: Vec<f64> = (0..u).map(|k| (sigma0_sq * inv[(k, k)]).sqrt()).collect();

@@ -300,6 +300,24 @@ fn truth_record_bytes(t: &TruthPoint) -> [u8; TRUTH_RECORD_BYTES] {
     b
 }
 
+/// Writes `sim`'s SBET (the recorded trajectory, with the scenario's trajectory errors if it has
+/// any) to `path`, streamed in chunks; returns how many records it wrote.
+pub fn write_trajectory_sbet(sim: &Simulation, path: &Path) -> Result<u64, SimError> {
+    let sbet_records = sim.sbet_record_count();
+    let mut sbet = SbetWriter::create(path)?;
+    let mut first = 0;
+    while first < sbet_records {
+        let chunk = sim.sbet_chunk(first, SBET_CHUNK_RECORDS);
+        if chunk.is_empty() {
+            break;
+        }
+        sbet.write(&chunk)?;
+        first += chunk.len() as u64;
+    }
+    sbet.finish()?;
+    Ok(first)
+}
+
 /// Simulates `scenario` with noise seed `seed` and writes every file into `out_dir` (created if
 /// missing). `progress(done, total)` is called after each chunk with the pulses written so far.
 ///
@@ -322,18 +340,7 @@ pub fn simulate(
     write_text(&out_dir.join("sensor.json"), &believed.to_json_pretty())?;
 
     // trajectory
-    let sbet_records = sim.sbet_record_count();
-    let mut sbet = SbetWriter::create(&out_dir.join("trajectory.sbet"))?;
-    let mut first = 0;
-    while first < sbet_records {
-        let chunk = sim.sbet_chunk(first, SBET_CHUNK_RECORDS);
-        if chunk.is_empty() {
-            break;
-        }
-        sbet.write(&chunk)?;
-        first += chunk.len() as u64;
-    }
-    sbet.finish()?;
+    let sbet_records = write_trajectory_sbet(&sim, &out_dir.join("trajectory.sbet"))?;
     let smrmsg = sim.smrmsg_records();
     let mut smr = SmrmsgWriter::create(&out_dir.join("trajectory.smrmsg"))?;
     smr.write(&smrmsg)?;

@@ -9,7 +9,6 @@ use lidarmill::calib::strip_corrections::{
 use lidarmill::calib::{CalibInput, CalibResult, Unknown};
 use lidarmill::formats::calibration::CalibrationFile;
 use lidarmill::formats::checkpoints::parse_checkpoints_csv;
-use lidarmill::formats::sbet::write_sbet_to;
 use lidarmill::formats::sensor::SensorConfig;
 use lidarmill::geodesy::LocalEnu;
 use lidarmill::geodesy::crs::CrsSpec;
@@ -20,6 +19,7 @@ use lidarmill::pipeline::calibrate::{
     write_corrected_trajectories,
 };
 use lidarmill::pipeline::report::{ReportOptions, ReportRequest, run_report};
+use lidarmill::pipeline::simulate::write_trajectory_sbet;
 use lidarmill::report::Report;
 use lidarmill::sim::drift::{RandomErrors, TrajectoryErrors};
 use lidarmill::sim::{Scenario, Simulation};
@@ -130,23 +130,20 @@ impl DriftFlight {
         let mut scenario = self.sim.scenario().clone();
         scenario.trajectory_errors = None;
         let truth = Simulation::new(&scenario).unwrap_or_else(|e| panic!("{e}"));
-        let records = truth.sbet_chunk(0, truth.sbet_record_count() as usize);
         let path = self.dir.join("trajectory_true.sbet");
-        let file = std::fs::File::create(&path).unwrap_or_else(|e| panic!("{e}"));
-        write_sbet_to(std::io::BufWriter::new(file), &records).unwrap_or_else(|e| panic!("{e}"));
+        write_trajectory_sbet(&truth, &path).unwrap_or_else(|e| panic!("{e}"));
         path
     }
 
     /// The report of the block as delivered with `calibration` (the sensor's values when
-    /// `None`) georeferenced with `trajectory` (the recorded one when `None`), its pulses and
-    /// `sensor` the flight's; the check points are `checkpoints` of the flight's folder.
+    /// `None`) georeferenced with `trajectory` (the recorded one when `None`), against the
+    /// flight's `checkpoints.csv`.
     fn report(
         &self,
         name: &str,
         sensor: &SensorConfig,
         calibration: Option<&CalibrationFile>,
         trajectory: Option<&Path>,
-        checkpoints: &str,
     ) -> Report {
         let out = self.dir.join(name);
         std::fs::create_dir_all(&out).unwrap_or_else(|e| panic!("{e}"));
@@ -166,7 +163,7 @@ impl DriftFlight {
             corrected_trajectory_path: trajectory.map(Path::to_path_buf),
             trajectory_corrections_path: None,
             smrmsg_path: None,
-            checkpoints_path: Some(self.dir.join(checkpoints)),
+            checkpoints_path: Some(self.dir.join("checkpoints.csv")),
             targets_path: None,
             base_path: None,
             tpu_las: false,
@@ -310,20 +307,50 @@ pub fn mars_3000_drift_case(pulse_rate_hz: Option<f64>) {
 /// with the true calibration and the true trajectory (`floor`: what the pulses' noise leaves).
 #[derive(Debug)]
 struct Figures {
-    /// (interswath RMSDz, check points RMSEz), m
-    floor: (f64, f64),
-    none: (f64, f64),
-    after: (f64, f64),
+    floor: BlockAccuracy,
+    none: BlockAccuracy,
+    after: BlockAccuracy,
+}
+
+/// One report's accuracy figures.
+#[derive(Debug)]
+struct BlockAccuracy {
+    interswath_rmsdz_m: f64,
+    checkpoints_rmse_z_m: f64,
+}
+
+impl BlockAccuracy {
+    /// The report's, every check point used.
+    fn of(report: &Report) -> BlockAccuracy {
+        let a = &report.accuracy;
+        let c = a
+            .checkpoints
+            .as_ref()
+            .unwrap_or_else(|| panic!("no check points in the report"));
+        assert_eq!(c.used, c.check_points, "{c:?}");
+        BlockAccuracy {
+            interswath_rmsdz_m: a.interswath.overall.rms_m,
+            checkpoints_rmse_z_m: c.rmse_z_m,
+        }
+    }
 }
 
 impl Figures {
     /// After: the interswath RMSDz within `factor` of the floor's, the check points' RMSEz
-    /// within `factor` of the range noise; both clearly better than the boresight alone.
+    /// within `factor` of the range noise `noise_m`; the interswath RMSDz of the boresight
+    /// alone at least 1.5 times that after.
     fn assert_within(&self, factor: f64, noise_m: f64) {
         eprintln!("{self:?}");
-        assert!(self.after.0 < factor * self.floor.0, "{self:?}");
-        assert!(self.after.1 < factor * noise_m, "{self:?}");
-        assert!(self.none.0 > 1.5 * self.after.0, "{self:?}");
+        let (floor, none, after) = (&self.floor, &self.none, &self.after);
+        assert!(
+            after.interswath_rmsdz_m < factor * floor.interswath_rmsdz_m,
+            "{self:?}"
+        );
+        assert!(after.checkpoints_rmse_z_m < factor * noise_m, "{self:?}");
+        assert!(
+            none.interswath_rmsdz_m > 1.5 * after.interswath_rmsdz_m,
+            "{self:?}"
+        );
     }
 }
 
@@ -344,39 +371,23 @@ impl DriftFlight {
         )
         .unwrap_or_else(|e| panic!("{e}"));
         let truth = self.write_true_trajectory();
-        let figures = |r: &Report| {
-            let a = &r.accuracy;
-            let rmse = a.checkpoints.as_ref().map_or(f64::NAN, |c| {
-                assert_eq!(c.used, c.check_points, "{c:?}");
-                c.rmse_z_m
-            });
-            (a.interswath.overall.rms_m, rmse)
-        };
-        let floor = self.report(
-            "report-truth",
-            &self.truth,
-            None,
-            Some(&truth),
-            "checkpoints.csv",
-        );
+        let floor = self.report("report-truth", &self.truth, None, Some(&truth));
         let before = self.report(
             "report-none",
             &self.sensor,
             Some(&calibration_file(&self.sensor, none)),
             None,
-            "checkpoints.csv",
         );
         let after = self.report(
             "report-adjusted",
             &self.sensor,
             Some(&calibration_file(&self.sensor, adjusted)),
             Some(&written.flight),
-            "checkpoints.csv",
         );
         Figures {
-            floor: figures(&floor),
-            none: figures(&before),
-            after: figures(&after),
+            floor: BlockAccuracy::of(&floor),
+            none: BlockAccuracy::of(&before),
+            after: BlockAccuracy::of(&after),
         }
     }
 }
@@ -575,7 +586,8 @@ fn errors_from_priors(scenario: &Scenario, seed: u64) -> TrajectoryErrors {
 /// lines' offsets and drifts), whose ratio 20 seeds know to about 10 %. Fixed truths (the
 /// scenario's own) would not do: a term the block leaves to its prior then scatters far less
 /// than its sigma, which describes a truth drawn from the prior. The long run
-/// (`cargo test --release --test it -- --ignored --nocapture sigmas_are_honest`, about 15 min);
+/// (`cargo test --release --test it -- --ignored --nocapture sigmas_are_honest`, about 8 min;
+/// `LIDARMILL_HONEST_SEEDS=N` flies seeds 100 to 100 + N - 1 instead, for a quicker look);
 /// its figures are in BENCHMARKS.md.
 #[test]
 #[ignore = "long: 20 flights"]
@@ -660,8 +672,9 @@ fn sigmas_are_honest_over_20_seeds() {
     }
 }
 
-/// A block with 2 mm range noise: the lines' horizontal offsets are held by their priors alone
-/// (their normal-equation pivots near 1e-3) while the boresight's diagonal is near 1e13. The
+/// A block with 2 mm range noise: the lines' horizontal offsets are held mostly by their priors,
+/// weighted `(sigma_obs / sigma_prior)^2 = (0.002 / 0.05)^2 = 1.6e-3`, while the boresight's
+/// diagonal is about `n r^2 = 6e5 x (3000 m)^2`, near 1e13. The
 /// normal equations were once refused unscaled (a pivot under 1e-14 of the largest diagonal
 /// entry), so that the damping never came down below 0.1, the steps shrank by a few per cent
 /// an iteration without the cost reaching its minimum, and the final covariance could not be
