@@ -39,8 +39,38 @@
 //! (`k = 2` robust sigmas, the sigma from the median absolute residual), zero beyond 8 sigmas:
 //! walls, vegetation-like edges and mismatched patches do not pull the result.
 //!
-//! The a-posteriori covariance is `sigma0^2 N^-1` with `sigma0^2 = sum w r^2 / (n - 3 P - u)`
-//! (`n` observations, `P` patches, `u` unknowns).
+//! # Covariance
+//!
+//! `N` is the Gauss-Newton matrix of the problem with the planes eliminated, and it is not the
+//! curvature of the cost the iteration minimises. Refitting a plane to its points makes the
+//! cost depend on where in the plane each point lies, through the plane's tilt: the
+//! residual's second derivative `d^2 r_i / (d alpha d x) = t1 . dX_i/dx` is the point's motion
+//! *along* the plane, which is large where `n . dX_i/dx` is small (a heading or horizontal
+//! correction slides points across flat ground and moves them by a hundredth of that in
+//! height). Weighted by the residuals it gives `K = sum w r (t1 . dX/dx, t2 . dX/dx, 0)`, and
+//! the reduced Hessian of the cost is
+//!
+//! ```text
+//! H = N_xx - (N_px + K)^T N_pp^-1 (N_px + K)
+//! ```
+//!
+//! `K` is of the order of the range noise; its square is a negative curvature that does not
+//! average out over the patches. Along the directions the patches determine well it is lost in
+//! `N`; along those the block determines only through the ground's slope (a line's heading
+//! and horizontal offsets) it is not: on `mars-3000-drift` the cost along a line's heading
+//! offset curves at 0.3 of what `N` says. The estimate is where the cost is least (the
+//! iteration uses `N` for its steps and the cost itself for accepting them), so its response
+//! to the noise is `H^-1` times the gradient's, whose covariance is `sigma0^2 N`: the
+//! a-posteriori covariance is the sandwich
+//!
+//! ```text
+//! C = sigma0^2 H^-1 N H^-1,   sigma0^2 = sum w r^2 / (n - 3 P - u)
+//! ```
+//!
+//! (`n` observations, `P` patches, `u` unknowns, the priors counted as observations of their
+//! unknowns). It is `sigma0^2 N^-1` where `K` vanishes; where `H` is not positive definite the
+//! result falls back to `sigma0^2 N^-1` with a warning. A term's sigma may then exceed its
+//! prior: the estimate follows the noise further than the prior alone would leave it.
 //!
 //! # Strip adjustment: per-line trajectory corrections
 //!
@@ -81,7 +111,7 @@
 //! and through them the lines and the calibration, to the ground. Points held out stay check
 //! points for the report.
 //!
-//! Statistics: sigmas come from `sigma0^2 N^-1` over all unknowns; a line's term whose
+//! Statistics: sigmas come from the covariance above over all unknowns; a line's term whose
 //! posterior variance is more than half its prior's is reported as not observable from the
 //! block's geometry, and a global unknown correlated above 0.9 with a line's term is warned
 //! about. The Gauss-Newton steps are damped only while they fail (Levenberg-Marquardt down to
@@ -665,6 +695,25 @@ fn normal_equations(
     unknowns: &[Unknown],
     block: &Block,
 ) -> (DMatrix<f64>, Vec<f64>, f64) {
+    let (n, g, cost, _) =
+        normal_equations_with(poses, model, measurements, patches, unknowns, block, false);
+    (n, g, cost)
+}
+
+/// `(N, g, cost, H)`: the normal matrix, the gradient, the cost and the full reduced Hessian.
+type NormalEquations = (DMatrix<f64>, Vec<f64>, f64, Option<DMatrix<f64>>);
+
+/// [`normal_equations`] and, with `full`, the reduced Hessian with the residuals' coupling of
+/// the planes to the points' in-plane motion (module docs).
+fn normal_equations_with(
+    poses: &PoseSource<'_>,
+    model: &Model,
+    measurements: &[Measurement],
+    patches: &[Patch],
+    unknowns: &[Unknown],
+    block: &Block,
+    full: bool,
+) -> NormalEquations {
     let u = unknowns.len();
     let n_all = u + block.unknowns();
     let rates = unknowns.contains(&Unknown::TimeOffset);
@@ -674,126 +723,264 @@ fn normal_equations(
         .len()
         .div_ceil(4 * rayon::current_num_threads())
         .max(1);
-    let parts: Vec<(DMatrix<f64>, Vec<f64>, f64)> = patches
+    let parts: Vec<NormalEquations> = patches
         .par_chunks(chunk)
         .map(|group| {
             let mut n_glob = DMatrix::zeros(n_all, n_all);
+            let mut h_glob = full.then(|| DMatrix::zeros(n_all, n_all));
             let mut g_glob = vec![0.0; n_all];
             let mut cost_all = 0.0;
-            let mut jac = vec![Vector3::zeros(); u];
-            // per member: the point, and its (unknown, dX/dx) pairs in `entries[spans[k]]`
-            let mut pts = Vec::new();
-            let mut entries: Vec<(usize, Vector3<f64>)> = Vec::new();
-            let mut spans: Vec<std::ops::Range<usize>> = Vec::new();
-            let mut b: Vec<(usize, f64)> = Vec::new();
+            let mut scratch = ReduceScratch::new(u);
             for patch in group {
-                pts.clear();
-                entries.clear();
-                spans.clear();
-                let fresh = patch.lookups.len() != patch.members.len();
-                for (k, &i) in patch.members.iter().enumerate() {
-                    let m = &measurements[i as usize];
-                    let first = entries.len();
-                    let Some(pose) = patch.pose(poses, m, k, dt, rates, fresh) else {
-                        pts.push(Vector3::new(f64::NAN, f64::NAN, f64::NAN));
-                        spans.push(first..first);
-                        continue;
-                    };
-                    let x = model.point_and_jacobian(&pose, m, unknowns, &mut jac);
-                    entries.extend(jac.iter().enumerate().map(|(j, v)| (j, *v)));
-                    if let Some((start, basis, nb)) = block.basis(m, m.time_s + dt) {
-                        let d = correction_jacobian(&pose, &x, &turn);
-                        for &(kb, phi) in &basis[..nb] {
-                            for (c, dc) in d.iter().enumerate() {
-                                entries.push((u + start + 6 * kb + c, dc * phi));
-                            }
-                        }
-                    }
-                    pts.push(x);
-                    spans.push(first..entries.len());
-                }
-                let Some(plane) = patch.fit(&pts) else {
+                let Some(red) = reduce_patch(
+                    poses,
+                    model,
+                    measurements,
+                    patch,
+                    unknowns,
+                    block,
+                    rates,
+                    dt,
+                    &turn,
+                    full,
+                    &mut scratch,
+                ) else {
                     continue;
                 };
-                // the patch's unknowns, local indices by binary search
-                let mut idx: Vec<usize> = entries.iter().map(|(j, _)| *j).collect();
-                idx.sort_unstable();
-                idx.dedup();
-                let ml = idx.len();
-                let [t1, t2] = plane.axes;
-                let mut npp = Matrix3::zeros();
-                let mut gp = Vector3::zeros();
-                let mut npx = vec![0.0; 3 * ml];
-                let mut nxx = vec![0.0; ml * ml];
-                let mut gx = vec![0.0; ml];
-                let mut cost = 0.0;
-                // the members, and the control point as one more point without unknowns
-                let control = patch.control.map(|c| (c.position_m, 0..0, c.weight));
-                let members = pts
-                    .iter()
-                    .zip(&spans)
-                    .zip(&patch.weights)
-                    .map(|((x, span), w)| (*x, span.clone(), *w));
-                for (x, span, w) in members.chain(control) {
-                    if !x.iter().all(|c| c.is_finite()) || w == 0.0 {
-                        continue;
-                    }
-                    let d = x - plane.centroid_m;
-                    let r = plane.normal.dot(&d);
-                    cost += w * r * r;
-                    let a = Vector3::new(t1.dot(&d), t2.dot(&d), -1.0);
-                    npp += a * a.transpose() * w;
-                    gp += a * (w * r);
-                    b.clear();
-                    for (j, v) in &entries[span] {
-                        let l = idx.partition_point(|q| q < j);
-                        b.push((l, plane.normal.dot(v)));
-                    }
-                    for &(l, bl) in &b {
-                        gx[l] += w * bl * r;
-                        for p in 0..3 {
-                            npx[p * ml + l] += w * a[p] * bl;
-                        }
-                        for &(q, bq) in &b {
-                            nxx[l * ml + q] += w * bl * bq;
-                        }
-                    }
-                }
-                let Some(inv) = spd_cholesky(npp).map(|f| f.inverse()) else {
-                    continue;
-                };
-                // N_red = N_xx - N_px^T N_pp^-1 N_px, g_red = g_x - N_px^T N_pp^-1 g_p
-                let mut t = vec![0.0; 3 * ml];
-                for p in 0..3 {
-                    for l in 0..ml {
-                        t[p * ml + l] = (0..3).map(|q| inv[(p, q)] * npx[q * ml + l]).sum();
-                    }
-                }
-                let ig = inv * gp;
+                let ml = red.idx.len();
                 for l in 0..ml {
-                    let gl = idx[l];
-                    g_glob[gl] += gx[l] - (0..3).map(|p| npx[p * ml + l] * ig[p]).sum::<f64>();
+                    let gl = red.idx[l];
+                    g_glob[gl] += red.g[l];
                     for q in 0..ml {
-                        let s: f64 = (0..3).map(|p| npx[p * ml + l] * t[p * ml + q]).sum();
-                        n_glob[(gl, idx[q])] += nxx[l * ml + q] - s;
+                        n_glob[(gl, red.idx[q])] += red.n[l * ml + q];
                     }
                 }
-                cost_all += cost;
+                if let (Some(hg), Some(h)) = (h_glob.as_mut(), red.h.as_ref()) {
+                    for l in 0..ml {
+                        for q in 0..ml {
+                            hg[(red.idx[l], red.idx[q])] += h[l * ml + q];
+                        }
+                    }
+                }
+                cost_all += red.cost;
             }
-            (n_glob, g_glob, cost_all)
+            (n_glob, g_glob, cost_all, h_glob)
         })
         .collect();
     let mut n = DMatrix::zeros(n_all, n_all);
     let mut g = vec![0.0; n_all];
     let mut cost = 0.0;
-    for (pn, pg, pc) in parts {
+    let mut h_all = full.then(|| DMatrix::zeros(n_all, n_all));
+    for (pn, pg, pc, ph) in parts {
         cost += pc;
         n += pn;
+        if let (Some(a), Some(b)) = (h_all.as_mut(), ph) {
+            *a += b;
+        }
         for (a, b) in g.iter_mut().zip(&pg) {
             *a += b;
         }
     }
-    (n, g, cost)
+    (n, g, cost, h_all)
+}
+
+/// Working buffers of [`reduce_patch`].
+struct ReduceScratch {
+    jac: Vec<Vector3<f64>>,
+    pts: Vec<Vector3<f64>>,
+    entries: Vec<(usize, Vector3<f64>)>,
+    spans: Vec<std::ops::Range<usize>>,
+    b: Vec<(usize, f64)>,
+}
+
+impl ReduceScratch {
+    fn new(u: usize) -> Self {
+        ReduceScratch {
+            jac: vec![Vector3::zeros(); u],
+            pts: Vec::new(),
+            entries: Vec::new(),
+            spans: Vec::new(),
+            b: Vec::new(),
+        }
+    }
+}
+
+/// One patch's contribution to the reduced normal equations, its plane eliminated: the
+/// unknowns it touches (`idx`, global indices), `N` over them (row-major), `g` and the cost.
+struct ReducedPatch {
+    idx: Vec<usize>,
+    n: Vec<f64>,
+    /// With `full`: the reduced Hessian with the residuals' second-order coupling of the plane
+    /// to the points' in-plane motion (module docs), row-major as `n`.
+    h: Option<Vec<f64>>,
+    g: Vec<f64>,
+    cost: f64,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn reduce_patch(
+    poses: &PoseSource<'_>,
+    model: &Model,
+    measurements: &[Measurement],
+    patch: &Patch,
+    unknowns: &[Unknown],
+    block: &Block,
+    rates: bool,
+    dt: f64,
+    turn: &super::LevelTurn,
+    full: bool,
+    scratch: &mut ReduceScratch,
+) -> Option<ReducedPatch> {
+    let u = unknowns.len();
+    let ReduceScratch {
+        jac,
+        pts,
+        entries,
+        spans,
+        b,
+    } = scratch;
+    pts.clear();
+    entries.clear();
+    spans.clear();
+    let fresh = patch.lookups.len() != patch.members.len();
+    for (k, &i) in patch.members.iter().enumerate() {
+        let m = &measurements[i as usize];
+        let first = entries.len();
+        let Some(pose) = patch.pose(poses, m, k, dt, rates, fresh) else {
+            pts.push(Vector3::new(f64::NAN, f64::NAN, f64::NAN));
+            spans.push(first..first);
+            continue;
+        };
+        let x = model.point_and_jacobian(&pose, m, unknowns, jac);
+        entries.extend(jac.iter().enumerate().map(|(j, v)| (j, *v)));
+        if let Some((start, basis, nb)) = block.basis(m, m.time_s + dt) {
+            let d = correction_jacobian(&pose, &x, turn);
+            for &(kb, phi) in &basis[..nb] {
+                for (c, dc) in d.iter().enumerate() {
+                    entries.push((u + start + 6 * kb + c, dc * phi));
+                }
+            }
+        }
+        pts.push(x);
+        spans.push(first..entries.len());
+    }
+    let plane = patch.fit(pts)?;
+    reduce_points(
+        &plane,
+        pts,
+        entries,
+        spans,
+        &patch.weights,
+        patch.control,
+        full,
+        b,
+    )
+}
+
+/// [`reduce_patch`] once the points are georeferenced: `pts` with their plane, each member's
+/// `(unknown, dX/dx)` pairs in `entries[spans[k]]`, and the weights.
+#[allow(clippy::too_many_arguments)]
+fn reduce_points(
+    plane: &Plane,
+    pts: &[Vector3<f64>],
+    entries: &[(usize, Vector3<f64>)],
+    spans: &[std::ops::Range<usize>],
+    weights: &[f64],
+    control: Option<PatchControl>,
+    full: bool,
+    b: &mut Vec<(usize, f64)>,
+) -> Option<ReducedPatch> {
+    // the patch's unknowns, local indices by binary search
+    let mut idx: Vec<usize> = entries.iter().map(|(j, _)| *j).collect();
+    idx.sort_unstable();
+    idx.dedup();
+    let ml = idx.len();
+    let [t1, t2] = plane.axes;
+    let mut npp = Matrix3::zeros();
+    let mut gp = Vector3::zeros();
+    let mut npx = vec![0.0; 3 * ml];
+    let mut nxx = vec![0.0; ml * ml];
+    let mut gx = vec![0.0; ml];
+    // sum w r d^2 r / (d plane d x): the in-plane motion of the points, weighted by residual
+    let mut kpx = if full { vec![0.0; 3 * ml] } else { Vec::new() };
+    let mut cost = 0.0;
+    // the members, and the control point as one more point without unknowns
+    let control = control.map(|c| (c.position_m, 0..0, c.weight));
+    let members = pts
+        .iter()
+        .zip(spans.iter())
+        .zip(weights)
+        .map(|((x, span), w)| (*x, span.clone(), *w));
+    for (x, span, w) in members.chain(control) {
+        if !x.iter().all(|c| c.is_finite()) || w == 0.0 {
+            continue;
+        }
+        let d = x - plane.centroid_m;
+        let r = plane.normal.dot(&d);
+        cost += w * r * r;
+        let a = Vector3::new(t1.dot(&d), t2.dot(&d), -1.0);
+        npp += a * a.transpose() * w;
+        gp += a * (w * r);
+        b.clear();
+        for (j, v) in &entries[span] {
+            let l = idx.partition_point(|q| q < j);
+            b.push((l, plane.normal.dot(v)));
+            if full {
+                kpx[l] += w * r * t1.dot(v);
+                kpx[ml + l] += w * r * t2.dot(v);
+            }
+        }
+        for &(l, bl) in b.iter() {
+            gx[l] += w * bl * r;
+            for p in 0..3 {
+                npx[p * ml + l] += w * a[p] * bl;
+            }
+            for &(q, bq) in b.iter() {
+                nxx[l * ml + q] += w * bl * bq;
+            }
+        }
+    }
+    let inv = spd_cholesky(npp).map(|f| f.inverse())?;
+    // N_red = N_xx - N_px^T N_pp^-1 N_px, g_red = g_x - N_px^T N_pp^-1 g_p
+    let mut t = vec![0.0; 3 * ml];
+    for p in 0..3 {
+        for l in 0..ml {
+            t[p * ml + l] = (0..3).map(|q| inv[(p, q)] * npx[q * ml + l]).sum();
+        }
+    }
+    let ig = inv * gp;
+    let h = full.then(|| {
+        // H_red = N_xx - (N_px + K)^T N_pp^-1 (N_px + K)
+        let m: Vec<f64> = npx.iter().zip(&kpx).map(|(a, k)| a + k).collect();
+        let mut h = nxx.clone();
+        for l in 0..ml {
+            for q in 0..ml {
+                let mut s = 0.0;
+                for p in 0..3 {
+                    for pp in 0..3 {
+                        s += m[p * ml + l] * inv[(p, pp)] * m[pp * ml + q];
+                    }
+                }
+                h[l * ml + q] -= s;
+            }
+        }
+        h
+    });
+    let mut n = nxx;
+    for l in 0..ml {
+        gx[l] -= (0..3).map(|p| npx[p * ml + l] * ig[p]).sum::<f64>();
+        for q in 0..ml {
+            let s: f64 = (0..3).map(|p| npx[p * ml + l] * t[p * ml + q]).sum();
+            n[l * ml + q] -= s;
+        }
+    }
+    Some(ReducedPatch {
+        idx,
+        n,
+        h,
+        g: gx,
+        cost,
+    })
 }
 
 /// The unknowns' names, comma-separated, for an error message.
@@ -1005,7 +1192,14 @@ fn trajectory_step(block: &Block, dx: &[f64]) -> (f64, f64) {
 
 /// The last round's patches, normal matrix, points' and priors' weighted costs, and the
 /// number of observations.
-type FinalState = (Vec<Patch>, DMatrix<f64>, f64, f64, usize);
+type FinalState = (
+    Vec<Patch>,
+    DMatrix<f64>,
+    Option<DMatrix<f64>>,
+    f64,
+    f64,
+    usize,
+);
 
 /// Estimates the calibration from planar patches; `progress` sees every iteration and stops
 /// the estimation by returning [`ControlFlow::Break`].
@@ -1267,9 +1461,14 @@ pub fn calibrate_planes(
             // final statistics with the last weights
             let model = Model::new(cal);
             let poses = PoseSource::new(&traj, &input.frame);
-            let (mut n, mut g, cost) =
-                normal_equations(&poses, &model, ms, &patches, unknowns, &block);
+            let (mut n, mut g, cost, h) =
+                normal_equations_with(&poses, &model, ms, &patches, unknowns, &block, true);
             let prior_cost = add_priors(&mut n, &mut g, u, &block, sigma_obs_m);
+            let h = h.map(|mut h| {
+                let mut g2 = vec![0.0; h.nrows()];
+                add_priors(&mut h, &mut g2, u, &block, sigma_obs_m);
+                h
+            });
             let observations: usize = patches
                 .iter()
                 .map(|p| {
@@ -1277,7 +1476,7 @@ pub fn calibrate_planes(
                         + usize::from(p.control.is_some())
                 })
                 .sum();
-            break Some((patches, n, cost, prior_cost, observations));
+            break Some((patches, n, h, cost, prior_cost, observations));
         }
         if cell_m <= min_cell * 1.0001 {
             last_round = true;
@@ -1285,7 +1484,7 @@ pub fn calibrate_planes(
             cell_m = (cell_m * 0.5).max(min_cell);
         }
     };
-    let Some((patches, n, points_cost, prior_cost, observations)) = final_state else {
+    let Some((patches, n, h_full, points_cost, prior_cost, observations)) = final_state else {
         return Err(CalibError::NoConvergence("no final round".into()));
     };
     let n_all = n.nrows();
@@ -1301,11 +1500,26 @@ pub fn calibrate_planes(
         });
     }
     let sigma0_sq = (points_cost + prior_cost) / redundancy;
-    let Some(inv) = ScaledCholesky::new(n).map(|f| f.inverse()) else {
+    // the covariance of the estimate: H^-1 N H^-1 with H the reduced Hessian that keeps the
+    // planes' coupling to the points' in-plane motion (module docs); N^-1 where H is not
+    // positive definite
+    let Some(inv_n) = ScaledCholesky::new(n.clone()).map(|f| f.inverse()) else {
         return Err(CalibError::Singular(format!(
             "the patches cannot separate {}",
             unknown_names(unknowns)
         )));
+    };
+    let inv = match h_full.and_then(|h| ScaledCholesky::new(h).map(|f| f.inverse())) {
+        Some(h_inv) => &h_inv * &n * &h_inv,
+        None => {
+            warnings.push(
+                "the reduced Hessian is not positive definite: sigmas from the Gauss-Newton \
+                 normal matrix, which overstates what the patches tell about the terms that \
+                 slide points along their planes"
+                    .to_string(),
+            );
+            inv_n
+        }
     };
     let sigmas: Vec<f64> = (0..u).map(|k| (sigma0_sq * inv[(k, k)]).sqrt()).collect();
     let corr = |i: usize, j: usize| -> f64 {
@@ -1466,5 +1680,84 @@ mod tests {
                 .all(|&m| points[m as usize].is_some_and(|p| p.x < 10.0))
         );
         assert!((density - 2.0).abs() < 1e-9, "{density}");
+    }
+
+    /// Two strips' points on a 1 % slope with 10 cm noise, strip A free to move east and up and
+    /// strip B north: the reduced Hessian is the cost's curvature with the plane refitted at
+    /// every trial (central differences of the cost itself), while the Gauss-Newton matrix
+    /// overstates the information on the horizontal moves, which slide points along the plane.
+    #[test]
+    fn the_reduced_hessian_is_the_curvature_of_the_cost_with_the_plane_refitted() {
+        let mut rng = crate::sim::rng::Rng::from_seed(7);
+        let mut base = Vec::new();
+        let mut jac: Vec<Vec<(usize, Vector3<f64>)>> = Vec::new();
+        for strip in 0..2 {
+            for i in 0..8 {
+                for j in 0..8 {
+                    let x = 1.3 * i as f64 + 0.6 * strip as f64;
+                    let y = 1.3 * j as f64 + 0.4 * strip as f64;
+                    base.push(Vector3::new(x, y, 0.01 * x + 0.1 * rng.normal()));
+                    jac.push(if strip == 0 {
+                        vec![(0, Vector3::x()), (1, Vector3::z())]
+                    } else {
+                        vec![(2, Vector3::y())]
+                    });
+                }
+            }
+        }
+        let points_at = |dx: &[f64; 3]| -> Vec<Vector3<f64>> {
+            base.iter()
+                .zip(&jac)
+                .map(|(p, js)| p + js.iter().map(|(k, v)| v * dx[*k]).sum::<Vector3<f64>>())
+                .collect()
+        };
+        let cost = |dx: &[f64; 3]| -> f64 {
+            let pts = points_at(dx);
+            let plane = fit_plane(&pts, None).unwrap_or_else(|| panic!("no plane"));
+            pts.iter().map(|p| plane.distance_m(*p).powi(2)).sum()
+        };
+        let mut entries = Vec::new();
+        let mut spans = Vec::new();
+        for js in &jac {
+            let first = entries.len();
+            entries.extend(js.iter().copied());
+            spans.push(first..entries.len());
+        }
+        let weights = vec![1.0; base.len()];
+        let plane = fit_plane(&base, None).unwrap_or_else(|| panic!("no plane"));
+        let red = reduce_points(
+            &plane,
+            &base,
+            &entries,
+            &spans,
+            &weights,
+            None,
+            true,
+            &mut Vec::new(),
+        )
+        .unwrap_or_else(|| panic!("not reduced"));
+        let h = red.h.unwrap_or_else(|| panic!("no Hessian"));
+        assert_eq!(red.idx, vec![0, 1, 2]);
+        // half the second derivatives of the cost (N and H are those of sum w r^2 / 2)
+        let step = 1e-3;
+        let mut worst_h: f64 = 0.0;
+        let mut worst_n: f64 = 0.0;
+        for j in 0..3 {
+            for k in 0..3 {
+                let at = |sj: f64, sk: f64| {
+                    let mut dx = [0.0; 3];
+                    dx[j] += sj * step;
+                    dx[k] += sk * step;
+                    cost(&dx)
+                };
+                let num = (at(1.0, 1.0) - at(1.0, -1.0) - at(-1.0, 1.0) + at(-1.0, -1.0))
+                    / (8.0 * step * step);
+                let scale = (h[j * 3 + j] * h[k * 3 + k]).abs().sqrt();
+                worst_h = worst_h.max((h[j * 3 + k] - num).abs() / scale);
+                worst_n = worst_n.max((red.n[j * 3 + k] - num).abs() / scale);
+            }
+        }
+        assert!(worst_h < 1e-3, "H against the cost: {worst_h}");
+        assert!(worst_n > 0.05, "N against the cost: {worst_n}");
     }
 }

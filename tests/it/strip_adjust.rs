@@ -586,7 +586,7 @@ fn errors_from_priors(scenario: &Scenario, seed: u64) -> TrajectoryErrors {
 /// lines' offsets and drifts), whose ratio 20 seeds know to about 10 %. Fixed truths (the
 /// scenario's own) would not do: a term the block leaves to its prior then scatters far less
 /// than its sigma, which describes a truth drawn from the prior. The long run
-/// (`cargo test --release --test it -- --ignored --nocapture sigmas_are_honest`, about 8 min;
+/// (`cargo test --release --test it -- --ignored --nocapture sigmas_are_honest`, about 10 min;
 /// `LIDARMILL_HONEST_SEEDS=N` flies seeds 100 to 100 + N - 1 instead, for a quicker look);
 /// its figures are in BENCHMARKS.md.
 #[test]
