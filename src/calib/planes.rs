@@ -684,28 +684,32 @@ impl Block {
 /// non-zero at its time, and how many there are.
 type LineBasis = (usize, [(usize, f64); 4], usize);
 
-/// The reduced normal equations at a calibration and corrections: `(N, g, cost)` over the `u`
-/// global unknowns followed by the block's; the planes are eliminated per patch, each patch
-/// touching only the unknowns of its own lines.
-fn normal_equations(
-    poses: &PoseSource<'_>,
-    model: &Model,
-    measurements: &[Measurement],
-    patches: &[Patch],
-    unknowns: &[Unknown],
-    block: &Block,
-) -> (DMatrix<f64>, Vec<f64>, f64) {
-    let (n, g, cost, _) =
-        normal_equations_with(poses, model, measurements, patches, unknowns, block, false);
-    (n, g, cost)
+/// `N_xx - M^T N_pp^-1 M` over a patch's `ml` unknowns (row-major), `M` the 3 x `ml` coupling
+/// of its plane to them.
+fn schur_reduced(nxx: &[f64], m: &[f64], npp_inv: &Matrix3<f64>, ml: usize) -> Vec<f64> {
+    let mut t = vec![0.0; 3 * ml];
+    for p in 0..3 {
+        for l in 0..ml {
+            t[p * ml + l] = (0..3).map(|q| npp_inv[(p, q)] * m[q * ml + l]).sum();
+        }
+    }
+    let mut out = nxx.to_vec();
+    for l in 0..ml {
+        for q in 0..ml {
+            out[l * ml + q] -= (0..3).map(|p| m[p * ml + l] * t[p * ml + q]).sum::<f64>();
+        }
+    }
+    out
 }
 
 /// `(N, g, cost, H)`: the normal matrix, the gradient, the cost and the full reduced Hessian.
 type NormalEquations = (DMatrix<f64>, Vec<f64>, f64, Option<DMatrix<f64>>);
 
-/// [`normal_equations`] and, with `full`, the reduced Hessian with the residuals' coupling of
+/// The reduced normal equations at a calibration and corrections over the `u` global unknowns
+/// followed by the block's, the planes eliminated per patch (each patch touching only the
+/// unknowns of its own lines), and with `full` the reduced Hessian with the residuals' coupling of
 /// the planes to the points' in-plane motion (module docs).
-fn normal_equations_with(
+fn normal_equations(
     poses: &PoseSource<'_>,
     model: &Model,
     measurements: &[Measurement],
@@ -941,39 +945,17 @@ fn reduce_points(
         }
     }
     let inv = spd_cholesky(npp).map(|f| f.inverse())?;
-    // N_red = N_xx - N_px^T N_pp^-1 N_px, g_red = g_x - N_px^T N_pp^-1 g_p
-    let mut t = vec![0.0; 3 * ml];
-    for p in 0..3 {
-        for l in 0..ml {
-            t[p * ml + l] = (0..3).map(|q| inv[(p, q)] * npx[q * ml + l]).sum();
-        }
-    }
+    // N_red = N_xx - N_px^T N_pp^-1 N_px, g_red = g_x - N_px^T N_pp^-1 g_p, and with `full`
+    // H_red = N_xx - (N_px + K)^T N_pp^-1 (N_px + K)
     let ig = inv * gp;
-    let h = full.then(|| {
-        // H_red = N_xx - (N_px + K)^T N_pp^-1 (N_px + K)
-        let m: Vec<f64> = npx.iter().zip(&kpx).map(|(a, k)| a + k).collect();
-        let mut h = nxx.clone();
-        for l in 0..ml {
-            for q in 0..ml {
-                let mut s = 0.0;
-                for p in 0..3 {
-                    for pp in 0..3 {
-                        s += m[p * ml + l] * inv[(p, pp)] * m[pp * ml + q];
-                    }
-                }
-                h[l * ml + q] -= s;
-            }
-        }
-        h
-    });
-    let mut n = nxx;
-    for l in 0..ml {
-        gx[l] -= (0..3).map(|p| npx[p * ml + l] * ig[p]).sum::<f64>();
-        for q in 0..ml {
-            let s: f64 = (0..3).map(|p| npx[p * ml + l] * t[p * ml + q]).sum();
-            n[l * ml + q] -= s;
-        }
+    for (l, gl) in gx.iter_mut().enumerate() {
+        *gl -= (0..3).map(|p| npx[p * ml + l] * ig[p]).sum::<f64>();
     }
+    let h = full.then(|| {
+        let m: Vec<f64> = npx.iter().zip(&kpx).map(|(a, k)| a + k).collect();
+        schur_reduced(&nxx, &m, &inv, ml)
+    });
+    let n = schur_reduced(&nxx, &npx, &inv, ml);
     Some(ReducedPatch {
         idx,
         n,
@@ -1366,8 +1348,8 @@ pub fn calibrate_planes(
                 None => residuals(&poses, &model, ms, &patches),
             };
             sigma_obs_m = reweight(&mut patches, &res, 0.5 * sigma_range_m);
-            let (mut n, mut g, cost) =
-                normal_equations(&poses, &model, ms, &patches, unknowns, &block);
+            let (mut n, mut g, cost, _) =
+                normal_equations(&poses, &model, ms, &patches, unknowns, &block, false);
             let prior_cost = add_priors(&mut n, &mut g, u, &block, sigma_obs_m);
             let sw: f64 = patches.iter().flat_map(|p| p.weights.iter()).sum();
             let rmse_m = (cost / sw.max(1e-300)).sqrt();
@@ -1462,7 +1444,7 @@ pub fn calibrate_planes(
             let model = Model::new(cal);
             let poses = PoseSource::new(&traj, &input.frame);
             let (mut n, mut g, cost, h) =
-                normal_equations_with(&poses, &model, ms, &patches, unknowns, &block, true);
+                normal_equations(&poses, &model, ms, &patches, unknowns, &block, true);
             let prior_cost = add_priors(&mut n, &mut g, u, &block, sigma_obs_m);
             let h = h.map(|mut h| {
                 let mut g2 = vec![0.0; h.nrows()];
