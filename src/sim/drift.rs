@@ -28,12 +28,15 @@
 //! # Random errors and the block's mean
 //!
 //! `random` draws each line's offsets and drifts from zero-mean normal distributions (seeded, so
-//! a scenario is reproducible), added to the explicit `lines`. The draws' mean over the lines is
-//! removed (`zero_mean`, the default): an attitude offset common to every line of a block *is*
-//! a boresight error (it cannot be told from one, by any method: both turn the beam in the body
-//! frame), and a position offset common to every line is the block's datum, which only ground
-//! control can fix. A scenario with `zero_mean: false` keeps the common part; its boresight
-//! truth is then the sensor's truth plus that mean, and its absolute position needs control.
+//! a scenario is reproducible), added to the explicit `lines`. The offsets' mean over the lines
+//! is removed (`zero_mean`, the default): an attitude offset common to every line of a block
+//! *is* a boresight error (it cannot be told from one, by any method: both turn the beam in the
+//! body frame), and a position offset common to every line is the block's datum, which only
+//! ground control can fix. The drifts keep their mean: a drift common to every line is neither
+//! (it changes with time within each line, which a boresight does not), and an adjustment
+//! leaves it to the data and its priors, so that a truth drawn from those priors must keep it.
+//! A scenario with `zero_mean: false` keeps the offsets' common part too; its boresight truth
+//! is then the sensor's truth plus that mean, and its absolute position needs control.
 
 use super::flight::{StripWindow, Trajectory};
 use super::rng::Rng;
@@ -95,7 +98,7 @@ pub struct RandomErrors {
     pub drift_enu_m_per_min: [f64; 3],
     #[serde(default)]
     pub drift_rph_deg_per_min: [f64; 3],
-    /// Remove the draws' mean over the lines (module docs).
+    /// Remove the offsets' mean over the lines (module docs); the drifts keep theirs.
     #[serde(default = "yes")]
     pub zero_mean: bool,
 }
@@ -203,7 +206,8 @@ impl TrajectoryErrors {
                 })
                 .collect();
             if r.zero_mean && n > 0 {
-                for k in 0..4 {
+                // the offsets only (module docs)
+                for k in 0..2 {
                     for c in 0..3 {
                         let mean = draws.iter().map(|d| d[k][c]).sum::<f64>() / n as f64;
                         for d in draws.iter_mut() {
@@ -363,12 +367,13 @@ mod tests {
     }
 
     #[test]
-    fn random_errors_are_reproducible_and_have_zero_mean_over_the_lines() {
+    fn random_errors_are_reproducible_and_their_offsets_have_zero_mean_over_the_lines() {
         let spec = TrajectoryErrors {
             random: Some(RandomErrors {
                 seed: 5,
                 offset_enu_m: [0.05; 3],
                 offset_rph_deg: [0.01; 3],
+                drift_rph_deg_per_min: [0.005; 3],
                 zero_mean: true,
                 ..RandomErrors::default()
             }),
@@ -383,6 +388,13 @@ mod tests {
             let mean: f64 = a.lines().iter().map(|l| l.offset_rph_deg[c]).sum::<f64>() / 6.0;
             assert!(mean.abs() < 1e-15);
             assert!(a.lines().iter().any(|l| l.offset_rph_deg[c].abs() > 1e-3));
+            // the drifts keep their mean: the draws as drawn
+            let drift: f64 = a
+                .lines()
+                .iter()
+                .map(|l| l.drift_rph_deg_per_min[c])
+                .sum::<f64>();
+            assert!(drift.abs() > 1e-6, "{drift}");
         }
         assert!(spec.validate(6).is_ok());
         let mut bad = spec.clone();

@@ -560,7 +560,7 @@ pub fn control_case(pulse_rate_hz: Option<f64>) {
 }
 
 /// Per-line errors drawn with `seed` from the scenario's a-priori sigmas (offsets, and as much
-/// per minute of drift), zero mean over the lines.
+/// per minute of drift), the offsets of zero mean over the lines (as the datum holds them).
 fn errors_from_priors(scenario: &Scenario, seed: u64) -> TrajectoryErrors {
     let acc = scenario.accuracy;
     let (h, v) = (acc.horizontal_sigma_m, acc.vertical_sigma_m);
@@ -580,10 +580,11 @@ fn errors_from_priors(scenario: &Scenario, seed: u64) -> TrajectoryErrors {
 
 /// The a-posteriori sigmas against the scatter of the estimates over 20 seeds of
 /// `mars-3000-drift` at a fifth of its pulse rate, each seed with new range noise and new
-/// trajectory errors drawn from the a-priori sigmas (zero mean over the lines, as the datum
-/// holds them): per unknown the RMS of (estimate - truth) over the RMS of its sigma, printed;
-/// the assertion is on each group pooled (the three boresight angles; each component of the
-/// lines' offsets and drifts), whose ratio 20 seeds know to about 10 %. Fixed truths (the
+/// trajectory errors drawn from the a-priori sigmas (the offsets of zero mean over the lines, as
+/// the datum holds them; the drifts as drawn): per unknown the RMS of (estimate - truth) over
+/// the RMS of its sigma, printed; the assertion is on each group pooled (the three boresight
+/// angles; each component of the lines' offsets and drifts), whose ratio 20 seeds know to
+/// about 10 % (an unknown's alone to about 16 %, BENCHMARKS.md). Fixed truths (the
 /// scenario's own) would not do: a term the block leaves to its prior then scatters far less
 /// than its sigma, which describes a truth drawn from the prior. The long run
 /// (`cargo test --release --test it -- --ignored --nocapture sigmas_are_honest`, about 10 min;
