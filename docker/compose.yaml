@@ -34,7 +34,9 @@ services:
       db:
         condition: service_healthy
     healthcheck:
-      test: ["CMD-SHELL", "exec 3<>/dev/tcp/127.0.0.1/8080 && printf 'GET /readyz HTTP/1.0\\r\\n\\r\\n' >&3 && grep -q '200 OK' <&3"]
+      # the binary asks /readyz itself: the image has no curl, and its /bin/sh (dash) has no
+      # /dev/tcp
+      test: ["CMD", "lidarmill", "health", "--url", "http://127.0.0.1:8080"]
       interval: 5s
       timeout: 3s
       retries: 10

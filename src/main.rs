@@ -305,6 +305,18 @@ enum Command {
     },
     /// Print the OpenAPI document.
     Openapi,
+    /// Ask a running service whether it is ready (`GET /readyz`: the process answers and its
+    /// database does). Exit status 0 when it answers 200, 1 when it answers otherwise or not
+    /// within the timeout, with the reason on stderr: a container's health check, which needs
+    /// no shell or curl in the image.
+    Health {
+        /// The service's address.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        url: String,
+        /// Seconds to wait for the answer, connection included.
+        #[arg(long, default_value_t = 5.0)]
+        timeout_secs: f64,
+    },
 }
 
 #[derive(Subcommand)]
@@ -610,6 +622,33 @@ impl CallbackArgs {
         policy.no_dispatch = self.no_callback_dispatch;
         Ok(policy)
     }
+}
+
+/// `GET <url>/readyz` within `timeout_secs`: the status the service gives when it answers 200.
+fn health(url: &str, timeout_secs: f64) -> Result<String> {
+    if !(timeout_secs.is_finite() && timeout_secs > 0.0 && timeout_secs <= 3600.0) {
+        bail!("--timeout-secs must be in (0, 3600], not {timeout_secs}");
+    }
+    let client = lidarmill::client::Client::new(url.trim_end_matches('/'), None)
+        .with_context(|| format!("--url {url}"))?;
+    let limit = std::time::Duration::from_secs_f64(timeout_secs);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let reply = rt
+        .block_on(async { tokio::time::timeout(limit, client.get("/readyz")).await })
+        .map_err(|_| anyhow::anyhow!("{url}/readyz: no answer within {timeout_secs} s"))?
+        .with_context(|| format!("{url}/readyz"))?;
+    let body = String::from_utf8_lossy(&reply.body);
+    if reply.status != 200 {
+        bail!("{url}/readyz answered {}: {}", reply.status, body.trim());
+    }
+    let status = serde_json::from_str::<serde_json::Value>(&body)
+        .ok()
+        .and_then(|v| v["status"].as_str().map(str::to_string))
+        .unwrap_or_else(|| body.trim().to_string());
+    Ok(status)
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -1226,8 +1265,10 @@ fn run(cli: Cli) -> Result<()> {
             print!("{}", lidarmill::api::openapi_json());
             Ok(())
         }
-        // handled in main: its exit status tells whether a file has problems
+        // handled in main: their exit status tells whether a file has problems, or whether
+        // the service is ready
         Command::Info { .. } => bail!("info is run by main"),
+        Command::Health { .. } => bail!("health is run by main"),
     }
 }
 
@@ -1282,6 +1323,19 @@ fn main() -> ExitCode {
                 let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
                 eprintln!("error: {}", chain.join(": "));
                 ExitCode::from(2)
+            }
+        };
+    }
+    if let Command::Health { url, timeout_secs } = &cli.command {
+        return match health(url, *timeout_secs) {
+            Ok(status) => {
+                println!("{status}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
+                eprintln!("lidarmill health: {}", chain.join(": "));
+                ExitCode::from(1)
             }
         };
     }

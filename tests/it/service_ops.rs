@@ -1434,3 +1434,87 @@ async fn recording_a_file_or_deleting_a_flight_waits_while_another_connection_wr
     store.close().await;
     db.drop_db().await;
 }
+
+/// `lidarmill health` and what it says: stdout, stderr and the exit status.
+fn health(url: &str, timeout_secs: &str) -> (Option<i32>, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_lidarmill"))
+        .args(["health", "--url", url, "--timeout-secs", timeout_secs])
+        .output()
+        .unwrap_or_else(|e| panic!("lidarmill health: {e}"));
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout).trim().to_string(),
+        String::from_utf8_lossy(&o.stderr).trim().to_string(),
+    )
+}
+
+/// `lidarmill health`, the containers' health check (it needs no shell in the image): exit 0
+/// and `ready` from a live `serve`; exit 1 with the reason from a server that answers 503, one
+/// that accepts the connection and never answers (within its timeout), a closed port, and the
+/// stopped service.
+#[tokio::test]
+async fn the_health_subcommand_tells_a_ready_service_from_one_that_is_not() {
+    let db = TestDb::sqlite("health").await;
+    let mut serve = spawn_logged(
+        Command::new(env!("CARGO_BIN_EXE_lidarmill"))
+            .args(["serve", "--bind", "127.0.0.1:0", "--workers", "1"])
+            .args(["--database", &db.url, "--data"])
+            .arg(&db.data),
+        "serve",
+    );
+    let base = serve.serving_url().await;
+    assert_eq!(health(&base, "5"), (Some(0), "ready".into(), String::new()));
+
+    // a server that answers 503 with a problem document
+    let unready = std::net::TcpListener::bind("127.0.0.1:0").unwrap_or_else(|e| panic!("{e}"));
+    let unready_url = format!(
+        "http://{}",
+        unready.local_addr().unwrap_or_else(|e| panic!("{e}"))
+    );
+    std::thread::spawn(move || {
+        use std::io::{Read, Write};
+        for mut s in unready.incoming().map_while(Result::ok) {
+            let mut buf = [0u8; 4096];
+            let _ = s.read(&mut buf);
+            let body = r#"{"title":"the database does not answer"}"#;
+            let _ = write!(
+                s,
+                "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/problem+json\r\n\
+                 content-length: {}\r\nconnection: close\r\n\r\n{body}",
+                body.len()
+            );
+        }
+    });
+    let (code, out, err) = health(&unready_url, "5");
+    assert_eq!((code, out.as_str()), (Some(1), ""), "{err}");
+    assert!(
+        err.contains("answered 503") && err.contains("the database does not answer"),
+        "{err}"
+    );
+
+    // a server that accepts and never answers
+    let silent = std::net::TcpListener::bind("127.0.0.1:0").unwrap_or_else(|e| panic!("{e}"));
+    let silent_url = format!(
+        "http://{}",
+        silent.local_addr().unwrap_or_else(|e| panic!("{e}"))
+    );
+    let t0 = Instant::now();
+    let (code, _, err) = health(&silent_url, "0.5");
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("no answer within 0.5 s"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(20), "{:?}", t0.elapsed());
+    drop(silent);
+
+    // the service stopped: nothing listens on its port any more
+    sigterm(&serve.child);
+    let status = wait_exit(&mut serve.child, Duration::from_secs(60)).await;
+    assert!(status.success(), "{status}");
+    let (code, _, err) = health(&base, "5");
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains(&format!("{base}/readyz")), "{err}");
+
+    // bad arguments: exit 1 too, naming the argument
+    let (code, _, err) = health(&base, "0");
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("--timeout-secs"), "{err}");
+}
