@@ -8,12 +8,11 @@ use super::own::own_job;
 use super::{AppState, Auth, St};
 use crate::store::Artifact;
 use axum::Router;
-use axum::body::{Body, Bytes};
+use axum::body::Body;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use serde::Serialize;
-use tokio::io::{AsyncReadExt, AsyncSeekExt};
 use utoipa::ToSchema;
 
 pub fn routes() -> Router<AppState> {
@@ -21,9 +20,6 @@ pub fn routes() -> Router<AppState> {
         .route("/v1/jobs/{id}/artifacts", get(list_artifacts))
         .route("/v1/jobs/{id}/artifacts/{name}", get(get_artifact))
 }
-
-/// Read size when streaming a file.
-const READ_CHUNK_BYTES: usize = 256 * 1024;
 
 #[derive(Serialize, ToSchema)]
 pub struct ArtifactView {
@@ -165,39 +161,13 @@ pub async fn get_artifact(
         })?,
         _ => None,
     };
-    let path = state.store.path(&a.path);
-    let mut file = tokio::fs::File::open(&path)
-        .await
-        .map_err(|e| ApiError::Internal(format!("opening {}: {e}", path.display())))?;
     let (status, start, count) = match range {
         Some((s, e)) => (StatusCode::PARTIAL_CONTENT, s, e - s + 1),
         None => (StatusCode::OK, 0, len),
     };
-    if start > 0 {
-        file.seek(std::io::SeekFrom::Start(start))
-            .await
-            .map_err(|e| ApiError::Internal(format!("seeking {}: {e}", path.display())))?;
-    }
-    let stream = futures_util::stream::unfold((file, count), |(mut file, left)| async move {
-        if left == 0 {
-            return None;
-        }
-        let mut buf = vec![0u8; READ_CHUNK_BYTES.min(left as usize)];
-        match file.read(&mut buf).await {
-            Ok(0) => Some((
-                Err(std::io::Error::new(
-                    std::io::ErrorKind::UnexpectedEof,
-                    "artifact shorter than recorded",
-                )),
-                (file, 0),
-            )),
-            Ok(n) => {
-                buf.truncate(n);
-                Some((Ok(Bytes::from(buf)), (file, left - n as u64)))
-            }
-            Err(e) => Some((Err(e), (file, 0))),
-        }
-    });
+    let stream = crate::blobs::file_range(&state.store.path(&a.path), start, count)
+        .await
+        .map_err(|e| ApiError::Internal(format!("opening the artifact: {e}")))?;
     let mut r = Response::new(Body::from_stream(stream));
     *r.status_mut() = status;
     let h = r.headers_mut();

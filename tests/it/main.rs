@@ -2,6 +2,7 @@
 
 mod api;
 mod attacks;
+mod blobs;
 mod calib;
 mod callbacks;
 mod cli;
