@@ -456,6 +456,12 @@ struct StoreArgs {
     /// postgres://... or sqlite://FILE; default SQLite at DATA/lidarmill.db.
     #[arg(long, env = "LIDARMILL_DATABASE_URL")]
     database: Option<String>,
+    /// Where the jobs' artifacts live: the data folder by default, or an S3-compatible bucket,
+    /// `s3://bucket/prefix` (endpoint from LIDARMILL_S3_ENDPOINT or AWS_ENDPOINT_URL, keys from
+    /// AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, region from AWS_REGION), which every host
+    /// of the service must reach.
+    #[arg(long, env = "LIDARMILL_STORAGE")]
+    storage: Option<String>,
 }
 
 impl StoreArgs {
@@ -463,6 +469,7 @@ impl StoreArgs {
         lidarmill::service::StoreOptions {
             data: self.data.clone(),
             database: self.database.clone(),
+            storage: self.storage.clone(),
         }
     }
 }

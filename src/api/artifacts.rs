@@ -165,9 +165,12 @@ pub async fn get_artifact(
         Some((s, e)) => (StatusCode::PARTIAL_CONTENT, s, e - s + 1),
         None => (StatusCode::OK, 0, len),
     };
-    let stream = crate::blobs::file_range(&state.store.path(&a.path), start, count)
+    let stream = state
+        .store
+        .artifact_storage()
+        .get_range(&a.path, start, count)
         .await
-        .map_err(|e| ApiError::Internal(format!("opening the artifact: {e}")))?;
+        .map_err(|e| ApiError::Internal(format!("reading the artifact: {e}")))?;
     let mut r = Response::new(Body::from_stream(stream));
     *r.status_mut() = status;
     let h = r.headers_mut();

@@ -356,24 +356,45 @@ fn hash_file(path: &Path) -> std::io::Result<(u64, String)> {
     Ok((n, hex(&h.finalize())))
 }
 
-/// Moves the outputs into `artifacts/<job>/<fence>/` and describes them.
-fn place_artifacts(
+/// Moves the outputs into `artifacts/<job>/<fence>/` and describes them: renamed there in the
+/// data folder, or each put whole into the artifact storage (a bucket) before the row that
+/// names them commits.
+async fn place_artifacts(
     store: &Store,
     claim: &ClaimedJob,
     out: &JobOutput,
-) -> std::io::Result<(String, Vec<Artifact>)> {
+) -> Result<(String, Vec<Artifact>), String> {
     let rel_dir = format!("artifacts/{}/{}", claim.job.id, claim.fence);
-    let dir = store.path(&rel_dir);
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir)?;
+    let in_data_dir = store.artifacts_in_data_dir();
+    if in_data_dir {
+        let dir = store.path(&rel_dir);
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+        std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    } else {
+        store
+            .artifact_storage()
+            .delete_prefix(&rel_dir)
+            .await
+            .map_err(|e| e.to_string())?;
     }
-    std::fs::create_dir_all(&dir)?;
     let mut list = Vec::with_capacity(out.artifacts.len());
     for a in &out.artifacts {
-        let (bytes, sha256) = hash_file(&a.path)?;
-        let dest = dir.join(&a.name);
+        let (bytes, sha256) =
+            hash_file(&a.path).map_err(|e| format!("{}: {e}", a.path.display()))?;
+        let key = format!("{rel_dir}/{}", a.name);
         crate::faults::point("job.artifacts.moving");
-        std::fs::rename(&a.path, &dest)?;
+        if in_data_dir {
+            let dest = store.path(&key);
+            std::fs::rename(&a.path, &dest).map_err(|e| format!("{}: {e}", dest.display()))?;
+        } else {
+            store
+                .artifact_storage()
+                .put_file(&key, &a.path)
+                .await
+                .map_err(|e| e.to_string())?;
+        }
         list.push(Artifact {
             job_id: claim.job.id.clone(),
             name: a.name.clone(),
@@ -381,27 +402,57 @@ fn place_artifacts(
             bytes: bytes as i64,
             sha256,
             content_type: a.content_type.clone(),
-            path: format!("{rel_dir}/{}", a.name),
+            path: key,
             created_at: now_ms(),
         });
     }
-    // the renames, and the folders made for them, survive a power cut before the row commits
-    store.sync_dirs(&rel_dir)?;
+    if in_data_dir {
+        // the renames, and the folders made for them, survive a power cut before the row
+        // commits
+        store
+            .sync_dirs(&rel_dir)
+            .map_err(|e| format!("{rel_dir}: {e}"))?;
+    }
     Ok((rel_dir, list))
+}
+
+/// Removes an attempt's artifacts that will not be committed (best effort).
+async fn remove_artifacts(store: &Store, rel_dir: &str) {
+    if store.artifacts_in_data_dir() {
+        let _ = std::fs::remove_dir_all(store.path(rel_dir));
+    } else if let Err(e) = store.artifact_storage().delete_prefix(rel_dir).await {
+        tracing::warn!(artifacts = rel_dir, error = %e, "removing an attempt's artifacts");
+    }
 }
 
 /// Removes what attempts of the job before this one left (a worker killed mid-job leaves its
 /// scratch folder and perhaps some artifacts moved before its commit): the job has ended with
 /// this attempt, so none of it can be committed any more (fencing), and none of it was ever
 /// visible through the API.
-fn remove_earlier_attempts(store: &Store, claim: &ClaimedJob) {
+async fn remove_earlier_attempts(store: &Store, claim: &ClaimedJob) {
     let id = &claim.job.id;
     let own_art = claim.fence.to_string();
-    if let Ok(dirs) = std::fs::read_dir(store.path(&format!("artifacts/{id}"))) {
-        for d in dirs.flatten() {
-            if d.file_name().to_string_lossy() != own_art {
-                let _ = std::fs::remove_dir_all(d.path());
+    if store.artifacts_in_data_dir() {
+        if let Ok(dirs) = std::fs::read_dir(store.path(&format!("artifacts/{id}"))) {
+            for d in dirs.flatten() {
+                if d.file_name().to_string_lossy() != own_art {
+                    let _ = std::fs::remove_dir_all(d.path());
+                }
             }
+        }
+    } else {
+        let own = format!("artifacts/{id}/{own_art}/");
+        match store
+            .artifact_storage()
+            .list(&format!("artifacts/{id}"))
+            .await
+        {
+            Ok(objects) => {
+                for o in objects.iter().filter(|o| !o.key.starts_with(&own)) {
+                    let _ = store.artifact_storage().delete(&o.key).await;
+                }
+            }
+            Err(e) => tracing::warn!(job = %id, error = %e, "listing earlier attempts' artifacts"),
         }
     }
     let prefix = format!("{id}-");
@@ -583,7 +634,7 @@ pub async fn run_next_job(
             lost();
             return Ok(Outcome::Lost { job_id });
         }
-        Ok(Ok(output)) => match place_artifacts(store, &claim, &output) {
+        Ok(Ok(output)) => match place_artifacts(store, &claim, &output).await {
             Ok((_dir, artifacts)) => JobFinish::Succeeded {
                 result: output.result.clone(),
                 artifacts,
@@ -633,20 +684,20 @@ pub async fn run_next_job(
     log_end(&tag, &stage, &finish, &finished);
     let _ = std::fs::remove_dir_all(&work_dir);
     if let Ok(Some(_)) = &finished {
-        remove_earlier_attempts(store, &claim);
+        remove_earlier_attempts(store, &claim).await;
     }
-    let art_dir = store.path(&format!("artifacts/{}/{}", claim.job.id, claim.fence));
+    let art_dir = format!("artifacts/{}/{}", claim.job.id, claim.fence);
     match finished {
         Ok(Some(f)) => Ok(Outcome::Ran {
             job_id,
             state: f.job.state,
         }),
         Ok(None) => {
-            let _ = std::fs::remove_dir_all(&art_dir);
+            remove_artifacts(store, &art_dir).await;
             Ok(Outcome::Lost { job_id })
         }
         Err(e) => {
-            let _ = std::fs::remove_dir_all(&art_dir);
+            remove_artifacts(store, &art_dir).await;
             Err(e)
         }
     }

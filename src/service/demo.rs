@@ -204,6 +204,7 @@ pub async fn run(
     let opts = super::StoreOptions {
         data: data.to_path_buf(),
         database: None,
+        storage: None,
     };
     let store = opts
         .open()

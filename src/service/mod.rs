@@ -20,6 +20,9 @@ pub struct StoreOptions {
     pub data: PathBuf,
     /// `None`: SQLite at `DATA/lidarmill.db`.
     pub database: Option<String>,
+    /// Where the artifacts live: `None` for the data folder, or `s3://bucket/prefix` (module
+    /// docs of [`crate::blobs`]).
+    pub storage: Option<String>,
 }
 
 impl StoreOptions {
@@ -30,7 +33,14 @@ impl StoreOptions {
     }
 
     pub async fn open(&self) -> Result<Store, StoreError> {
-        Store::open(&self.url(), &self.data).await
+        let store = Store::open(&self.url(), &self.data).await?;
+        match self.storage.as_deref().filter(|s| !s.is_empty()) {
+            None => Ok(store),
+            Some(spec) => {
+                let storage = crate::blobs::Storage::open(spec)?;
+                Ok(store.with_artifact_storage(storage))
+            }
+        }
     }
 }
 

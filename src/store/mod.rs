@@ -11,6 +11,8 @@
 //! `files/<flight>/<upload>-<name>` (validated uploads), `uploads/<id>.part` (resumable uploads
 //! in progress), `work/<job>-<fence>/` (a job attempt's scratch), `artifacts/<job>/<fence>/`
 //! (a succeeded attempt's outputs, moved there whole before the row that names them commits).
+//! The artifacts may live in an S3-compatible bucket instead ([`Store::with_artifact_storage`],
+//! `--storage s3://bucket/prefix`), under the same keys, each put whole before its row commits.
 
 mod jobs;
 mod keys;
@@ -53,6 +55,8 @@ pub enum StoreError {
     Conflict(String),
     #[error("stored row is corrupt: {0}")]
     Corrupt(String),
+    #[error("storage: {0}")]
+    Blob(#[from] crate::blobs::BlobError),
 }
 
 /// How long a call waits for a PostgreSQL connection before it fails as unavailable.
@@ -152,11 +156,14 @@ impl BeginWrite for PgPool {
 /// The advisory lock of [`BeginWrite`] on PostgreSQL (per database): "lidarmil" in ASCII.
 pub const WRITE_LOCK_KEY: i64 = 0x6c69_6461_726d_696c;
 
-/// The database and the data folder.
+/// The database, the data folder, and where the artifacts' bytes live.
 #[derive(Clone, Debug)]
 pub struct Store {
     pub db: Db,
     data_dir: PathBuf,
+    /// The artifacts' storage: the data folder (keys are the paths relative to it) unless
+    /// [`Store::with_artifact_storage`] gave another.
+    artifacts: crate::blobs::Storage,
 }
 
 /// `DIR/lidarmill.db` as a SQLite URL.
@@ -250,6 +257,7 @@ impl Store {
         let store = Store {
             db,
             data_dir: data_dir.to_path_buf(),
+            artifacts: crate::blobs::Storage::Local(data_dir.to_path_buf()),
         };
         migrate::run(&store).await?;
         Ok(store)
@@ -264,6 +272,24 @@ impl Store {
 
     pub fn data_dir(&self) -> &Path {
         &self.data_dir
+    }
+
+    /// The same store with the artifacts in `storage` (an S3 bucket that every host reaches);
+    /// an artifact's row then names its key there.
+    pub fn with_artifact_storage(mut self, storage: crate::blobs::Storage) -> Store {
+        self.artifacts = storage;
+        self
+    }
+
+    /// Where the artifacts' bytes live.
+    pub fn artifact_storage(&self) -> &crate::blobs::Storage {
+        &self.artifacts
+    }
+
+    /// Whether the artifacts live in the data folder itself (where they are moved into place
+    /// by renames and removed as folders).
+    pub fn artifacts_in_data_dir(&self) -> bool {
+        matches!(&self.artifacts, crate::blobs::Storage::Local(root) if *root == self.data_dir)
     }
 
     /// An absolute path for a path stored relative to the data folder.

@@ -295,12 +295,13 @@ impl Store {
     }
 
     /// Deletes a flight with its files, uploads, jobs and their artifacts (rows, then files on
-    /// disk). Refused while one of its jobs is queued or running.
+    /// disk and the artifacts' objects). Refused while one of its jobs is queued or running.
     pub async fn delete_flight(&self, org_id: &str, id: &str) -> Result<bool> {
         let Some(_) = self.flight(org_id, id).await? else {
             return Ok(false);
         };
         let mut paths: Vec<String> = Vec::new();
+        let mut artifact_prefixes: Vec<String> = Vec::new();
         let res: std::result::Result<Option<String>, sqlx::Error> = on_db!(self, pool => {
             async {
                 // reads, then writes
@@ -328,7 +329,7 @@ impl Store {
                 }
                 for r in sqlx::query("SELECT id FROM jobs WHERE flight_id = $1").bind(id).fetch_all(&mut *tx).await? {
                     let jid: String = sqlx::Row::try_get(&r, "id")?;
-                    paths.push(format!("artifacts/{jid}"));
+                    artifact_prefixes.push(format!("artifacts/{jid}"));
                 }
                 let jobs_of = "SELECT id FROM jobs WHERE flight_id = $1";
                 for sql in [
@@ -349,6 +350,9 @@ impl Store {
         if let Some(conflict) = res? {
             return Err(StoreError::Conflict(conflict));
         }
+        if self.artifacts_in_data_dir() {
+            paths.append(&mut artifact_prefixes);
+        }
         for p in paths {
             let full = self.path(&p);
             let _ = if full.is_dir() {
@@ -356,6 +360,13 @@ impl Store {
             } else {
                 std::fs::remove_file(&full)
             };
+        }
+        // elsewhere (a bucket): the rows are gone, so an object left by a failed delete is
+        // never served; it is said in the log
+        for p in artifact_prefixes {
+            if let Err(e) = self.artifacts.delete_prefix(&p).await {
+                tracing::warn!(flight = id, error = %e, "deleting a deleted flight's artifacts");
+            }
         }
         Ok(true)
     }

@@ -448,3 +448,133 @@ async fn requests_the_server_refuses_fail_with_its_reason_and_the_location() {
         "{text}"
     );
 }
+
+/// A service that ran one georeference job, and what the job gave.
+struct Georeferenced {
+    running: lidarmill::service::Running,
+    client: lidarmill::client::Client,
+    flight_id: String,
+    job_id: String,
+    /// The LAS artifact's name and bytes as downloaded.
+    las_name: String,
+    las: Vec<u8>,
+}
+
+/// A service on `store` with one worker, and a georeference job of the simulated UAV flight
+/// run to its end.
+async fn georeference_through(
+    store: lidarmill::store::Store,
+    sim: &crate::service::SimFlight,
+) -> Georeferenced {
+    use crate::service::{client_for, ok, queue, sensor_and_flight, test_workers, wait_job};
+    let callbacks = lidarmill::jobs::callbacks::CallbackPolicy::default();
+    let running =
+        lidarmill::service::start(store.clone(), "127.0.0.1:0", test_workers(1), callbacks)
+            .await
+            .unwrap_or_else(|e| panic!("starting the service: {e}"));
+    let c = client_for(&store, &running, "survey-co").await;
+    let (_sensor, fid) = sensor_and_flight(&c, sim, "s").await;
+    let job = queue(&c, &fid, serde_json::json!({ "type": "georeference" })).await;
+    let job_id = job["id"].as_str().unwrap_or_default().to_string();
+    let done = wait_job(&c, &job_id, Duration::from_secs(300)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let arts = ok(
+        c.get(&format!("/v1/jobs/{job_id}/artifacts")).await,
+        200,
+        "artifacts",
+    );
+    let las = arts["items"]
+        .as_array()
+        .and_then(|a| {
+            a.iter()
+                .find(|a| a["name"].as_str().is_some_and(|n| n.ends_with(".las")))
+        })
+        .cloned()
+        .unwrap_or_else(|| panic!("no LAS in {arts}"));
+    let name = las["name"].as_str().unwrap_or_default().to_string();
+    let whole = c
+        .get(&format!("/v1/jobs/{job_id}/artifacts/{name}"))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(whole.status, 200);
+    assert_eq!(sha(&whole.body), las["sha256"].as_str().unwrap_or(""));
+    Georeferenced {
+        running,
+        client: c,
+        flight_id: fid,
+        job_id,
+        las_name: name,
+        las: whole.body,
+    }
+}
+
+/// The service with its artifacts in a bucket (`--storage s3://...`): a georeference job puts
+/// them there, not in the data folder; they download whole and by range, byte for byte those
+/// of the same job with the artifacts in the data folder; deleting the flight deletes them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_s_artifacts_live_in_the_bucket_and_serve_as_from_the_folder() {
+    use crate::service::TestDb;
+    let dir = crate::temp_dir("blobs-service");
+    let sim = crate::service::simulate_uav(&dir.join("sim"));
+
+    // the reference: artifacts in the data folder
+    let local = TestDb::sqlite("blobs-local").await;
+    let reference = georeference_through(local.store().await, &sim).await;
+    reference.running.shutdown().await;
+    let reference = reference.las;
+    local.drop_db().await;
+
+    let server = S3Server::start().await;
+    let bucket = server.storage("lidarmill-artifacts", "prod").await;
+    let db = TestDb::sqlite("blobs-s3").await;
+    let store = db.store().await.with_artifact_storage(bucket.clone());
+    let Georeferenced {
+        running,
+        client: c,
+        flight_id: fid,
+        job_id,
+        las_name: name,
+        las: body,
+    } = georeference_through(store, &sim).await;
+    assert_eq!(
+        sha(&body),
+        sha(&reference),
+        "the same bytes as from the folder"
+    );
+    let objects = bucket
+        .list(&format!("artifacts/{job_id}"))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        objects.iter().any(|o| o.key.ends_with(".las")) && objects.len() >= 2,
+        "{objects:?}"
+    );
+    assert!(
+        !db.data.join("artifacts").exists(),
+        "nothing under the data folder's artifacts/"
+    );
+    let part = c
+        .request(
+            axum::http::Method::GET,
+            &format!("/v1/jobs/{job_id}/artifacts/{name}"),
+            &[("range", "bytes=100-227".into())],
+            axum::body::Body::empty(),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(part.status, 206);
+    assert_eq!(part.body, body[100..228]);
+
+    let del = c
+        .delete(&format!("/v1/flights/{fid}"))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(del.status, 204, "{}", String::from_utf8_lossy(&del.body));
+    let left = bucket
+        .list(&format!("artifacts/{job_id}"))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert!(left.is_empty(), "{left:?}");
+    running.shutdown().await;
+    db.drop_db().await;
+}
