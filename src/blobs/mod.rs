@@ -94,6 +94,17 @@ impl Storage {
         Ok(Storage::Local(PathBuf::from(spec)))
     }
 
+    /// Checks that the storage can be used: a folder is made if missing, a bucket must answer
+    /// a listing ([`s3::Bucket::check_access`]).
+    pub async fn check(&self) -> Result<(), BlobError> {
+        match self {
+            Storage::Local(root) => tokio::fs::create_dir_all(root)
+                .await
+                .map_err(|e| io_error(root, e)),
+            Storage::S3(b) => b.check_access().await,
+        }
+    }
+
     /// The folder's path or the bucket's `s3://` location.
     pub fn location(&self) -> String {
         match self {

@@ -344,6 +344,28 @@ impl Bucket {
         }
     }
 
+    /// Checks that the bucket answers and the key may list it (one `ListObjectsV2` of one key
+    /// under the prefix), so that a wrong bucket, endpoint or key fails a process at its start
+    /// rather than its first job.
+    pub async fn check_access(&self) -> Result<(), BlobError> {
+        let query = vec![
+            ("list-type".to_string(), "2".to_string()),
+            ("max-keys".to_string(), "1".to_string()),
+            ("prefix".to_string(), self.config.prefix.clone()),
+        ];
+        let a = self
+            .call(Method::GET, "", false, &query, &[], Bytes::new())
+            .await?;
+        if (200..300).contains(&a.status) {
+            Ok(())
+        } else {
+            Err(BlobError::Remote {
+                location: self.location(),
+                message: format!("listing the bucket: {}", describe(a.status, &a.body)),
+            })
+        }
+    }
+
     /// Creates the bucket (an error if it exists and is another's; fine if it is ours).
     pub async fn create_bucket(&self) -> Result<(), BlobError> {
         let body = if self.config.region == "us-east-1" {

@@ -38,6 +38,7 @@ impl StoreOptions {
             None => Ok(store),
             Some(spec) => {
                 let storage = crate::blobs::Storage::open(spec)?;
+                storage.check().await?;
                 Ok(store.with_artifact_storage(storage))
             }
         }

@@ -578,3 +578,50 @@ async fn a_job_s_artifacts_live_in_the_bucket_and_serve_as_from_the_folder() {
     running.shutdown().await;
     db.drop_db().await;
 }
+
+/// `serve --storage s3://...` checks the bucket at its start: a bucket that does not exist
+/// stops it with S3's reason and the location, before it takes any request; an existing one
+/// lets it serve.
+#[tokio::test]
+async fn serve_with_a_bucket_that_does_not_answer_stops_at_its_start_naming_it() {
+    let server = S3Server::start().await;
+    let _ = server.storage("lidarmill-present", "").await;
+    let dir = crate::temp_dir("blobs-serve-check");
+    let serve = |storage: &str| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_lidarmill"));
+        cmd.args([
+            "serve",
+            "--bind",
+            "127.0.0.1:0",
+            "--workers",
+            "1",
+            "--storage",
+            storage,
+        ])
+        .arg("--data")
+        .arg(&dir)
+        .env("LIDARMILL_S3_ENDPOINT", &server.endpoint)
+        .env("AWS_ACCESS_KEY_ID", &server.credentials.access_key_id)
+        .env(
+            "AWS_SECRET_ACCESS_KEY",
+            &server.credentials.secret_access_key,
+        )
+        .env_remove("AWS_ENDPOINT_URL");
+        cmd
+    };
+    let o = serve("s3://lidarmill-absent/prod")
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("NoSuchBucket") && err.contains("s3://lidarmill-absent/prod"),
+        "{err}"
+    );
+    assert!(!err.contains("serving http://"), "{err}");
+
+    let mut ok =
+        crate::service_ops::spawn_logged(&mut serve("s3://lidarmill-present/prod"), "serve");
+    let base = ok.serving_url().await;
+    assert!(base.starts_with("http://127.0.0.1:"), "{base}");
+}
