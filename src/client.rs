@@ -243,22 +243,28 @@ pub fn http_client(
         .build(HttpsConnector::from((connector, tls)))
 }
 
-/// An error of hyper-util's client with its causes (the top one only says which step).
-fn client_error(origin: &str, e: legacy::Error) -> ClientError {
-    let mut causes = Vec::new();
-    let mut cur = std::error::Error::source(&e);
+/// An error's causes joined by `: `, each said once (a cause whose text an earlier one holds
+/// is left out); the error's own text when it has no cause.
+pub fn error_causes(e: &dyn std::error::Error) -> String {
+    let mut causes: Vec<String> = Vec::new();
+    let mut cur = e.source();
     while let Some(c) = cur {
         let text = c.to_string();
-        if !causes.iter().any(|t: &String| t.contains(&text)) {
+        if !causes.iter().any(|t| t.contains(&text)) {
             causes.push(text);
         }
         cur = c.source();
     }
-    let detail = if causes.is_empty() {
+    if causes.is_empty() {
         e.to_string()
     } else {
         causes.join(": ")
-    };
+    }
+}
+
+/// An error of hyper-util's client with its causes (the top one only says which step).
+fn client_error(origin: &str, e: legacy::Error) -> ClientError {
+    let detail = error_causes(&e);
     if e.is_connect() {
         ClientError::Connect {
             addr: origin.into(),

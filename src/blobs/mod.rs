@@ -76,7 +76,7 @@ pub fn check_key(key: &str) -> Result<(), BlobError> {
 }
 
 /// A local range is read in pieces of this size.
-const READ_CHUNK: usize = 1 << 20;
+const READ_CHUNK_BYTES: usize = 1 << 20;
 
 impl Storage {
     /// A folder, or `s3://bucket/prefix` with its settings from the environment.
@@ -113,9 +113,9 @@ impl Storage {
         }
     }
 
-    fn local_path(root: &Path, key: &str) -> Result<PathBuf, BlobError> {
-        check_key(key)?;
-        Ok(root.join(key))
+    /// The file of `key` (checked by the caller) under `root`.
+    fn local_path(root: &Path, key: &str) -> PathBuf {
+        root.join(key)
     }
 
     /// Writes `bytes` as the object `key`, whole.
@@ -123,7 +123,7 @@ impl Storage {
         check_key(key)?;
         match self {
             Storage::Local(root) => {
-                let path = Self::local_path(root, key)?;
+                let path = Self::local_path(root, key);
                 let len = bytes.len() as u64;
                 write_whole(&path, |tmp| async move {
                     let mut f = tokio::fs::File::create(&tmp).await?;
@@ -144,7 +144,7 @@ impl Storage {
         check_key(key)?;
         match self {
             Storage::Local(root) => {
-                let dest = Self::local_path(root, key)?;
+                let dest = Self::local_path(root, key);
                 let src = path.to_path_buf();
                 write_whole(&dest, |tmp| async move {
                     tokio::fs::copy(&src, &tmp).await?;
@@ -162,7 +162,7 @@ impl Storage {
         check_key(key)?;
         match self {
             Storage::Local(root) => {
-                let path = Self::local_path(root, key)?;
+                let path = Self::local_path(root, key);
                 match tokio::fs::metadata(&path).await {
                     Ok(m) if m.is_file() => local_info(key, &path).await.map(Some),
                     Ok(_) => Ok(None),
@@ -183,7 +183,7 @@ impl Storage {
     ) -> Result<ByteStream, BlobError> {
         check_key(key)?;
         match self {
-            Storage::Local(root) => file_range(&Self::local_path(root, key)?, start, len).await,
+            Storage::Local(root) => file_range(&Self::local_path(root, key), start, len).await,
             Storage::S3(b) => b.get_range(key, start, len).await,
         }
     }
@@ -229,7 +229,7 @@ impl Storage {
         check_key(key)?;
         match self {
             Storage::Local(root) => {
-                let path = Self::local_path(root, key)?;
+                let path = Self::local_path(root, key);
                 match tokio::fs::remove_file(&path).await {
                     Ok(()) => Ok(()),
                     Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
@@ -245,7 +245,7 @@ impl Storage {
         check_key(prefix)?;
         match self {
             Storage::Local(root) => {
-                let base = Self::local_path(root, prefix)?;
+                let base = Self::local_path(root, prefix);
                 let mut out = Vec::new();
                 let mut stack = vec![(base, prefix.to_string())];
                 while let Some((dir, key)) = stack.pop() {
@@ -282,7 +282,7 @@ impl Storage {
             self.delete(&o.key).await?;
         }
         if let Storage::Local(root) = self {
-            let dir = Self::local_path(root, prefix)?;
+            let dir = Self::local_path(root, prefix);
             match tokio::fs::remove_dir_all(&dir).await {
                 Ok(()) => {}
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
@@ -293,7 +293,7 @@ impl Storage {
     }
 }
 
-/// `len` bytes of the file at `path` from `start`, streamed in pieces of [`READ_CHUNK`]; the
+/// `len` bytes of the file at `path` from `start`, streamed in pieces of [`READ_CHUNK_BYTES`]; the
 /// stream fails, naming the file, if the file is shorter.
 pub async fn file_range(path: &Path, start: u64, len: u64) -> Result<ByteStream, BlobError> {
     let mut file = tokio::fs::File::open(path)
@@ -311,7 +311,7 @@ pub async fn file_range(path: &Path, start: u64, len: u64) -> Result<ByteStream,
             if left == 0 {
                 return None;
             }
-            let mut buf = vec![0u8; READ_CHUNK.min(left as usize)];
+            let mut buf = vec![0u8; READ_CHUNK_BYTES.min(left as usize)];
             match file.read(&mut buf).await {
                 Ok(0) => Some((
                     Err(std::io::Error::new(

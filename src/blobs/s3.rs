@@ -31,6 +31,11 @@ pub const PART_BYTES: usize = 8 << 20;
 /// Tries of a request that failed for the server's sake.
 pub const ATTEMPTS: u32 = 4;
 
+/// The pause before try `attempt` (from 1) of a request: 0.4 s, doubling.
+fn retry_delay(attempt: u32) -> Duration {
+    Duration::from_millis(200 << attempt)
+}
+
 /// How long a request may take to be answered (its headers; a streamed body is not bounded).
 const ANSWER_TIMEOUT: Duration = Duration::from_secs(120);
 
@@ -282,7 +287,10 @@ impl Bucket {
         );
         match tokio::time::timeout(ANSWER_TIMEOUT, self.http.request(req)).await {
             Ok(Ok(r)) => Ok(r),
-            Ok(Err(e)) => Err(format!("{method} {uri}: {}", error_chain(&e))),
+            Ok(Err(e)) => Err(format!(
+                "{method} {uri}: {}",
+                crate::client::error_causes(&e)
+            )),
             Err(_) => Err(format!(
                 "{method} {uri}: no answer within {ANSWER_TIMEOUT:?}"
             )),
@@ -304,7 +312,7 @@ impl Bucket {
         let mut last = String::new();
         for attempt in 0..ATTEMPTS {
             if attempt > 0 {
-                tokio::time::sleep(Duration::from_millis(200 << attempt)).await;
+                tokio::time::sleep(retry_delay(attempt)).await;
             }
             let resp = match self.send(&method, object, query, extra, body.clone()).await {
                 Ok(r) => r,
@@ -566,7 +574,7 @@ impl Bucket {
         let mut last = String::new();
         for attempt in 0..ATTEMPTS {
             if attempt > 0 {
-                tokio::time::sleep(Duration::from_millis(200 << attempt)).await;
+                tokio::time::sleep(retry_delay(attempt)).await;
             }
             let resp = match self
                 .send(
@@ -697,19 +705,6 @@ fn limit_stream(inner: ByteStream, len: u64) -> ByteStream {
             }
         },
     ))
-}
-
-fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut parts = vec![e.to_string()];
-    let mut cur = e.source();
-    while let Some(c) = cur {
-        let t = c.to_string();
-        if !parts.iter().any(|p| p.contains(&t)) {
-            parts.push(t);
-        }
-        cur = c.source();
-    }
-    parts.join(": ")
 }
 
 fn etag_of(h: &axum::http::HeaderMap) -> String {
