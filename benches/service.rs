@@ -10,7 +10,12 @@
 //!   `LIDARMILL_BENCH_INTERVAL_MS` (default 100; 0 = back to back, a saturation test whose
 //!   latency is the queue in front of the server).
 //!
-//! `cargo bench --bench service` runs both; `cargo bench --bench service -- poll` one.
+//! - `scale` (only when named): a georeference job of a 16-line flight (`block-16-32M.json`,
+//!   simulated once) split by line across `LIDARMILL_BENCH_WORKERS` (default `1,2,4`) worker
+//!   processes on the one SQLite database and data folder; the job's wall time, the lines per
+//!   second, how many lines ran at once, the workers' CPU and the database's rows per line.
+//!
+//! `cargo bench --bench service` runs the first two; `cargo bench --bench service -- poll` one.
 
 use axum::body::Body;
 use axum::http::Method;
@@ -279,6 +284,198 @@ async fn poll(data: &Path) {
     );
 }
 
+/// CPU seconds (user + system) a process has used, from /proc.
+fn cpu_seconds(pid: u32) -> f64 {
+    let Ok(s) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return 0.0;
+    };
+    // the fields after the command's closing parenthesis; utime and stime are the 12th and 13th
+    let rest = s.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// The time of an RFC 3339 text as seconds since 1970.
+fn rfc3339_s(text: &str) -> f64 {
+    time::OffsetDateTime::parse(text, &time::format_description::well_known::Rfc3339)
+        .map(|t| t.unix_timestamp_nanos() as f64 / 1e9)
+        .unwrap_or(f64::NAN)
+}
+
+async fn scale(data: &Path) {
+    let counts: Vec<usize> = std::env::var("LIDARMILL_BENCH_WORKERS")
+        .unwrap_or_else(|_| "1,2,4".into())
+        .split(',')
+        .filter_map(|v| v.trim().parse().ok())
+        .collect();
+    let bin = env!("CARGO_BIN_EXE_lidarmill");
+    let scenario = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("benches/block-16-32M.json");
+    let sim = data.join("block-16");
+    let t0 = Instant::now();
+    let status = Command::new(bin)
+        .args(["simulate", "--scenario"])
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&sim)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap_or_else(|e| panic!("simulate: {e}"));
+    assert!(status.success(), "simulate: {status}");
+    println!(
+        "scale: simulated block-16-32M in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let server_dir = data.join("server-scale");
+    let server = start_server(&server_dir, 0);
+    let client =
+        Client::new(&server.base, Some(token(&server_dir))).unwrap_or_else(|e| panic!("{e}"));
+    let config: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(sim.join("sensor.json")).unwrap_or_else(|e| panic!("{e}")),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let s = client
+        .post(
+            "/v1/sensors",
+            &serde_json::json!({ "name": "block-16", "config": config }),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(s.status, 201, "{}", s.text());
+    // GPS week 2280, second 302400 of it
+    let flown_ms = (315_964_800i64 + 2280 * 604_800 + 302_400 - 18) * 1000;
+    let f = client
+        .post(
+            "/v1/flights",
+            &serde_json::json!({ "name": "block-16", "sensor_id": s.json()["id"],
+                "flown_at": lidarmill::api::time::format_ms(flown_ms) }),
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(f.status, 201, "{}", f.text());
+    let fid = f.json()["id"].as_str().unwrap_or_default().to_string();
+    let files = lidarmill::service::demo::flight_files(&sim).unwrap_or_else(|e| panic!("{e}"));
+    let mut pulses_bytes = 0u64;
+    for (path, kind) in &files {
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let body = file_body(path, 0, u64::MAX)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        let r = client
+            .request(
+                Method::PUT,
+                &format!("/v1/flights/{fid}/files/{name}?kind={kind}"),
+                &[("content-type", "application/octet-stream".into())],
+                body,
+            )
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(r.status, 201, "{name}: {}", r.text());
+        if *kind == "scan" {
+            pulses_bytes += std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+        }
+    }
+    println!(
+        "scale: {} files uploaded, scans {:.2} GB",
+        files.len(),
+        pulses_bytes as f64 / 1e9
+    );
+    println!(
+        "| worker processes | wall time | lines/s | Mpulses/s | most lines at once | lines' own time, summed | workers' CPU | CPU / (wall x 2 cores) |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    for &n in &counts {
+        // the workers started and idle first: the time is the job's, not their start's
+        let mut workers: Vec<Child> = (0..n)
+            .map(|_| {
+                Command::new(bin)
+                    .args(["worker", "--workers", "1", "--data"])
+                    .arg(&server_dir)
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::null())
+                    .spawn()
+                    .unwrap_or_else(|e| panic!("worker: {e}"))
+            })
+            .collect();
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let cpu_before: Vec<f64> = workers.iter().map(|w| cpu_seconds(w.id())).collect();
+        let job = client
+            .post(
+                &format!("/v1/flights/{fid}/jobs"),
+                &serde_json::json!({ "type": "georeference" }),
+            )
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(job.status, 201, "{}", job.text());
+        let id = job.json()["id"].as_str().unwrap_or_default().to_string();
+        let t0 = Instant::now();
+        let mut cpu = cpu_before.clone();
+        let done = loop {
+            for (k, w) in workers.iter().enumerate() {
+                cpu[k] = cpu_seconds(w.id()).max(cpu[k]);
+            }
+            let j = client
+                .get(&format!("/v1/jobs/{id}"))
+                .await
+                .unwrap_or_else(|e| panic!("{e}"))
+                .json();
+            if matches!(
+                j["state"].as_str(),
+                Some("succeeded" | "failed" | "canceled")
+            ) {
+                break j;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        };
+        let wall = t0.elapsed().as_secs_f64();
+        for w in &mut workers {
+            let _ = w.kill();
+            let _ = w.wait();
+        }
+        assert_eq!(done["state"], "succeeded", "{done}");
+        let lines = client
+            .get(&format!("/v1/jobs/{id}/lines"))
+            .await
+            .unwrap_or_else(|e| panic!("{e}"))
+            .json();
+        let spans: Vec<(f64, f64)> = lines["items"]
+            .as_array()
+            .map(|items| {
+                items
+                    .iter()
+                    .filter_map(|l| {
+                        let log = l["log"].as_array()?;
+                        let last = log.last()?;
+                        Some((
+                            rfc3339_s(last["started_at"].as_str()?),
+                            rfc3339_s(last["finished_at"].as_str()?),
+                        ))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let most = spans
+            .iter()
+            .map(|(a, _)| spans.iter().filter(|(s, e)| s <= a && a < e).count())
+            .max()
+            .unwrap_or(0);
+        let pulses = done["result"]["pulses_read"].as_f64().unwrap_or(0.0);
+        let cpu_total: f64 = cpu.iter().sum::<f64>() - cpu_before.iter().sum::<f64>();
+        let own: f64 = spans.iter().map(|(a, b)| b - a).sum();
+        println!(
+            "| {n} | {wall:.1} s | {:.2} | {:.1} | {most} | {own:.1} s | {cpu_total:.1} s | {:.0} % |",
+            spans.len() as f64 / wall,
+            pulses / wall / 1e6,
+            100.0 * cpu_total / (wall * 2.0)
+        );
+        // the next run starts from an empty artifacts folder
+        let _ = std::fs::remove_dir_all(server_dir.join("artifacts").join(&id));
+    }
+}
+
 fn main() {
     let which: Vec<String> = std::env::args()
         .skip(1)
@@ -298,6 +495,9 @@ fn main() {
     }
     if run("poll") {
         rt.block_on(poll(&data));
+    }
+    if which.iter().any(|w| w == "scale") {
+        rt.block_on(scale(&data));
     }
     let _ = std::fs::remove_dir_all(&data);
 }

@@ -1,5 +1,6 @@
-# The service on PostgreSQL, with a second worker process sharing the database and the data
-# volume. From the repository root:
+# The service on PostgreSQL and an S3-compatible object store (MinIO) for the jobs' artifacts,
+# with a second worker process sharing the database, the bucket and the data volume (the
+# uploads). From the repository root:
 #   docker compose -f docker/compose.yaml up --build
 #   docker compose -f docker/compose.yaml exec api lidarmill token create --org my-company \
 #       --data /var/lib/lidarmill
@@ -19,12 +20,39 @@ services:
       timeout: 5s
       retries: 30
 
+  s3:
+    image: minio/minio
+    command: ["server", "/data"]
+    environment:
+      MINIO_ROOT_USER: lidarmill
+      MINIO_ROOT_PASSWORD: lidarmill-secret
+    volumes:
+      - objects:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 2s
+      timeout: 5s
+      retries: 30
+
+  # lidarmill does not create its bucket (serve and worker check it at their start)
+  bucket:
+    image: minio/mc
+    depends_on:
+      s3:
+        condition: service_healthy
+    entrypoint: ["sh", "-c", "mc alias set s3 http://s3:9000 lidarmill lidarmill-secret && mc mb --ignore-existing s3/lidarmill"]
+
   api:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-    environment:
+    environment: &lidarmill-env
       LIDARMILL_DATABASE_URL: postgres://lidarmill:lidarmill@db:5432/lidarmill
+      LIDARMILL_STORAGE: s3://lidarmill/artifacts
+      LIDARMILL_S3_ENDPOINT: http://s3:9000
+      AWS_ACCESS_KEY_ID: lidarmill
+      AWS_SECRET_ACCESS_KEY: lidarmill-secret
+      AWS_REGION: us-east-1
     command: ["serve", "--bind", "0.0.0.0:8080", "--data", "/var/lib/lidarmill", "--workers", "1"]
     ports:
       - "8080:8080"
@@ -33,6 +61,8 @@ services:
     depends_on:
       db:
         condition: service_healthy
+      bucket:
+        condition: service_completed_successfully
     healthcheck:
       # the binary asks /readyz itself: the image has no curl, and its /bin/sh (dash) has no
       # /dev/tcp
@@ -46,16 +76,18 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-    environment:
-      LIDARMILL_DATABASE_URL: postgres://lidarmill:lidarmill@db:5432/lidarmill
-    command: ["worker", "--data", "/var/lib/lidarmill", "--workers", "1"]
+    environment: *lidarmill-env
+    command: ["worker", "--data", "/var/lib/lidarmill", "--workers", "1", "--name", "worker"]
     volumes:
       - data:/var/lib/lidarmill
     depends_on:
       db:
         condition: service_healthy
+      bucket:
+        condition: service_completed_successfully
     stop_grace_period: 60s
 
 volumes:
   pgdata:
+  objects:
   data:

@@ -30,6 +30,9 @@ pub const POINTS: &[&str] = &[
     "job.artifacts.moving",
     "job.artifacts.moved",
     "job.committed",
+    // a worker on a line of a split job: claimed, and its end committed
+    "task.claimed",
+    "task.committed",
     // the callback dispatcher
     "callback.sent",
     "callback.recorded",

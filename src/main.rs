@@ -573,6 +573,10 @@ struct WorkerArgs {
     /// A job's lease (s): a worker silent this long loses its job to another.
     #[arg(long, default_value_t = 30.0)]
     lease_secs: f64,
+    /// This process's name in the jobs' and lines' attempts (default `host:pid`, the host from
+    /// /etc/hostname): a pod's or a machine's name where several share one.
+    #[arg(long, env = "LIDARMILL_WORKER_NAME")]
+    name: Option<String>,
 }
 
 impl WorkerArgs {
@@ -581,12 +585,19 @@ impl WorkerArgs {
             bail!("--lease-secs must be between 1 and 3600");
         }
         let lease = std::time::Duration::from_secs_f64(self.lease_secs);
-        Ok(lidarmill::jobs::worker::WorkerConfig {
+        let mut cfg = lidarmill::jobs::worker::WorkerConfig {
             workers: self.workers,
             lease,
             heartbeat: (lease / 5).min(std::time::Duration::from_secs(1)),
             ..Default::default()
-        })
+        };
+        if let Some(name) = self.name.as_deref().map(str::trim) {
+            if name.is_empty() || name.contains('#') {
+                bail!("--name must be a non-empty name without '#'");
+            }
+            cfg.name = name.to_string();
+        }
+        Ok(cfg)
     }
 }
 

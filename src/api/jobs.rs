@@ -31,6 +31,7 @@ pub fn routes() -> Router<AppState> {
         .route("/v1/jobs/{id}/events", get(job_events))
         .route("/v1/jobs/{id}/cancel", post(cancel_job))
         .route("/v1/jobs/{id}/retry", post(retry_job))
+        .route("/v1/jobs/{id}/lines", get(list_lines))
 }
 
 #[derive(Deserialize, ToSchema)]
@@ -281,6 +282,105 @@ pub async fn retry_job(
         .await?
         .ok_or_else(|| ApiError::not_found("job", &id))?;
     Ok((StatusCode::ACCEPTED, Json(job_view(&job))))
+}
+
+/// A line of a job split by line (`georeference`): any worker may run it, and it is run
+/// again alone when its worker stops answering.
+#[derive(Serialize, ToSchema)]
+pub struct LineView {
+    /// From 1, in the flight's scan order.
+    pub line: i64,
+    /// The scan file's upload name.
+    pub name: String,
+    /// queued, running, succeeded, failed, canceled
+    pub state: String,
+    /// 0 to 1.
+    pub progress: f64,
+    pub attempts: i64,
+    pub max_attempts: i64,
+    pub error: Option<String>,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+    /// The line's files, once it succeeded (served with the job's when the job succeeds).
+    pub artifacts: Vec<LineArtifactView>,
+    /// Its attempts, oldest first.
+    pub log: Vec<LineAttemptView>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct LineArtifactView {
+    pub name: String,
+    pub bytes: i64,
+    pub sha256: String,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct LineAttemptView {
+    pub attempt: i64,
+    pub started_at: String,
+    pub finished_at: Option<String>,
+    /// succeeded, "failed, retried", failed, canceled, "handed back", "lease expired"; null
+    /// while it runs, or when its worker stopped answering and the line was claimed again.
+    pub outcome: Option<String>,
+    pub error: Option<String>,
+}
+
+/// The lines of a job, in order.
+#[derive(Serialize, ToSchema)]
+pub struct LinesView {
+    pub items: Vec<LineView>,
+}
+
+#[utoipa::path(get, path = "/v1/jobs/{id}/lines", tag = "jobs", params(("id" = String, Path)),
+    responses((status = 200, description = "the lines of a job split by line (a `georeference` job, once a worker \
+has split it); none for other jobs", body = LinesView),
+              (status = 404, body = super::error::Problem)))]
+pub async fn list_lines(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+    q: QueryParams,
+) -> Result<Json<LinesView>, ApiError> {
+    q.only(&[])?;
+    let job = own_job(&state, &org.id, &id).await?;
+    let tasks = state.store.tasks(&job.id).await?;
+    let attempts = state.store.task_attempts(&job.id).await?;
+    let format_opt = |t: Option<i64>| t.map(crate::api::time::format_ms);
+    let items = tasks
+        .iter()
+        .map(|t| LineView {
+            line: t.line + 1,
+            name: t.name.clone(),
+            state: t.state.clone(),
+            progress: t.progress,
+            attempts: t.attempts,
+            max_attempts: t.max_attempts,
+            error: t.error.clone(),
+            started_at: format_opt(t.started_at),
+            finished_at: format_opt(t.finished_at),
+            artifacts: t
+                .artifacts
+                .iter()
+                .map(|a| LineArtifactView {
+                    name: a.name.clone(),
+                    bytes: a.bytes,
+                    sha256: a.sha256.clone(),
+                })
+                .collect(),
+            log: attempts
+                .iter()
+                .filter(|a| a.line == t.line)
+                .map(|a| LineAttemptView {
+                    attempt: a.attempt,
+                    started_at: crate::api::time::format_ms(a.started_at),
+                    finished_at: format_opt(a.finished_at),
+                    outcome: a.outcome.clone(),
+                    error: a.error.clone(),
+                })
+                .collect(),
+        })
+        .collect();
+    Ok(Json(LinesView { items }))
 }
 
 /// Job states, as filters take them.

@@ -364,6 +364,7 @@ Every /v1 call needs `Authorization: Bearer KEY` (`lidarmill token create --org 
         jobs::job_events,
         jobs::cancel_job,
         jobs::retry_job,
+        jobs::list_lines,
         artifacts::list_artifacts,
         artifacts::get_artifact,
         usage::get_usage,

@@ -1,6 +1,7 @@
 //! The worker loop: claim a job, resolve its flight's files, run its kind off the async
 //! runtime while a heartbeat extends the lease and records progress, then move the artifacts
-//! into place and end the job, all under the fence of the claim.
+//! into place and end the job, all under the fence of the claim. A worker claims the lines of
+//! split jobs before new jobs; a job split by line is split and joined by `super::split`.
 //!
 //! [`run_next_job`] is one step (claim, run, finish), for tests that enqueue and drain with
 //! no sleeps; [`run_workers`] loops N of them until shutdown, when running jobs stop at their
@@ -14,13 +15,13 @@
 //! them too. Neither the job's params nor its callback are logged; installing a subscriber
 //! is the binary's business.
 
-use super::kinds::{JobControl, JobError, JobInputs, JobOutput, JobSpec, run_job};
+use super::kinds::{ArtifactFile, JobControl, JobError, JobInputs, JobOutput, JobSpec, run_job};
 use crate::formats::calibration::CalibrationFile;
 use crate::formats::sensor::SensorConfig;
 use crate::formats::trajtext::TrajTextOptions;
 use crate::store::{
-    Artifact, ClaimedJob, FinishedJob, Job, JobFinish, NewCalibration, Store, StoreError, hex,
-    now_ms,
+    Artifact, ClaimedJob, ClaimedTask, FinishedJob, Job, JobFinish, NewCalibration, Store,
+    StoreError, hex, now_ms,
 };
 use sha2::{Digest, Sha256};
 use std::io::Read;
@@ -78,25 +79,32 @@ pub enum Outcome {
     Ran { job_id: String, state: String },
     /// The lease was lost while it ran; another worker has it now.
     Lost { job_id: String },
+    /// One line of a split job ended its attempt in this state (`queued` again after a
+    /// retryable failure or a hand-back; `lost` when the lease was lost).
+    Line {
+        job_id: String,
+        line: i64,
+        state: String,
+    },
 }
 
-const STOP_NONE: u8 = 0;
-const STOP_USER: u8 = 1;
-const STOP_SHUTDOWN: u8 = 2;
-const STOP_LEASE_LOST: u8 = 3;
+pub(super) const STOP_NONE: u8 = 0;
+pub(super) const STOP_USER: u8 = 1;
+pub(super) const STOP_SHUTDOWN: u8 = 2;
+pub(super) const STOP_LEASE_LOST: u8 = 3;
 
 /// What a job's events say it is: the fields of every state-change event.
 #[derive(Clone, Debug)]
-struct JobTag {
-    job: String,
-    flight: String,
-    org: String,
-    attempt: i64,
-    kind: String,
+pub(super) struct JobTag {
+    pub(super) job: String,
+    pub(super) flight: String,
+    pub(super) org: String,
+    pub(super) attempt: i64,
+    pub(super) kind: String,
 }
 
 impl JobTag {
-    fn of(job: &Job) -> JobTag {
+    pub(super) fn of(job: &Job) -> JobTag {
         JobTag {
             job: job.id.clone(),
             flight: job.flight_id.clone(),
@@ -107,7 +115,7 @@ impl JobTag {
     }
 
     /// The span the job runs in: the kinds' events carry its fields.
-    fn span(&self) -> tracing::Span {
+    pub(super) fn span(&self) -> tracing::Span {
         tracing::info_span!(
             "job",
             job = %self.job,
@@ -134,9 +142,10 @@ macro_rules! job_event {
         )
     }};
 }
+pub(super) use job_event;
 
 /// Shared between the blocking job and the heartbeat.
-struct Control {
+pub(super) struct Control {
     tag: JobTag,
     progress_bits: AtomicU64,
     stage: Mutex<String>,
@@ -199,9 +208,9 @@ pub fn retry_backoff_ms(attempts: i64) -> i64 {
 }
 
 /// Why a job could not start: permanent (bad input) or not.
-struct Unresolved {
-    message: String,
-    retryable: bool,
+pub(super) struct Unresolved {
+    pub(super) message: String,
+    pub(super) retryable: bool,
 }
 
 fn permanent(message: impl Into<String>) -> Unresolved {
@@ -221,17 +230,16 @@ impl From<StoreError> for Unresolved {
 }
 
 /// What a claimed job runs on.
-struct Resolved {
-    spec: JobSpec,
-    inputs: JobInputs,
+pub(super) struct Resolved {
+    pub(super) spec: JobSpec,
+    pub(super) inputs: JobInputs,
     sensor_id: String,
     /// When the flight was flown (ms since 1970 UTC): a set estimated from it applies from then.
     flown_at_ms: i64,
 }
 
 /// The job's spec and inputs from its flight, sensor and calibration set.
-async fn resolve(store: &Store, claim: &ClaimedJob) -> Result<Resolved, Unresolved> {
-    let job = &claim.job;
+pub(super) async fn resolve(store: &Store, job: &Job) -> Result<Resolved, Unresolved> {
     let spec = JobSpec::from_type_and_params(&job.job_type, &job.params)
         .map_err(|e| permanent(e.to_string()))?;
     let flight = store
@@ -332,7 +340,7 @@ pub fn gps_week_of_ms(utc_ms: i64) -> u32 {
 
 /// When a failed attempt runs again: after the back-off if the failure is retryable and an
 /// attempt is left, else never.
-fn retry_at(claim: &ClaimedJob, retryable: bool) -> Option<i64> {
+pub(super) fn retry_at(claim: &ClaimedJob, retryable: bool) -> Option<i64> {
     (retryable && claim.job.attempts < claim.job.max_attempts)
         .then(|| now_ms() + retry_backoff_ms(claim.job.attempts))
 }
@@ -356,15 +364,17 @@ fn hash_file(path: &Path) -> std::io::Result<(u64, String)> {
     Ok((n, hex(&h.finalize())))
 }
 
-/// Moves the outputs into `artifacts/<job>/<fence>/` and describes them: renamed there in the
-/// data folder, or each put whole into the artifact storage (a bucket) before the row that
-/// names them commits.
-async fn place_artifacts(
+/// Moves the outputs into `rel_dir` (`artifacts/<job>/<fence>/`, a line's
+/// `artifacts/<job>/l<line>-<fence>/`) and describes them: renamed there in the data folder,
+/// or each put whole into the artifact storage (a bucket) before the row that names them
+/// commits.
+pub(super) async fn place_artifacts(
     store: &Store,
-    claim: &ClaimedJob,
-    out: &JobOutput,
-) -> Result<(String, Vec<Artifact>), String> {
-    let rel_dir = format!("artifacts/{}/{}", claim.job.id, claim.fence);
+    job_id: &str,
+    rel_dir: &str,
+    files: &[ArtifactFile],
+) -> Result<Vec<Artifact>, String> {
+    let rel_dir = rel_dir.to_string();
     let in_data_dir = store.artifacts_in_data_dir();
     if in_data_dir {
         let dir = store.path(&rel_dir);
@@ -379,8 +389,8 @@ async fn place_artifacts(
             .await
             .map_err(|e| e.to_string())?;
     }
-    let mut list = Vec::with_capacity(out.artifacts.len());
-    for a in &out.artifacts {
+    let mut list = Vec::with_capacity(files.len());
+    for a in files {
         let (bytes, sha256) =
             hash_file(&a.path).map_err(|e| format!("{}: {e}", a.path.display()))?;
         let key = format!("{rel_dir}/{}", a.name);
@@ -396,7 +406,7 @@ async fn place_artifacts(
                 .map_err(|e| e.to_string())?;
         }
         list.push(Artifact {
-            job_id: claim.job.id.clone(),
+            job_id: job_id.to_string(),
             name: a.name.clone(),
             kind: a.kind.clone(),
             bytes: bytes as i64,
@@ -413,11 +423,11 @@ async fn place_artifacts(
             .sync_dirs(&rel_dir)
             .map_err(|e| format!("{rel_dir}: {e}"))?;
     }
-    Ok((rel_dir, list))
+    Ok(list)
 }
 
 /// Removes an attempt's artifacts that will not be committed (best effort).
-async fn remove_artifacts(store: &Store, rel_dir: &str) {
+pub(super) async fn remove_artifacts(store: &Store, rel_dir: &str) {
     if store.artifacts_in_data_dir() {
         let _ = std::fs::remove_dir_all(store.path(rel_dir));
     } else if let Err(e) = store.artifact_storage().delete_prefix(rel_dir).await {
@@ -428,27 +438,33 @@ async fn remove_artifacts(store: &Store, rel_dir: &str) {
 /// Removes what attempts of the job before this one left (a worker killed mid-job leaves its
 /// scratch folder and perhaps some artifacts moved before its commit): the job has ended with
 /// this attempt, so none of it can be committed any more (fencing), and none of it was ever
-/// visible through the API.
-async fn remove_earlier_attempts(store: &Store, claim: &ClaimedJob) {
+/// visible through the API. `keep`: the folders of `artifacts/<job>/` to keep (this attempt's,
+/// and those of a split job's lines that succeeded).
+async fn remove_earlier_attempts(store: &Store, claim: &ClaimedJob, keep: &[String]) {
     let id = &claim.job.id;
-    let own_art = claim.fence.to_string();
     if store.artifacts_in_data_dir() {
         if let Ok(dirs) = std::fs::read_dir(store.path(&format!("artifacts/{id}"))) {
             for d in dirs.flatten() {
-                if d.file_name().to_string_lossy() != own_art {
+                if !keep.iter().any(|k| *k == *d.file_name().to_string_lossy()) {
                     let _ = std::fs::remove_dir_all(d.path());
                 }
             }
         }
     } else {
-        let own = format!("artifacts/{id}/{own_art}/");
+        let own: Vec<String> = keep
+            .iter()
+            .map(|k| format!("artifacts/{id}/{k}/"))
+            .collect();
         match store
             .artifact_storage()
             .list(&format!("artifacts/{id}"))
             .await
         {
             Ok(objects) => {
-                for o in objects.iter().filter(|o| !o.key.starts_with(&own)) {
+                for o in objects
+                    .iter()
+                    .filter(|o| !own.iter().any(|k| o.key.starts_with(k)))
+                {
                     let _ = store.artifact_storage().delete(&o.key).await;
                 }
             }
@@ -532,6 +548,10 @@ pub async fn run_next_job(
         );
     }
     let lease_ms = cfg.lease.as_millis() as i64;
+    // the lines of jobs already split come before jobs not started
+    if let Some(task) = store.claim_task(&cfg.name, lease_ms).await? {
+        return super::split::run_task(store, cfg, stop, task).await;
+    }
     let Some(claim) = store.claim_job(&cfg.name, lease_ms).await? else {
         return Ok(Outcome::Idle);
     };
@@ -552,7 +572,7 @@ pub async fn run_next_job(
         inputs,
         sensor_id,
         flown_at_ms,
-    } = match resolve(store, &claim).await {
+    } = match resolve(store, &claim.job).await {
         Ok(r) => r,
         Err(u) => {
             let finish = JobFinish::Failed {
@@ -570,6 +590,10 @@ pub async fn run_next_job(
             });
         }
     };
+    if spec.splits_by_line() && super::kinds::check_inputs(&spec, &inputs).is_ok() {
+        return super::split::split_or_join(store, cfg, claim, spec, inputs, tag).await;
+    }
+    let art_dir = format!("artifacts/{}/{}", claim.job.id, claim.fence);
     let work_dir = store.path(&format!("work/{}-{}", claim.job.id, claim.fence));
     let _ = std::fs::remove_dir_all(&work_dir);
     if let Err(e) = std::fs::create_dir_all(&work_dir) {
@@ -580,41 +604,13 @@ pub async fn run_next_job(
     }
 
     job_event!(info, &tag, "starting", "job running");
-    let control = Arc::new(Control::new(tag.clone()));
-    let task = {
-        let control = control.clone();
+    let (joined, why, stage) = {
         let work_dir = work_dir.clone();
-        let span = tag.span();
-        tokio::task::spawn_blocking(move || {
-            span.in_scope(|| run_job(&spec, &inputs, &work_dir, control.as_ref()))
+        run_held(store, cfg, stop, Held::Job(&claim), &tag, move |control| {
+            run_job(&spec, &inputs, &work_dir, control)
         })
+        .await
     };
-    tokio::pin!(task);
-    let mut stop = stop.clone();
-    let mut beat = tokio::time::interval(cfg.heartbeat);
-    beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let joined = loop {
-        tokio::select! {
-            r = &mut task => break r,
-            _ = beat.tick() => {
-                let (stage, progress) = control.snapshot();
-                match store.heartbeat(&claim, lease_ms, &stage, progress).await {
-                    Ok(None) => control.request_stop(STOP_LEASE_LOST),
-                    Ok(Some(true)) => control.request_stop(STOP_USER),
-                    Ok(Some(false)) => {}
-                    Err(e) => job_event!(warn, &tag, stage, error = %e, "job heartbeat failed"),
-                }
-            }
-            changed = stop.changed() => {
-                if changed.is_err() || *stop.borrow() {
-                    control.request_stop(STOP_SHUTDOWN);
-                }
-            }
-        }
-    };
-
-    let why = control.stop.load(Ordering::SeqCst);
-    let stage = control.snapshot().0;
     let lost = || {
         job_event!(
             warn,
@@ -634,32 +630,34 @@ pub async fn run_next_job(
             lost();
             return Ok(Outcome::Lost { job_id });
         }
-        Ok(Ok(output)) => match place_artifacts(store, &claim, &output).await {
-            Ok((_dir, artifacts)) => JobFinish::Succeeded {
-                result: output.result.clone(),
-                artifacts,
-                calibration: output.new_calibration.as_ref().map(|c| {
-                    (
-                        sensor_id.clone(),
-                        NewCalibration {
-                            // the set estimated from a flight applies from that flight on
-                            valid_from: flown_at_ms,
-                            calibration: serde_json::to_value(c).unwrap_or_default(),
-                            source: "job".into(),
-                            source_job_id: Some(claim.job.id.clone()),
-                            note: Some(format!(
-                                "estimated by {} job {}",
-                                claim.job.job_type, claim.job.id
-                            )),
-                        },
-                    )
-                }),
-            },
-            Err(e) => JobFinish::Failed {
-                error: format!("storing the artifacts: {e}"),
-                retry_at: retry_at(&claim, true),
-            },
-        },
+        Ok(Ok(output)) => {
+            match place_artifacts(store, &claim.job.id, &art_dir, &output.artifacts).await {
+                Ok(artifacts) => JobFinish::Succeeded {
+                    result: output.result.clone(),
+                    artifacts,
+                    calibration: output.new_calibration.as_ref().map(|c| {
+                        (
+                            sensor_id.clone(),
+                            NewCalibration {
+                                // the set estimated from a flight applies from that flight on
+                                valid_from: flown_at_ms,
+                                calibration: serde_json::to_value(c).unwrap_or_default(),
+                                source: "job".into(),
+                                source_job_id: Some(claim.job.id.clone()),
+                                note: Some(format!(
+                                    "estimated by {} job {}",
+                                    claim.job.job_type, claim.job.id
+                                )),
+                            },
+                        )
+                    }),
+                },
+                Err(e) => JobFinish::Failed {
+                    error: format!("storing the artifacts: {e}"),
+                    retry_at: retry_at(&claim, true),
+                },
+            }
+        }
         Ok(Err(JobError::Cancelled)) => match why {
             STOP_SHUTDOWN => JobFinish::HandedBack,
             STOP_LEASE_LOST => {
@@ -681,26 +679,124 @@ pub async fn run_next_job(
     if finished.is_ok() {
         crate::faults::point("job.committed");
     }
-    log_end(&tag, &stage, &finish, &finished);
-    let _ = std::fs::remove_dir_all(&work_dir);
-    if let Ok(Some(_)) = &finished {
-        remove_earlier_attempts(store, &claim).await;
-    }
-    let art_dir = format!("artifacts/{}/{}", claim.job.id, claim.fence);
-    match finished {
-        Ok(Some(f)) => Ok(Outcome::Ran {
-            job_id,
-            state: f.job.state,
-        }),
-        Ok(None) => {
-            remove_artifacts(store, &art_dir).await;
-            Ok(Outcome::Lost { job_id })
+    let attempt = Attempt {
+        claim: &claim,
+        tag: &tag,
+        stage: &stage,
+        work_dir: &work_dir,
+        art_dir: &art_dir,
+    };
+    attempt.close(store, &finish, finished, Vec::new()).await
+}
+
+/// An attempt at a job, as its end is tidied up.
+pub(super) struct Attempt<'a> {
+    pub(super) claim: &'a ClaimedJob,
+    pub(super) tag: &'a JobTag,
+    pub(super) stage: &'a str,
+    pub(super) work_dir: &'a Path,
+    /// Its artifacts' folder, `artifacts/<job>/<fence>`.
+    pub(super) art_dir: &'a str,
+}
+
+impl Attempt<'_> {
+    /// After the attempt's end was recorded (or not): its event; its scratch removed; once the
+    /// job has ended, what earlier attempts left (but this attempt's artifacts and the folders
+    /// of `artifacts/<job>/` in `keep`); when it will not commit, its own artifacts.
+    pub(super) async fn close(
+        &self,
+        store: &Store,
+        finish: &JobFinish,
+        finished: Result<Option<FinishedJob>, StoreError>,
+        mut keep: Vec<String>,
+    ) -> Result<Outcome, StoreError> {
+        let job_id = self.claim.job.id.clone();
+        log_end(self.tag, self.stage, finish, &finished);
+        let _ = std::fs::remove_dir_all(self.work_dir);
+        if let Ok(Some(_)) = &finished {
+            keep.push(self.claim.fence.to_string());
+            remove_earlier_attempts(store, self.claim, &keep).await;
         }
-        Err(e) => {
-            remove_artifacts(store, &art_dir).await;
-            Err(e)
+        match finished {
+            Ok(Some(f)) => Ok(Outcome::Ran {
+                job_id,
+                state: f.job.state,
+            }),
+            Ok(None) => {
+                remove_artifacts(store, self.art_dir).await;
+                Ok(Outcome::Lost { job_id })
+            }
+            Err(e) => {
+                remove_artifacts(store, self.art_dir).await;
+                Err(e)
+            }
         }
     }
+}
+
+/// What a worker holds while it runs: a job, or one line of a split job.
+#[derive(Clone, Copy)]
+pub(super) enum Held<'a> {
+    Job(&'a ClaimedJob),
+    Task(&'a ClaimedTask),
+}
+
+/// Runs `work` off the async runtime while a heartbeat extends the lease of what is `held`
+/// and records its progress: a lost lease, a cancel or `stop` (shutdown) ask `work` to stop at
+/// its next chunk. Returns what `work` returned (or its panic), why it was asked to stop
+/// ([`STOP_NONE`]: it was not) and the stage it was in.
+pub(super) async fn run_held<F>(
+    store: &Store,
+    cfg: &WorkerConfig,
+    stop: &watch::Receiver<bool>,
+    held: Held<'_>,
+    tag: &JobTag,
+    work: F,
+) -> (
+    Result<Result<JobOutput, JobError>, tokio::task::JoinError>,
+    u8,
+    String,
+)
+where
+    F: FnOnce(&Control) -> Result<JobOutput, JobError> + Send + 'static,
+{
+    let lease_ms = cfg.lease.as_millis() as i64;
+    let control = Arc::new(Control::new(tag.clone()));
+    let task = {
+        let control = control.clone();
+        let span = tag.span();
+        tokio::task::spawn_blocking(move || span.in_scope(|| work(control.as_ref())))
+    };
+    tokio::pin!(task);
+    let mut stop = stop.clone();
+    let mut beat = tokio::time::interval(cfg.heartbeat);
+    beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let joined = loop {
+        tokio::select! {
+            r = &mut task => break r,
+            _ = beat.tick() => {
+                let (stage, progress) = control.snapshot();
+                let held_still = match held {
+                    Held::Job(claim) => store.heartbeat(claim, lease_ms, &stage, progress).await,
+                    Held::Task(claim) => store.task_heartbeat(claim, lease_ms, &stage, progress).await,
+                };
+                match held_still {
+                    Ok(None) => control.request_stop(STOP_LEASE_LOST),
+                    Ok(Some(true)) => control.request_stop(STOP_USER),
+                    Ok(Some(false)) => {}
+                    Err(e) => job_event!(warn, tag, stage, error = %e, "job heartbeat failed"),
+                }
+            }
+            changed = stop.changed() => {
+                if changed.is_err() || *stop.borrow() {
+                    control.request_stop(STOP_SHUTDOWN);
+                }
+            }
+        }
+    };
+    let why = control.stop.load(Ordering::SeqCst);
+    let stage = control.snapshot().0;
+    (joined, why, stage)
 }
 
 /// Records the attempt's end; while the database is away (restarting, unreachable), tries again
@@ -708,7 +804,7 @@ pub async fn run_next_job(
 /// an outage shorter than its lease. After that the lease has run out and the job is another
 /// worker's to claim (the fencing token makes a late record of this attempt a no-op): the
 /// error is returned.
-async fn finish_while_lease_lasts(
+pub(super) async fn finish_while_lease_lasts(
     store: &Store,
     claim: &ClaimedJob,
     finish: &JobFinish,

@@ -71,7 +71,7 @@ pub struct GeorefRequest {
 }
 
 /// Per strip, in `georef.json`.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct StripReport {
     pub input: String,
     pub strip: String,
@@ -89,7 +89,7 @@ pub struct StripReport {
 }
 
 /// The trajectory as used.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct TrajectoryReport {
     pub file: String,
     pub records_read: u64,
@@ -100,7 +100,7 @@ pub struct TrajectoryReport {
 }
 
 /// `georef.json`.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct GeorefReport {
     pub crs: String,
     pub crs_name: String,
@@ -117,6 +117,28 @@ pub struct GeorefReport {
     pub points_written: u64,
     pub seconds: f64,
     pub pulses_per_second: f64,
+}
+
+impl GeorefReport {
+    /// The report of the whole flight from its lines' ([`run_georef_line`]), in line order:
+    /// the flight's fields from the first (every line's are the same), the strips one after
+    /// the other, the counts and run times summed. `None` for no lines.
+    pub fn join(lines: Vec<GeorefReport>) -> Option<GeorefReport> {
+        let mut lines = lines.into_iter();
+        let mut whole = lines.next()?;
+        for l in lines {
+            whole.strips.extend(l.strips);
+            whole.seconds += l.seconds;
+        }
+        whole.pulses_read = whole.strips.iter().map(|s| s.pulses_read).sum();
+        whole.points_written = whole.strips.iter().map(|s| s.points_written).sum();
+        whole.pulses_per_second = if whole.seconds > 0.0 {
+            whole.pulses_read as f64 / whole.seconds
+        } else {
+            0.0
+        };
+        Some(whole)
+    }
 }
 
 impl From<&SensorConfig> for Calibration {
@@ -537,6 +559,33 @@ pub fn run_georef(
     req: &GeorefRequest,
     progress: &mut dyn Progress,
 ) -> Result<GeorefReport, PipelineError> {
+    run_georef_lines(req, None, progress)
+}
+
+/// Georeferences one strip of the request (`line`, from 0) as [`run_georef`] does within the
+/// whole: the flight is prepared from every strip (the trajectory's windows, the CRS), the
+/// strip keeps its position (its point source id) and its output the name it has among all
+/// (a name two strips share is told apart by position), so that its file is the whole run's
+/// byte for byte. The report holds the one strip; `georef.json` is written for it alone.
+pub fn run_georef_line(
+    req: &GeorefRequest,
+    line: usize,
+    progress: &mut dyn Progress,
+) -> Result<GeorefReport, PipelineError> {
+    if line >= req.scans.len() {
+        return Err(PipelineError::Input {
+            file: "georef".into(),
+            message: format!("no line {} among {} scan files", line + 1, req.scans.len()),
+        });
+    }
+    run_georef_lines(req, Some(line), progress)
+}
+
+fn run_georef_lines(
+    req: &GeorefRequest,
+    only: Option<usize>,
+    progress: &mut dyn Progress,
+) -> Result<GeorefReport, PipelineError> {
     let started = Instant::now();
     if req.scans.is_empty() {
         return Err(PipelineError::Input {
@@ -603,14 +652,28 @@ pub fn run_georef(
         &calibration,
     )?;
 
-    let total: u64 = pulse_count_estimate(&scans);
+    let total: u64 = match only {
+        Some(i) => pulse_count_estimate(&scans[i..=i]),
+        None => pulse_count_estimate(&scans),
+    };
     progress.set_total(total.max(1));
     let mut done = 0u64;
 
     // 3. strip by strip
     let mut strips = Vec::with_capacity(req.scans.len());
     let mut taken_names = std::collections::HashSet::new();
+    let ext = match req.format {
+        OutputFormat::Las => "las",
+        OutputFormat::Laz => "laz",
+    };
     for (i, scan) in scans.iter().enumerate() {
+        if only.is_some_and(|k| k != i) {
+            // the names the strips before it take, as the whole run gives them
+            if only.is_some_and(|k| i < k) {
+                output_path(scan, i + 1, ext, &req.out_dir, &mut taken_names);
+            }
+            continue;
+        }
         if progress.cancelled() {
             return Err(PipelineError::Cancelled);
         }

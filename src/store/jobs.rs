@@ -192,9 +192,12 @@ impl Store {
     /// Claims the next job that is due (or whose lease expired) for `lease_ms`.
     pub async fn claim_job(&self, worker: &str, lease_ms: i64) -> Result<Option<ClaimedJob>> {
         let now = now_ms();
+        // a split job whose lines have all ended (held by no one, its lease set to have run
+        // out: `tasks::settle_split_job`) is claimed to be joined, its progress kept
         let set = "SET state = 'running', attempts = attempts + 1, fence = fence + 1, lease_owner = $2, \
-                   lease_expires_at = $3, started_at = COALESCE(started_at, $1), updated_at = $1, stage = 'starting', \
-                   progress = 0, error = NULL";
+                   lease_expires_at = $3, started_at = COALESCE(started_at, $1), updated_at = $1, \
+                   stage = CASE WHEN lease_owner IS NULL AND lease_expires_at = 0 THEN 'joining' ELSE 'starting' END, \
+                   progress = CASE WHEN lease_owner IS NULL AND lease_expires_at = 0 THEN progress ELSE 0 END, error = NULL";
         // PostgreSQL: other claimers skip the locked row; SQLite: the transaction holds the
         // write lock from its BEGIN IMMEDIATE, so claims are one at a time
         let lock = match self.db {
@@ -480,6 +483,17 @@ impl Store {
                         .bind(id)
                         .execute(&mut *tx)
                         .await?;
+                        // a split job's queued lines end at once, its running ones at their
+                        // next heartbeat; with none running, it is to be ended now
+                        sqlx::query(
+                            "UPDATE job_tasks SET state = 'canceled', finished_at = $1, updated_at = $1 \
+                             WHERE job_id = $2 AND state = 'queued'",
+                        )
+                        .bind(now)
+                        .bind(id)
+                        .execute(&mut *tx)
+                        .await?;
+                        super::tasks::settle_split_job!(&mut *tx, id, now)?;
                     }
                 }
                 tx.commit().await
@@ -502,7 +516,8 @@ impl Store {
             return Ok(None);
         };
         let n = on_db!(self, pool => {
-            sqlx::query(
+            let mut tx = pool.begin_write().await?;
+            let n = sqlx::query(
                 "UPDATE jobs SET state = 'queued', stage = 'queued', progress = 0, error = NULL, result = NULL, \
                  cancel_requested = 0, run_after = $1, finished_at = NULL, updated_at = $1, max_attempts = attempts + $2 \
                  WHERE id = $3 AND org_id = $4 AND state IN ('failed', 'canceled')",
@@ -511,9 +526,24 @@ impl Store {
             .bind(extra_attempts)
             .bind(id)
             .bind(org_id)
-            .execute(pool)
+            .execute(&mut *tx)
             .await?
-            .rows_affected()
+            .rows_affected();
+            // a split job's lines that did not succeed run again, with as many attempts;
+            // those that did are kept
+            sqlx::query(
+                "UPDATE job_tasks SET state = 'queued', progress = 0, attempts = 0, max_attempts = $2, error = NULL, \
+                 run_after = $1, finished_at = NULL, updated_at = $1 \
+                 WHERE job_id = $3 AND state IN ('failed', 'canceled') AND $4 > 0",
+            )
+            .bind(now)
+            .bind(extra_attempts)
+            .bind(id)
+            .bind(i64::try_from(n).unwrap_or(0))
+            .execute(&mut *tx)
+            .await?;
+            tx.commit().await?;
+            n
         });
         if n == 0 {
             return Err(StoreError::Conflict(format!(

@@ -57,6 +57,7 @@ const MIGRATIONS: &[Embedded] = &[
     embedded!("0002_trajectory_columns"),
     embedded!("0003_key_scopes"),
     embedded!("0004_storage_quota"),
+    embedded!("0005_job_tasks"),
 ];
 
 /// sqlx's table of applied migrations.

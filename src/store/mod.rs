@@ -9,8 +9,10 @@
 //!
 //! Files live under the data folder at paths stored relative to it:
 //! `files/<flight>/<upload>-<name>` (validated uploads), `uploads/<id>.part` (resumable uploads
-//! in progress), `work/<job>-<fence>/` (a job attempt's scratch), `artifacts/<job>/<fence>/`
-//! (a succeeded attempt's outputs, moved there whole before the row that names them commits).
+//! in progress), `work/<job>-<fence>/` (a job attempt's scratch; `work/<job>-l<line>-<fence>/`
+//! a line task's), `artifacts/<job>/<fence>/` (a succeeded attempt's outputs, moved there whole
+//! before the row that names them commits; `artifacts/<job>/l<line>-<fence>/` a line task's,
+//! before the task's row commits).
 //! The artifacts may live in an S3-compatible bucket instead ([`Store::with_artifact_storage`],
 //! `--storage s3://bucket/prefix`), under the same keys, each put whole before its row commits.
 
@@ -22,6 +24,7 @@ mod quota;
 mod records;
 mod resources;
 mod sweep;
+mod tasks;
 
 pub use jobs::{ClaimedJob, FinishedJob, JobFinish};
 pub use keys::NewKey;
@@ -31,6 +34,7 @@ pub use lists::{
 pub use quota::StorageUse;
 pub use records::*;
 pub use sweep::Swept;
+pub use tasks::{ClaimedTask, NewTask, TaskFinish};
 
 use sqlx::postgres::{PgConnectOptions, PgPoolOptions};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};

@@ -492,3 +492,139 @@ impl ApiKey {
         self.revoked_at.is_none() && self.expires_at.is_none_or(|t| t > now_ms)
     }
 }
+
+/// One line of a job split across workers ([`crate::store::Store::claim_task`]).
+#[derive(Clone, Debug)]
+pub struct Task {
+    pub job_id: String,
+    /// The line's position in the flight, from 0.
+    pub line: i64,
+    /// The line's upload name.
+    pub name: String,
+    /// What the task was made from: tasks of other inputs are made again.
+    pub inputs_key: String,
+    /// queued, running, succeeded, failed, canceled
+    pub state: String,
+    pub progress: f64,
+    pub attempts: i64,
+    pub max_attempts: i64,
+    pub run_after: i64,
+    pub lease_owner: Option<String>,
+    pub lease_expires_at: Option<i64>,
+    pub fence: i64,
+    /// The worker of the latest attempt.
+    pub worker: Option<String>,
+    pub error: Option<String>,
+    /// What the line's attempt that succeeded returned.
+    pub result: Option<Value>,
+    /// Its artifacts, in place (`artifacts/<job>/l<line>-<fence>/`).
+    pub artifacts: Vec<Artifact>,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+    pub updated_at: i64,
+}
+
+impl Task {
+    pub(crate) fn from_row(r: &impl Get) -> Result<Self, StoreError> {
+        let job_id = r.text("job_id")?;
+        let artifacts = match r.opt_json("artifacts")? {
+            None => Vec::new(),
+            Some(v) => artifacts_from_json(&v, &job_id)?,
+        };
+        Ok(Task {
+            job_id,
+            line: r.int("line")?,
+            name: r.text("name")?,
+            inputs_key: r.text("inputs_key")?,
+            state: r.text("state")?,
+            progress: r.real("progress")?,
+            attempts: r.int("attempts")?,
+            max_attempts: r.int("max_attempts")?,
+            run_after: r.int("run_after")?,
+            lease_owner: r.opt_text("lease_owner")?,
+            lease_expires_at: r.opt_int("lease_expires_at")?,
+            fence: r.int("fence")?,
+            worker: r.opt_text("worker")?,
+            error: r.opt_text("error")?,
+            result: r.opt_json("result")?,
+            artifacts,
+            started_at: r.opt_int("started_at")?,
+            finished_at: r.opt_int("finished_at")?,
+            updated_at: r.int("updated_at")?,
+        })
+    }
+
+    /// Whether no worker will run it again (until the job is retried).
+    pub fn is_terminal(&self) -> bool {
+        matches!(self.state.as_str(), "succeeded" | "failed" | "canceled")
+    }
+}
+
+/// The artifacts of a task as its row keeps them.
+pub(crate) fn artifacts_to_json(list: &[Artifact]) -> Value {
+    Value::Array(
+        list.iter()
+            .map(|a| {
+                serde_json::json!({
+                    "name": a.name, "kind": a.kind, "bytes": a.bytes, "sha256": a.sha256,
+                    "content_type": a.content_type, "path": a.path, "created_at": a.created_at,
+                })
+            })
+            .collect(),
+    )
+}
+
+pub(crate) fn artifacts_from_json(v: &Value, job_id: &str) -> Result<Vec<Artifact>, StoreError> {
+    let bad = || StoreError::Corrupt(format!("a task's artifacts: {v}"));
+    let items = v.as_array().ok_or_else(bad)?;
+    items
+        .iter()
+        .map(|a| {
+            let text = |k: &str| a.get(k).and_then(Value::as_str).map(str::to_string);
+            let int = |k: &str| a.get(k).and_then(Value::as_i64);
+            let read = || {
+                Some(Artifact {
+                    job_id: job_id.to_string(),
+                    name: text("name")?,
+                    kind: text("kind")?,
+                    bytes: int("bytes")?,
+                    sha256: text("sha256")?,
+                    content_type: text("content_type")?,
+                    path: text("path")?,
+                    created_at: int("created_at")?,
+                })
+            };
+            read().ok_or_else(bad)
+        })
+        .collect()
+}
+
+/// One attempt at a task, by one worker.
+#[derive(Clone, Debug)]
+pub struct TaskAttempt {
+    pub job_id: String,
+    pub line: i64,
+    pub fence: i64,
+    pub attempt: i64,
+    pub worker: String,
+    pub started_at: i64,
+    pub finished_at: Option<i64>,
+    pub outcome: Option<String>,
+    pub error: Option<String>,
+}
+
+impl TaskAttempt {
+    pub(crate) fn from_row(r: &impl Get) -> Result<Self, StoreError> {
+        Ok(TaskAttempt {
+            job_id: r.text("job_id")?,
+            line: r.int("line")?,
+            fence: r.int("fence")?,
+            attempt: r.int("attempt")?,
+            worker: r.text("worker")?,
+            started_at: r.int("started_at")?,
+            finished_at: r.opt_int("finished_at")?,
+            outcome: r.opt_text("outcome")?,
+            error: r.opt_text("error")?,
+        })
+    }
+}

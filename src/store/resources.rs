@@ -335,6 +335,8 @@ impl Store {
                 for sql in [
                     format!("DELETE FROM artifacts WHERE job_id IN ({jobs_of})"),
                     format!("DELETE FROM job_attempts WHERE job_id IN ({jobs_of})"),
+                    format!("DELETE FROM task_attempts WHERE job_id IN ({jobs_of})"),
+                    format!("DELETE FROM job_tasks WHERE job_id IN ({jobs_of})"),
                     "DELETE FROM jobs WHERE flight_id = $1".to_string(),
                     "DELETE FROM files WHERE flight_id = $1".to_string(),
                     "DELETE FROM uploads WHERE flight_id = $1".to_string(),

@@ -87,7 +87,7 @@ pub enum TrajectoryError {
 }
 
 /// A time span without trajectory (seconds).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct Gap {
     pub start_s: f64,
     pub end_s: f64,

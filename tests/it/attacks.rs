@@ -66,6 +66,7 @@ const OPERATIONS: &[(&str, &str, Other)] = &[
     ("GET", "/v1/jobs/{id}/events", Other::NotFound),
     ("POST", "/v1/jobs/{id}/cancel", Other::NotFound),
     ("POST", "/v1/jobs/{id}/retry", Other::NotFound),
+    ("GET", "/v1/jobs/{id}/lines", Other::NotFound),
     ("GET", "/v1/jobs/{id}/artifacts", Other::NotFound),
     ("GET", "/v1/jobs/{id}/artifacts/{name}", Other::NotFound),
     ("GET", "/v1/uploads/{id}", Other::NotFound),

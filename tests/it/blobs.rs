@@ -45,10 +45,10 @@ fn moto_server() -> PathBuf {
 }
 
 /// A moto server with authentication on, an IAM user allowed `s3:*`, and that user's key.
-struct S3Server {
+pub(crate) struct S3Server {
     child: Child,
-    endpoint: String,
-    credentials: Credentials,
+    pub(crate) endpoint: String,
+    pub(crate) credentials: Credentials,
 }
 
 impl Drop for S3Server {
@@ -74,21 +74,34 @@ fn tag(xml: &str, name: &str) -> String {
 
 impl S3Server {
     async fn start() -> S3Server {
+        S3Server::start_on(None, "127.0.0.1").await
+    }
+
+    /// The server in the network namespace `netns` (when given), listening on `host`.
+    pub(crate) async fn start_on(netns: Option<&str>, host: &str) -> S3Server {
         let bin = moto_server();
         let port = std::net::TcpListener::bind("127.0.0.1:0")
             .and_then(|l| l.local_addr())
             .unwrap_or_else(|e| panic!("{e}"))
             .port();
+        let mut cmd = match netns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns]).arg(&bin);
+                c
+            }
+            None => Command::new(&bin),
+        };
         // the first three requests (the IAM setup below) go unchecked, every later one must
         // be signed by a key the server knows, for an action its policy allows
-        let child = Command::new(&bin)
-            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+        let child = cmd
+            .args(["-H", host, "-p", &port.to_string()])
             .env("INITIAL_NO_AUTH_ACTION_COUNT", "3")
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .unwrap_or_else(|e| panic!("{}: {e}", bin.display()));
-        let endpoint = format!("http://127.0.0.1:{port}");
+        let endpoint = format!("http://{host}:{port}");
         let mut server = S3Server {
             child,
             endpoint,
@@ -98,7 +111,7 @@ impl S3Server {
             },
         };
         let t0 = Instant::now();
-        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        while std::net::TcpStream::connect((host, port)).is_err() {
             assert!(
                 t0.elapsed() < Duration::from_secs(60),
                 "moto did not listen on {port}"
@@ -196,7 +209,7 @@ impl S3Server {
         }
     }
 
-    async fn storage(&self, bucket: &str, prefix: &str) -> Storage {
+    pub(crate) async fn storage(&self, bucket: &str, prefix: &str) -> Storage {
         let b = s3::Bucket::new(self.config(bucket, prefix)).unwrap_or_else(|e| panic!("{e}"));
         b.create_bucket().await.unwrap_or_else(|e| panic!("{e}"));
         Storage::S3(Box::new(b))

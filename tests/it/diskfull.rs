@@ -239,11 +239,14 @@ async fn assert_flights_kept(c: &Client, made: &[String]) {
     }
 }
 
-async fn wait_attempt_ended(
-    db: &TestDb,
-    job: &str,
-    limit: Duration,
-) -> lidarmill::store::JobAttempt {
+/// How an attempt ended: the job's, or one of its lines' (a job split by line).
+#[derive(Debug)]
+struct Ended {
+    outcome: Option<String>,
+    error: Option<String>,
+}
+
+async fn wait_attempt_ended(db: &TestDb, job: &str, limit: Duration) -> Ended {
     let store = db.store().await;
     let t0 = Instant::now();
     loop {
@@ -251,9 +254,18 @@ async fn wait_attempt_ended(
             .job_attempts(job)
             .await
             .unwrap_or_else(|e| panic!("{e}"));
-        if let Some(done) = a.into_iter().find(|a| a.outcome.is_some()) {
+        let lines = store
+            .task_attempts(job)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        let ended = a
+            .into_iter()
+            .map(|a| (a.outcome, a.error))
+            .chain(lines.into_iter().map(|a| (a.outcome, a.error)))
+            .find(|(o, _)| o.is_some());
+        if let Some((outcome, error)) = ended {
             store.close().await;
-            return done;
+            return Ended { outcome, error };
         }
         assert!(
             t0.elapsed() < limit,

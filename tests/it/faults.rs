@@ -35,6 +35,8 @@ const WORKER_MOMENTS: &[(&str, &str)] = &[
     ("georeference", "job.artifacts.moving=kill@2"),
     ("georeference", "job.artifacts.moved=kill"),
     ("georeference", "job.committed=kill"),
+    ("georeference", "task.claimed=kill@2"),
+    ("georeference", "task.committed=kill@3"),
     ("calibrate", "stage:calibrating=kill"),
     ("calibrate", "job.progress=kill@3"),
     ("calibrate", "job.artifacts.moved=kill"),
@@ -206,6 +208,9 @@ async fn worker_moment(
         .job_attempts(&job)
         .await
         .unwrap_or_else(|e| panic!("{e}"));
+    // a georeference job is split by line (the split is no attempt at the job: its attempts
+    // are those that may end it, the join); a kill between them is on a line
+    let split = kind == "georeference";
     let ended: Vec<_> = attempts.iter().filter(|a| a.outcome.is_some()).collect();
     assert_eq!(
         ended.len(),
@@ -213,11 +218,46 @@ async fn worker_moment(
         "{what}: the job ends exactly once: {attempts:?}"
     );
     assert_eq!(ended[0].outcome.as_deref(), Some("succeeded"), "{what}");
-    assert_eq!(
-        attempts.len(),
-        if committed { 1 } else { 2 },
-        "{what}: {attempts:?}"
-    );
+    let on_job = ["job.claimed", "job.artifacts.moved", "job.committed"]
+        .iter()
+        .any(|p| fault.starts_with(p));
+    let expected = match (committed, split && !on_job) {
+        (true, _) => 1,
+        // killed on a line: the job's one attempt is the join
+        (false, true) => 1,
+        (false, false) => 2,
+    };
+    assert_eq!(attempts.len(), expected, "{what}: {attempts:?}");
+    if split {
+        // every line ends once; the one killed on is run again, alone
+        let tasks = svc
+            .store
+            .tasks(&job)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        let line_attempts = svc
+            .store
+            .task_attempts(&job)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert!(tasks.len() > 1, "{what}: {tasks:?}");
+        for t in &tasks {
+            assert_eq!(t.state, "succeeded", "{what}: {t:?}");
+            let of_line: Vec<_> = line_attempts.iter().filter(|a| a.line == t.line).collect();
+            let succeeded = of_line
+                .iter()
+                .filter(|a| a.outcome.as_deref() == Some("succeeded"))
+                .count();
+            assert_eq!(succeeded, 1, "{what}: line {}: {of_line:?}", t.line);
+        }
+        // a line killed after its commit is not run again
+        let redone = !on_job && !fault.starts_with("task.committed");
+        assert_eq!(
+            line_attempts.len(),
+            tasks.len() + usize::from(redone),
+            "{what}: {line_attempts:?}"
+        );
+    }
     assert_eq!(
         artifacts(c, &job).await,
         clean.artifacts,
@@ -244,6 +284,113 @@ async fn worker_moment(
         "{what}: calibration sets added"
     );
 }
+
+/// A worker killed on its second line: that line alone runs again, on another worker, which
+/// runs the lines still queued; the first line is not run again; the job's files are a clean
+/// run's byte for byte, and the lines' log shows it to the API's clients.
+async fn killed_on_a_line(db: &TestDb) {
+    let policy = CallbackPolicy {
+        allow_private: true,
+        no_dispatch: true,
+        ..CallbackPolicy::default()
+    };
+    let svc = service_with(db, 0, policy).await;
+    let c = &svc.client;
+    let sim = simulate_uav(&db.data.join("sim"));
+    let (_sensor, flight) = sensor_and_flight(c, &sim, "s").await;
+    let limit = Duration::from_secs(300);
+    let clean_job = id_of(&queue(c, &flight, job_body("georeference", None)).await);
+    let mut w = worker(db, "");
+    let done = finished_by(c, &clean_job, &mut w, limit).await;
+    let _ = w.kill();
+    let _ = w.wait();
+    assert_eq!(done["state"], "succeeded", "clean: {done}");
+    let clean = artifacts(c, &clean_job).await;
+
+    let job = id_of(&queue(c, &flight, job_body("georeference", None)).await);
+    let mut a = worker(db, "stage:georeferencing=kill@2");
+    wait_killed(&mut a, "killed on its second line", limit);
+    let mut b = worker(db, "");
+    let done = finished_by(c, &job, &mut b, limit).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let _ = b.kill();
+    let _ = b.wait();
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(
+        done["attempts"], 1,
+        "the lines' attempts are theirs: {done}"
+    );
+    assert_eq!(artifacts(c, &job).await, clean, "the clean run's files");
+
+    let log = svc
+        .store
+        .task_attempts(&job)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    let of = |line: i64| -> Vec<_> { log.iter().filter(|a| a.line == line).collect() };
+    let first = of(0);
+    assert_eq!(first.len(), 1, "line 1 ran once: {log:?}");
+    assert_eq!(first[0].outcome.as_deref(), Some("succeeded"));
+    let killed_worker = first[0].worker.clone();
+    let second = of(1);
+    assert_eq!(second.len(), 2, "line 2 ran again: {log:?}");
+    assert_eq!(second[0].worker, killed_worker);
+    assert_eq!(second[0].outcome, None, "the killed attempt never ended");
+    assert_eq!(second[1].outcome.as_deref(), Some("succeeded"));
+    assert_ne!(
+        second[1].worker, killed_worker,
+        "another worker ran it again"
+    );
+    let lines = svc
+        .store
+        .tasks(&job)
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(lines.len(), 6, "uav-120 flies six lines");
+    for line in 2..6 {
+        let rest = of(line);
+        assert_eq!(rest.len(), 1, "line {}: {log:?}", line + 1);
+        assert_eq!(rest[0].outcome.as_deref(), Some("succeeded"));
+        assert_ne!(rest[0].worker, killed_worker, "line {}", line + 1);
+    }
+
+    // the API's view of the lines: their states, attempts and the killed one's log
+    let view = ok(c.get(&format!("/v1/jobs/{job}/lines")).await, 200, "lines");
+    let items = view["items"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no items in {view}"));
+    assert_eq!(items.len(), 6, "{view}");
+    for (k, l) in items.iter().enumerate() {
+        assert_eq!(l["line"], k + 1, "{l}");
+        assert_eq!(l["state"], "succeeded", "{l}");
+        assert_eq!(l["progress"], 1.0, "{l}");
+        assert_eq!(l["attempts"], if k == 1 { 2 } else { 1 }, "{l}");
+        assert!(l["name"].as_str().is_some_and(|n| !n.is_empty()), "{l}");
+        let outputs = l["artifacts"].as_array().map(Vec::len);
+        assert_eq!(outputs, Some(1), "{l}");
+    }
+    let log = items[1]["log"].as_array().cloned().unwrap_or_default();
+    assert_eq!(log.len(), 2, "{}", items[1]);
+    assert_eq!(log[0]["outcome"], Value::Null);
+    assert_eq!(log[1]["outcome"], "succeeded");
+    assert!(
+        !view.to_string().contains(&killed_worker),
+        "workers are the service's, not the organisation's: {view}"
+    );
+    let missing = c
+        .get("/v1/jobs/00000000-0000-0000-0000-000000000000/lines")
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(missing.status, 404);
+    svc.running.shutdown().await;
+    svc.store.close().await;
+}
+
+on_both_databases!(
+    a_worker_killed_on_a_line_loses_that_line_alone_on_sqlite,
+    a_worker_killed_on_a_line_loses_that_line_alone_on_postgres,
+    killed_on_a_line
+);
 
 /// A job whose callback's dispatcher is killed at `fault`; a clean worker delivers the rest.
 async fn callback_moment(

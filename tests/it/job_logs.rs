@@ -2,17 +2,14 @@
 //! for lidarmill's own targets) records every event with its fields and those of the spans it
 //! is in; a job run to success must have left its state changes under its id.
 
-use crate::service::{
-    TestDb, on_both_databases, queue, sensor_and_flight, service, simulate_uav, test_workers,
-};
-use lidarmill::jobs::worker::{Outcome, run_next_job};
+use crate::service::{TestDb, on_both_databases, queue, sensor_and_flight, service, simulate_uav};
+use lidarmill::jobs::worker::Outcome;
 use serde_json::json;
 use std::cell::RefCell;
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Mutex, OnceLock};
-use tokio::sync::watch;
 use tracing::field::{Field, Visit};
 use tracing::span::{Attributes, Id, Record};
 use tracing::subscriber::Interest;
@@ -204,16 +201,14 @@ async fn job_run_to_success_is_logged(db: &TestDb) {
     )
     .await;
     let job_id = job["id"].as_str().unwrap_or_default().to_string();
-    let (_stop_tx, stop_rx) = watch::channel(false);
-    let outcome = run_next_job(&svc.store, &test_workers(1), &stop_rx)
-        .await
-        .unwrap_or_else(|e| panic!("{e}"));
+    let outcomes = crate::service::run_until_idle(&svc.store).await;
     assert_eq!(
-        outcome,
-        Outcome::Ran {
+        outcomes.last(),
+        Some(&Outcome::Ran {
             job_id: job_id.clone(),
             state: "succeeded".into()
-        }
+        }),
+        "{outcomes:?}"
     );
 
     let lines = lines_of(&job_id, false);
@@ -224,18 +219,37 @@ async fn job_run_to_success_is_logged(db: &TestDb) {
             .position(|x| *x == m)
             .unwrap_or_else(|| panic!("no {m:?} among {messages:?}"))
     };
-    // the state changes, in order
+    // the state changes, in order: claimed and split, each line claimed, run and ended, the
+    // job claimed again and joined
     let claimed = at("job claimed");
-    let running = at("job running");
+    let split = at("job split into line tasks");
+    let line = at("line claimed");
     let stage = at("job stage changed");
+    let line_done = at("line succeeded");
     let georeferenced = at("strips georeferenced");
     let succeeded = at("job succeeded");
     assert!(
-        claimed < running && running < stage && stage < georeferenced && georeferenced < succeeded,
+        claimed < split
+            && split < line
+            && line < stage
+            && stage < line_done
+            && line_done < georeferenced
+            && georeferenced < succeeded,
         "{messages:?}"
     );
+    let lines_run = messages.iter().filter(|m| **m == "line succeeded").count();
+    assert_eq!(
+        lines[split].get("lines"),
+        Some(lines_run.to_string().as_str())
+    );
+    assert_eq!(
+        messages.iter().filter(|m| **m == "job claimed").count(),
+        2,
+        "{messages:?}"
+    );
+    assert_eq!(lines[line].get("line"), Some("1"));
     assert_eq!(lines[stage].get("stage"), Some("georeferencing"));
-    assert_eq!(lines[succeeded].get("stage"), Some("georeferencing"));
+    assert_eq!(lines[succeeded].get("stage"), Some("joining"));
     let stored = svc
         .store
         .artifacts(&job_id)

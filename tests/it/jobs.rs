@@ -2,7 +2,9 @@
 
 use lidarmill::formats::calibration::CalibrationFile;
 use lidarmill::formats::sensor::SensorConfig;
-use lidarmill::jobs::kinds::{JobControl, JobError, JobInputs, JobOutput, JobSpec, run_job};
+use lidarmill::jobs::kinds::{
+    JobControl, JobError, JobInputs, JobOutput, JobSpec, join_lines, run_job, run_line,
+};
 use lidarmill::pipeline::simulate::simulate;
 use lidarmill::sim::Scenario;
 use serde_json::{Value, json};
@@ -272,6 +274,95 @@ fn a_georeference_job_writes_one_las_per_strip_and_lists_every_artifact() {
     assert!(!text.contains(&work.display().to_string()));
     check_progress(&control.calls(), &["georeferencing"]);
     let _ = std::fs::remove_dir_all(&work);
+}
+
+/// The result without its run times, which differ from run to run.
+fn without_seconds(mut v: Value) -> Value {
+    if let Some(o) = v.as_object_mut() {
+        o.remove("seconds");
+        if let Some(strips) = o.get_mut("strips").and_then(Value::as_array_mut) {
+            for s in strips.iter_mut().filter_map(Value::as_object_mut) {
+                s.remove("seconds");
+            }
+        }
+    }
+    v
+}
+
+#[test]
+fn a_georeference_job_run_line_by_line_and_joined_makes_the_whole_run_s_files_byte_for_byte() {
+    for format in ["las", "laz"] {
+        let params = json!({ "format": format });
+        let whole_dir = work_dir(&format!("whole-{format}"));
+        let whole = run(
+            "georeference",
+            params.clone(),
+            &whole_dir,
+            &Control::never(),
+        );
+        let spec = spec("georeference", params);
+        let inputs = inputs();
+        let mut line_files = Vec::new();
+        let mut reports = Vec::new();
+        for line in 0..inputs.scans.len() {
+            let dir = work_dir(&format!("line-{format}-{line}"));
+            let control = Control::never();
+            let out = run_line(&spec, &inputs, line, &dir, &control)
+                .unwrap_or_else(|e| panic!("line {line}: {e}"));
+            check_artifacts(&out, &dir);
+            assert_eq!(out.artifacts.len(), 1, "line {line}: its point cloud alone");
+            check_progress(&control.calls(), &["georeferencing"]);
+            line_files.extend(out.artifacts);
+            reports.push(out.result);
+        }
+        let join_dir = work_dir(&format!("join-{format}"));
+        let joined =
+            join_lines(&spec, &inputs, &reports, &join_dir).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(joined.artifacts.len(), 1);
+        line_files.extend(joined.artifacts);
+        // the same names, in the same order, with the same bytes
+        let of = |files: &[lidarmill::jobs::ArtifactFile]| -> Vec<(String, String, String)> {
+            files
+                .iter()
+                .map(|a| {
+                    (
+                        a.name.clone(),
+                        a.kind.clone(),
+                        crate::service::sha256_file(&a.path),
+                    )
+                })
+                .collect()
+        };
+        assert_eq!(of(&line_files), of(&whole.artifacts), "{format}");
+        assert_eq!(
+            without_seconds(joined.result),
+            without_seconds(whole.result),
+            "{format}"
+        );
+    }
+    // a line that is not the flight's
+    let inputs = inputs();
+    let n = inputs.scans.len();
+    let err = run_line(
+        &spec("georeference", json!({})),
+        &inputs,
+        n,
+        &work_dir("line-beyond"),
+        &Control::never(),
+    );
+    match err {
+        Err(JobError::Input(m)) => assert!(m.contains(&format!("no line {}", n + 1)), "{m}"),
+        other => panic!("{other:?}"),
+    }
+    // only georeference jobs are split
+    let err = run_line(
+        &spec("report", json!({})),
+        &inputs,
+        0,
+        &work_dir("line-report"),
+        &Control::never(),
+    );
+    assert!(matches!(err, Err(JobError::Params(_))), "{err:?}");
 }
 
 #[test]

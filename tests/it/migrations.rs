@@ -135,7 +135,13 @@ async fn old_database_upgrades(db: &TestDb) {
     // both adopted, none run again (0001's CREATE TABLEs would have failed)
     assert_eq!(
         sqlx_rows(&raw).await,
-        ["1:adopted:ok", "2:adopted:ok", "3:ran:ok", "4:ran:ok"]
+        [
+            "1:adopted:ok",
+            "2:adopted:ok",
+            "3:ran:ok",
+            "4:ran:ok",
+            "5:ran:ok"
+        ]
     );
     assert_eq!(
         raw.texts("SELECT id || ' ' || name || ' ' || callback_secret FROM organisations")
@@ -167,7 +173,13 @@ async fn old_database_upgrades(db: &TestDb) {
     let raw = Raw::of(&store);
     assert_eq!(
         sqlx_rows(&raw).await,
-        ["1:adopted:ok", "2:adopted:ok", "3:ran:ok", "4:ran:ok"]
+        [
+            "1:adopted:ok",
+            "2:adopted:ok",
+            "3:ran:ok",
+            "4:ran:ok",
+            "5:ran:ok"
+        ]
     );
     store.close().await;
 }
@@ -185,7 +197,13 @@ async fn older_database_is_migrated_on(db: &TestDb) {
     let raw = Raw::of(&store);
     assert_eq!(
         sqlx_rows(&raw).await,
-        ["1:adopted:ok", "2:ran:ok", "3:ran:ok", "4:ran:ok"]
+        [
+            "1:adopted:ok",
+            "2:ran:ok",
+            "3:ran:ok",
+            "4:ran:ok",
+            "5:ran:ok"
+        ]
     );
     // 0002's column is there, and the row is still
     raw.exec("UPDATE organisations SET name = 'renamed' WHERE id = 'org-1'")
@@ -260,7 +278,7 @@ async fn concurrent_starters(db: &TestDb) {
     let raw = Raw::of(&stores[0]);
     assert_eq!(
         sqlx_rows(&raw).await,
-        ["1:ran:ok", "2:ran:ok", "3:ran:ok", "4:ran:ok"]
+        ["1:ran:ok", "2:ran:ok", "3:ran:ok", "4:ran:ok", "5:ran:ok"]
     );
     for s in stores {
         s.close().await;

@@ -36,6 +36,9 @@ pub(crate) struct OwnPostgres {
     bin: PathBuf,
     port: u16,
     as_postgres: bool,
+    /// The network namespace it runs in (`ip netns exec`), and the address it listens on.
+    netns: Option<String>,
+    host: String,
 }
 
 fn pg_bin_dir() -> PathBuf {
@@ -75,6 +78,17 @@ impl OwnPostgres {
 
     /// The same, with the server's folder (data, socket, log) under `parent`.
     pub(crate) fn start_in(name: &str, parent: &Path) -> Option<OwnPostgres> {
+        Self::start_on(name, parent, None, "127.0.0.1")
+    }
+
+    /// The same, in the network namespace `netns` (when given), listening on `host` (any
+    /// client of the server's subnet let in).
+    pub(crate) fn start_on(
+        name: &str,
+        parent: &Path,
+        netns: Option<&str>,
+        host: &str,
+    ) -> Option<OwnPostgres> {
         postgres_admin_url()?;
         let bin = pg_bin_dir();
         // not under the tests' folder: the server's user must reach it, and its socket path
@@ -96,36 +110,55 @@ impl OwnPostgres {
             bin,
             port,
             as_postgres,
+            netns: netns.map(str::to_string),
+            host: host.to_string(),
         };
         let data = pg.dir.join("data");
         run(pg
             .command("initdb")
             .args(["--auth=trust", "--username=postgres", "--no-sync", "-D"])
             .arg(&data));
+        if host != "127.0.0.1" {
+            let hba = data.join("pg_hba.conf");
+            let mut text = std::fs::read_to_string(&hba).unwrap_or_else(|e| panic!("{e}"));
+            text.push_str("host all all 0.0.0.0/0 trust\n");
+            std::fs::write(&hba, text).unwrap_or_else(|e| panic!("{e}"));
+        }
         pg.start_again();
         Some(pg)
     }
 
     fn command(&self, tool: &str) -> Command {
         let path = self.bin.join(tool);
-        if self.as_postgres {
-            let mut c = Command::new("runuser");
-            c.args(["-u", "postgres", "--"]).arg(path);
-            c
-        } else {
-            Command::new(path)
+        let mut c = match &self.netns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns]);
+                c
+            }
+            None if self.as_postgres => Command::new("runuser"),
+            None => return Command::new(path),
+        };
+        if self.netns.is_some() && self.as_postgres {
+            c.arg("runuser");
         }
+        if self.as_postgres {
+            c.args(["-u", "postgres", "--"]);
+        }
+        c.arg(path);
+        c
     }
 
     pub(crate) fn admin_url(&self) -> String {
-        format!("postgres://postgres@127.0.0.1:{}/postgres", self.port)
+        format!("postgres://postgres@{}:{}/postgres", self.host, self.port)
     }
 
     pub(crate) fn start_again(&self) {
         let opts = format!(
-            "-p {} -k {} -c listen_addresses=127.0.0.1",
+            "-p {} -k {} -c listen_addresses={}",
             self.port,
-            self.dir.display()
+            self.dir.display(),
+            self.host
         );
         run(self
             .command("pg_ctl")

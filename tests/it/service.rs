@@ -157,6 +157,27 @@ pub fn test_workers(workers: usize) -> WorkerConfig {
     }
 }
 
+/// Runs worker steps of one worker until nothing is due: a job split by line is split, its
+/// lines run and the job joined. The outcomes, in order.
+pub async fn run_until_idle(store: &Store) -> Vec<lidarmill::jobs::worker::Outcome> {
+    use lidarmill::jobs::worker::{Outcome, run_next_job};
+    let (_stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mut outcomes = Vec::new();
+    loop {
+        let o = run_next_job(store, &test_workers(1), &stop_rx)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        if o == Outcome::Idle {
+            return outcomes;
+        }
+        outcomes.push(o);
+        assert!(
+            outcomes.len() < 1000,
+            "the worker steps do not end: {outcomes:?}"
+        );
+    }
+}
+
 /// A service on a loopback port with a key for one organisation.
 pub struct Svc {
     pub running: Running,
@@ -1461,21 +1482,21 @@ async fn killed_worker(db: &TestDb) {
     );
     assert!(!clean_arts.is_empty());
 
-    // the same job again: kill the worker with SIGKILL while it runs
-    let job = queue(c, &fid, json!({ "type": "georeference" })).await;
-    let job_id = job["id"].as_str().unwrap_or_default().to_string();
-    let t0 = Instant::now();
-    loop {
-        let j = ok(c.get(&format!("/v1/jobs/{job_id}")).await, 200, "job");
-        if j["state"] == "running" {
-            break;
-        }
-        assert!(j["state"] == "queued", "{j}");
-        assert!(t0.elapsed() < Duration::from_secs(60), "never started: {j}");
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
+    // the same job again, its worker killed (SIGKILL) in the middle of its third line: the
+    // kill falls within the job, not in a race with its end
     w.kill().unwrap_or_else(|e| panic!("{e}"));
     let _ = w.wait();
+    let job = queue(c, &fid, json!({ "type": "georeference" })).await;
+    let job_id = job["id"].as_str().unwrap_or_default().to_string();
+    let mut w = lidarmill_worker_with_faults(db, 2.0, "stage:georeferencing=kill@3");
+    let t0 = Instant::now();
+    while w.try_wait().ok().flatten().is_none() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "the worker was never killed"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     let j = ok(c.get(&format!("/v1/jobs/{job_id}")).await, 200, "job");
     if j["state"] == "running" {
         // a new worker claims it when the dead one's lease expires
@@ -1484,15 +1505,41 @@ async fn killed_worker(db: &TestDb) {
         let _ = w2.kill();
         let _ = w2.wait();
         assert_eq!(done["state"], "succeeded", "{done}");
-        assert_eq!(done["attempts"], 2, "{done}");
+        // the kill fell on the job's split or on one of its lines: that attempt alone never
+        // ended, the job ended once, and every line once
         let attempts = svc
             .store
             .job_attempts(&job_id)
             .await
             .unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(attempts.len(), 2);
-        assert_eq!(attempts[0].outcome, None, "the killed attempt never ended");
-        assert_eq!(attempts[1].outcome.as_deref(), Some("succeeded"));
+        let lines = svc
+            .store
+            .task_attempts(&job_id)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(done["attempts"], attempts.len(), "{done}");
+        let unended = attempts.iter().filter(|a| a.outcome.is_none()).count()
+            + lines.iter().filter(|a| a.outcome.is_none()).count();
+        assert_eq!(
+            unended, 1,
+            "the killed attempt never ended: {attempts:?} {lines:?}"
+        );
+        assert_eq!(
+            attempts.last().and_then(|a| a.outcome.as_deref()),
+            Some("succeeded")
+        );
+        let tasks = svc
+            .store
+            .tasks(&job_id)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        for t in &tasks {
+            let ended: Vec<_> = lines
+                .iter()
+                .filter(|a| a.line == t.line && a.outcome.is_some())
+                .collect();
+            assert_eq!(ended.len(), 1, "line {}: {lines:?}", t.line + 1);
+        }
         let arts = artifact_sha(
             &ok(
                 c.get(&format!("/v1/jobs/{job_id}/artifacts")).await,
@@ -1506,9 +1553,17 @@ async fn killed_worker(db: &TestDb) {
             "the rerun's point clouds are the clean run's, byte for byte"
         );
         // nothing of the killed attempt is left behind but its scratch folder, removed on retry
+        let listed: Vec<_> = svc
+            .store
+            .artifacts(&job_id)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"))
+            .into_iter()
+            .map(|a| db.data.join(a.path))
+            .collect();
         let leftovers: Vec<_> = walk(&db.data.join("artifacts").join(&job_id))
             .into_iter()
-            .filter(|p| !p.starts_with(db.data.join("artifacts").join(&job_id).join("2")))
+            .filter(|p| !listed.contains(p))
             .collect();
         assert!(leftovers.is_empty(), "{leftovers:?}");
     } else {

@@ -6,13 +6,13 @@
 
 use crate::service::{
     TestDb, create_flight, create_sensor, file_name, flight_files, lidarmill_worker, ok,
-    on_both_databases, queue, sensor_and_flight, sha256_file, simulate_uav, test_workers,
-    upload_files, wait_job, walk,
+    on_both_databases, queue, sensor_and_flight, sha256_file, simulate_uav, upload_files, wait_job,
+    walk,
 };
 use axum::body::{Body, Bytes};
 use axum::http::{HeaderMap, Method, StatusCode};
 use lidarmill::client::{Client, read_events};
-use lidarmill::jobs::worker::{Outcome, run_next_job};
+use lidarmill::jobs::worker::Outcome;
 use serde_json::{Value, json};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::io::BufRead;
@@ -21,7 +21,7 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::mpsc;
 
 /// How often a test looks again at a condition it waits for.
 const POLL: Duration = Duration::from_millis(20);
@@ -817,16 +817,14 @@ async fn flight_deletion(db: &TestDb) {
 
     // a job of the flight with artifacts
     let done = id_of(&queue(c, &fid, json!({ "type": "georeference" })).await);
-    let (_stop_tx, stop_rx) = watch::channel(false);
-    let outcome = run_next_job(&svc.store, &test_workers(1), &stop_rx)
-        .await
-        .unwrap_or_else(|e| panic!("{e}"));
+    let outcomes = crate::service::run_until_idle(&svc.store).await;
     assert_eq!(
-        outcome,
-        Outcome::Ran {
+        outcomes.last(),
+        Some(&Outcome::Ran {
             job_id: done.clone(),
             state: "succeeded".into()
-        }
+        }),
+        "{outcomes:?}"
     );
     let arts = ok(
         c.get(&format!("/v1/jobs/{done}/artifacts")).await,

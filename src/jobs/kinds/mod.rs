@@ -236,6 +236,12 @@ impl JobSpec {
     }
 
     /// The job type, one of [`JOB_TYPES`].
+    /// Whether the job runs as one task per line that any worker may claim, joined at the
+    /// end ([`run_line`], [`join_lines`]): `georeference`.
+    pub fn splits_by_line(&self) -> bool {
+        matches!(self, JobSpec::Georeference { .. })
+    }
+
     pub fn type_name(&self) -> &'static str {
         match self {
             JobSpec::Georeference { .. } => "georeference",
@@ -381,6 +387,103 @@ pub fn run_job(
     work_dir: &Path,
     control: &dyn JobControl,
 ) -> Result<JobOutput, JobError> {
+    with_checked_inputs(spec, inputs, work_dir, control, |job| job.run(spec))
+}
+
+/// Runs one line of a job that is split by line ([`JobSpec::splits_by_line`]), `line` from 0,
+/// in a fresh `work_dir`, as [`run_job`] runs the whole: its artifacts (the line's point
+/// cloud) and, as its result, what [`join_lines`] joins.
+pub fn run_line(
+    spec: &JobSpec,
+    inputs: &JobInputs,
+    line: usize,
+    work_dir: &Path,
+    control: &dyn JobControl,
+) -> Result<JobOutput, JobError> {
+    let JobSpec::Georeference { crs, format } = spec else {
+        return Err(JobError::Params(format!(
+            "a {} job is not split by line",
+            spec.type_name()
+        )));
+    };
+    with_checked_inputs(spec, inputs, work_dir, control, |job| {
+        let mut artifacts = Artifacts::default();
+        let result = job.georeference_line_job(*crs, *format, line, &mut artifacts)?;
+        Ok(JobOutput {
+            artifacts: artifacts.files,
+            result,
+            new_calibration: None,
+        })
+    })
+}
+
+/// Whether the flight has what every job needs (scans, a trajectory): the error
+/// [`run_job`] would stop at first, else `Ok`. A job split by line is split only when it has.
+pub fn check_inputs(spec: &JobSpec, inputs: &JobInputs) -> Result<(), JobError> {
+    let labels = Labels::new(inputs, Path::new(""));
+    let job = Job {
+        inputs,
+        work_dir: Path::new(""),
+        control: &NoControl,
+        labels: &labels,
+        corrected: None,
+    };
+    job.check_flight(spec.type_name())
+        .map_err(|e| e.map_message(|m| labels.text(m)))
+}
+
+/// The job's own artifacts (`georef.json`) and result from its lines' results, in line
+/// order ([`run_line`]), in a fresh `work_dir`. Reads no input file.
+pub fn join_lines(
+    spec: &JobSpec,
+    inputs: &JobInputs,
+    lines: &[Value],
+    work_dir: &Path,
+) -> Result<JobOutput, JobError> {
+    if !spec.splits_by_line() {
+        return Err(JobError::Params(format!(
+            "a {} job is not split by line",
+            spec.type_name()
+        )));
+    }
+    let labels = Labels::new(inputs, work_dir);
+    let job = Job {
+        inputs,
+        work_dir,
+        control: &NoControl,
+        labels: &labels,
+        corrected: None,
+    };
+    let mut artifacts = Artifacts::default();
+    let result = job
+        .join_georeference(lines, &mut artifacts)
+        .map_err(|e| e.map_message(|m| labels.text(m)))?;
+    Ok(JobOutput {
+        artifacts: artifacts.files,
+        result,
+        new_calibration: None,
+    })
+}
+
+/// The control of what reports no progress and is never cancelled (the checks, the join).
+struct NoControl;
+
+impl JobControl for NoControl {
+    fn progress(&self, _: &str, _: f64) {}
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// Checks the flight's inputs and runs `f` on the job with the scans seen under their upload
+/// names; messages name the inputs by their labels.
+fn with_checked_inputs<T>(
+    spec: &JobSpec,
+    inputs: &JobInputs,
+    work_dir: &Path,
+    control: &dyn JobControl,
+    f: impl FnOnce(&Job) -> Result<T, JobError>,
+) -> Result<T, JobError> {
     // nothing is written before the inputs are checked
     let labels = Labels::new(inputs, work_dir);
     let first = Job {
@@ -403,7 +506,7 @@ pub fn run_job(
         labels: &labels,
         corrected: None,
     };
-    let outcome = job.run(spec);
+    let outcome = f(&job);
     // the links are a view of the stored files for this run only
     let _ = std::fs::remove_dir_all(work_dir.join(INPUTS_FOLDER));
     outcome.map_err(|e| e.map_message(|m| labels.text(m)))
