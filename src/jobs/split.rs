@@ -15,14 +15,13 @@
 use super::kinds::{JobError, JobInputs, JobSpec, join_lines, run_line};
 use super::worker::{
     Attempt, Held, JobTag, Outcome, STOP_LEASE_LOST, STOP_SHUTDOWN, WorkerConfig,
-    finish_while_lease_lasts, job_event, place_artifacts, remove_artifacts, resolve, retry_at,
-    retry_backoff_ms, run_held,
+    finish_while_lease_lasts, job_event, place_artifacts, remove_artifacts, resolve, retry_after,
+    retry_at, run_held, while_lease_lasts,
 };
 use crate::store::{
     ClaimedJob, ClaimedTask, JobFinish, NewTask, Store, StoreError, Task, TaskFinish, hex, now_ms,
 };
 use sha2::{Digest, Sha256};
-use std::time::Duration;
 use tokio::sync::watch;
 
 /// What a line's tasks are made from: the job's type and params and every input (files by
@@ -236,8 +235,7 @@ async fn join(
 /// When a line's failure that may pass is tried again: after the back-off, while the line
 /// has attempts left.
 fn line_retry_at(claim: &ClaimedTask, retryable: bool) -> Option<i64> {
-    (retryable && claim.task.attempts < claim.task.max_attempts)
-        .then(|| now_ms() + retry_backoff_ms(claim.task.attempts))
+    retry_after(claim.task.attempts, claim.task.max_attempts, retryable)
 }
 
 /// Runs one claimed line and records its end.
@@ -367,19 +365,15 @@ async fn finish_line_while_lease_lasts(
     lease_ms: i64,
     tag: &JobTag,
 ) -> Result<Option<Task>, StoreError> {
-    let give_up = std::time::Instant::now()
-        + Duration::from_millis(u64::try_from(lease_ms).unwrap_or(0))
-            .saturating_sub(Duration::from_secs(2));
-    loop {
-        match store.finish_task(claim, finish).await {
-            Err(e) if e.is_unavailable() && std::time::Instant::now() < give_up => {
-                job_event!(warn, tag, "georeferencing", line = claim.task.line + 1, error = %e,
-                    "line end not recorded yet: the database is away; trying again");
-                tokio::time::sleep(Duration::from_secs(1)).await;
-            }
-            other => return other,
-        }
-    }
+    while_lease_lasts(
+        lease_ms,
+        || store.finish_task(claim, finish),
+        |e| {
+            job_event!(warn, tag, "georeferencing", line = claim.task.line + 1, error = %e,
+            "line end not recorded yet: the database is away; trying again")
+        },
+    )
+    .await
 }
 
 /// The event of a line's end, as the store recorded it.

@@ -341,8 +341,13 @@ pub fn gps_week_of_ms(utc_ms: i64) -> u32 {
 /// When a failed attempt runs again: after the back-off if the failure is retryable and an
 /// attempt is left, else never.
 pub(super) fn retry_at(claim: &ClaimedJob, retryable: bool) -> Option<i64> {
-    (retryable && claim.job.attempts < claim.job.max_attempts)
-        .then(|| now_ms() + retry_backoff_ms(claim.job.attempts))
+    retry_after(claim.job.attempts, claim.job.max_attempts, retryable)
+}
+
+/// When a failure that may pass, at attempt `attempts` of `max_attempts` (a job's or a
+/// line's), is tried again: after the back-off, while attempts are left.
+pub(super) fn retry_after(attempts: i64, max_attempts: i64, retryable: bool) -> Option<i64> {
+    (retryable && attempts < max_attempts).then(|| now_ms() + retry_backoff_ms(attempts))
 }
 
 /// Size and SHA-256 of a file, which is made durable on the way (its data and size on the
@@ -812,13 +817,32 @@ pub(super) async fn finish_while_lease_lasts(
     tag: &JobTag,
     stage: &str,
 ) -> Result<Option<FinishedJob>, StoreError> {
+    while_lease_lasts(
+        lease_ms,
+        || store.finish_job(claim, finish),
+        |e| job_event!(warn, tag, stage, error = %e, "job end not recorded yet: the database is away; trying again"),
+    )
+    .await
+}
+
+/// Runs `record` (an attempt's end, a job's or a line's) and, while the database is away,
+/// again every second (`waiting` told of each wait) for up to the lease's length less 2 s.
+pub(super) async fn while_lease_lasts<T, F, Fut>(
+    lease_ms: i64,
+    mut record: F,
+    waiting: impl Fn(&StoreError),
+) -> Result<T, StoreError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, StoreError>>,
+{
     let give_up = std::time::Instant::now()
         + Duration::from_millis(u64::try_from(lease_ms).unwrap_or(0))
             .saturating_sub(Duration::from_secs(2));
     loop {
-        match store.finish_job(claim, finish).await {
+        match record().await {
             Err(e) if e.is_unavailable() && std::time::Instant::now() < give_up => {
-                job_event!(warn, tag, stage, error = %e, "job end not recorded yet: the database is away; trying again");
+                waiting(&e);
                 tokio::time::sleep(Duration::from_secs(1)).await;
             }
             other => return other,

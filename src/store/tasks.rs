@@ -151,26 +151,17 @@ impl Store {
                     return Ok(None);
                 };
                 let job = Job::from_row(&row).map_err(protocol)?;
+                // a line made from the same inputs is kept as it is; any other is queued
+                // afresh, its fence going on rising
                 for t in lines {
-                    let kept = sqlx::query(
-                        "UPDATE job_tasks SET name = $3, updated_at = $5 \
-                         WHERE job_id = $1 AND line = $2 AND inputs_key = $4 RETURNING line",
-                    )
-                    .bind(id)
-                    .bind(t.line)
-                    .bind(&t.name)
-                    .bind(inputs_key)
-                    .bind(now)
-                    .fetch_optional(&mut *tx)
-                    .await?;
-                    if kept.is_some() {
-                        continue;
-                    }
-                    let renewed = sqlx::query(
-                        "UPDATE job_tasks SET name = $3, inputs_key = $4, state = 'queued', progress = 0, attempts = 0, \
-                         max_attempts = $5, run_after = $6, lease_owner = NULL, lease_expires_at = NULL, worker = NULL, \
-                         error = NULL, result = NULL, artifacts = NULL, started_at = NULL, finished_at = NULL, updated_at = $6 \
-                         WHERE job_id = $1 AND line = $2 RETURNING line",
+                    sqlx::query(
+                        "INSERT INTO job_tasks (job_id, line, name, inputs_key, state, progress, attempts, max_attempts, \
+                         run_after, fence, updated_at) VALUES ($1, $2, $3, $4, 'queued', 0, 0, $5, $6, 0, $6) \
+                         ON CONFLICT (job_id, line) DO UPDATE SET name = excluded.name, inputs_key = excluded.inputs_key, \
+                         state = 'queued', progress = 0, attempts = 0, max_attempts = excluded.max_attempts, \
+                         run_after = excluded.run_after, lease_owner = NULL, lease_expires_at = NULL, worker = NULL, \
+                         error = NULL, result = NULL, artifacts = NULL, started_at = NULL, finished_at = NULL, \
+                         updated_at = excluded.updated_at WHERE job_tasks.inputs_key <> excluded.inputs_key",
                     )
                     .bind(id)
                     .bind(t.line)
@@ -178,22 +169,8 @@ impl Store {
                     .bind(inputs_key)
                     .bind(job.max_attempts)
                     .bind(now)
-                    .fetch_optional(&mut *tx)
+                    .execute(&mut *tx)
                     .await?;
-                    if renewed.is_none() {
-                        sqlx::query(
-                            "INSERT INTO job_tasks (job_id, line, name, inputs_key, state, progress, attempts, max_attempts, \
-                             run_after, fence, updated_at) VALUES ($1, $2, $3, $4, 'queued', 0, 0, $5, $6, 0, $6)",
-                        )
-                        .bind(id)
-                        .bind(t.line)
-                        .bind(&t.name)
-                        .bind(inputs_key)
-                        .bind(job.max_attempts)
-                        .bind(now)
-                        .execute(&mut *tx)
-                        .await?;
-                    }
                 }
                 let n = i64::try_from(lines.len()).unwrap_or(i64::MAX);
                 sqlx::query("DELETE FROM task_attempts WHERE job_id = $1 AND line >= $2")
