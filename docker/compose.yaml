@@ -1,6 +1,6 @@
-# The service on PostgreSQL and an S3-compatible object store (MinIO) for the jobs' artifacts,
-# with a second worker process sharing the database, the bucket and the data volume (the
-# uploads). From the repository root:
+# The service on PostgreSQL and an S3-compatible object store (MinIO) for the flights' files and
+# the jobs' artifacts, with a second worker process sharing the database and the bucket; each
+# container has a data volume of its own (scratch, open uploads). From the repository root:
 #   docker compose -f docker/compose.yaml up --build
 #   docker compose -f docker/compose.yaml exec api lidarmill token create --org my-company \
 #       --data /var/lib/lidarmill
@@ -48,7 +48,7 @@ services:
       dockerfile: docker/Dockerfile
     environment: &lidarmill-env
       LIDARMILL_DATABASE_URL: postgres://lidarmill:lidarmill@db:5432/lidarmill
-      LIDARMILL_STORAGE: s3://lidarmill/artifacts
+      LIDARMILL_STORAGE: s3://lidarmill
       LIDARMILL_S3_ENDPOINT: http://s3:9000
       AWS_ACCESS_KEY_ID: lidarmill
       AWS_SECRET_ACCESS_KEY: lidarmill-secret
@@ -79,7 +79,7 @@ services:
     environment: *lidarmill-env
     command: ["worker", "--data", "/var/lib/lidarmill", "--workers", "1", "--name", "worker"]
     volumes:
-      - data:/var/lib/lidarmill
+      - worker-data:/var/lib/lidarmill
     depends_on:
       db:
         condition: service_healthy
@@ -91,3 +91,4 @@ volumes:
   pgdata:
   objects:
   data:
+  worker-data:

@@ -692,17 +692,27 @@ async fn keep_file(
         summary,
         trajectory_columns,
     } = checked;
-    let rel = format!("files/{flight_id}/{}-{name}", new_id());
-    let dest = state.store.path(&rel);
-    if let Some(dir) = dest.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| io_internal("creating", dir, e))?;
+    let folder = format!("{}/{flight_id}", crate::store::FILES_FOLDER);
+    let rel = format!("{folder}/{}-{name}", new_id());
+    let storage = state.store.artifact_storage();
+    let local = state.store.artifacts_in_data_dir();
+    if local {
+        let dest = state.store.path(&rel);
+        if let Some(dir) = dest.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| io_internal("creating", dir, e))?;
+        }
+        std::fs::rename(from, &dest).map_err(|e| io_internal("moving the upload to", &dest, e))?;
+        // the rename, and the folder made for it, survive a power cut before the row commits
+        state
+            .store
+            .sync_dirs(&folder)
+            .map_err(|e| io_internal("syncing the folder of", &dest, e))?;
+    } else {
+        // whole in the storage (a multipart upload for a large file) before the row names it
+        let put = storage.put_file(&rel, from).await;
+        let _ = std::fs::remove_file(from);
+        put.map_err(|e| ApiError::Internal(format!("storing {name}: {e}")))?;
     }
-    std::fs::rename(from, &dest).map_err(|e| io_internal("moving the upload to", &dest, e))?;
-    // the rename, and the folder made for it, survive a power cut before the row commits
-    state
-        .store
-        .sync_dirs(&format!("files/{flight_id}"))
-        .map_err(|e| io_internal("syncing the folder of", &dest, e))?;
     crate::faults::point("upload.stored");
     let record = FileRecord {
         flight_id: flight_id.to_string(),
@@ -711,7 +721,7 @@ async fn keep_file(
         bytes: bytes as i64,
         sha256,
         summary,
-        path: rel,
+        path: rel.clone(),
         created_at: now_ms(),
         trajectory_columns,
     };
@@ -719,13 +729,18 @@ async fn keep_file(
     if put.is_ok() {
         crate::faults::point("upload.committed");
     }
-    match put {
-        Ok(Some(old)) => {
-            let _ = std::fs::remove_file(state.store.path(&old));
+    let remove = |key: String| async move {
+        if local {
+            let _ = std::fs::remove_file(state.store.path(&key));
+        } else if let Err(e) = storage.delete(&key).await {
+            tracing::warn!(object = %key, error = %e, "deleting a file's bytes that no row names");
         }
+    };
+    match put {
+        Ok(Some(old)) => remove(old).await,
         Ok(None) => {}
         Err(e) => {
-            let _ = std::fs::remove_file(&dest);
+            remove(rel).await;
             return Err(e.into());
         }
     }

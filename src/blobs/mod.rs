@@ -10,6 +10,7 @@
 //! never sees half an object. Reads are by byte range, streamed, so that a worker or a
 //! download takes what it needs without copying the object first.
 
+pub mod input;
 pub mod s3;
 pub mod sigv4;
 
@@ -41,6 +42,9 @@ pub struct ObjectInfo {
     pub key: String,
     pub bytes: u64,
     pub etag: String,
+    /// When it was last written (ms since 1970), where known: a listing's `LastModified`, a
+    /// local file's time.
+    pub modified_ms: Option<i64>,
 }
 
 /// Bytes as they arrive.
@@ -353,6 +357,7 @@ async fn local_info(key: &str, path: &Path) -> Result<ObjectInfo, BlobError> {
         key: key.to_string(),
         bytes: m.len(),
         etag: format!("{:x}-{mtime:x}", m.len()),
+        modified_ms: Some((mtime / 1_000_000) as i64),
     })
 }
 

@@ -401,6 +401,7 @@ impl Bucket {
             key: key.to_string(),
             bytes: len,
             etag: etag_of(&a.headers),
+            modified_ms: None,
         })
     }
 
@@ -499,6 +500,7 @@ impl Bucket {
             etag: xml_tag(&text, "ETag")
                 .map(|e| xml_unescape(e).trim_matches('"').to_string())
                 .unwrap_or_default(),
+            modified_ms: None,
         })
     }
 
@@ -556,6 +558,7 @@ impl Bucket {
             key: key.to_string(),
             bytes,
             etag: etag_of(&a.headers),
+            modified_ms: None,
         }))
     }
 
@@ -662,10 +665,19 @@ impl Bucket {
                 let etag = xml_tag(item, "ETag")
                     .map(|e| xml_unescape(e).trim_matches('"').to_string())
                     .unwrap_or_default();
+                let modified_ms = xml_tag(item, "LastModified").and_then(|t| {
+                    time::OffsetDateTime::parse(
+                        t.trim(),
+                        &time::format_description::well_known::Rfc3339,
+                    )
+                    .ok()
+                    .map(|t| (t.unix_timestamp_nanos() / 1_000_000) as i64)
+                });
                 out.push(ObjectInfo {
                     key: k.get(strip..).unwrap_or_default().to_string(),
                     bytes,
                     etag,
+                    modified_ms,
                 });
             }
             let truncated = xml_tag(&text, "IsTruncated").is_some_and(|t| t.trim() == "true");

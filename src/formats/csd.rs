@@ -155,7 +155,6 @@
 //! | `elevation_m` | [-10 km, 100 km] |
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI, TAU};
-use std::fs::File;
 use std::io::{self, Read};
 use std::path::Path;
 
@@ -604,8 +603,8 @@ impl<'a> CsdReader<'a> {
     /// The file cannot be read, or its header is refused (see the module's *Validation*).
     pub fn open(path: &Path) -> Result<CsdReader<'static>, FormatError> {
         let name = display_name(path);
-        let file = File::open(path).map_err(io_error(&name))?;
-        let size_bytes = file.metadata().map_err(io_error(&name))?.len();
+        let file = crate::blobs::input::Input::open(path).map_err(io_error(&name))?;
+        let size_bytes = file.len().map_err(io_error(&name))?;
         CsdReader::from_reader(&name, Box::new(file), Some(size_bytes))
     }
 

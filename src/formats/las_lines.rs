@@ -275,11 +275,11 @@ impl LasLineReader {
     /// the path it is stored at).
     pub fn open_named(path: &Path, file: &str) -> Result<LasLineReader, FormatError> {
         let file = file.to_string();
-        let f = File::open(path).map_err(|source| FormatError::Io {
+        let f = crate::blobs::input::Input::open(path).map_err(|source| FormatError::Io {
             file: file.clone(),
             source,
         })?;
-        let size_bytes = f.metadata().map(|m| m.len()).ok();
+        let size_bytes = f.len().ok();
         let reader = Self::from_file(&file, f)?;
         // an uncompressed file must hold every record its header counts
         if let (Some(size), false) = (size_bytes, reader.summary.compressed) {
@@ -306,7 +306,10 @@ impl LasLineReader {
     }
 
     /// Opens an already opened file, named `file` in errors.
-    pub fn from_file(file: &str, mut f: File) -> Result<LasLineReader, FormatError> {
+    pub fn from_file(
+        file: &str,
+        mut f: crate::blobs::input::Input,
+    ) -> Result<LasLineReader, FormatError> {
         check_extents(file, &mut f)?;
         let reader = Reader::new(StackBound(BufReader::with_capacity(4 << 20, f)))
             .map_err(|e| las_error(file, Place::field("header"), e))?;
@@ -450,8 +453,8 @@ impl LasLineReader {
 /// chunks must agree with its bytes ([`laz_checks`]). The crate would otherwise overflow,
 /// allocate what a corrupt header says (ending the process), or panic. Leaves `f` at its
 /// start; a header the crate cannot read at all is left for it to name.
-fn check_extents(file: &str, f: &mut File) -> Result<(), FormatError> {
-    let size_bytes = f.metadata().map_err(io_error(file))?.len();
+fn check_extents(file: &str, f: &mut crate::blobs::input::Input) -> Result<(), FormatError> {
+    let size_bytes = f.len().map_err(io_error(file))?;
     let raw = las::raw::Header::read_from(BufReader::new(&mut *f));
     if let Ok(raw) = raw {
         let legacy_points = u64::from(raw.number_of_point_records);
@@ -500,7 +503,7 @@ fn check_extents(file: &str, f: &mut File) -> Result<(), FormatError> {
 /// the file has after that header.
 fn check_first_evlr(
     file: &str,
-    f: &mut File,
+    f: &mut crate::blobs::input::Input,
     start_bytes: u64,
     size_bytes: u64,
 ) -> Result<(), FormatError> {

@@ -22,8 +22,8 @@
 //!   then the layers, back to back; the next chunk starts after the last layer.
 
 use super::{FormatError, Place, invalid, io_error, read_full};
+use crate::blobs::input::Input;
 use std::cell::Cell;
-use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 
 /// How far the stack may grow below the point where points are asked for while the LAZ
@@ -139,7 +139,7 @@ pub(super) struct LazFile {
 }
 
 /// Runs every check on a LAZ file; `f`'s position is left anywhere.
-pub(super) fn check(file: &str, f: &mut File, laz: &LazFile) -> Result<(), FormatError> {
+pub(super) fn check(file: &str, f: &mut Input, laz: &LazFile) -> Result<(), FormatError> {
     let table_at = check_chunk_count(file, f, laz)?;
     let Some((vlr_at, data)) = laszip_vlr_data(file, f, laz)? else {
         // the LAZ reader names a missing VLR
@@ -152,7 +152,7 @@ pub(super) fn check(file: &str, f: &mut File, laz: &LazFile) -> Result<(), Forma
 }
 
 /// The `u64` at byte `at` of the file, `None` when the file ends before its 8 bytes.
-pub(super) fn u64_at(file: &str, f: &mut File, at: u64) -> Result<Option<u64>, FormatError> {
+pub(super) fn u64_at(file: &str, f: &mut Input, at: u64) -> Result<Option<u64>, FormatError> {
     f.seek(SeekFrom::Start(at)).map_err(io_error(file))?;
     let mut b = [0u8; 8];
     let n = read_full(f, &mut b).map_err(io_error(file))?;
@@ -164,7 +164,7 @@ pub(super) fn u64_at(file: &str, f: &mut File, at: u64) -> Result<Option<u64>, F
 /// and its count of chunks (the `u32` after its version) against the bytes of compressed points
 /// before it: every chunk holds at least its first point raw. The LAZ reader reserves memory for
 /// every chunk the table counts.
-fn check_chunk_count(file: &str, f: &mut File, laz: &LazFile) -> Result<Option<u64>, FormatError> {
+fn check_chunk_count(file: &str, f: &mut Input, laz: &LazFile) -> Result<Option<u64>, FormatError> {
     let start = laz.points_start_bytes;
     let past_start = |offset: u64| (offset as i64) > start as i64;
     let mut table_at = u64_at(file, f, start)?;
@@ -203,7 +203,7 @@ fn check_chunk_count(file: &str, f: &mut File, laz: &LazFile) -> Result<Option<u
 /// or the file ends inside the VLRs (the `las` crate names that).
 fn laszip_vlr_data(
     file: &str,
-    f: &mut File,
+    f: &mut Input,
     laz: &LazFile,
 ) -> Result<Option<(u64, Vec<u8>)>, FormatError> {
     f.seek(SeekFrom::Start(laz.vlrs_at))
@@ -326,7 +326,7 @@ fn check_items(
 /// stated size before reading it).
 fn check_chunks(
     file: &str,
-    f: &mut File,
+    f: &mut Input,
     laz: &LazFile,
     vlr: &LaszipVlr,
     table_at: Option<u64>,

@@ -36,7 +36,6 @@
 //!   are finite; a pulse without return may carry anything there (NaN is usual);
 //! - reserved flag bits are 0.
 
-use std::fs::File;
 use std::io::{self, BufRead, BufReader, Cursor, Read, Write};
 use std::path::Path;
 
@@ -564,8 +563,8 @@ impl<'a> PulseReader<'a> {
     /// Opens a file: binary when it starts with [`LMR_MAGIC`], CSV when it starts with text.
     pub fn open(path: &Path) -> Result<Self, FormatError> {
         let name = display_name(path);
-        let file = File::open(path).map_err(io_error(&name))?;
-        let size_bytes = file.metadata().map_err(io_error(&name))?.len();
+        let file = crate::blobs::input::Input::open(path).map_err(io_error(&name))?;
+        let size_bytes = file.len().map_err(io_error(&name))?;
         let reader = BufReader::with_capacity(FILE_BUFFER_BYTES, file);
         Self::from_reader(&name, Box::new(reader), Some(size_bytes))
     }

@@ -38,7 +38,6 @@
 //! `SmrmsgTable` interpolates the NaN to NaN), and an SMRMSG writer refuses it rather than
 //! write an invented value.
 
-use std::fs::File;
 use std::io::{Read, Write};
 use std::path::Path;
 
@@ -220,8 +219,8 @@ impl<'a> PoqReader<'a> {
     /// rejected here, before any record is read.
     pub fn open(path: &Path) -> Result<Self, FormatError> {
         let name = display_name(path);
-        let file = File::open(path).map_err(io_error(&name))?;
-        let size_bytes = file.metadata().map_err(io_error(&name))?.len();
+        let file = crate::blobs::input::Input::open(path).map_err(io_error(&name))?;
+        let size_bytes = file.len().map_err(io_error(&name))?;
         Self::from_reader(&name, Box::new(file), Some(size_bytes))
     }
 

@@ -7,7 +7,6 @@
 //! and the field.
 
 use super::{BlockReader, FormatError, PartialFile, Place, display_name, io_error};
-use std::fs::File;
 use std::io::{Read, Write};
 use std::marker::PhantomData;
 use std::path::Path;
@@ -89,8 +88,8 @@ impl<'a, R: F64Record> RecordReader<'a, R> {
     /// Opens a file; rejects a size that is not a multiple of the record before reading.
     pub fn open(path: &Path) -> Result<Self, FormatError> {
         let name = display_name(path);
-        let file = File::open(path).map_err(io_error(&name))?;
-        let size_bytes = file.metadata().map_err(io_error(&name))?.len();
+        let file = crate::blobs::input::Input::open(path).map_err(io_error(&name))?;
+        let size_bytes = file.len().map_err(io_error(&name))?;
         Self::from_reader(&name, Box::new(file), Some(size_bytes))
     }
 

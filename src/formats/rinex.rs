@@ -24,7 +24,6 @@
 //! For an event flag 2 to 5 the satellite count is the number of special lines that follow
 //! (header lines for flags 3 and 4), and no observations follow.
 
-use std::fs::File;
 use std::io::{self, BufRead, BufReader, Cursor, Read};
 use std::path::Path;
 
@@ -223,7 +222,7 @@ impl<'a> RinexScanner<'a> {
         let name = display_name(path);
         let file = BufReader::with_capacity(
             STREAM_BUFFER_BYTES,
-            File::open(path).map_err(io_error(&name))?,
+            crate::blobs::input::Input::open(path).map_err(io_error(&name))?,
         );
         Self::from_reader(&name, Box::new(file))
     }

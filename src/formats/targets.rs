@@ -107,10 +107,11 @@ pub fn parse_targets(file: &str, text: &str) -> Result<Vec<TargetFeature>, Forma
 /// Reads and parses a targets file.
 pub fn read_targets(path: &Path) -> Result<Vec<TargetFeature>, FormatError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| FormatError::Io {
-        file: file.clone(),
-        source,
-    })?;
+    let text =
+        crate::blobs::input::read_to_string(path, u64::MAX).map_err(|source| FormatError::Io {
+            file: file.clone(),
+            source,
+        })?;
     parse_targets(&file, &text)
 }
 

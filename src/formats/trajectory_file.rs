@@ -16,7 +16,6 @@
 //! ([`super::poq`], told by its 35-byte id) as [`SmrmsgRecord`]s; a POQ's velocity sigmas are
 //! NaN (unknown), which the accuracy report never reads.
 
-use std::fs::File;
 use std::io::{BufReader, Cursor, Read};
 use std::path::Path;
 
@@ -200,8 +199,8 @@ impl<'a> TrajectoryReader<'a> {
     /// those of the detection and of the SBET or text reader.
     pub fn open(path: &Path, text_options: Option<&TrajTextOptions>) -> Result<Self, FormatError> {
         let name = display_name(path);
-        let file = File::open(path).map_err(io_error(&name))?;
-        let size_bytes = file.metadata().map_err(io_error(&name))?.len();
+        let file = crate::blobs::input::Input::open(path).map_err(io_error(&name))?;
+        let size_bytes = file.len().map_err(io_error(&name))?;
         Self::from_reader(&name, Box::new(file), Some(size_bytes), text_options)
     }
 
@@ -299,8 +298,8 @@ impl<'a> TrajectoryReader<'a> {
 /// POQ reader, naming the file and the byte.
 pub fn read_trajectory_accuracy(path: &Path) -> Result<Vec<SmrmsgRecord>, FormatError> {
     let name = display_name(path);
-    let mut file = File::open(path).map_err(io_error(&name))?;
-    let size_bytes = file.metadata().map_err(io_error(&name))?.len();
+    let mut file = crate::blobs::input::Input::open(path).map_err(io_error(&name))?;
+    let size_bytes = file.len().map_err(io_error(&name))?;
     let mut head = vec![0u8; POQ_ID.len()];
     let n = read_full(&mut file, &mut head).map_err(io_error(&name))?;
     head.truncate(n);

@@ -65,7 +65,6 @@
 
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::fmt;
-use std::fs::File;
 use std::io::{self, BufRead, BufReader, Read};
 use std::path::Path;
 use std::str::FromStr;
@@ -1263,7 +1262,7 @@ impl<'a> TrajTextReader<'a> {
     /// given) or lacks a time, a position or the attitude, or the first record is bad.
     pub fn open(path: &Path, options: &TrajTextOptions) -> Result<Self, FormatError> {
         let name = display_name(path);
-        let file = File::open(path).map_err(io_error(&name))?;
+        let file = crate::blobs::input::Input::open(path).map_err(io_error(&name))?;
         Self::from_reader(
             &name,
             Box::new(BufReader::with_capacity(FILE_BUFFER_BYTES, file)),

@@ -25,9 +25,30 @@ use sha2::{Digest, Sha256};
 use tokio::sync::watch;
 
 /// What a line's tasks are made from: the job's type and params and every input (files by
-/// their stored paths, which a replaced file changes, the sensor and the calibration set). A
-/// line made from other inputs is made again.
-fn inputs_key(spec: &JobSpec, inputs: &JobInputs) -> String {
+/// their stored paths relative to the data folder, which a replaced file changes, the sensor
+/// and the calibration set). A line made from other inputs is made again. The paths are taken
+/// relative to the data folder of the worker that reads them: workers on other hosts have
+/// other data folders (their own, or a shared one mounted elsewhere), and the same inputs.
+fn inputs_key(spec: &JobSpec, inputs: &JobInputs, data_dir: &std::path::Path) -> String {
+    let relative = |p: &mut std::path::PathBuf| {
+        if let Ok(rest) = p.strip_prefix(data_dir) {
+            *p = rest.to_path_buf();
+        }
+    };
+    let mut inputs = inputs.clone();
+    inputs.scans.iter_mut().for_each(relative);
+    for p in [
+        &mut inputs.trajectory,
+        &mut inputs.trajectory_accuracy,
+        &mut inputs.gnss_base,
+        &mut inputs.checkpoints,
+        &mut inputs.targets,
+    ]
+    .into_iter()
+    .flatten()
+    {
+        relative(p);
+    }
     let mut h = Sha256::new();
     h.update(format!("{spec:?}\n{inputs:?}").as_bytes());
     hex(&h.finalize())
@@ -50,7 +71,7 @@ pub(super) async fn split_or_join(
     tag: JobTag,
 ) -> Result<Outcome, StoreError> {
     let job_id = claim.job.id.clone();
-    let key = inputs_key(&spec, &inputs);
+    let key = inputs_key(&spec, &inputs, store.data_dir());
     let lines: Vec<NewTask> = inputs
         .scan_names
         .iter()
@@ -427,5 +448,28 @@ mod tests {
         );
         assert_eq!(artifact_folder("j1", "artifacts/j2/7/georef.json"), None);
         assert_eq!(artifact_folder("j1", "artifacts/j1/georef.json"), None);
+    }
+
+    /// Workers whose data folders differ (hosts of a cluster) make the same key of the same
+    /// inputs, so that a join on another host does not run the lines again; a replaced file
+    /// (another stored path) changes it.
+    #[test]
+    fn the_inputs_key_does_not_depend_on_the_worker_s_data_folder() {
+        let spec = JobSpec::Georeference {
+            crs: None,
+            format: crate::pipeline::georef::OutputFormat::Las,
+        };
+        let on = |root: &str, upload: &str| {
+            let mut i = crate::jobs::kinds::tests::inputs();
+            i.scans = vec![std::path::PathBuf::from(format!(
+                "{root}/files/f1/{upload}-a.lmr"
+            ))];
+            i.trajectory = Some(std::path::PathBuf::from(format!(
+                "{root}/files/f1/u2-t.sbet"
+            )));
+            inputs_key(&spec, &i, std::path::Path::new(root))
+        };
+        assert_eq!(on("/srv/host1", "u1"), on("/var/lib/host2", "u1"));
+        assert_ne!(on("/srv/host1", "u1"), on("/srv/host1", "u3"));
     }
 }

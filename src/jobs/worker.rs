@@ -409,6 +409,9 @@ pub(super) async fn place_artifacts(
                 .put_file(&key, &a.path)
                 .await
                 .map_err(|e| e.to_string())?;
+            // moved, as a rename moves it: the scratch keeps no copy that a crash after the
+            // commit would leave behind
+            let _ = std::fs::remove_file(&a.path);
         }
         list.push(Artifact {
             job_id: job_id.to_string(),
@@ -595,7 +598,14 @@ pub async fn run_next_job(
             });
         }
     };
-    if spec.splits_by_line() && super::kinds::check_inputs(&spec, &inputs).is_ok() {
+    // the check reads the trajectory's first bytes, perhaps from a bucket: off the runtime
+    let complete = spec.splits_by_line() && {
+        let (spec, inputs) = (spec.clone(), inputs.clone());
+        tokio::task::spawn_blocking(move || super::kinds::check_inputs(&spec, &inputs).is_ok())
+            .await
+            .unwrap_or(false)
+    };
+    if complete {
         return super::split::split_or_join(store, cfg, claim, spec, inputs, tag).await;
     }
     let art_dir = format!("artifacts/{}/{}", claim.job.id, claim.fence);

@@ -368,7 +368,8 @@ pub fn read_control(
     trajectory: &Trajectory,
     frame: &LocalEnu,
 ) -> Result<Vec<ControlPoint>, PipelineError> {
-    let text = std::fs::read_to_string(path).map_err(|e| input_error(path, e.to_string()))?;
+    let text = crate::blobs::input::read_to_string(path, u64::MAX)
+        .map_err(|e| input_error(path, e.to_string()))?;
     let points =
         crate::formats::checkpoints::parse_checkpoints_csv(&path.display().to_string(), &text)?;
     let (lat, lon) = trajectory.mean_lat_lon_deg();

@@ -169,12 +169,12 @@ pub fn strip_time_span(path: &Path) -> Result<(Option<[f64; 2]>, PulseReaderInfo
         time_system: reader.header().time_system,
         gps_week: reader.header().gps_week,
     };
-    let mut f = std::fs::File::open(path).map_err(io)?;
+    let mut f = crate::blobs::input::Input::open(path).map_err(io)?;
     let mut head = [0u8; 12];
     let binary = f.read_exact(&mut head).is_ok() && &head[0..8] == LMR_MAGIC;
     if binary {
         let header_len = u32::from_le_bytes([head[8], head[9], head[10], head[11]]) as u64;
-        let size = f.metadata().map_err(io)?.len();
+        let size = f.len().map_err(io)?;
         let first = 12 + header_len;
         if size < first + LMR_RECORD_BYTES as u64 {
             return Ok((None, info));

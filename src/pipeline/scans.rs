@@ -58,7 +58,7 @@ impl ScanFormat {
     /// Optech CSD, anything else is read as `.lmr` (whose reader names what is wrong).
     pub fn sniff(path: &Path) -> Result<ScanFormat, PipelineError> {
         let mut head = [0u8; 8];
-        let mut f = std::fs::File::open(path).map_err(|source| PipelineError::Io {
+        let mut f = crate::blobs::input::Input::open(path).map_err(|source| PipelineError::Io {
             file: path.display().to_string(),
             source,
         })?;
@@ -173,8 +173,8 @@ impl ScanFile {
         }
         let reader = PulseReader::open(path)?;
         let estimate = reader.pulse_count().unwrap_or_else(|| {
-            std::fs::metadata(path)
-                .map(|m| m.len() / crate::formats::lmr::LMR_RECORD_BYTES as u64)
+            crate::blobs::input::len(path)
+                .map(|n| n / crate::formats::lmr::LMR_RECORD_BYTES as u64)
                 .unwrap_or(0)
         });
         Ok(ScanFile {

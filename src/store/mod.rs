@@ -157,6 +157,9 @@ impl BeginWrite for PgPool {
     }
 }
 
+/// The folder (and key prefix) of the flights' files: `files/<flight>/<upload>-<name>`.
+pub const FILES_FOLDER: &str = "files";
+
 /// The advisory lock of [`BeginWrite`] on PostgreSQL (per database): "lidarmil" in ASCII.
 pub const WRITE_LOCK_KEY: i64 = 0x6c69_6461_726d_696c;
 
@@ -278,20 +281,33 @@ impl Store {
         &self.data_dir
     }
 
-    /// The same store with the artifacts in `storage` (an S3 bucket that every host reaches);
-    /// an artifact's row then names its key there.
+    /// The same store with the flights' files and the jobs' artifacts in `storage` (an S3
+    /// bucket that every host reaches); a file's or an artifact's row then names its key
+    /// there. The paths of the files (`DATA/files/...`) are mounted over the storage
+    /// ([`crate::blobs::input::mount`]), so that a job reads its inputs from it by range on a
+    /// host that has none of them on its disk. Open uploads, temporary files and the jobs'
+    /// work folders stay in the data folder.
     pub fn with_artifact_storage(mut self, storage: crate::blobs::Storage) -> Store {
         self.artifacts = storage;
+        if self.artifacts_in_data_dir() {
+            crate::blobs::input::unmount(&self.data_dir.join(FILES_FOLDER));
+        } else {
+            crate::blobs::input::mount(
+                &self.data_dir.join(FILES_FOLDER),
+                FILES_FOLDER,
+                self.artifacts.clone(),
+            );
+        }
         self
     }
 
-    /// Where the artifacts' bytes live.
+    /// Where the files' and the artifacts' bytes live.
     pub fn artifact_storage(&self) -> &crate::blobs::Storage {
         &self.artifacts
     }
 
-    /// Whether the artifacts live in the data folder itself (where they are moved into place
-    /// by renames and removed as folders).
+    /// Whether the files and the artifacts live in the data folder itself (where they are
+    /// moved into place by renames and removed as folders).
     pub fn artifacts_in_data_dir(&self) -> bool {
         matches!(&self.artifacts, crate::blobs::Storage::Local(root) if *root == self.data_dir)
     }

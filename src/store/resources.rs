@@ -352,8 +352,16 @@ impl Store {
         if let Some(conflict) = res? {
             return Err(StoreError::Conflict(conflict));
         }
+        let mut objects = Vec::new();
         if self.artifacts_in_data_dir() {
             paths.append(&mut artifact_prefixes);
+        } else {
+            // the files' bytes are in the storage too; the open uploads' parts are local
+            let (files, local): (Vec<String>, Vec<String>) = paths
+                .into_iter()
+                .partition(|p| p.starts_with(&format!("{}/", super::FILES_FOLDER)));
+            objects = files;
+            paths = local;
         }
         for p in paths {
             let full = self.path(&p);
@@ -365,6 +373,17 @@ impl Store {
         }
         // elsewhere (a bucket): the rows are gone, so an object left by a failed delete is
         // never served; it is said in the log
+        for key in objects {
+            // the flight's own folder of files is a prefix, each file an object
+            let done = if key == format!("{}/{id}", super::FILES_FOLDER) {
+                self.artifacts.delete_prefix(&key).await.map(|_| ())
+            } else {
+                self.artifacts.delete(&key).await
+            };
+            if let Err(e) = done {
+                tracing::warn!(flight = id, error = %e, "deleting a deleted flight's files");
+            }
+        }
         for p in artifact_prefixes {
             if let Err(e) = self.artifacts.delete_prefix(&p).await {
                 tracing::warn!(flight = id, error = %e, "deleting a deleted flight's artifacts");

@@ -8,7 +8,8 @@
 //! removes those, but only when they were last written longer ago than its age bound: a file
 //! being written, or renamed into place a moment ago and about to be committed, is recent,
 //! because a rename keeps the time the bytes were written and those bytes were written just
-//! before it.
+//! before it. When the files are in a bucket, its objects under `files/` that no row names are
+//! swept by the same rule, by the listing's `LastModified`.
 
 use super::{Result, Store, on_db};
 use std::collections::HashSet;
@@ -86,6 +87,31 @@ impl Store {
                 remove(&f.path(), bytes);
             }
         }
+        if !self.artifacts_in_data_dir() {
+            self.sweep_stored_files(&named, cutoff, &mut swept).await?;
+        }
         Ok(swept)
+    }
+
+    /// The files' objects in a bucket that no row names and that were last written before
+    /// `cutoff` (an object whose time the listing does not give is kept).
+    async fn sweep_stored_files(
+        &self,
+        named: &HashSet<String>,
+        cutoff: SystemTime,
+        swept: &mut Swept,
+    ) -> Result<()> {
+        let cutoff_ms = cutoff
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as i64);
+        let storage = self.artifact_storage();
+        for o in storage.list(super::FILES_FOLDER).await? {
+            if !named.contains(&o.key) && o.modified_ms.is_some_and(|t| t < cutoff_ms) {
+                storage.delete(&o.key).await?;
+                swept.files += 1;
+                swept.bytes += o.bytes;
+            }
+        }
+        Ok(())
     }
 }

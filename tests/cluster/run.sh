@@ -43,7 +43,7 @@ for k in 1 2 3; do
     ip -n "lmc$k" link set lo up
 done
 # host 1: PostgreSQL and the S3 server
-mkdir -p "$work/pg" "$work/data"
+mkdir -p "$work/pg" "$work/data1" "$work/data2" "$work/data3"
 chown postgres: "$work" "$work/pg"
 runuser -u postgres -- "$pg_bin/initdb" --auth=trust --username=postgres --no-sync -D "$work/pg" > /dev/null
 echo "host all all 0.0.0.0/0 trust" >> "$work/pg/pg_hba.conf"
@@ -56,15 +56,16 @@ export LIDARMILL_STORAGE="s3://lidarmill/cluster" LIDARMILL_S3_ENDPOINT="http://
 export AWS_ACCESS_KEY_ID=cluster AWS_SECRET_ACCESS_KEY=cluster AWS_REGION=us-east-1
 for _ in $(seq 100); do curl -fs -o /dev/null "http://$net.11:5000/" && break; sleep 0.1; done
 curl -fs -X PUT "http://$net.11:5000/lidarmill" > /dev/null
-# host 2: the API; every host: a worker
-ip netns exec lmc2 "$bin" serve --bind "$net.12:8080" --workers 0 --data "$work/data" > "$work/serve.log" 2>&1 &
+# host 2: the API; every host: a worker. Each host has a data folder of its own (scratch, open
+# uploads); the uploaded files and the results are in the bucket.
+ip netns exec lmc2 "$bin" serve --bind "$net.12:8080" --workers 0 --data "$work/data2" > "$work/serve.log" 2>&1 &
 pids+=($!)
 for k in 1 2 3; do
-    ip netns exec "lmc$k" "$bin" worker --workers 1 --name "host$k" --data "$work/data" > "$work/worker$k.log" 2>&1 &
+    ip netns exec "lmc$k" "$bin" worker --workers 1 --name "host$k" --data "$work/data$k" > "$work/worker$k.log" 2>&1 &
     pids+=($!)
 done
 for _ in $(seq 100); do "$bin" health --url "http://$net.12:8080" > /dev/null 2>&1 && break; sleep 0.2; done
-key="$("$bin" token create --org survey-co --data "$work/data")"
+key="$("$bin" token create --org survey-co --data "$work/data2")"
 cat << INFO
 The cluster runs (logs in $work):
   API        http://$net.12:8080   (host 2; key: $key)

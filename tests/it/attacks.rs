@@ -392,7 +392,18 @@ async fn names_and_ids(db: &TestDb) {
     let c = &svc.client;
     let sim = simulate_uav(&db.data.join("sim"));
     let (_sensor, flight) = sensor_and_flight(c, &sim, "s").await;
-    let before: BTreeSet<_> = walk(&db.data).into_iter().collect();
+    // what is on the disk, and in the bucket when the files are in one
+    let everything = || async {
+        let mut all: BTreeSet<String> = walk(&db.data)
+            .into_iter()
+            .map(|p| p.display().to_string())
+            .collect();
+        if db.bucket.is_some() {
+            all.extend(crate::service::stored_keys(&svc.store, "files").await);
+        }
+        all
+    };
+    let before = everything().await;
     let long = "a".repeat(201);
     for name in BAD_NAMES.iter().copied().chain([long.as_str()]) {
         let r = c
@@ -434,13 +445,10 @@ async fn names_and_ids(db: &TestDb) {
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(r.status, 201, "{}", r.text());
     // nothing was written anywhere by the refused ones: only the accepted file is new
-    let after: BTreeSet<_> = walk(&db.data).into_iter().collect();
+    let after = everything().await;
     let new: Vec<_> = after.difference(&before).collect();
     assert_eq!(new.len(), 1, "{new:?}");
-    assert!(
-        new[0].to_string_lossy().ends_with("-ok-name_1.csv"),
-        "{new:?}"
-    );
+    assert!(new[0].ends_with("-ok-name_1.csv"), "{new:?}");
     // an artifact name that climbs out of the job's folder is not served
     for name in [
         "..%2F..%2Flidarmill.db",
@@ -645,17 +653,19 @@ async fn racing_uploads(db: &TestDb) {
         .unwrap_or_else(|e| panic!("{e}"));
     let kept: Vec<_> = files.iter().filter(|f| f.name == "points.csv").collect();
     assert_eq!(kept.len(), 1, "{kept:?}");
-    let on_disk =
-        std::fs::read_to_string(svc.store.path(&kept[0].path)).unwrap_or_else(|e| panic!("{e}"));
+    let bytes = crate::service::stored_bytes(&svc.store, &kept[0].path).await;
+    let on_disk = String::from_utf8_lossy(&bytes).to_string();
     assert!(bodies.contains(&on_disk), "{on_disk:?}");
     assert_eq!(
         kept[0].sha256,
-        crate::service::sha256_file(&svc.store.path(&kept[0].path))
+        lidarmill::store::hex(&<sha2::Sha256 as sha2::Digest>::digest(&bytes))
     );
-    // the seven it replaced are gone from the disk, and nothing half-written is left
-    let stored: Vec<_> = walk(&db.data.join("files").join(&flight))
+    // the seven it replaced are gone from the disk (or the bucket), and nothing half-written
+    // is left
+    let stored: Vec<_> = crate::service::stored_keys(&svc.store, &format!("files/{flight}"))
+        .await
         .into_iter()
-        .filter(|p| p.to_string_lossy().ends_with("-points.csv"))
+        .filter(|p| p.ends_with("-points.csv"))
         .collect();
     assert_eq!(stored.len(), 1, "{stored:?}");
     let temps = walk(&db.data.join("uploads"));
@@ -883,7 +893,9 @@ async fn secrets(db: &TestDb) {
             .args(["serve", "--bind", "127.0.0.1:0", "--workers", "1"])
             .args(["--log-level", "debug", "--log-format", "json"])
             .args(["--callback-allow-private", "--database", &db.url, "--data"])
-            .arg(&db.data),
+            .arg(&db.data)
+            .args(db.storage_args())
+            .envs(db.storage_env()),
         "serve",
     );
     let base = serve.serving_url().await;
@@ -993,13 +1005,23 @@ async fn secrets(db: &TestDb) {
         .await;
     let lines = serve.drain();
     assert!(lines.len() > 10, "{lines:?}");
+    // and the bucket's secret key, when the files are in one
+    let bucket_secret: Vec<String> = db
+        .storage_env()
+        .into_iter()
+        .filter(|(k, _)| k == "AWS_SECRET_ACCESS_KEY")
+        .map(|(_, v)| v)
+        .collect();
     for l in &lines {
         for secret in [
             key.as_str(),
             near.as_str(),
             callback_secret.as_str(),
             "receiver-token-1234",
-        ] {
+        ]
+        .into_iter()
+        .chain(bucket_secret.iter().map(String::as_str))
+        {
             assert!(!l.contains(secret), "a secret in the log: {l}");
         }
     }

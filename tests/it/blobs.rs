@@ -46,15 +46,48 @@ fn moto_server() -> PathBuf {
 
 /// A moto server with authentication on, an IAM user allowed `s3:*`, and that user's key.
 pub(crate) struct S3Server {
-    child: Child,
+    /// `None` for the shared server, which ends with the test process.
+    child: Option<Child>,
     pub(crate) endpoint: String,
     pub(crate) credentials: Credentials,
 }
 
 impl Drop for S3Server {
     fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        if let Some(child) = &mut self.child {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Starts `cmd` from a thread that waits for it as long as it runs, with a parent-death
+/// signal: the server ends when the test process does, even though no one drops it.
+fn spawn_lifelong(mut cmd: Command) {
+    use std::os::unix::process::CommandExt;
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        // SAFETY: prctl is async-signal-safe and touches no memory of the parent
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                Ok(())
+            });
+        }
+        match cmd.spawn() {
+            Ok(mut child) => {
+                let _ = tx.send(Ok(()));
+                let _ = child.wait();
+            }
+            Err(e) => {
+                let _ = tx.send(Err(e));
+            }
+        }
+    });
+    match rx.recv() {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => panic!("starting moto: {e}"),
+        Err(e) => panic!("starting moto: {e}"),
     }
 }
 
@@ -77,8 +110,21 @@ impl S3Server {
         S3Server::start_on(None, "127.0.0.1").await
     }
 
+    /// One server for every test of this process that wants a bucket of its own (the
+    /// service tests on PostgreSQL, [`crate::service::TestDb`]), started on first use.
+    pub(crate) async fn shared() -> &'static S3Server {
+        static SHARED: tokio::sync::OnceCell<S3Server> = tokio::sync::OnceCell::const_new();
+        SHARED
+            .get_or_init(|| S3Server::launch(None, "127.0.0.1", true))
+            .await
+    }
+
     /// The server in the network namespace `netns` (when given), listening on `host`.
     pub(crate) async fn start_on(netns: Option<&str>, host: &str) -> S3Server {
+        S3Server::launch(netns, host, false).await
+    }
+
+    async fn launch(netns: Option<&str>, host: &str, lifelong: bool) -> S3Server {
         let bin = moto_server();
         let port = std::net::TcpListener::bind("127.0.0.1:0")
             .and_then(|l| l.local_addr())
@@ -94,13 +140,19 @@ impl S3Server {
         };
         // the first three requests (the IAM setup below) go unchecked, every later one must
         // be signed by a key the server knows, for an action its policy allows
-        let child = cmd
-            .args(["-H", host, "-p", &port.to_string()])
+        cmd.args(["-H", host, "-p", &port.to_string()])
             .env("INITIAL_NO_AUTH_ACTION_COUNT", "3")
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap_or_else(|e| panic!("{}: {e}", bin.display()));
+            .stderr(Stdio::null());
+        let child = if lifelong {
+            spawn_lifelong(cmd);
+            None
+        } else {
+            Some(
+                cmd.spawn()
+                    .unwrap_or_else(|e| panic!("{}: {e}", bin.display())),
+            )
+        };
         let endpoint = format!("http://{host}:{port}");
         let mut server = S3Server {
             child,
@@ -116,7 +168,7 @@ impl S3Server {
                 t0.elapsed() < Duration::from_secs(60),
                 "moto did not listen on {port}"
             );
-            if let Ok(Some(status)) = server.child.try_wait() {
+            if let Some(Ok(Some(status))) = server.child.as_mut().map(|c| c.try_wait()) {
                 panic!("moto ended: {status}");
             }
             std::thread::sleep(Duration::from_millis(50));

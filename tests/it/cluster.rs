@@ -1,14 +1,15 @@
 //! A cluster on one machine: three hosts as network namespaces, each with its own address on
 //! one bridge. PostgreSQL (a server of the test's own) and the S3 server (moto) run on the
-//! first, `serve` on the second, `worker`s on all three; the jobs' artifacts live in the
-//! bucket. A flight of 8 lines is georeferenced split by line: the third host's worker is
-//! killed on its second line, the line is run again on another host alone, lines are run on
-//! more than one host, and the files are those of a run by one process, byte for byte.
+//! first, `serve` on the second, `worker`s on all three. The hosts share no folder: each has
+//! a data folder of its own (scratch, the API's open uploads), and the uploaded files and the
+//! jobs' artifacts live in the bucket, where the workers read the lines by range. A flight of
+//! 8 lines is georeferenced split by line: the third host's worker is killed on its second
+//! line, the line is run again on another host alone, lines are run on more than one host, and
+//! the files are those of a run by one process, byte for byte.
 //!
 //! It needs root (`ip netns`); elsewhere it says SKIPPED, unless
-//! `LIDARMILL_TEST_REQUIRE_CLUSTER=1` makes that a failure. The uploads and the jobs' scratch
-//! stay in one data folder that every host sees (as NFS would give it), the bytes of the
-//! results only in the bucket. `tests/cluster/run.sh` makes the same cluster by hand.
+//! `LIDARMILL_TEST_REQUIRE_CLUSTER=1` makes that a failure. `tests/cluster/run.sh` makes the
+//! same cluster by hand.
 
 use crate::blobs::S3Server;
 use crate::outage::OwnPostgres;
@@ -204,11 +205,14 @@ async fn a_flight_split_across_three_hosts_survives_a_host_s_workers_killed() {
         ),
         ("AWS_REGION", "us-east-1".into()),
     ];
+    // each host has a data folder of its own (its scratch, the API's open uploads): the
+    // hosts share no folder, only the database and the bucket
+    let host_data = |k: usize| db.data.join(format!("host{}", k + 1));
     let spawn = |k: usize, args: &[&str], faults: &str| -> Proc {
         let mut c = hosts.command(k, bin);
         c.args(args)
             .arg("--data")
-            .arg(&db.data)
+            .arg(host_data(k))
             .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
             .env("LIDARMILL_FAULTS", faults)
             .stdout(Stdio::null())
@@ -235,7 +239,7 @@ async fn a_flight_split_across_three_hosts_survives_a_host_s_workers_killed() {
     let _serve = spawn(1, &["serve", "--bind", &api, "--workers", "0"], "");
     let key = Command::new(bin)
         .args(["token", "create", "--org", "survey-co", "--data"])
-        .arg(&db.data)
+        .arg(host_data(1))
         .env("LIDARMILL_DATABASE_URL", &db.url)
         .output()
         .unwrap_or_else(|e| panic!("token create: {e}"));
@@ -311,14 +315,29 @@ async fn a_flight_split_across_three_hosts_survives_a_host_s_workers_killed() {
         .map(|a| a.1.as_str())
         .collect();
     assert!(hosts_that_ran.len() >= 2, "{hosts_that_ran:?}");
-    // the files' bytes are in the bucket, none in the shared folder
+    // the uploads' and the results' bytes are in the bucket, none in a host's folder: the
+    // workers read the lines from the bucket by range
     let bucket = s3.storage("lidarmill-cluster", "c").await;
     let objects = bucket
         .list(&format!("artifacts/{job}"))
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(objects.len(), 9, "8 lines and georef.json: {objects:?}");
-    assert!(!db.data.join("artifacts").exists());
+    let uploads = bucket
+        .list(&format!("files/{flight}"))
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        uploads.len(),
+        flight_files(&sim_dir).len(),
+        "every upload in the bucket: {uploads:?}"
+    );
+    for k in 0..3 {
+        for folder in ["files", "artifacts"] {
+            let local = crate::service::walk(&host_data(k).join(folder));
+            assert!(local.is_empty(), "host {}: {local:?}", k + 1);
+        }
+    }
     let split = files_of(&c, &job).await;
 
     // the same job, run by one process on one host

@@ -13,7 +13,7 @@
 use crate::callbacks::{http_receiver, service_with};
 use crate::service::{
     TestDb, WorkerProcess, lidarmill_worker_with_faults, ok, on_both_databases, queue,
-    sensor_and_flight, sha256_file, simulate_uav, walk,
+    sensor_and_flight, simulate_uav, walk,
 };
 use crate::service_ops::{Logged, spawn_logged, token_create};
 use axum::body::Body;
@@ -141,9 +141,14 @@ fn id_of(v: &Value) -> String {
     v["id"].as_str().unwrap_or_default().to_string()
 }
 
-/// Files under the job's artifact and scratch folders.
-fn job_files(db: &TestDb, job: &str) -> (Vec<std::path::PathBuf>, Vec<std::path::PathBuf>) {
-    let arts = walk(&db.data.join("artifacts").join(job));
+/// What is stored under the job's artifacts (in the data folder or the bucket), and the files
+/// of its scratch folders.
+async fn job_files(
+    db: &TestDb,
+    store: &Store,
+    job: &str,
+) -> (Vec<String>, Vec<std::path::PathBuf>) {
+    let arts = crate::service::stored_keys(store, &format!("artifacts/{job}")).await;
     let scratch: Vec<_> = walk(&db.data.join("work"))
         .into_iter()
         .filter(|p| p.to_string_lossy().contains(job))
@@ -264,15 +269,16 @@ async fn worker_moment(
         "{what}: the artifacts are the clean run's, byte for byte"
     );
     // on the disk: the artifacts of the attempt that succeeded, and no scratch
-    let (arts, scratch) = job_files(db, &job);
+    let (arts, scratch) = job_files(db, &svc.store, &job).await;
     assert_eq!(arts.len(), clean.artifacts.len(), "{what}: {arts:?}");
-    for (name, sha) in &clean.artifacts {
+    for (name, want) in &clean.artifacts {
         let on_disk: Vec<_> = arts
             .iter()
-            .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy() == *name))
+            .filter(|k| k.rsplit('/').next() == Some(name.as_str()))
             .collect();
         assert_eq!(on_disk.len(), 1, "{what}: {name}: {arts:?}");
-        assert_eq!(&sha256_file(on_disk[0]), sha, "{what}: {name} on the disk");
+        let bytes = crate::service::stored_bytes(&svc.store, on_disk[0]).await;
+        assert_eq!(&sha(&bytes), want, "{what}: {name} on the disk");
     }
     assert!(scratch.is_empty(), "{what}: scratch left: {scratch:?}");
     // a calibrating job adds one set, however often it ran
@@ -463,7 +469,9 @@ async fn serve(db: &TestDb, key: &str, faults: &str) -> (Logged, Client) {
             .env(lidarmill::faults::ENV, faults)
             .args(["serve", "--bind", "127.0.0.1:0", "--workers", "0"])
             .args(["--no-callback-dispatch", "--database", &db.url, "--data"])
-            .arg(&db.data),
+            .arg(&db.data)
+            .args(db.storage_args())
+            .envs(db.storage_env()),
         "serve",
     );
     let base = p.serving_url().await;
@@ -496,7 +504,7 @@ async fn stored(c: &Client, store: &Store, flight: &str, name: &str) -> Option<(
         .clone();
     let rows = store.files(flight).await.unwrap_or_else(|e| panic!("{e}"));
     let row = rows.iter().find(|r| r.name == name)?;
-    let bytes = std::fs::read(store.path(&row.path)).unwrap_or_else(|e| panic!("{e}"));
+    let bytes = crate::service::stored_bytes(store, &row.path).await;
     Some((
         file["sha256"].as_str().unwrap_or_default().to_string(),
         bytes,
@@ -642,20 +650,13 @@ async fn upload_moments(db: &TestDb, store: &Store, flight: &str) {
 /// replaced at `upload.committed`): a sweep keeps them while they are recent, then removes them
 /// and nothing else, and every stored file reads whole after it.
 async fn sweep_after_kills(store: &Store, flight: &str) {
-    let on_disk = || -> Vec<String> {
-        let mut v: Vec<String> = std::fs::read_dir(store.path(&format!("files/{flight}")))
-            .into_iter()
-            .flatten()
-            .flatten()
-            .map(|e| format!("files/{flight}/{}", e.file_name().to_string_lossy()))
-            .collect();
-        v.sort();
-        v
-    };
+    // in the data folder or the bucket
+    let prefix = format!("files/{flight}");
+    let on_disk = || crate::service::stored_keys(store, &prefix);
     let rows = store.files(flight).await.unwrap_or_else(|e| panic!("{e}"));
     let mut named: Vec<String> = rows.iter().map(|r| r.path.clone()).collect();
     named.sort();
-    let before = on_disk();
+    let before = on_disk().await;
     let leftovers = before.iter().filter(|p| !named.contains(p)).count();
     assert!(leftovers >= 2, "the kills left no leftover: {before:?}");
     let kept = store
@@ -663,7 +664,7 @@ async fn sweep_after_kills(store: &Store, flight: &str) {
         .await
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(kept.files, 0, "a recent leftover was swept");
-    assert_eq!(on_disk(), before);
+    assert_eq!(on_disk().await, before);
     let swept = store
         .sweep_leftovers(Duration::ZERO)
         .await
@@ -671,12 +672,12 @@ async fn sweep_after_kills(store: &Store, flight: &str) {
     assert!(swept.files >= leftovers as u64, "{swept:?}, {before:?}");
     assert!(swept.bytes > 0);
     assert_eq!(
-        on_disk(),
+        on_disk().await,
         named,
         "the sweep removed a named file or left a leftover"
     );
     for r in &rows {
-        let bytes = std::fs::read(store.path(&r.path)).unwrap_or_else(|e| panic!("{e}"));
+        let bytes = crate::service::stored_bytes(store, &r.path).await;
         assert_eq!(sha(&bytes), r.sha256, "{} after the sweep", r.name);
     }
 }

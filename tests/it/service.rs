@@ -21,6 +21,58 @@ pub struct TestDb {
     pub data: PathBuf,
     admin_url: Option<String>,
     pg_name: Option<String>,
+    /// The bucket of the files and artifacts, when not the data folder.
+    pub bucket: Option<TestBucket>,
+}
+
+/// A bucket of one test on the shared S3 server ([`crate::blobs::S3Server::shared`]).
+pub struct TestBucket {
+    pub storage: lidarmill::blobs::Storage,
+    /// `s3://NAME`, for `--storage`.
+    pub spec: String,
+    /// The settings a process needs to reach it (endpoint, keys).
+    pub env: Vec<(String, String)>,
+}
+
+impl TestBucket {
+    /// A new bucket of its own on the shared server.
+    pub async fn new(name: &str) -> TestBucket {
+        let server = crate::blobs::S3Server::shared().await;
+        let stem: String = name
+            .to_ascii_lowercase()
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+            .take(40)
+            .collect();
+        let bucket = format!(
+            "{}-{}",
+            stem.trim_matches('-'),
+            &lidarmill::store::new_id()[24..]
+        );
+        let storage = server.storage(&bucket, "").await;
+        TestBucket {
+            storage,
+            spec: format!("s3://{bucket}"),
+            env: vec![
+                ("LIDARMILL_S3_ENDPOINT".into(), server.endpoint.clone()),
+                (
+                    "AWS_ACCESS_KEY_ID".into(),
+                    server.credentials.access_key_id.clone(),
+                ),
+                (
+                    "AWS_SECRET_ACCESS_KEY".into(),
+                    server.credentials.secret_access_key.clone(),
+                ),
+            ],
+        }
+    }
+}
+
+/// Whether the PostgreSQL variants keep the files and artifacts in a bucket (the default), so
+/// that every service test runs once on SQLite with the data folder and once on PostgreSQL
+/// with an S3 server; `LIDARMILL_TEST_STORAGE=folder` keeps them in the folder.
+pub fn postgres_with_bucket() -> bool {
+    std::env::var("LIDARMILL_TEST_STORAGE").map_or(true, |v| v != "folder")
 }
 
 impl TestDb {
@@ -35,6 +87,7 @@ impl TestDb {
             data,
             admin_url: None,
             pg_name: None,
+            bucket: None,
         }
     }
 
@@ -43,7 +96,28 @@ impl TestDb {
     /// test, loudly: only `LIDARMILL_TEST_SKIP_POSTGRES=1` skips the PostgreSQL variants (`None`,
     /// and a line that says so).
     pub async fn postgres(name: &str) -> Option<TestDb> {
-        Some(Self::postgres_on(&postgres_admin_url()?, name).await)
+        let mut db = Self::postgres_on(&postgres_admin_url()?, name).await;
+        if postgres_with_bucket() {
+            db.bucket = Some(TestBucket::new(name).await);
+        }
+        Some(db)
+    }
+
+    /// `--storage s3://...` for a `lidarmill` process of this test (none when the files are
+    /// in the data folder), with [`TestDb::storage_env`].
+    pub fn storage_args(&self) -> Vec<String> {
+        match &self.bucket {
+            Some(b) => vec!["--storage".into(), b.spec.clone()],
+            None => Vec::new(),
+        }
+    }
+
+    /// The bucket's settings (endpoint, keys) for a `lidarmill` process of this test.
+    pub fn storage_env(&self) -> Vec<(String, String)> {
+        self.bucket
+            .as_ref()
+            .map(|b| b.env.clone())
+            .unwrap_or_default()
     }
 
     /// A PostgreSQL database of the test's own on the server of the admin URL `admin`.
@@ -85,13 +159,18 @@ impl TestDb {
             data,
             admin_url: Some(admin),
             pg_name: Some(db),
+            bucket: None,
         }
     }
 
     pub async fn store(&self) -> Store {
-        Store::open(&self.url, &self.data)
+        let store = Store::open(&self.url, &self.data)
             .await
-            .unwrap_or_else(|e| panic!("{}: {e}", self.url))
+            .unwrap_or_else(|e| panic!("{}: {e}", self.url));
+        match &self.bucket {
+            Some(b) => store.with_artifact_storage(b.storage.clone()),
+            None => store,
+        }
     }
 
     pub async fn drop_db(self) {
@@ -106,7 +185,41 @@ impl TestDb {
             pool.close().await;
         }
         let _ = std::fs::remove_dir_all(&self.data);
+        if let Some(b) = &self.bucket {
+            // the shared server keeps its objects in memory
+            for prefix in ["files", "artifacts"] {
+                let _ = b.storage.delete_prefix(prefix).await;
+            }
+            lidarmill::blobs::input::unmount(&self.data.join(lidarmill::store::FILES_FOLDER));
+        }
     }
+}
+
+/// The keys of what is stored under `prefix` (`files/<flight>`), in the data folder or the
+/// bucket, in key order.
+pub async fn stored_keys(store: &Store, prefix: &str) -> Vec<String> {
+    store
+        .artifact_storage()
+        .list(prefix)
+        .await
+        .unwrap_or_else(|e| panic!("listing {prefix}: {e}"))
+        .into_iter()
+        .map(|o| o.key)
+        .collect()
+}
+
+/// The bytes stored at `key` (a file's row's path), from the data folder or the bucket.
+pub async fn stored_bytes(store: &Store, key: &str) -> Vec<u8> {
+    let storage = store.artifact_storage();
+    let info = storage
+        .head(key)
+        .await
+        .unwrap_or_else(|e| panic!("{key}: {e}"))
+        .unwrap_or_else(|| panic!("{key}: not stored"));
+    storage
+        .read_range(key, 0, info.bytes)
+        .await
+        .unwrap_or_else(|e| panic!("{key}: {e}"))
 }
 
 /// The server the PostgreSQL tests use when `TEST_DATABASE_URL` is unset: the local one
@@ -868,7 +981,7 @@ async fn uploads(db: &TestDb) {
     // nothing of the rejected uploads is left on disk
     let left: Vec<_> = walk(&db.data.join("uploads"));
     assert!(left.is_empty(), "{left:?}");
-    let kept = walk(&db.data.join("files"));
+    let kept = stored_keys(&svc.store, "files").await;
     assert_eq!(kept.len(), 1, "{kept:?}");
     // kinds and names are checked (a missing kind too, as a problem document)
     let r = c
@@ -1056,20 +1169,14 @@ async fn uploads(db: &TestDb) {
         201,
         "put strip",
     );
-    let on_disk: Vec<PathBuf> = walk(&db.data.join("files"))
+    let on_disk: Vec<String> = stored_keys(&svc.store, "files")
+        .await
         .into_iter()
-        .filter(|p| {
-            file_name(p).ends_with("-strip-c.lmr") || file_name(p).ends_with("-strip-a.lmr")
-        })
+        .filter(|p| p.ends_with("-strip-c.lmr") || p.ends_with("-strip-a.lmr"))
         .collect();
     assert_eq!(on_disk.len(), 2, "{on_disk:?}");
     for p in &on_disk {
-        assert_eq!(
-            std::fs::read(p).unwrap_or_default(),
-            bytes,
-            "{}",
-            p.display()
-        );
+        assert_eq!(stored_bytes(&svc.store, p).await, bytes, "{p}");
     }
     svc.running.shutdown().await;
     svc.store.close().await;
@@ -1432,6 +1539,8 @@ pub fn lidarmill_worker_with_faults(db: &TestDb, lease_secs: f64, faults: &str) 
         .env(lidarmill::faults::ENV, faults)
         .args(["worker", "--database", &db.url, "--data"])
         .arg(&db.data)
+        .args(db.storage_args())
+        .envs(db.storage_env())
         .args(["--workers", "1", "--lease-secs", &lease_secs.to_string()])
         // the tests' callback receivers are on loopback; a delivery a killed worker claimed
         // goes to another after 11 s
@@ -1559,9 +1668,10 @@ async fn killed_worker(db: &TestDb) {
             .await
             .unwrap_or_else(|e| panic!("{e}"))
             .into_iter()
-            .map(|a| db.data.join(a.path))
+            .map(|a| a.path)
             .collect();
-        let leftovers: Vec<_> = walk(&db.data.join("artifacts").join(&job_id))
+        let leftovers: Vec<_> = stored_keys(&svc.store, &format!("artifacts/{job_id}"))
+            .await
             .into_iter()
             .filter(|p| !listed.contains(p))
             .collect();

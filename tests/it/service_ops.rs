@@ -6,8 +6,8 @@
 
 use crate::service::{
     TestDb, create_flight, create_sensor, file_name, flight_files, lidarmill_worker, ok,
-    on_both_databases, queue, sensor_and_flight, sha256_file, simulate_uav, upload_files, wait_job,
-    walk,
+    on_both_databases, queue, sensor_and_flight, sha256_file, simulate_uav, stored_bytes,
+    stored_keys, upload_files, wait_job, walk,
 };
 use axum::body::{Body, Bytes};
 use axum::http::{HeaderMap, Method, StatusCode};
@@ -388,7 +388,9 @@ async fn sigterm_mid_job(db: &TestDb) {
         Command::new(env!("CARGO_BIN_EXE_lidarmill"))
             .args(["serve", "--bind", "127.0.0.1:0", "--workers", "1"])
             .args(["--lease-secs", "30", "--database", &db.url, "--data"])
-            .arg(&db.data),
+            .arg(&db.data)
+            .args(db.storage_args())
+            .envs(db.storage_env()),
         "serve",
     );
     let base = serve.serving_url().await;
@@ -548,6 +550,8 @@ async fn sigterm_mid_job(db: &TestDb) {
         .into_iter()
         .chain(walk(&db.data.join("work")))
         .collect();
+    assert!(left.is_empty(), "the handed-back attempt left {left:?}");
+    let left = stored_keys(&store, &format!("artifacts/{job_id}")).await;
     assert!(left.is_empty(), "the handed-back attempt left {left:?}");
     let files = store.files(&other).await.unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(files.len(), 1, "{files:?}");
@@ -873,7 +877,8 @@ async fn flight_deletion(db: &TestDb) {
     );
 
     let flight_dir = db.data.join("files").join(&fid);
-    assert!(!walk(&flight_dir).is_empty());
+    let flight_files = format!("files/{fid}");
+    assert!(!stored_keys(&svc.store, &flight_files).await.is_empty());
     let r = c
         .delete(&format!("/v1/flights/{fid}"))
         .await
@@ -938,14 +943,18 @@ async fn flight_deletion(db: &TestDb) {
                 .is_empty()
         );
     }
-    // ...and on disk
+    // ...and on disk (or in the bucket)
     assert!(
         !flight_dir.exists(),
         "the flight's folder is left: {:?}",
         walk(&flight_dir)
     );
+    let left = stored_keys(s, &flight_files).await;
+    assert!(left.is_empty(), "the flight's files are left: {left:?}");
     let arts_dir = db.data.join("artifacts").join(&done);
     assert!(!arts_dir.exists(), "{:?}", walk(&arts_dir));
+    let left = stored_keys(s, &format!("artifacts/{done}")).await;
+    assert!(left.is_empty(), "the job's artifacts are left: {left:?}");
     assert!(!db.data.join(format!("uploads/{upload}.part")).exists());
 
     // the other flight is untouched
@@ -956,9 +965,14 @@ async fn flight_deletion(db: &TestDb) {
         files[0]["sha256"].as_str(),
         Some(sha256_file(&trajectory).as_str())
     );
-    let on_disk = walk(&db.data.join("files").join(&other));
+    let on_disk = stored_keys(s, &format!("files/{other}")).await;
     assert_eq!(on_disk.len(), 1, "{on_disk:?}");
-    assert_eq!(sha256_file(&on_disk[0]), sha256_file(&trajectory));
+    assert_eq!(
+        lidarmill::store::hex(&<sha2::Sha256 as sha2::Digest>::digest(
+            stored_bytes(s, &on_disk[0]).await
+        )),
+        sha256_file(&trajectory)
+    );
     let j = ok(c.get(&format!("/v1/jobs/{other_job}")).await, 200, "job");
     assert_eq!(j["state"], "queued", "{j}");
     let sensor = ok(c.get(&format!("/v1/sensors/{sensor_id}")).await, 200, "s");

@@ -1058,7 +1058,7 @@ fn named_scans(inputs: &JobInputs, work_dir: &Path) -> Result<JobInputs, JobErro
 /// What a trajectory file is called in messages: its role and form, told by its first bytes.
 fn trajectory_role(path: &Path) -> &'static str {
     let mut head = vec![0u8; crate::formats::trajectory_file::TEXT_SAMPLE_BYTES];
-    let n = std::fs::File::open(path)
+    let n = crate::blobs::input::Input::open(path)
         .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
         .unwrap_or(0);
     if n > 0 && crate::formats::trajectory_file::is_text(&head[..n]) {
@@ -1071,7 +1071,7 @@ fn trajectory_role(path: &Path) -> &'static str {
 /// What a trajectory accuracy file is called in messages, told by its first bytes.
 fn accuracy_role(path: &Path) -> &'static str {
     let mut head = [0u8; 5];
-    let n = std::fs::File::open(path)
+    let n = crate::blobs::input::Input::open(path)
         .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
         .unwrap_or(0);
     if head[..n] == *b"RIEGL" {
@@ -1165,7 +1165,7 @@ fn without_run_time(v: &mut Value) {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::calibrate::complete_set;
     use super::*;
     use crate::formats::sensor::{BoresightDeg, ErrorBudget, ScanPattern, ScannerConfig};
@@ -1216,7 +1216,7 @@ mod tests {
     }
 
     /// Inputs whose files do not exist: enough for everything checked before reading.
-    fn inputs() -> JobInputs {
+    pub(crate) fn inputs() -> JobInputs {
         JobInputs {
             scans: vec![
                 PathBuf::from("/store/f1/a81c"),

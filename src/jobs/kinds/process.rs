@@ -86,7 +86,7 @@ impl Job<'_> {
                 source,
             })
         };
-        let text = std::fs::read_to_string(path).map_err(io)?;
+        let text = crate::blobs::input::read_to_string(path, u64::MAX).map_err(io)?;
         let points = parse_checkpoints_csv(&path.display().to_string(), &text)
             .map_err(crate::pipeline::PipelineError::from)?;
         let mut csv = String::from("id,x,y,z\n");
