@@ -7,8 +7,15 @@
 //! own accumulators: a cell grid per strip (interswath, intraswath, ground height), the check
 //! point neighbourhoods, the points inside the target polygons, and the cross-track extent of
 //! each strip. The propagated uncertainty is computed for every `tpu_sample_every`-th pulse (every
-//! pulse with `--tpu`, which also writes `<strip>_tpu.las` with the sigmas as extra bytes). Memory
-//! grows with the area (cells), not with the pulses.
+//! pulse with `--tpu`, which also writes `<strip>_tpu.las` with the sigmas as extra bytes).
+//!
+//! Memory does not grow with the block: when a strip has been read, its cells are reduced to
+//! their planes ([`crate::report::interswath::cell_planes`]) and spilled to a file in
+//! `OUT/.cells-<phase>.partial/` (removed at the end), its intraswath figures and ground height
+//! taken first; the strip pairs are then compared two strips at a time, read back from those
+//! files (only pairs that share a tile of 64 x 64 cells), and each pair's cells are dropped once
+//! its swath separation image is drawn. What stays is one strip's grids, one pair's planes, the
+//! smooth cells' differences (8 bytes each) and the plots.
 //!
 //! The strips' time spans, the trajectory windows and the CRS come from
 //! [`super::georef::prepare_flight`], as for `lidarmill georef`.
@@ -34,9 +41,11 @@ use crate::georef::{Calibration, GeorefPoint, Georeferencer, SkipCounts};
 use crate::report::base_qc::{BaseQcLimits, base_qc};
 use crate::report::checkpoints::CheckpointAccumulator;
 use crate::report::interswath::{
-    CellCriteria, LBS_INTERSWATH_RMSDZ_M, overall, strip_pairs, verdicts,
+    CellCriteria, DiffStats, LBS_INTERSWATH_RMSDZ_M, SpilledStrips, cell_planes, verdicts,
 };
-use crate::report::intraswath::{LBS_INTRASWATH_MAX_DIFF_M, intraswath, quantile_sorted};
+use crate::report::intraswath::{
+    IntraswathStats, LBS_INTRASWATH_MAX_DIFF_M, intraswath, quantile_sorted,
+};
 use crate::report::render::canvas::{Canvas, WHITE};
 use crate::report::render::html::render_html;
 use crate::report::render::plot::{Chart, Series, Style, swath_separation_image};
@@ -163,7 +172,11 @@ impl StripGeometry {
 struct Phase {
     calibration: Calibration,
     source: String,
+    /// Per strip: its cells while it is read (a strip read is spilled to `spilled` and its
+    /// grid emptied, so that memory does not grow with the block).
     grids: Vec<CellGrid>,
+    spilled: SpilledStrips,
+    intraswath: Vec<IntraswathStats>,
     checkpoints: CheckpointAccumulator,
     checkpoint_bbox_m: [f64; 4],
     /// Per target, per strip: points inside the polygon.
@@ -377,43 +390,47 @@ fn accuracy_of(
     settings: &Settings,
     suffix: &str,
     plots: &mut Vec<(PlotRef, Vec<u8>)>,
-) -> Accuracy {
-    let pairs = strip_pairs(
-        &phase.grids,
-        ids,
-        &settings.cell_criteria,
-        settings.min_overlap_cells,
-    );
-    let overall_stats = overall(&pairs);
-    let mut summaries = Vec::with_capacity(pairs.len());
-    for p in pairs {
-        let file = format!(
-            "separation_{}_{}{suffix}.png",
-            output_name(&p.strip_ids[0], p.strips[0] + 1, "").trim_end_matches('.'),
-            output_name(&p.strip_ids[1], p.strips[1] + 1, "").trim_end_matches('.')
-        );
-        let title = format!(
-            "Swath separation {} - {}{}: RMSDz {:.1} cm",
-            p.strip_ids[0],
-            p.strip_ids[1],
-            if suffix.is_empty() { "" } else { " (before)" },
-            p.stats.rms_m * 100.0
-        );
-        // USGS LBS QL2 classes: green within the RMSDz limit, yellow within the max difference
-        let img = swath_separation_image(&title, &p.cells, settings.cell_m, 0.08, 0.16);
-        plots.push((
-            PlotRef {
-                file: file.clone(),
-                title,
-            },
-            img.to_png(),
-        ));
-        summaries.push(PairSummary {
-            overlap: p,
-            image: file,
-        });
-    }
-    Accuracy {
+) -> Result<Accuracy, PipelineError> {
+    let mut summaries = Vec::new();
+    let mut smooth_dz = Vec::new();
+    // one pair at a time: its image is drawn and its cells dropped
+    phase
+        .spilled
+        .pairs(ids, settings.min_overlap_cells, |mut p| {
+            let file = format!(
+                "separation_{}_{}{suffix}.png",
+                output_name(&p.strip_ids[0], p.strips[0] + 1, "").trim_end_matches('.'),
+                output_name(&p.strip_ids[1], p.strips[1] + 1, "").trim_end_matches('.')
+            );
+            let title = format!(
+                "Swath separation {} - {}{}: RMSDz {:.1} cm",
+                p.strip_ids[0],
+                p.strip_ids[1],
+                if suffix.is_empty() { "" } else { " (before)" },
+                p.stats.rms_m * 100.0
+            );
+            // USGS LBS QL2 classes: green within the RMSDz limit, yellow within the max difference
+            let img = swath_separation_image(&title, &p.cells, settings.cell_m, 0.08, 0.16);
+            plots.push((
+                PlotRef {
+                    file: file.clone(),
+                    title,
+                },
+                img.to_png(),
+            ));
+            smooth_dz.extend(p.cells.iter().filter(|c| c.smooth).map(|c| c.dz_m));
+            p.cells = Vec::new();
+            summaries.push(PairSummary {
+                overlap: p,
+                image: file,
+            });
+        })
+        .map_err(|e| PipelineError::Io {
+            file: "the strips' cells (spilled to the output folder)".into(),
+            source: e,
+        })?;
+    let overall_stats = DiffStats::from_values(&smooth_dz);
+    Ok(Accuracy {
         calibration: phase.calibration,
         source: phase.source.clone(),
         interswath: Interswath {
@@ -426,12 +443,12 @@ fn accuracy_of(
             ),
         },
         intraswath: phase
-            .grids
+            .intraswath
             .iter()
             .zip(ids)
-            .map(|(g, id)| StripIntraswath {
+            .map(|(stats, id)| StripIntraswath {
                 strip: id.clone(),
-                stats: intraswath(g, &settings.cell_criteria),
+                stats: stats.clone(),
             })
             .collect(),
         intraswath_limits_max_diff_m: LBS_INTRASWATH_MAX_DIFF_M
@@ -443,7 +460,7 @@ fn accuracy_of(
         } else {
             Some(phase.checkpoints.finish(settings.checkpoint_sigma_m))
         },
-    }
+    })
 }
 
 /// The field method's measure of a target in two strips.
@@ -582,7 +599,7 @@ pub fn run_report(
 
     let checkpoints: Vec<CheckPoint> = match &req.checkpoints_path {
         Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(io_err(p))?;
+            let text = crate::blobs::input::read_to_string(p, u64::MAX).map_err(io_err(p))?;
             parse_checkpoints_csv(&p.display().to_string(), &text)?
         }
         None => Vec::new(),
@@ -625,14 +642,20 @@ pub fn run_report(
     };
 
     let n = req.scans.len();
-    let new_phase = |calibration: Calibration, source: &str| Phase {
-        calibration,
-        source: source.to_string(),
-        grids: (0..n).map(|_| CellGrid::new(cell_m)).collect(),
-        checkpoints: CheckpointAccumulator::new(checkpoints.clone()),
-        checkpoint_bbox_m,
-        target_points: vec![vec![Vec::new(); n]; targets.len()],
-        geometry: vec![StripGeometry::default(); n],
+    let new_phase = |calibration: Calibration, source: &str, k: usize| {
+        let dir = req.out_dir.join(format!(".cells-{k}.partial"));
+        let spilled = SpilledStrips::new(&dir, cell_m).map_err(io_err(&dir))?;
+        Ok::<_, PipelineError>(Phase {
+            calibration,
+            source: source.to_string(),
+            grids: (0..n).map(|_| CellGrid::new(cell_m)).collect(),
+            spilled,
+            intraswath: Vec::with_capacity(n),
+            checkpoints: CheckpointAccumulator::new(checkpoints.clone()),
+            checkpoint_bbox_m,
+            target_points: vec![vec![Vec::new(); n]; targets.len()],
+            geometry: vec![StripGeometry::default(); n],
+        })
     };
     // phases[0] is the delivered product; phases[1], with a calibration, the sensor's values
     let mut phases = vec![new_phase(
@@ -642,9 +665,10 @@ pub fn run_report(
         } else {
             "the sensor's calibration values"
         },
-    )];
+        0,
+    )?];
     if req.calibration.is_some() {
-        phases.push(new_phase(sensor_cal, "the sensor's calibration values"));
+        phases.push(new_phase(sensor_cal, "the sensor's calibration values", 1)?);
     }
 
     let total: u64 = super::georef::pulse_count_estimate(&scans);
@@ -832,6 +856,18 @@ pub fn run_report(
             .collect();
         ground.sort_by(f64::total_cmp);
         let ground_m = quantile_sorted(&ground, 0.5);
+        // the strip's cells, reduced to their planes, go to the disk
+        for ph in phases.iter_mut() {
+            let grid = std::mem::replace(&mut ph.grids[i], CellGrid::new(cell_m));
+            ph.intraswath
+                .push(intraswath(&grid, &settings.cell_criteria));
+            let planes = cell_planes(&grid, &settings.cell_criteria);
+            drop(grid);
+            ph.spilled.push(&planes).map_err(|e| PipelineError::Io {
+                file: req.out_dir.display().to_string(),
+                source: e,
+            })?;
+        }
         let window = span_s.map(|[a, b]| [a + shift_s, b + shift_s]);
         let aircraft: Vec<f64> = trajectory
             .samples()
@@ -890,11 +926,11 @@ pub fn run_report(
     }
     // accuracy of each phase
     let mut plots: Vec<(PlotRef, Vec<u8>)> = Vec::new();
-    let accuracy = accuracy_of(&phases[0], &ids, &settings, "", &mut plots);
+    let accuracy = accuracy_of(&phases[0], &ids, &settings, "", &mut plots)?;
     let before = if phases.len() > 1 {
         Some(accuracy_of(
             &phases[1], &ids, &settings, "_before", &mut plots,
-        ))
+        )?)
     } else {
         None
     };

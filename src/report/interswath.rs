@@ -127,6 +127,117 @@ pub struct PairOverlap {
     pub cells: Vec<OverlapCell>,
 }
 
+/// A cell's plane as a strip pair needs it: the cell, the plane's height at the cell's centre
+/// and gradient, the points' centroid, and whether the plane meets the criteria.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CellPlane {
+    pub key: (i32, i32),
+    pub z0_m: f64,
+    pub gradient: [f64; 2],
+    pub centroid_m: [f64; 2],
+    pub smooth: bool,
+}
+
+/// Bytes of a [`CellPlane`] in a spilled strip: two `i32`, five `f64`, one flag.
+const CELL_PLANE_BYTES: usize = 4 + 4 + 5 * 8 + 1;
+
+impl CellPlane {
+    fn height_at_m(&self, x_m: f64, y_m: f64) -> f64 {
+        self.z0_m + self.gradient[0] * x_m + self.gradient[1] * y_m
+    }
+
+    fn write(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.key.0.to_le_bytes());
+        out.extend_from_slice(&self.key.1.to_le_bytes());
+        for v in [
+            self.z0_m,
+            self.gradient[0],
+            self.gradient[1],
+            self.centroid_m[0],
+            self.centroid_m[1],
+        ] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.push(u8::from(self.smooth));
+    }
+
+    fn read(b: &[u8]) -> CellPlane {
+        let i32_at = |k: usize| i32::from_le_bytes([b[k], b[k + 1], b[k + 2], b[k + 3]]);
+        let f64_at = |k: usize| {
+            let mut a = [0u8; 8];
+            a.copy_from_slice(&b[k..k + 8]);
+            f64::from_le_bytes(a)
+        };
+        CellPlane {
+            key: (i32_at(0), i32_at(4)),
+            z0_m: f64_at(8),
+            gradient: [f64_at(16), f64_at(24)],
+            centroid_m: [f64_at(32), f64_at(40)],
+            smooth: b[48] != 0,
+        }
+    }
+}
+
+/// The planes of a grid's cells that have one, in the cells' order.
+pub fn cell_planes(grid: &CellGrid, criteria: &CellCriteria) -> Vec<CellPlane> {
+    let mut keys: Vec<&(i32, i32)> = grid.cells.keys().collect();
+    keys.sort_unstable();
+    keys.into_iter()
+        .filter_map(|k| {
+            let f = grid.cells.get(k)?.fit()?;
+            Some(CellPlane {
+                key: *k,
+                z0_m: f.z0_m,
+                gradient: f.gradient,
+                centroid_m: f.centroid_m,
+                smooth: criteria.accepts(&f),
+            })
+        })
+        .collect()
+}
+
+/// The overlap of strips `a` and `b` from their planes (each in the cells' order), `None` with
+/// fewer than `min_cells` common cells.
+fn pair_overlap(
+    strips: [usize; 2],
+    ids: [&str; 2],
+    planes: [&[CellPlane]; 2],
+    cell_m: f64,
+    min_cells: usize,
+) -> Option<PairOverlap> {
+    let [pa, pb] = planes;
+    let mut cells = Vec::new();
+    let mut j = 0;
+    for fa in pa {
+        while j < pb.len() && pb[j].key < fa.key {
+            j += 1;
+        }
+        let Some(fb) = pb.get(j).filter(|fb| fb.key == fa.key) else {
+            continue;
+        };
+        let x = 0.5 * (fa.centroid_m[0] + fb.centroid_m[0]);
+        let y = 0.5 * (fa.centroid_m[1] + fb.centroid_m[1]);
+        let dz = fa.height_at_m(x, y) - fb.height_at_m(x, y);
+        cells.push(OverlapCell {
+            easting_m: (f64::from(fa.key.0) + 0.5) * cell_m,
+            northing_m: (f64::from(fa.key.1) + 0.5) * cell_m,
+            dz_m: dz,
+            smooth: fa.smooth && fb.smooth,
+        });
+    }
+    if cells.len() < min_cells {
+        return None;
+    }
+    let dz: Vec<f64> = cells.iter().filter(|c| c.smooth).map(|c| c.dz_m).collect();
+    Some(PairOverlap {
+        strips,
+        strip_ids: [ids[0].to_string(), ids[1].to_string()],
+        overlap_cells: cells.len() as u64,
+        stats: DiffStats::from_values(&dz),
+        cells,
+    })
+}
+
 /// Every pair's overlap; pairs with fewer than `min_cells` common cells are left out.
 pub fn strip_pairs(
     grids: &[CellGrid],
@@ -134,45 +245,137 @@ pub fn strip_pairs(
     criteria: &CellCriteria,
     min_cells: usize,
 ) -> Vec<PairOverlap> {
+    let planes: Vec<Vec<CellPlane>> = grids.iter().map(|g| cell_planes(g, criteria)).collect();
     let mut pairs = Vec::new();
     for a in 0..grids.len() {
         for b in a + 1..grids.len() {
-            let mut cells = Vec::new();
-            let mut keys: Vec<&(i32, i32)> = grids[a].cells.keys().collect();
-            keys.sort_unstable();
-            for key in keys {
-                let (Some(ma), Some(mb)) = (grids[a].cells.get(key), grids[b].cells.get(key))
-                else {
-                    continue;
-                };
-                let (Some(fa), Some(fb)) = (ma.fit(), mb.fit()) else {
-                    continue;
-                };
-                let x = 0.5 * (fa.centroid_m[0] + fb.centroid_m[0]);
-                let y = 0.5 * (fa.centroid_m[1] + fb.centroid_m[1]);
-                let dz = fa.height_at_m(x, y) - fb.height_at_m(x, y);
-                let c = grids[a].centre_m(*key);
-                cells.push(OverlapCell {
-                    easting_m: c[0],
-                    northing_m: c[1],
-                    dz_m: dz,
-                    smooth: criteria.accepts(&fa) && criteria.accepts(&fb),
-                });
-            }
-            if cells.len() < min_cells {
-                continue;
-            }
-            let dz: Vec<f64> = cells.iter().filter(|c| c.smooth).map(|c| c.dz_m).collect();
-            pairs.push(PairOverlap {
-                strips: [a, b],
-                strip_ids: [ids[a].clone(), ids[b].clone()],
-                overlap_cells: cells.len() as u64,
-                stats: DiffStats::from_values(&dz),
-                cells,
-            });
+            pairs.extend(pair_overlap(
+                [a, b],
+                [&ids[a], &ids[b]],
+                [&planes[a], &planes[b]],
+                grids[a].cell_m,
+                min_cells,
+            ));
         }
     }
     pairs
+}
+
+/// The strips' planes kept in files of a folder of their own, one strip at a time, so that a
+/// block of many lines needs in memory only the two strips of the pair it compares (and each
+/// strip's tiles of 64 x 64 cells, to tell which pairs can overlap). The folder is removed when
+/// this is dropped.
+pub struct SpilledStrips {
+    dir: std::path::PathBuf,
+    cell_m: f64,
+    /// Per strip: its tiles (sorted), its plane count.
+    strips: Vec<(Vec<(i32, i32)>, usize)>,
+}
+
+/// Cells per side of a tile of [`SpilledStrips`] (as a shift).
+const TILE_SHIFT: u32 = 6;
+
+impl SpilledStrips {
+    /// An empty set in `dir` (made; what was there is replaced).
+    pub fn new(dir: &std::path::Path, cell_m: f64) -> std::io::Result<SpilledStrips> {
+        let _ = std::fs::remove_dir_all(dir);
+        std::fs::create_dir_all(dir)?;
+        Ok(SpilledStrips {
+            dir: dir.to_path_buf(),
+            cell_m,
+            strips: Vec::new(),
+        })
+    }
+
+    fn path(&self, strip: usize) -> std::path::PathBuf {
+        self.dir.join(format!("strip-{strip}.planes"))
+    }
+
+    /// Adds the next strip's planes ([`cell_planes`]).
+    pub fn push(&mut self, planes: &[CellPlane]) -> std::io::Result<()> {
+        let mut bytes = Vec::with_capacity(planes.len() * CELL_PLANE_BYTES);
+        for p in planes {
+            p.write(&mut bytes);
+        }
+        std::fs::write(self.path(self.strips.len()), &bytes)?;
+        let mut tiles: Vec<(i32, i32)> = planes
+            .iter()
+            .map(|p| (p.key.0 >> TILE_SHIFT, p.key.1 >> TILE_SHIFT))
+            .collect();
+        tiles.sort_unstable();
+        tiles.dedup();
+        self.strips.push((tiles, planes.len()));
+        Ok(())
+    }
+
+    /// The strip's planes, read back.
+    pub fn load(&self, strip: usize) -> std::io::Result<Vec<CellPlane>> {
+        let bytes = std::fs::read(self.path(strip))?;
+        if bytes.len() != self.strips[strip].1 * CELL_PLANE_BYTES {
+            return Err(std::io::Error::other(format!(
+                "{}: {} bytes, {} planes were written",
+                self.path(strip).display(),
+                bytes.len(),
+                self.strips[strip].1
+            )));
+        }
+        Ok(bytes
+            .chunks_exact(CELL_PLANE_BYTES)
+            .map(CellPlane::read)
+            .collect())
+    }
+
+    /// Whether two strips share a tile.
+    fn may_overlap(&self, a: usize, b: usize) -> bool {
+        let (ta, tb) = (&self.strips[a].0, &self.strips[b].0);
+        let (mut i, mut j) = (0, 0);
+        while i < ta.len() && j < tb.len() {
+            match ta[i].cmp(&tb[j]) {
+                std::cmp::Ordering::Less => i += 1,
+                std::cmp::Ordering::Greater => j += 1,
+                std::cmp::Ordering::Equal => return true,
+            }
+        }
+        false
+    }
+
+    /// Every pair's overlap, in the order of [`strip_pairs`] (which gives the same pairs, bit
+    /// for bit), handed to `each` one at a time.
+    pub fn pairs(
+        &self,
+        ids: &[String],
+        min_cells: usize,
+        mut each: impl FnMut(PairOverlap),
+    ) -> std::io::Result<()> {
+        for a in 0..self.strips.len() {
+            let mut planes_a: Option<Vec<CellPlane>> = None;
+            for b in a + 1..self.strips.len() {
+                if !self.may_overlap(a, b) {
+                    continue;
+                }
+                if planes_a.is_none() {
+                    planes_a = Some(self.load(a)?);
+                }
+                let planes_b = self.load(b)?;
+                if let Some(p) = pair_overlap(
+                    [a, b],
+                    [&ids[a], &ids[b]],
+                    [planes_a.as_deref().unwrap_or(&[]), &planes_b],
+                    self.cell_m,
+                    min_cells,
+                ) {
+                    each(p);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for SpilledStrips {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
 }
 
 /// Statistics over every pair's smooth cells.
@@ -228,6 +431,38 @@ mod tests {
         );
         assert_eq!(pairs[0].stats.count, 0);
         assert_eq!(pairs[0].overlap_cells, 250);
+    }
+
+    /// The pairs from strips spilled to files are those of the grids in memory, bit for bit,
+    /// and strips that share no tile are never compared.
+    #[test]
+    fn spilled_strips_give_the_pairs_of_the_grids_in_memory() {
+        let ids: Vec<String> = (1..=4).map(|i| i.to_string()).collect();
+        let mut far = CellGrid::new(2.0);
+        for i in 0..100 {
+            for j in 0..40 {
+                far.add(5000.0 + i as f64 * 0.5, j as f64 * 0.5, 3.0);
+            }
+        }
+        let grids = [grid(0.0, 0.0), grid(0.05, 0.01), far, grid(-0.02, 0.3)];
+        let criteria = CellCriteria::default();
+        let memory = strip_pairs(&grids, &ids, &criteria, 5);
+        let dir = std::env::temp_dir().join(format!("lm-spill-{}", std::process::id()));
+        let mut spilled = SpilledStrips::new(&dir, 2.0).unwrap_or_else(|e| panic!("{e}"));
+        for g in &grids {
+            spilled
+                .push(&cell_planes(g, &criteria))
+                .unwrap_or_else(|e| panic!("{e}"));
+        }
+        assert!(!spilled.may_overlap(0, 2) && spilled.may_overlap(0, 3));
+        let mut from_files = Vec::new();
+        spilled
+            .pairs(&ids, 5, |p| from_files.push(p))
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(memory.len(), 3, "{memory:?}");
+        assert_eq!(from_files, memory);
+        drop(spilled);
+        assert!(!dir.exists());
     }
 
     #[test]
