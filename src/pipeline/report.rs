@@ -84,6 +84,12 @@ pub struct ReportOptions {
     pub base_limits: BaseQcLimits,
     /// TPU for every n-th pulse in the summary (1 with `--tpu`).
     pub tpu_sample_every: u64,
+    /// Keeps every strip pair's cells in the result ([`PairOverlap::cells`]), for a look at
+    /// the cells themselves; memory then grows with the block. Off, a pair's cells are
+    /// dropped once its swath separation image is drawn.
+    ///
+    /// [`PairOverlap::cells`]: crate::report::interswath::PairOverlap::cells
+    pub keep_pair_cells: bool,
 }
 
 impl Default for ReportOptions {
@@ -95,6 +101,7 @@ impl Default for ReportOptions {
             checkpoint_sigma_m: 0.0,
             base_limits: BaseQcLimits::default(),
             tpu_sample_every: 4,
+            keep_pair_cells: false,
         }
     }
 }
@@ -389,6 +396,7 @@ fn accuracy_of(
     ids: &[String],
     settings: &Settings,
     suffix: &str,
+    keep_cells: bool,
     plots: &mut Vec<(PlotRef, Vec<u8>)>,
 ) -> Result<Accuracy, PipelineError> {
     let mut summaries = Vec::new();
@@ -419,7 +427,9 @@ fn accuracy_of(
                 img.to_png(),
             ));
             smooth_dz.extend(p.cells.iter().filter(|c| c.smooth).map(|c| c.dz_m));
-            p.cells = Vec::new();
+            if !keep_cells {
+                p.cells = Vec::new();
+            }
             summaries.push(PairSummary {
                 overlap: p,
                 image: file,
@@ -926,10 +936,11 @@ pub fn run_report(
     }
     // accuracy of each phase
     let mut plots: Vec<(PlotRef, Vec<u8>)> = Vec::new();
-    let accuracy = accuracy_of(&phases[0], &ids, &settings, "", &mut plots)?;
+    let keep = req.options.keep_pair_cells;
+    let accuracy = accuracy_of(&phases[0], &ids, &settings, "", keep, &mut plots)?;
     let before = if phases.len() > 1 {
         Some(accuracy_of(
-            &phases[1], &ids, &settings, "_before", &mut plots,
+            &phases[1], &ids, &settings, "_before", keep, &mut plots,
         )?)
     } else {
         None

@@ -95,7 +95,11 @@ fn request(dir: &Path, out: &Path, calibration: bool) -> ReportRequest {
             .map(|i| dir.join(format!("strip_{i}.lmr")))
             .collect(),
         chunk_pulses: 1 << 19,
-        options: ReportOptions::default(),
+        // the roll test looks at every pair's cells
+        options: ReportOptions {
+            keep_pair_cells: true,
+            ..ReportOptions::default()
+        },
         inputs: Default::default(),
     }
 }
