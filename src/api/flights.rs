@@ -21,6 +21,7 @@ pub fn routes() -> Router<AppState> {
     Router::new()
         .route("/v1/flights", post(create_flight).get(list_flights))
         .route("/v1/flights/{id}", get(get_flight).delete(delete_flight))
+        .route("/v1/flights/{id}/track", get(get_track))
 }
 
 #[derive(Deserialize, ToSchema)]
@@ -198,4 +199,167 @@ pub async fn delete_flight(
     } else {
         Err(ApiError::not_found("flight", &id))
     }
+}
+
+/// Samples a track gives by default, and at most.
+const TRACK_POINTS_DEFAULT: usize = 2000;
+const TRACK_POINTS_MAX: usize = 10_000;
+
+/// A flight's trajectory thinned to a few samples evenly spaced in time, in the flight's
+/// projected CRS: what a map draws the flight path and the lines' footprints from.
+#[derive(Serialize, ToSchema)]
+pub struct TrackView {
+    /// The trajectory file read.
+    pub file: String,
+    /// The CRS of `e_m` and `n_m` (`EPSG:n`): the flight's, `auto` resolved as the jobs
+    /// resolve it (the UTM zone of the mean position, or the CRS of the flight's LAS lines).
+    pub crs: String,
+    /// Records in the file.
+    pub records: u64,
+    /// The samples' times, GPS seconds of week as in the trajectory.
+    pub time_s: Vec<f64>,
+    /// Easting and northing (m).
+    pub e_m: Vec<f64>,
+    pub n_m: Vec<f64>,
+    /// Ellipsoidal height (m).
+    pub h_m: Vec<f64>,
+    /// True heading, clockwise from geodetic north (deg).
+    pub heading_deg: Vec<f64>,
+}
+
+#[utoipa::path(get, path = "/v1/flights/{id}/track", tag = "flights",
+    params(("id" = String, Path),
+           ("points" = Option<i64>, Query, minimum = 2, maximum = 10000, description = "samples at most, evenly spaced in time (default 2000; the last record is added)")),
+    responses((status = 200, description = "the flight's trajectory, thinned and projected", body = TrackView),
+              (status = 404, description = "no such flight, or it has no trajectory yet", body = super::error::Problem)))]
+pub async fn get_track(
+    state: St,
+    Auth(org): Auth,
+    Path(id): Path<String>,
+    q: QueryParams,
+) -> Result<Json<TrackView>, ApiError> {
+    q.only(&["points"])?;
+    let points = match q.one("points")? {
+        None => TRACK_POINTS_DEFAULT,
+        Some(v) => match v.parse::<usize>() {
+            Ok(n) if (2..=TRACK_POINTS_MAX).contains(&n) => n,
+            _ => {
+                return Err(ApiError::BadRequest(format!(
+                    "query parameter points: must be an integer from 2 to {TRACK_POINTS_MAX}, not {v:?}"
+                )));
+            }
+        },
+    };
+    let flight = own_flight(&state, &org.id, &id).await?;
+    let files = state.store.files(&flight.id).await?;
+    let Some(traj) = files.iter().find(|f| f.kind == "trajectory") else {
+        return Err(ApiError::NotFound(format!(
+            "flight {id} has no trajectory file yet"
+        )));
+    };
+    let text_options = match traj.trajectory_columns.as_deref() {
+        Some(c) => Some(
+            c.parse::<crate::formats::trajtext::TrajTextOptions>()
+                .map_err(|e| ApiError::Internal(format!("stored column map {c:?}: {e}")))?,
+        ),
+        None => None,
+    };
+    let span = |k: &str| traj.summary.get(k).and_then(|v| v.as_f64());
+    let step_s = match (span("start_s"), span("end_s")) {
+        (Some(a), Some(b)) if b > a => (b - a) / (points - 1) as f64,
+        _ => 0.0,
+    };
+    // delivered LAS lines bring their CRS, which `auto` takes as the jobs do
+    let las_epsg = files
+        .iter()
+        .filter(|f| f.kind == "scan")
+        .find_map(|f| f.summary.get("crs_epsg").and_then(|v| v.as_u64()))
+        .and_then(|c| u16::try_from(c).ok());
+    let spec = flight
+        .crs
+        .parse::<CrsSpec>()
+        .map_err(|e| ApiError::Internal(format!("the flight's crs: {e}")))?;
+    let spec = match (spec, las_epsg) {
+        (CrsSpec::Auto, Some(code)) => CrsSpec::Epsg(crate::geodesy::crs::EpsgCode(code)),
+        (s, _) => s,
+    };
+    let path = state.store.path(&traj.path);
+    let file = traj.name.clone();
+    let track = tokio::task::spawn_blocking(move || {
+        thin_track(&path, text_options.as_ref(), step_s, points, spec)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("track reader: {e}")))?
+    .map_err(|e| ApiError::Internal(format!("reading {file}: {e}")))?;
+    Ok(Json(TrackView {
+        file: traj.name.clone(),
+        ..track
+    }))
+}
+
+/// Reads the trajectory once, keeping a sample every `step_s` seconds (at most `points`) and
+/// the last, then projects them.
+fn thin_track(
+    path: &std::path::Path,
+    text_options: Option<&crate::formats::trajtext::TrajTextOptions>,
+    step_s: f64,
+    points: usize,
+    spec: CrsSpec,
+) -> Result<TrackView, String> {
+    use crate::formats::trajectory_file::TrajectoryReader;
+    let mut reader = TrajectoryReader::open(path, text_options).map_err(|e| e.to_string())?;
+    let mut chunk = Vec::new();
+    let mut kept = Vec::with_capacity(points + 1);
+    let mut last = None;
+    let mut next_s = f64::NEG_INFINITY;
+    let mut records = 0u64;
+    while reader
+        .read_chunk(&mut chunk, 100_000)
+        .map_err(|e| e.to_string())?
+        > 0
+    {
+        records += chunk.len() as u64;
+        for s in &chunk {
+            if s.time_s >= next_s && kept.len() < points {
+                kept.push(*s);
+                next_s = s.time_s + step_s;
+            }
+        }
+        last = chunk.last().copied();
+    }
+    if let Some(l) = last
+        && kept.last().map(|k| k.time_s) != Some(l.time_s)
+    {
+        kept.push(l);
+    }
+    if kept.is_empty() {
+        return Err("no trajectory records".into());
+    }
+    let n = kept.len() as f64;
+    let lat_deg = (kept.iter().map(|s| s.lat_rad).sum::<f64>() / n).to_degrees();
+    let (sx, cx) = kept.iter().fold((0.0, 0.0), |(a, b), s| {
+        (a + s.lon_rad.sin(), b + s.lon_rad.cos())
+    });
+    let crs = Crs::resolve(spec, lat_deg, sx.atan2(cx).to_degrees()).map_err(|e| e.to_string())?;
+    let mut view = TrackView {
+        file: String::new(),
+        crs: crs.label(),
+        records,
+        time_s: Vec::with_capacity(kept.len()),
+        e_m: Vec::with_capacity(kept.len()),
+        n_m: Vec::with_capacity(kept.len()),
+        h_m: Vec::with_capacity(kept.len()),
+        heading_deg: Vec::with_capacity(kept.len()),
+    };
+    for s in &kept {
+        let (e_m, n_m) = crs
+            .project(s.lat_rad, s.lon_rad)
+            .map_err(|e| e.to_string())?;
+        view.time_s.push(s.time_s);
+        view.e_m.push(e_m);
+        view.n_m.push(n_m);
+        view.h_m.push(s.h_m);
+        view.heading_deg.push(s.heading_rad.to_degrees());
+    }
+    Ok(view)
 }

@@ -352,6 +352,7 @@ Every /v1 call needs `Authorization: Bearer KEY` (`lidarmill token create --org 
         flights::list_flights,
         flights::get_flight,
         flights::delete_flight,
+        flights::get_track,
         files::put_file,
         files::create_upload,
         files::patch_upload,

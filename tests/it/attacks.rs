@@ -57,6 +57,7 @@ const OPERATIONS: &[(&str, &str, Other)] = &[
     ("POST", "/v1/flights", Other::NotFound),
     ("GET", "/v1/flights/{id}", Other::NotFound),
     ("DELETE", "/v1/flights/{id}", Other::NotFound),
+    ("GET", "/v1/flights/{id}/track", Other::NotFound),
     ("PUT", "/v1/flights/{id}/files/{name}", Other::NotFound),
     ("POST", "/v1/flights/{id}/uploads", Other::NotFound),
     ("GET", "/v1/flights/{id}/jobs", Other::NotFound),
