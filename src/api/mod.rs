@@ -7,6 +7,7 @@
 
 pub mod artifacts;
 pub mod contract;
+pub mod dashboard;
 pub mod de;
 pub mod error;
 pub mod files;
@@ -295,6 +296,7 @@ pub fn router(state: AppState) -> Router {
         .merge(jobs::routes())
         .merge(artifacts::routes())
         .merge(usage::routes())
+        .merge(dashboard::routes())
         .fallback(|| async { ApiError::NotFound("no such route".into()) })
         .method_not_allowed_fallback(|| async {
             ApiError::MethodNotAllowed("this method is not allowed on this path".into())
