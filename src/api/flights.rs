@@ -231,7 +231,8 @@ pub struct TrackView {
     params(("id" = String, Path),
            ("points" = Option<i64>, Query, minimum = 2, maximum = 10000, description = "samples at most, evenly spaced in time (default 2000; the last record is added)")),
     responses((status = 200, description = "the flight's trajectory, thinned and projected", body = TrackView),
-              (status = 404, description = "no such flight, or it has no trajectory yet", body = super::error::Problem)))]
+              (status = 404, description = "no such flight, or it has no trajectory yet", body = super::error::Problem),
+              (status = 422, description = "the trajectory's positions cannot be projected in the flight's CRS", body = super::error::Problem)))]
 pub async fn get_track(
     state: St,
     Auth(org): Auth,
@@ -290,11 +291,24 @@ pub async fn get_track(
     })
     .await
     .map_err(|e| ApiError::Internal(format!("track reader: {e}")))?
-    .map_err(|e| ApiError::Internal(format!("reading {file}: {e}")))?;
+    .map_err(|e| match e {
+        TrackError::Read(e) => ApiError::Internal(format!("reading {file}: {e}")),
+        TrackError::Project(e) => ApiError::Unprocessable(format!(
+            "{file} cannot be drawn in the flight's crs {}: {e}",
+            flight.crs
+        )),
+    })?;
     Ok(Json(TrackView {
         file: traj.name.clone(),
         ..track
     }))
+}
+
+/// Why a track could not be made: the file did not read (it validated when it was uploaded,
+/// so this is the service's fault), or its positions have no place in the flight's CRS.
+enum TrackError {
+    Read(String),
+    Project(String),
 }
 
 /// Reads the trajectory once, keeping a sample every `step_s` seconds (at most `points`) and
@@ -305,19 +319,16 @@ fn thin_track(
     step_s: f64,
     points: usize,
     spec: CrsSpec,
-) -> Result<TrackView, String> {
+) -> Result<TrackView, TrackError> {
     use crate::formats::trajectory_file::TrajectoryReader;
-    let mut reader = TrajectoryReader::open(path, text_options).map_err(|e| e.to_string())?;
+    let read = |e: crate::formats::FormatError| TrackError::Read(e.to_string());
+    let mut reader = TrajectoryReader::open(path, text_options).map_err(read)?;
     let mut chunk = Vec::new();
     let mut kept = Vec::with_capacity(points + 1);
     let mut last = None;
     let mut next_s = f64::NEG_INFINITY;
     let mut records = 0u64;
-    while reader
-        .read_chunk(&mut chunk, 100_000)
-        .map_err(|e| e.to_string())?
-        > 0
-    {
+    while reader.read_chunk(&mut chunk, 100_000).map_err(read)? > 0 {
         records += chunk.len() as u64;
         for s in &chunk {
             if s.time_s >= next_s && kept.len() < points {
@@ -333,14 +344,15 @@ fn thin_track(
         kept.push(l);
     }
     if kept.is_empty() {
-        return Err("no trajectory records".into());
+        return Err(TrackError::Read("no trajectory records".into()));
     }
     let n = kept.len() as f64;
     let lat_deg = (kept.iter().map(|s| s.lat_rad).sum::<f64>() / n).to_degrees();
     let (sx, cx) = kept.iter().fold((0.0, 0.0), |(a, b), s| {
         (a + s.lon_rad.sin(), b + s.lon_rad.cos())
     });
-    let crs = Crs::resolve(spec, lat_deg, sx.atan2(cx).to_degrees()).map_err(|e| e.to_string())?;
+    let crs = Crs::resolve(spec, lat_deg, sx.atan2(cx).to_degrees())
+        .map_err(|e| TrackError::Project(e.to_string()))?;
     let mut view = TrackView {
         file: String::new(),
         crs: crs.label(),
@@ -354,7 +366,13 @@ fn thin_track(
     for s in &kept {
         let (e_m, n_m) = crs
             .project(s.lat_rad, s.lon_rad)
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| TrackError::Project(e.to_string()))?;
+        if !(e_m.is_finite() && n_m.is_finite()) {
+            return Err(TrackError::Project(format!(
+                "the position at {} s has no easting and northing there",
+                s.time_s
+            )));
+        }
         view.time_s.push(s.time_s);
         view.e_m.push(e_m);
         view.n_m.push(n_m);
@@ -362,4 +380,52 @@ fn thin_track(
         view.heading_deg.push(s.heading_rad.to_degrees());
     }
     Ok(view)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formats::sbet::{SbetRecord, write_sbet_to};
+
+    /// A straight line north at 10 m/s from 45 N 9 E, one record every 0.1 s for 100 s.
+    fn line_north(path: &std::path::Path) {
+        let records: Vec<SbetRecord> = (0..1001)
+            .map(|i| SbetRecord {
+                time_s: 300_000.0 + i as f64 * 0.1,
+                lat_rad: (45.0f64).to_radians() + (i as f64 * 1.0) / 6_367_000.0,
+                lon_rad: (9.0f64).to_radians(),
+                alt_m: 1000.0,
+                ..Default::default()
+            })
+            .collect();
+        let file = std::fs::File::create(path).unwrap_or_else(|e| panic!("{e}"));
+        write_sbet_to(std::io::BufWriter::new(file), &records).unwrap_or_else(|e| panic!("{e}"));
+    }
+
+    #[test]
+    fn a_track_keeps_evenly_spaced_samples_and_the_last_in_the_utm_zone_of_auto() {
+        let dir = std::env::temp_dir().join(format!("lidarmill-track-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.join("line.sbet");
+        line_north(&path);
+        let Ok(track) = thin_track(&path, None, 100.0 / 9.0, 10, CrsSpec::Auto) else {
+            panic!("the track of a valid SBET")
+        };
+        std::fs::remove_dir_all(&dir).ok();
+        assert_eq!(track.crs, "EPSG:32632");
+        assert_eq!(track.records, 1001);
+        assert_eq!(track.time_s.len(), 10);
+        assert_eq!(track.time_s.first(), Some(&300_000.0));
+        assert!(
+            (track.time_s[9] - 300_100.0).abs() < 1e-6,
+            "{:?}",
+            track.time_s
+        );
+        // 9 E is the zone's central meridian: easting 500 km all along, northing growing 1 m a record
+        for e in &track.e_m {
+            assert!((e - 500_000.0).abs() < 0.01, "{e}");
+        }
+        let north_m = track.n_m[9] - track.n_m[0];
+        assert!((north_m - 1000.0).abs() < 5.0, "{north_m}");
+    }
 }
