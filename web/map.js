@@ -44,9 +44,10 @@ function ribbon(pts, half_m) {
   return left.concat(right.reverse());
 }
 
-/** A grid line's coordinate: in km when the grid is a km or more, else in metres. */
+/** A grid line's coordinate in km, with as many decimals as the grid's step needs. */
 function coord(v, step) {
-  return step >= 1000 ? (v / 1000).toFixed(0) + " km" : Math.round(v).toLocaleString("en-US").replace(/,/g, "\u2009") + " m";
+  const digits = Math.max(0, Math.ceil(-Math.log10(step / 1000) - 1e-9));
+  return (v / 1000).toFixed(digits) + " km";
 }
 
 function niceStep(span) {
@@ -91,7 +92,7 @@ export function drawMap(track, lines) {
   stretches.forEach((s, i) => {
     const c = colours[i % colours.length];
     const g = svg("g", { class: "line", "data-line": s.name }, svg("title", {}, s.name + (s.swath_m ? ", swath " + s.swath_m.toFixed(0) + " m" : "")));
-    if (rings[i]) g.append(svg("path", { d: path(rings[i]) + "Z", fill: c, "fill-opacity": 0.18, stroke: c, "stroke-width": 1.2 }));
+    if (rings[i]) g.append(svg("path", { d: path(rings[i]) + "Z", fill: c, "fill-opacity": 0.1, stroke: c, "stroke-width": 1.8 }));
     if (s.pts.length > 1) g.append(svg("path", { d: path(s.pts), fill: "none", stroke: c, "stroke-width": 3 }));
     root.append(g);
   });

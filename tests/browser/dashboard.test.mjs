@@ -185,10 +185,12 @@ try {
   }
   const final = await page.locator("#job-state .badge").first().innerText();
   assert.equal(final, "succeeded", "the process job succeeds: " + (await page.locator("#job-state").innerText()));
-  assert.ok([...seen].some((s) => s.startsWith("running /")), "the page showed the running stages: " + [...seen].join(", "));
+  const live = await page.locator("#events li").allInnerTexts();
+  assert.ok(live.some((s) => / running · /.test(s)), "the event stream showed the job running: " + live.join("; "));
+  assert.ok(/ succeeded /.test(live[live.length - 1]), "and its end: " + live.join("; "));
   await page.locator("#open-report").waitFor({ timeout: 20_000 });
   await keyNowhere("job page");
-  log("process job succeeded; states seen live: " + [...seen].join(" → "));
+  log("process job succeeded; the event stream showed: " + live.map((l) => l.slice(9)).join(" → "));
   await shot("job");
 
   // --- the report inside the page
@@ -282,6 +284,10 @@ try {
   await page.waitForFunction(() => document.querySelector(".upload")?.dataset.phase === "uploading", null, { timeout: 600_000 });
   const hashedMs = Date.now() - upStart;
   proxy.cutAfter([Math.floor(bigBytes / 3), Math.floor((2 * bigBytes) / 3)]);
+  // the page while the connection is away: the bar stays where it was and says it resumes
+  while (proxy.cutsDone.length === 0) await new Promise((r) => setTimeout(r, 50));
+  await page.locator(".upload .upload-text", { hasText: "resuming" }).waitFor({ timeout: 10_000 });
+  await shot("upload-cut");
   await page.waitForFunction(() => ["stored", "failed"].includes(document.querySelector(".upload")?.dataset.phase), null, { timeout: 1_800_000, polling: 500 });
   const text = await page.locator(".upload .upload-text").innerText();
   assert.equal(await page.locator(".upload").getAttribute("data-phase"), "stored", "the large upload is stored: " + text);

@@ -35,7 +35,7 @@ cleanup() {
 }
 trap cleanup EXIT
 
-"$bin" simulate --scenario tiny --out "$work/flight" > /dev/null
+"$bin" simulate --scenario "${LIDARMILL_BROWSER_SCENARIO:-uav-120}" --out "$work/flight" > /dev/null
 cp "$root/tests/data/rinex/07590920.05o" "$work/flight/base.obs"
 node "$here/make-lmr.mjs" "$work/big.lmr" "$big_bytes"
 

@@ -57,14 +57,13 @@ function jobsTable(jobs) {
   if (!jobs.length) return h("p", { class: "muted" }, "No jobs yet.");
   return h("table", { class: "list" },
     h("caption", { class: "visually-hidden" }, "Jobs of the flight"),
-    h("thead", {}, h("tr", {}, ["Job", "State", "Stage", "Progress", "Attempts", "Created"].map((c) => h("th", { scope: "col" }, c)))),
+    h("thead", {}, h("tr", {}, ["Job", "State", "Progress", "Attempts", "Created"].map((c) => h("th", { scope: "col" }, c)))),
     h("tbody", {}, jobs.slice().reverse().map((j) => h("tr", {},
       h("th", { scope: "row" }, h("a", { href: "#/jobs/" + j.id }, j.type + " " + j.id.slice(-6))),
-      h("td", {}, badge(j.state)),
-      h("td", {}, j.stage || ""),
-      h("td", {}, bar(j.progress, j.type + " progress"), " ", Math.round(j.progress * 100) + " %"),
+      h("td", {}, badge(j.state), j.stage && j.state === "running" ? h("div", { class: "muted" }, j.stage) : null),
+      h("td", { class: "when" }, bar(j.progress, j.type + " progress"), " ", Math.round(j.progress * 100) + " %"),
       h("td", { class: "num" }, j.attempts + " / " + j.max_attempts),
-      h("td", { class: "when" }, when(j.created_at))))));
+      h("td", {}, when(j.created_at))))));
 }
 
 export async function render(main, [id]) {

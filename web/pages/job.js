@@ -13,6 +13,16 @@ export async function render(main, [id]) {
   const actions = h("div", { class: "actions" });
   const actionError = errorBox();
   const linesBox = h("div", { id: "lines" });
+  // what the event stream said, a line per change of state or stage
+  const events = h("ol", { class: "events", id: "events", "aria-label": "Changes seen" });
+  let lastSeen = "";
+  function note(j) {
+    const what = j.state + (j.stage ? " · " + j.stage : "");
+    if (what === lastSeen) return;
+    lastSeen = what;
+    events.append(h("li", { dataset: { state: j.state } },
+      h("time", {}, new Date().toISOString().slice(11, 19)), " ", what, " · ", Math.round(j.progress * 100) + " %"));
+  }
   const artifactsBox = h("div", { id: "artifacts" });
 
   function showState() {
@@ -72,15 +82,20 @@ export async function render(main, [id]) {
     }
     const list = await api("/v1/jobs/" + encodeURIComponent(id) + "/artifacts?limit=1000");
     const hasReport = list.items.some((a) => a.name === "report.html");
+    const table = (items, caption) => h("table", { class: "list" }, h("caption", { class: "visually-hidden" }, caption),
+      h("thead", {}, h("tr", {}, ["Artifact", "Kind", "Size", "SHA-256", ""].map((c) => h("th", { scope: "col" }, c)))),
+      h("tbody", {}, items.map((a) => h("tr", {},
+        h("th", { scope: "row" }, a.name), h("td", {}, a.kind.replace("_", " ")), h("td", { class: "num" }, bytes(a.bytes)),
+        h("td", {}, h("code", { class: "hash", title: a.sha256 }, a.sha256)),
+        h("td", {}, h("button", { type: "button", class: "quiet", "aria-label": "Download " + a.name,
+          onclick: () => download(a.url, a.name).catch((e) => say("Download failed: " + e.message)) }, "Download"))))));
+    const plots = list.items.filter((a) => a.kind === "plot");
+    const others = list.items.filter((a) => a.kind !== "plot");
     artifactsBox.replaceChildren(...[
       hasReport ? h("p", {}, h("a", { href: "#/jobs/" + id + "/report", class: "button", id: "open-report" }, "Open the report")) : null,
-      h("table", { class: "list" }, h("caption", { class: "visually-hidden" }, "Artifacts"),
-        h("thead", {}, h("tr", {}, ["Artifact", "Kind", "Size", "SHA-256", ""].map((c) => h("th", { scope: "col" }, c)))),
-        h("tbody", {}, list.items.map((a) => h("tr", {},
-          h("th", { scope: "row" }, a.name), h("td", {}, a.kind), h("td", { class: "num" }, bytes(a.bytes)),
-          h("td", {}, h("code", { class: "hash", title: a.sha256 }, a.sha256)),
-          h("td", {}, h("button", { type: "button", class: "quiet", "aria-label": "Download " + a.name,
-            onclick: () => download(a.url, a.name).catch((e) => say("Download failed: " + e.message)) }, "Download"))))))].filter(Boolean));
+      others.length ? table(others, "Artifacts") : null,
+      plots.length ? h("details", { class: "plots" }, h("summary", {}, plots.length + " plots (PNG)"), table(plots, "Plots")) : null,
+    ].filter(Boolean));
   }
 
   const stop = new AbortController();
@@ -91,7 +106,7 @@ export async function render(main, [id]) {
     try {
       while (!stop.signal.aborted && !FINAL.includes(job.state)) {
         try {
-          await followJob(id, (j) => { job = j; showState(); }, stop.signal);
+          await followJob(id, (j) => { job = j; note(j); showState(); }, stop.signal);
         } catch (e) {
           if (stop.signal.aborted) return;
           await new Promise((r) => setTimeout(r, 2000)); // dropped: reconnect
@@ -112,11 +127,13 @@ export async function render(main, [id]) {
       h("h1", {}, job.type + " job")),
     h("p", { class: "muted" }, h("code", {}, job.id)),
     stateBox, actions, actionError,
+    h("details", { open: true }, h("summary", {}, "Live from the event stream"), events),
     h("details", {}, h("summary", {}, "Parameters"), h("pre", {}, JSON.stringify(job.params, null, 2))),
     linesBox,
     h("section", { "aria-labelledby": "artifacts-h" }, h("h2", { id: "artifacts-h" }, "Artifacts"), artifactsBox),
     );
   showState();
+  note(job);
   await showLines();
   await showArtifacts();
   follow();

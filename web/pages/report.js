@@ -58,9 +58,11 @@ function sanitise(html) {
 
 export async function render(main, [id]) {
   const job = await api("/v1/jobs/" + encodeURIComponent(id));
+  const flight = await api("/v1/flights/" + encodeURIComponent(job.flight_id)).catch(() => null);
   const list = await api("/v1/jobs/" + encodeURIComponent(id) + "/artifacts?limit=1000");
   const names = new Set(list.items.map((a) => a.name));
-  main.append(h("div", { class: "head" }, h("p", { class: "crumbs" }, h("a", { href: "#/flights/" + job.flight_id }, "Flight"), " / ",
+  main.append(h("div", { class: "head" }, h("p", { class: "crumbs" }, h("a", { href: "#/flights" }, "Flights"), " / ",
+    h("a", { href: "#/flights/" + job.flight_id }, flight ? flight.name : "flight"), " / ",
     h("a", { href: "#/jobs/" + id }, job.type + " job"), " / "), h("h1", {}, "Accuracy report")));
   if (!names.has("report.html")) {
     main.append(h("p", {}, "This job has no report."));
