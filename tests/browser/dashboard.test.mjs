@@ -224,13 +224,15 @@ try {
   await page.waitForFunction(() => document.querySelectorAll("table.history tbody tr").length === 2);
   const byJob = await page.locator("table.history tbody tr").nth(1).innerText();
   assert.match(byJob, new RegExp("job " + jobId.slice(-6)), "set 2 names the job that made it");
-  // as a field check after a hard landing might give
-  await page.fill("#set-roll", "0.4990");
-  await page.fill("#set-pitch", "-0.3040");
-  await page.fill("#set-heading", "0.8350");
+  // as a field check after a hard landing might give: the job's set, moved a little
+  const sets = await apiA("/v1/sensors/" + sensorUrl.split("/").pop() + "/calibrations");
+  const b = sets.items[1].boresight_deg;
+  await page.fill("#set-roll", (b.roll + 0.004).toFixed(5));
+  await page.fill("#set-pitch", (b.pitch - 0.003).toFixed(5));
+  await page.fill("#set-heading", (b.heading + 0.006).toFixed(5));
   await page.fill("#sigma-roll", "0.0010");
-  await page.fill("#sigma-pitch", "0.0015");
-  await page.fill("#sigma-heading", "0.0080");
+  await page.fill("#sigma-pitch", "0.0010");
+  await page.fill("#sigma-heading", "0.0030");
   await page.fill("#set-valid-from", "2026-06-01T00:00");
   await page.fill("#set-note", "checked on the calibration field");
   await page.click("text=Add set");
