@@ -21,7 +21,7 @@ use axum::routing::get;
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 
 /// The policy of every dashboard answer. `img-src data: blob:` is for the report's embedded
 /// plots and the downloads the page makes; `style-src` has no `'unsafe-inline'`, so the
@@ -93,10 +93,13 @@ fn safe_path(path: &str) -> bool {
         })
 }
 
+/// The embedded assets by path: their bytes and ETag.
+type Table = HashMap<&'static str, (&'static [u8], String)>;
+
 /// Where the assets come from.
 #[derive(Clone)]
 enum Source {
-    Embedded(Arc<HashMap<&'static str, (&'static [u8], String)>>),
+    Embedded(&'static Table),
     Folder(PathBuf),
 }
 
@@ -104,24 +107,22 @@ impl Source {
     fn from_env() -> Source {
         match std::env::var_os("LIDARMILL_DASHBOARD_DIR") {
             Some(dir) if !dir.is_empty() => Source::Folder(PathBuf::from(dir)),
-            _ => Source::Embedded(embedded().clone()),
+            _ => Source::Embedded(embedded()),
         }
     }
 }
 
-/// The embedded assets by path, each with its ETag.
-fn embedded() -> &'static Arc<HashMap<&'static str, (&'static [u8], String)>> {
-    static TABLE: OnceLock<Arc<HashMap<&'static str, (&'static [u8], String)>>> = OnceLock::new();
+/// The embedded assets, each with its ETag (the quoted SHA-256 of its bytes).
+fn embedded() -> &'static Table {
+    static TABLE: OnceLock<Table> = OnceLock::new();
     TABLE.get_or_init(|| {
-        Arc::new(
-            ASSETS
-                .iter()
-                .map(|a| {
-                    let etag = format!("\"{}\"", crate::store::hex(&Sha256::digest(a.bytes)));
-                    (a.path, (a.bytes, etag))
-                })
-                .collect(),
-        )
+        ASSETS
+            .iter()
+            .map(|a| {
+                let etag = format!("\"{}\"", crate::store::hex(&Sha256::digest(a.bytes)));
+                (a.path, (a.bytes, etag))
+            })
+            .collect()
     })
 }
 

@@ -238,8 +238,14 @@ try {
   await page.click("text=Add set");
   await page.waitForFunction(() => document.querySelectorAll("table.history tbody tr").length === 3);
   assert.equal(await page.locator("svg.chart").count(), 3, "one chart per angle");
+  // the flight's day reprocessed with the set by hand: one georeference job
+  await page.fill("#re-from", "2026-05-01");
+  await page.fill("#re-to", "2026-05-02");
+  await page.selectOption("#re-version", "3");
+  await page.click("text=Reprocess");
+  await page.locator("text=1 job queued").waitFor();
   await keyNowhere("sensor page");
-  log("calibration history: set 2 by the job, set 3 by hand");
+  log("calibration history: set 2 by the job, set 3 by hand; the flight reprocessed with set 3");
   await shot("sensor");
 
   // --- the flights list, and another organisation's flight never shows
