@@ -7,6 +7,7 @@
 
 pub mod artifacts;
 pub mod contract;
+pub mod dashboard;
 pub mod de;
 pub mod error;
 pub mod files;
@@ -295,6 +296,7 @@ pub fn router(state: AppState) -> Router {
         .merge(jobs::routes())
         .merge(artifacts::routes())
         .merge(usage::routes())
+        .merge(dashboard::routes())
         .fallback(|| async { ApiError::NotFound("no such route".into()) })
         .method_not_allowed_fallback(|| async {
             ApiError::MethodNotAllowed("this method is not allowed on this path".into())
@@ -352,6 +354,7 @@ Every /v1 call needs `Authorization: Bearer KEY` (`lidarmill token create --org 
         flights::list_flights,
         flights::get_flight,
         flights::delete_flight,
+        flights::get_track,
         files::put_file,
         files::create_upload,
         files::patch_upload,
