@@ -242,7 +242,7 @@ try {
   await page.fill("#re-from", "2026-05-01");
   await page.fill("#re-to", "2026-05-02");
   await page.selectOption("#re-version", "3");
-  await page.click("text=Reprocess");
+  await page.click("button:has-text(\"Reprocess\")");
   await page.locator("text=1 job queued").waitFor();
   await keyNowhere("sensor page");
   log("calibration history: set 2 by the job, set 3 by hand; the flight reprocessed with set 3");

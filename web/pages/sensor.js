@@ -45,7 +45,7 @@ export async function render(main, [id]) {
       h("p", { class: "muted legend-note" }, "■ entered (sensor.json or by hand)  ● estimated by a job; bars: one sigma."),
       historyTable(sets));
     versionSel.replaceChildren(h("option", { value: "" }, "the set valid at each flight's time"),
-      sets.map((c) => h("option", { value: c.version }, "v" + c.version + " (" + when(c.valid_from) + ")")));
+      ...sets.map((c) => h("option", { value: c.version }, "v" + c.version + " (" + when(c.valid_from) + ")")));
     return sets;
   }
 
