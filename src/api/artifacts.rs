@@ -44,6 +44,20 @@ fn artifact_view(a: &Artifact) -> ArtifactView {
     }
 }
 
+/// Whether the request's `If-None-Match` names `etag` (quoted; also weakly, or `*`): the
+/// client's copy is current, and the answer is `304`.
+pub(super) fn if_none_match(headers: &HeaderMap, etag: &str) -> bool {
+    headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|inm| {
+            inm.split(',').any(|t| {
+                let t = t.trim();
+                t == "*" || t == etag || t.strip_prefix("W/") == Some(etag)
+            })
+        })
+}
+
 #[utoipa::path(get, path = "/v1/jobs/{id}/artifacts", tag = "artifacts",
     params(("id" = String, Path),
            ("limit" = Option<i64>, Query, minimum = 1, maximum = 1000, description = LIMIT_DOC),
@@ -135,14 +149,7 @@ pub async fn get_artifact(
         header::CACHE_CONTROL,
         HeaderValue::from_static("private, max-age=0, must-revalidate"),
     );
-    if let Some(inm) = headers
-        .get(header::IF_NONE_MATCH)
-        .and_then(|v| v.to_str().ok())
-        && inm.split(',').any(|t| {
-            let t = t.trim();
-            t == "*" || t == etag || t.strip_prefix("W/") == Some(etag.as_str())
-        })
-    {
+    if if_none_match(&headers, &etag) {
         let mut r = StatusCode::NOT_MODIFIED.into_response();
         r.headers_mut().extend(base);
         return Ok(r);
@@ -167,7 +174,7 @@ pub async fn get_artifact(
     };
     let stream = state
         .store
-        .artifact_storage()
+        .storage()
         .get_range(&a.path, start, count)
         .await
         .map_err(|e| ApiError::Internal(format!("reading the artifact: {e}")))?;

@@ -178,11 +178,7 @@ async fn serve_asset(source: &Source, path: &str, headers: &HeaderMap) -> Respon
             let Some((bytes, etag)) = table.get(path) else {
                 return missing();
             };
-            let fresh = headers
-                .get(header::IF_NONE_MATCH)
-                .and_then(|v| v.to_str().ok())
-                .is_some_and(|v| v.split(',').any(|t| t.trim() == etag));
-            let resp = if fresh {
+            let resp = if super::artifacts::if_none_match(headers, etag) {
                 StatusCode::NOT_MODIFIED.into_response()
             } else {
                 (StatusCode::OK, *bytes).into_response()

@@ -694,8 +694,8 @@ async fn keep_file(
     } = checked;
     let folder = format!("{}/{flight_id}", crate::store::FILES_FOLDER);
     let rel = format!("{folder}/{}-{name}", new_id());
-    let storage = state.store.artifact_storage();
-    let local = state.store.artifacts_in_data_dir();
+    let storage = state.store.storage();
+    let local = state.store.storage_in_data_dir();
     if local {
         let dest = state.store.path(&rel);
         if let Some(dir) = dest.parent() {

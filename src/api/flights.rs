@@ -346,13 +346,9 @@ fn thin_track(
     if kept.is_empty() {
         return Err(TrackError::Read("no trajectory records".into()));
     }
-    let n = kept.len() as f64;
-    let lat_deg = (kept.iter().map(|s| s.lat_rad).sum::<f64>() / n).to_degrees();
-    let (sx, cx) = kept.iter().fold((0.0, 0.0), |(a, b), s| {
-        (a + s.lon_rad.sin(), b + s.lon_rad.cos())
-    });
-    let crs = Crs::resolve(spec, lat_deg, sx.atan2(cx).to_degrees())
-        .map_err(|e| TrackError::Project(e.to_string()))?;
+    let (lat_deg, lon_deg) = crate::trajectory::mean_lat_lon_deg(&kept);
+    let crs =
+        Crs::resolve(spec, lat_deg, lon_deg).map_err(|e| TrackError::Project(e.to_string()))?;
     let mut view = TrackView {
         file: String::new(),
         crs: crs.label(),

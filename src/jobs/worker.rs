@@ -380,7 +380,7 @@ pub(super) async fn place_artifacts(
     files: &[ArtifactFile],
 ) -> Result<Vec<Artifact>, String> {
     let rel_dir = rel_dir.to_string();
-    let in_data_dir = store.artifacts_in_data_dir();
+    let in_data_dir = store.storage_in_data_dir();
     if in_data_dir {
         let dir = store.path(&rel_dir);
         if dir.exists() {
@@ -389,7 +389,7 @@ pub(super) async fn place_artifacts(
         std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     } else {
         store
-            .artifact_storage()
+            .storage()
             .delete_prefix(&rel_dir)
             .await
             .map_err(|e| e.to_string())?;
@@ -405,7 +405,7 @@ pub(super) async fn place_artifacts(
             std::fs::rename(&a.path, &dest).map_err(|e| format!("{}: {e}", dest.display()))?;
         } else {
             store
-                .artifact_storage()
+                .storage()
                 .put_file(&key, &a.path)
                 .await
                 .map_err(|e| e.to_string())?;
@@ -436,9 +436,9 @@ pub(super) async fn place_artifacts(
 
 /// Removes an attempt's artifacts that will not be committed (best effort).
 pub(super) async fn remove_artifacts(store: &Store, rel_dir: &str) {
-    if store.artifacts_in_data_dir() {
+    if store.storage_in_data_dir() {
         let _ = std::fs::remove_dir_all(store.path(rel_dir));
-    } else if let Err(e) = store.artifact_storage().delete_prefix(rel_dir).await {
+    } else if let Err(e) = store.storage().delete_prefix(rel_dir).await {
         tracing::warn!(artifacts = rel_dir, error = %e, "removing an attempt's artifacts");
     }
 }
@@ -450,7 +450,7 @@ pub(super) async fn remove_artifacts(store: &Store, rel_dir: &str) {
 /// and those of a split job's lines that succeeded).
 async fn remove_earlier_attempts(store: &Store, claim: &ClaimedJob, keep: &[String]) {
     let id = &claim.job.id;
-    if store.artifacts_in_data_dir() {
+    if store.storage_in_data_dir() {
         if let Ok(dirs) = std::fs::read_dir(store.path(&format!("artifacts/{id}"))) {
             for d in dirs.flatten() {
                 if !keep.iter().any(|k| *k == *d.file_name().to_string_lossy()) {
@@ -463,17 +463,13 @@ async fn remove_earlier_attempts(store: &Store, claim: &ClaimedJob, keep: &[Stri
             .iter()
             .map(|k| format!("artifacts/{id}/{k}/"))
             .collect();
-        match store
-            .artifact_storage()
-            .list(&format!("artifacts/{id}"))
-            .await
-        {
+        match store.storage().list(&format!("artifacts/{id}")).await {
             Ok(objects) => {
                 for o in objects
                     .iter()
                     .filter(|o| !own.iter().any(|k| o.key.starts_with(k)))
                 {
-                    let _ = store.artifact_storage().delete(&o.key).await;
+                    let _ = store.storage().delete(&o.key).await;
                 }
             }
             Err(e) => tracing::warn!(job = %id, error = %e, "listing earlier attempts' artifacts"),

@@ -131,9 +131,13 @@ pub struct PairOverlap {
 /// and gradient, the points' centroid, and whether the plane meets the criteria.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CellPlane {
+    /// The cell's column and row: easting and northing over the cell size, floored.
     pub key: (i32, i32),
+    /// The plane's height at the cell's centre (m).
     pub z0_m: f64,
+    /// dz/d(easting), dz/d(northing) (m/m).
     pub gradient: [f64; 2],
+    /// The points' centroid, easting and northing from the cell's centre (m).
     pub centroid_m: [f64; 2],
     pub smooth: bool,
 }
@@ -376,15 +380,6 @@ impl Drop for SpilledStrips {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.dir);
     }
-}
-
-/// Statistics over every pair's smooth cells.
-pub fn overall(pairs: &[PairOverlap]) -> DiffStats {
-    let dz: Vec<f64> = pairs
-        .iter()
-        .flat_map(|p| p.cells.iter().filter(|c| c.smooth).map(|c| c.dz_m))
-        .collect();
-    DiffStats::from_values(&dz)
 }
 
 #[cfg(test)]

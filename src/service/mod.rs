@@ -39,7 +39,7 @@ impl StoreOptions {
             Some(spec) => {
                 let storage = crate::blobs::Storage::open(spec)?;
                 storage.check().await?;
-                Ok(store.with_artifact_storage(storage))
+                Ok(store.with_storage(storage))
             }
         }
     }

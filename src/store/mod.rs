@@ -13,7 +13,7 @@
 //! a line task's), `artifacts/<job>/<fence>/` (a succeeded attempt's outputs, moved there whole
 //! before the row that names them commits; `artifacts/<job>/l<line>-<fence>/` a line task's,
 //! before the task's row commits).
-//! The artifacts may live in an S3-compatible bucket instead ([`Store::with_artifact_storage`],
+//! The artifacts may live in an S3-compatible bucket instead ([`Store::with_storage`],
 //! `--storage s3://bucket/prefix`), under the same keys, each put whole before its row commits.
 
 mod jobs;
@@ -163,14 +163,14 @@ pub const FILES_FOLDER: &str = "files";
 /// The advisory lock of [`BeginWrite`] on PostgreSQL (per database): "lidarmil" in ASCII.
 pub const WRITE_LOCK_KEY: i64 = 0x6c69_6461_726d_696c;
 
-/// The database, the data folder, and where the artifacts' bytes live.
+/// The database, the data folder, and where the files' and artifacts' bytes live.
 #[derive(Clone, Debug)]
 pub struct Store {
     pub db: Db,
     data_dir: PathBuf,
-    /// The artifacts' storage: the data folder (keys are the paths relative to it) unless
-    /// [`Store::with_artifact_storage`] gave another.
-    artifacts: crate::blobs::Storage,
+    /// The flights' files' and the jobs' artifacts' storage: the data folder (keys are the
+    /// paths relative to it) unless [`Store::with_storage`] gave another.
+    storage: crate::blobs::Storage,
 }
 
 /// `DIR/lidarmill.db` as a SQLite URL.
@@ -264,7 +264,7 @@ impl Store {
         let store = Store {
             db,
             data_dir: data_dir.to_path_buf(),
-            artifacts: crate::blobs::Storage::Local(data_dir.to_path_buf()),
+            storage: crate::blobs::Storage::Local(data_dir.to_path_buf()),
         };
         migrate::run(&store).await?;
         Ok(store)
@@ -287,29 +287,29 @@ impl Store {
     /// ([`crate::blobs::input::mount`]), so that a job reads its inputs from it by range on a
     /// host that has none of them on its disk. Open uploads, temporary files and the jobs'
     /// work folders stay in the data folder.
-    pub fn with_artifact_storage(mut self, storage: crate::blobs::Storage) -> Store {
-        self.artifacts = storage;
-        if self.artifacts_in_data_dir() {
+    pub fn with_storage(mut self, storage: crate::blobs::Storage) -> Store {
+        self.storage = storage;
+        if self.storage_in_data_dir() {
             crate::blobs::input::unmount(&self.data_dir.join(FILES_FOLDER));
         } else {
             crate::blobs::input::mount(
                 &self.data_dir.join(FILES_FOLDER),
                 FILES_FOLDER,
-                self.artifacts.clone(),
+                self.storage.clone(),
             );
         }
         self
     }
 
     /// Where the files' and the artifacts' bytes live.
-    pub fn artifact_storage(&self) -> &crate::blobs::Storage {
-        &self.artifacts
+    pub fn storage(&self) -> &crate::blobs::Storage {
+        &self.storage
     }
 
     /// Whether the files and the artifacts live in the data folder itself (where they are
     /// moved into place by renames and removed as folders).
-    pub fn artifacts_in_data_dir(&self) -> bool {
-        matches!(&self.artifacts, crate::blobs::Storage::Local(root) if *root == self.data_dir)
+    pub fn storage_in_data_dir(&self) -> bool {
+        matches!(&self.storage, crate::blobs::Storage::Local(root) if *root == self.data_dir)
     }
 
     /// An absolute path for a path stored relative to the data folder.

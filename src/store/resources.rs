@@ -353,7 +353,7 @@ impl Store {
             return Err(StoreError::Conflict(conflict));
         }
         let mut objects = Vec::new();
-        if self.artifacts_in_data_dir() {
+        if self.storage_in_data_dir() {
             paths.append(&mut artifact_prefixes);
         } else {
             // the files' bytes are in the storage too; the open uploads' parts are local
@@ -376,16 +376,16 @@ impl Store {
         for key in objects {
             // the flight's own folder of files is a prefix, each file an object
             let done = if key == format!("{}/{id}", super::FILES_FOLDER) {
-                self.artifacts.delete_prefix(&key).await.map(|_| ())
+                self.storage.delete_prefix(&key).await.map(|_| ())
             } else {
-                self.artifacts.delete(&key).await
+                self.storage.delete(&key).await
             };
             if let Err(e) = done {
                 tracing::warn!(flight = id, error = %e, "deleting a deleted flight's files");
             }
         }
         for p in artifact_prefixes {
-            if let Err(e) = self.artifacts.delete_prefix(&p).await {
+            if let Err(e) = self.storage.delete_prefix(&p).await {
                 tracing::warn!(flight = id, error = %e, "deleting a deleted flight's artifacts");
             }
         }

@@ -87,7 +87,7 @@ impl Store {
                 remove(&f.path(), bytes);
             }
         }
-        if !self.artifacts_in_data_dir() {
+        if !self.storage_in_data_dir() {
             self.sweep_stored_files(&named, cutoff, &mut swept).await?;
         }
         Ok(swept)
@@ -104,7 +104,7 @@ impl Store {
         let cutoff_ms = cutoff
             .duration_since(SystemTime::UNIX_EPOCH)
             .map_or(0, |d| d.as_millis() as i64);
-        let storage = self.artifact_storage();
+        let storage = self.storage();
         for o in storage.list(super::FILES_FOLDER).await? {
             if !named.contains(&o.key) && o.modified_ms.is_some_and(|t| t < cutoff_ms) {
                 storage.delete(&o.key).await?;

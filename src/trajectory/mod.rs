@@ -111,6 +111,17 @@ pub struct Pose {
     pub body_to_ecef: Rotation3<f64>,
 }
 
+/// Mean latitude and longitude (degrees) of samples, as [`Trajectory::mean_lat_lon_deg`]
+/// (the longitude averaged as a unit vector).
+pub fn mean_lat_lon_deg(samples: &[TrajectorySample]) -> (f64, f64) {
+    let n = samples.len() as f64;
+    let lat = samples.iter().map(|s| s.lat_rad).sum::<f64>() / n;
+    let (sx, cx) = samples.iter().fold((0.0, 0.0), |(a, b), s| {
+        (a + s.lon_rad.sin(), b + s.lon_rad.cos())
+    });
+    (lat.to_degrees(), sx.atan2(cx).to_degrees())
+}
+
 /// A time-indexed trajectory with precomputed ECEF poses.
 #[derive(Clone, Debug)]
 pub struct Trajectory {
@@ -212,12 +223,7 @@ impl Trajectory {
     /// Mean latitude and longitude (degrees), for choosing a UTM zone. The longitude is averaged
     /// as a unit vector, so a flight across the antimeridian gets +-180, not 0.
     pub fn mean_lat_lon_deg(&self) -> (f64, f64) {
-        let n = self.samples.len() as f64;
-        let lat = self.samples.iter().map(|s| s.lat_rad).sum::<f64>() / n;
-        let (sx, cx) = self.samples.iter().fold((0.0, 0.0), |(a, b), s| {
-            (a + s.lon_rad.sin(), b + s.lon_rad.cos())
-        });
-        (lat.to_degrees(), sx.atan2(cx).to_degrees())
+        mean_lat_lon_deg(&self.samples)
     }
 
     /// Binary search for `t`.

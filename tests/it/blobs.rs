@@ -592,7 +592,7 @@ async fn a_job_s_artifacts_live_in_the_bucket_and_serve_as_from_the_folder() {
     let server = S3Server::start().await;
     let bucket = server.storage("lidarmill-artifacts", "prod").await;
     let db = TestDb::sqlite("blobs-s3").await;
-    let store = db.store().await.with_artifact_storage(bucket.clone());
+    let store = db.store().await.with_storage(bucket.clone());
     let Georeferenced {
         running,
         client: c,

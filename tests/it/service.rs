@@ -168,7 +168,7 @@ impl TestDb {
             .await
             .unwrap_or_else(|e| panic!("{}: {e}", self.url));
         match &self.bucket {
-            Some(b) => store.with_artifact_storage(b.storage.clone()),
+            Some(b) => store.with_storage(b.storage.clone()),
             None => store,
         }
     }
@@ -199,7 +199,7 @@ impl TestDb {
 /// bucket, in key order.
 pub async fn stored_keys(store: &Store, prefix: &str) -> Vec<String> {
     store
-        .artifact_storage()
+        .storage()
         .list(prefix)
         .await
         .unwrap_or_else(|e| panic!("listing {prefix}: {e}"))
@@ -210,7 +210,7 @@ pub async fn stored_keys(store: &Store, prefix: &str) -> Vec<String> {
 
 /// The bytes stored at `key` (a file's row's path), from the data folder or the bucket.
 pub async fn stored_bytes(store: &Store, key: &str) -> Vec<u8> {
-    let storage = store.artifact_storage();
+    let storage = store.storage();
     let info = storage
         .head(key)
         .await
